@@ -11,7 +11,7 @@ import pytest
 
 from truck_drivetrain import sensitivity as sens
 from truck_drivetrain.cli import main as cli_main
-from truck_drivetrain.model import DrivetrainModel
+from truck_drivetrain.model import DrivetrainModel, System
 from truck_drivetrain.params import ParameterError, Params
 from truck_drivetrain.simulation import RunSpec, simulate
 
@@ -38,18 +38,21 @@ def fd_derivative(a4, h):
 # -- the model pieces against the model's own -----------------------------------------------------
 
 @pytest.mark.parametrize('variant', ['paper', 'series'])
-def test_state_space_is_exactly_drivetrain_models(variant):
+def test_complex_system_real_part_is_exactly_drivetrain_models(variant):
+    # the sensitivity runs on the one model, with a complex step in one parameter
     m = DrivetrainModel(P, variant)
-    ss = sens.state_space(P.as_dict(), variant)
-    for ours, theirs in ((ss.A, m.A), (ss.B, m.B), (ss.C_a, m.C_a), (ss.D_a, m.D_a)):
-        assert np.array_equal(ours, theirs)
+    cv = dict(P.as_dict(), c_s=P.c_s + 1j * sens.COMPLEX_STEP)
+    cs = System(variant, cv)
+    for ours, theirs in ((cs.A, m.A), (cs.B, m.B), (cs.C_a, m.C_a), (cs.D_a, m.D_a)):
+        assert np.array_equal(ours[0].real, theirs)
 
 
 @pytest.mark.parametrize('variant', ['paper', 'series'])
-def test_equilibrium_is_drivetrain_models(variant):
-    x0 = sens.equilibrium_state(P.as_dict(), variant, 150.0)
+def test_complex_equilibrium_is_drivetrain_models(variant):
+    cv = dict(P.as_dict(), c2=P.c2 + 1j * sens.COMPLEX_STEP)
+    x0 = System(variant, cv).equilibrium(150.0)[0]
     ref = DrivetrainModel(P, variant).equilibrium(150.0)
-    assert np.max(np.abs(x0 - ref)) <= 1e-12 * np.max(np.abs(ref))
+    assert np.max(np.abs(x0.real - ref)) <= 1e-12 * np.max(np.abs(ref))
 
 
 def test_equilibrium_derivative_is_k_inverse_of_load_change_minus_stiffness_change():
@@ -58,25 +61,23 @@ def test_equilibrium_derivative_is_k_inverse_of_load_change_minus_stiffness_chan
         v = P.as_dict()
         cv = dict(v)
         cv[name] = v[name] + 1j * sens.COMPLEX_STEP
-        css = sens.state_space(cv, 'paper')
-        dK = css.K.imag / sens.COMPLEX_STEP
-        dF = css.F.imag / sens.COMPLEX_STEP
-        ss = sens.state_space(v, 'paper')
-        rc = sens.resistance_coefficients(v)
-        crc = sens.resistance_coefficients(cv)
+        ss, css = System('paper', v), System('paper', cv)
+        dK = css.K[0].imag / sens.COMPLEX_STEP
+        dF = css.F[0].imag / sens.COMPLEX_STEP
+        rc, crc = ss.rc[0], css.rc[0]
         q11 = lambda rc_: -(rc_[3] / rc_[4]) * (rc_[0] + rc_[1])  # noqa: E731
         u0 = np.array([v['M_emin'], q11(rc)])
         du0 = np.array([1.0 if name == 'M_emin' else 0.0, (q11(crc).imag / sens.COMPLEX_STEP)])
-        q0 = sens.equilibrium_state(v, 'paper', v['M_emin'])[:6]
-        formula = np.linalg.solve(ss.K, dF @ u0 + ss.F @ du0 - dK @ q0)
-        cs = sens.equilibrium_state(cv, 'paper', cv['M_emin']).imag[:6] / sens.COMPLEX_STEP
+        q0 = ss.equilibrium(v['M_emin'])[0, :6]
+        formula = np.linalg.solve(ss.K[0], dF @ u0 + ss.F[0] @ du0 - dK @ q0)
+        cs = css.equilibrium(cv['M_emin'])[0].imag[:6] / sens.COMPLEX_STEP
         assert np.max(np.abs(cs - formula)) <= 1e-10 * np.max(np.abs(formula))
         h = 1e-5 * abs(v[name])
         up, dn = dict(v), dict(v)
         up[name] += h
         dn[name] -= h
-        fd = (sens.equilibrium_state(up, 'paper', up['M_emin'])
-              - sens.equilibrium_state(dn, 'paper', dn['M_emin']))[:6] / (2 * h)
+        fd = (System('paper', up).equilibrium(up['M_emin'])
+              - System('paper', dn).equilibrium(dn['M_emin']))[0, :6] / (2 * h)
         assert np.max(np.abs(fd - formula)) <= 1e-6 * np.max(np.abs(formula))
 
 

@@ -9,7 +9,7 @@ import pytest
 from truck_drivetrain import comfort, sweep
 from truck_drivetrain import sensitivity as sens
 from truck_drivetrain.cli import main as cli_main
-from truck_drivetrain.model import DrivetrainModel
+from truck_drivetrain.model import DrivetrainModel, System
 from truck_drivetrain.params import ParameterError, Params
 from truck_drivetrain.simulation import RunSpec, simulate
 
@@ -132,22 +132,18 @@ def one(values, i):
 
 
 @pytest.mark.parametrize('variant', ['paper', 'series'])
-def test_stacked_matrices_equal_second_order_matrices_variant_by_variant(variant):
-    from truck_drivetrain.model import second_order_matrices
+def test_a_batched_system_equals_each_one_set_system_bit_for_bit(variant):
+    # the sweep runs on the one model, batched: each batch member is exactly its own one-set model
     rng = np.random.default_rng(1)
     values = random_values(rng, 7, variant)
     values['c_d'] = np.array([np.inf, 3e4, np.inf, 5e4, 8e4, np.inf, 2e4])   # rigid and sprung clutch dampers
     direct_c_u = dict(values, c_u=rng.uniform(1e5, 3e5, 7))                  # c_u set directly (eq 9 bypassed)
     for vals in (values, direct_c_u):
-        stacked = sweep.stacked_second_order_matrices(vals, variant)
-        ss = sweep.stacked_state_space(vals, variant)
+        batch = System(variant, vals)
         for i in range(7):
-            ref = second_order_matrices(one(vals, i), variant)
-            for ours, theirs in zip(stacked, ref):
-                assert np.max(np.abs(ours[i] - theirs)) <= 1e-12 * np.max(np.abs(theirs))
-            r = sens.state_space(one(vals, i), variant)
-            for f in ('A', 'B', 'C_a', 'D_a'):
-                assert np.max(np.abs(getattr(ss, f)[i] - getattr(r, f))) <= 1e-12 * np.max(np.abs(getattr(r, f)))
+            one_set = System(variant, one(vals, i))
+            for f in ('M', 'C', 'K', 'F', 'A', 'B', 'C_a', 'D_a', 'rc', 'S'):
+                assert np.array_equal(getattr(batch, f)[i], getattr(one_set, f)[0]), f
 
 
 def test_modal_batch_equals_the_one_variant_modal_form_and_refuses_what_it_refuses():
@@ -157,7 +153,7 @@ def test_modal_batch_equals_the_one_variant_modal_form_and_refuses_what_it_refus
     # very heavy tyre damping: a slow real pole counted as rigid (refused, as modal_form refuses it)
     values['k34'] = np.array([6e3, 6e5, 6e3])
     values['k_u'] = np.array([0.0, 0.0, 1e6])
-    ss = sweep.stacked_state_space(values)
+    ss = System('paper', values)
     h = 1e-3
     mb = sweep.modal_batch(ss.A, ss.B, h)
     n2 = ss.A.shape[1]
@@ -187,7 +183,7 @@ def test_modal_batch_equals_the_one_variant_modal_form_and_refuses_what_it_refus
         assert np.max(np.abs(mz['T'][i] @ mz['Bz'][i] - e[:n2, n2:])) <= 1e-12 * np.max(np.abs(e[:n2, n2:]))
         assert mz['cond'][i] <= 3 * mb['cond'][i]
     assert mz['blocks'][1][-1, 2] == 0.0          # the pair of real poles (last): a triangular block
-    series = sweep.stacked_state_space(P.as_dict(), 'series')
+    series = System('series', P.as_dict())
     assert not sweep.modal_batch(series.A, series.B, h)['ok'].any()     # the rolling truck: a zero pole
 
 

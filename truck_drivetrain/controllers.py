@@ -39,25 +39,27 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
+
+from .discretize import zoh
+from .errors import TruckDrivetrainError
 
 __all__ = ['ComfortControlLaw', 'ControllerError', 'speed_ratio', 'shuffle_mode',
            'loop_spectral_radius', 'simulate_loop']
 
 
-class ControllerError(ValueError):
+class ControllerError(TruckDrivetrainError, ValueError):
     """A controller setting or input that cannot be used; the message says why."""
 
 
 def speed_ratio(model) -> float:
     """ω1/ω11 of ``model`` when the driveline turns as one body (the i of Δω = ω1 − i·ω11), -.
 
+    From the variant's kinematics (:attr:`DrivetrainModel.speed_ratio`).
     ``series``: i1·i2·i3·i4 (reduction gears, same sense). ``paper``: eq 3
     makes every stage a speed-up, so the wheel turns i1·i2·i3·i4 times
     faster than the engine, same sense (four reversals), and i = 1/121.5.
     """
-    i = model.params.total_ratio
-    return i if model.variant == 'series' else 1.0 / i
+    return model.speed_ratio
 
 
 def _feedback_row(model) -> np.ndarray:
@@ -112,11 +114,7 @@ def loop_spectral_radius(model, k_d: float, rate: float, delay: int = 0) -> floa
         raise ControllerError(f'delay = {delay!r} samples; expected a whole number >= 0')
     delay = int(delay)
     n2 = 2 * model.n
-    aug = np.zeros((n2 + 1, n2 + 1))
-    aug[:n2, :n2] = model.A
-    aug[:n2, n2] = model.B[:, 0]
-    e = scipy.linalg.expm(aug / rate)
-    Ad, Bd = e[:n2, :n2], e[:n2, n2]
+    Ad, Bd = zoh(model.A, model.B[:, 0], 1.0 / rate)
     c = _feedback_row(model)
     size = n2 + delay
     F = np.zeros((size, size))

@@ -24,18 +24,12 @@ import math
 from typing import Iterator
 
 import numpy as np
-import scipy.linalg
 
+from .errors import TruckDrivetrainError
 from .model import DrivetrainModel
 
-try:  # numba compiles the inner loops; without it they run (slowly) as Python
-    import numba
-    _njit = numba.njit(cache=True, fastmath=False, nogil=True)
-    HAVE_NUMBA = True
-except ImportError:  # pragma: no cover - exercised only where numba is missing
-    def _njit(fn):
-        return fn
-    HAVE_NUMBA = False
+from .discretize import zoh
+from .model.elements import HAVE_NUMBA, njit as _njit, q11 as _q11
 
 __all__ = ['METHODS', 'Integrator', 'UnstableStepError', 'largest_stable_step',
            'stability_function', 'simulate_adaptive', 'resistance_coefficients']
@@ -57,7 +51,7 @@ _TABLEAU = {
 _MERSON_ERROR = np.array([2.0, 0.0, -9.0, 8.0, -1.0]) / 30.0
 
 
-class UnstableStepError(ValueError):
+class UnstableStepError(TruckDrivetrainError, ValueError):
     """An explicit integrator step the model's fastest poles make unstable."""
 
 
@@ -103,21 +97,8 @@ def largest_stable_step(model: DrivetrainModel, method: str) -> float:
 
 
 def resistance_coefficients(model: DrivetrainModel) -> np.ndarray:
-    """Packed constants of Q11 for the compiled loops (see model.resistance_torque)."""
-    p = model.params
-    return np.array([p.m * p.g * p.f * math.cos(p.alpha), p.m * p.g * math.sin(p.alpha), p.KA,
-                     p.r_d, p.eta_u, p.v_eps, 1.0 if model.variant == 'series' else 0.0,
-                     float(model.n + model.wheel)])
-
-
-@_njit
-def _q11(x, rc):
-    v = rc[3] * x[int(rc[7])]
-    if rc[6] > 0.5:
-        force = rc[0] * math.tanh(v / rc[5]) + rc[1] + rc[2] * v * abs(v)
-    else:
-        force = rc[0] + rc[1] + rc[2] * v * v
-    return -(rc[3] / rc[4]) * force
+    """Packed constants of Q11 for the compiled loops (the model's Resistance element)."""
+    return model.rc
 
 
 @_njit
@@ -215,14 +196,8 @@ class Integrator:
                 f"model (fastest pole {np.max(np.abs(model.poles())) / (2 * np.pi):.0f} Hz); the "
                 f"largest stable step is {h_max * 1e3:.4g} ms (or use 'exact', stable at any step)")
         self._rc = resistance_coefficients(model)
-        n2 = 2 * model.n
         if method == 'exact':
-            # Van Loan: expm([[A, B], [0, 0]] h) = [[Ad, Bd], [0, I]].
-            aug = np.zeros((n2 + 2, n2 + 2))
-            aug[:n2, :n2] = model.A
-            aug[:n2, n2:] = model.B
-            e = scipy.linalg.expm(aug * self.h)
-            self.Ad, self.Bd = e[:n2, :n2].copy(), e[:n2, n2:].copy()
+            self.Ad, self.Bd = zoh(model.A, model.B, self.h)
         else:
             self._a, self._b = _TABLEAU[method]
 

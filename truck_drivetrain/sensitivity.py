@@ -25,7 +25,7 @@ form of the augmented system [x; s], whose lower-left block is the Fréchet
 derivative of e^{Ah} in the direction (∂A/∂p)·h). ∂A/∂p, ∂B/∂p, ∂C_a/∂p,
 ∂D_a/∂p and the resistance torque's coefficients are differentiated by the
 complex step (p → p + i·10⁻³⁰, derivative = imaginary part / 10⁻³⁰), exact to
-rounding because :func:`~truck_drivetrain.model.second_order_matrices` is
+rounding because :class:`~truck_drivetrain.model.System` (the one model) is
 complex-safe. The run starts in the static equilibrium at M_e(0), which
 depends on p too: s_0 = ∂x_0/∂p (for the paper model
 ∂q_0/∂p = K⁻¹ (∂F/∂p u_0 + F ∂u_0/∂p − ∂K/∂p q_0); see docs/sensitivity.md).
@@ -48,17 +48,16 @@ from pathlib import Path
 from typing import Mapping, Sequence
 
 import numpy as np
-import scipy.linalg
 
-from .integrators import _njit
-from .model import JOINTS, VARIANTS, second_order_matrices
+from .discretize import zoh
+from .model import System, get_variant
+from .model.elements import njit as _njit, q11_dual_lanes
 from .params import PARAM_SPECS, SPEC_BY_NAME, ParameterError, Params, validate_value
 from .profiles import Profile, from_csv, paper_pulse
 
-__all__ = ['Scenario', 'StateSpace', 'SensitivityResult', 'Table2Row', 'TABLE2', 'TABLE2_COLUMNS', 'COMPLEX_STEP',
+__all__ = ['Scenario', 'SensitivityResult', 'Table2Row', 'TABLE2', 'TABLE2_COLUMNS', 'COMPLEX_STEP',
            'known_parameters', 'parameter_unit', 'sensitivity_unit', 'variant_values',
-           'check_value', 'parameter_grid', 'default_range', 'state_space', 'resistance_coefficients',
-           'equilibrium_state', 'simulate_sensitivity', 'single_threaded_blas', 'sensitivity', 'table2', 'table2_grid',
+           'check_value', 'parameter_grid', 'default_range', 'simulate_sensitivity', 'single_threaded_blas', 'sensitivity', 'table2', 'table2_grid',
            'write_table2', 'table2_markdown', 'plot_sensitivity']
 
 #: Imaginary step of the complex-step derivative (absolute; no cancellation, so tiny is safe).
@@ -298,111 +297,6 @@ class Scenario:
         return self.torque_coefficients(values) @ G[:, ::self.steps_per_record]
 
 
-# ----------------------------------------------------------------------------------------------
-# The model as functions of a values dict (complex-safe)
-# ----------------------------------------------------------------------------------------------
-
-@dataclass(frozen=True)
-class StateSpace:
-    """``x' = A x + B u``, ``a = C_a x + D_a u``, u = [M_e, Q11] (SI; see model.DrivetrainModel)."""
-
-    A: np.ndarray
-    B: np.ndarray
-    C_a: np.ndarray
-    D_a: np.ndarray
-    M: np.ndarray
-    C: np.ndarray
-    K: np.ndarray
-    F: np.ndarray
-    wheel: int
-
-
-def state_space(values: Mapping[str, float], variant: str = 'paper') -> StateSpace:
-    """The state-space matrices of one parameter set, built as DrivetrainModel builds them.
-
-    Parameters
-    ----------
-    values : mapping
-        Parameter name -> value (SI); a complex entry propagates (complex step).
-    variant : {'paper', 'series'}
-
-    For real values the matrices equal DrivetrainModel's exactly.
-    """
-    M, C, K, F = second_order_matrices(values, variant)
-    n = M.shape[0]
-    wheel = JOINTS[variant].index('wheel')
-    Minv = 1.0 / np.diag(M)
-    A = np.zeros((2 * n, 2 * n), M.dtype)
-    A[:n, n:] = np.eye(n)
-    A[n:, :n] = -Minv[:, None] * K
-    A[n:, n:] = -Minv[:, None] * C
-    B = np.zeros((2 * n, 2), M.dtype)
-    B[n:, :] = Minv[:, None] * F
-    r_d = values['r_d']
-    return StateSpace(A, B, r_d * A[n + wheel, :], r_d * B[n + wheel, :], M, C, K, F, wheel)
-
-
-def resistance_coefficients(values: Mapping[str, float]) -> np.ndarray:
-    """[m g f cos α, m g sin α, KA, r_d, η_u, v_eps] of the resistance torque Q11 (eq 11).
-
-    From the parameter mapping ``values`` (complex-safe). The same numbers, in the same order of operations, as
-    integrators.resistance_coefficients (so the compiled loops agree to the bit).
-    """
-    v = values
-    cplx = any(np.iscomplexobj(v[k]) for k in ('m', 'g', 'f', 'alpha'))
-    cos, sin = (np.cos, np.sin) if cplx else (math.cos, math.sin)
-    return np.array([v['m'] * v['g'] * v['f'] * cos(v['alpha']), v['m'] * v['g'] * sin(v['alpha']),
-                     v['KA'], v['r_d'], v['eta_u'], v['v_eps']])
-
-
-def _q11_at_rest(rc, variant):
-    # Q11 at v = 0, as integrators._q11 evaluates it (tanh(0) = 0 in the series model).
-    force = rc[0] + rc[1] + rc[2] * 0.0 * 0.0 if variant == 'paper' else rc[0] * 0.0 + rc[1] + rc[2] * 0.0
-    return -(rc[3] / rc[4]) * force
-
-
-def _rigid_mode(values, variant):
-    # The series driveline's rigid-body motion per rad of flywheel (model.DrivetrainModel.rigid_mode).
-    v = values
-    phi = {'flywheel': 1.0, 'gear3': 1.0}
-    phi['gear4'] = phi['gear5'] = -1.0 / v['i1']
-    phi['gear6'] = phi['gear7'] = -phi['gear5'] / v['i2']
-    phi['gear8'] = phi['gear9'] = -phi['gear7'] / v['i3']
-    phi['gear10'] = phi['wheel'] = -phi['gear9'] / v['i4']
-    return np.array([phi[j] for j in JOINTS[variant]])
-
-
-def equilibrium_state(values: Mapping[str, float], variant: str, M_e0, ss: StateSpace | None = None,
-                      rc=None) -> np.ndarray:
-    """The starting state under constant M_e0 (N·m), as DrivetrainModel.equilibrium, complex-safe.
-
-    ``values`` is the parameter mapping, ``variant`` the model; ``ss``
-    (its :func:`state_space`) and ``rc`` (its :func:`resistance_coefficients`)
-    may be passed when already built.
-
-    ``paper``: K q = F u0, speeds zero. ``series``: the deflections of the
-    steadily accelerating truck with the wheel angle zero, found from the
-    grounded system (wheel row and column removed; K's null space is the
-    rigid mode, so that system is regular) instead of a least-squares solve,
-    which would not carry a complex step.
-    """
-    ss = ss if ss is not None else state_space(values, variant)
-    rc = rc if rc is not None else resistance_coefficients(values)
-    n = ss.M.shape[0]
-    u0 = np.array([M_e0, _q11_at_rest(rc, variant)])
-    load = ss.F @ u0
-    x0 = np.zeros(2 * n, dtype=np.result_type(ss.K, u0))
-    if variant == 'paper':
-        x0[:n] = np.linalg.solve(ss.K, load)
-        return x0
-    phi = _rigid_mode(values, variant)
-    alpha = (phi @ load) / (phi @ ss.M @ phi)
-    rhs = load - ss.M @ phi * alpha
-    keep = np.arange(n) != ss.wheel
-    x0[:n][keep] = np.linalg.solve(ss.K[np.ix_(keep, keep)], rhs[keep])
-    return x0
-
-
 def single_threaded_blas():
     """A context in which BLAS/LAPACK run on one thread (threadpoolctl, when installed).
 
@@ -429,18 +323,12 @@ def _threadpool_controller():
     return ThreadpoolController()
 
 
-def _complex_step(values: Mapping[str, float], name: str) -> dict:
-    out = dict(values)
-    out[name] = values[name] + 1j * COMPLEX_STEP
-    return out
-
-
 # ----------------------------------------------------------------------------------------------
 # The compiled loop: state and sensitivity of many lanes together
 # ----------------------------------------------------------------------------------------------
 
 @_njit
-def _run_sensitivity(Ad, Bd, dAd, dBd, Ca, Da, dCa, dDa, rc, drc, series, iw,
+def _run_sensitivity(Ad, Bd, dAd, dBd, Ca, Da, dCa, dDa, rc, drc, iw,
                      x0, s0, G, tc, dtc, spr, out_a, out_s):
     """Advance all lanes; lane index last in every array (n2, ..., L), so the lane loop vectorises.
 
@@ -469,20 +357,7 @@ def _run_sensitivity(Ad, Bd, dAd, dBd, Ca, Da, dCa, dDa, rc, drc, series, iw,
                 me[l] = acc
                 dme[l] = dacc
             # Q11 and its derivative (dual numbers): through the wheel speed and the coefficients.
-            for l in range(L):
-                R, Gr, KA, r_d, eta, ve = rc[0, l], rc[1, l], rc[2, l], rc[3, l], rc[4, l], rc[5, l]
-                v = r_d * x[iw, l]
-                dv = drc[3, l] * x[iw, l] + r_d * s[iw, l]
-                if series:
-                    th = math.tanh(v / ve)
-                    force = R * th + Gr + KA * v * abs(v)
-                    dforce = (drc[0, l] * th + R * (1.0 - th * th) * (dv / ve - v * drc[5, l] / (ve * ve))
-                              + drc[1, l] + drc[2, l] * v * abs(v) + 2.0 * KA * abs(v) * dv)
-                else:
-                    force = R + Gr + KA * v * v
-                    dforce = drc[0, l] + drc[1, l] + drc[2, l] * v * v + 2.0 * KA * v * dv
-                q[l] = -(r_d / eta) * force
-                dq[l] = -((drc[3, l] * eta - r_d * drc[4, l]) / (eta * eta)) * force - (r_d / eta) * dforce
+            q11_dual_lanes(rc, drc, x[iw], s[iw], q, dq)
             if k % spr == 0:
                 for l in range(L):
                     out_a[r, l] = Da[0, l] * me[l] + Da[1, l] * q[l]
@@ -513,63 +388,54 @@ def _lanes_last(stack: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(np.moveaxis(np.asarray(stack), 0, -1))
 
 
-def _lane_arrays(lanes, variant: str, scenario: Scenario, G0: np.ndarray) -> tuple:
-    """Every per-lane input of :func:`_run_sensitivity` up to ``x0, s0``, then ``tc, dtc``; lanes last."""
+def _lane_arrays(lanes, variant, scenario: Scenario, G0: np.ndarray) -> tuple:
+    """Every per-lane input of :func:`_run_sensitivity` up to ``x0, s0``, then ``tc, dtc``; lanes last.
+
+    The chunk's lanes are one batched :class:`~truck_drivetrain.model.System` (the values) and one
+    complex one (each lane's parameter stepped by i·COMPLEX_STEP, the others real): the derivative
+    of every matrix, coefficient and the equilibrium is the complex system's imaginary part.
+    """
     h = scenario.step
-    fields = ('A', 'B', 'C_a', 'D_a', 'M', 'C', 'K', 'F')
-    mats, dmats, rcs, drcs, x0s, s0s, tcs, dtcs = [], [], [], [], [], [], [], []
+    keys = list(lanes[0][0])
     for values, name in lanes:
-        ss = state_space(values, variant)
-        rc = resistance_coefficients(values)
-        tc = scenario.torque_coefficients(values)
-        x0 = equilibrium_state(values, variant, tc @ G0, ss, rc)
-        if name is None:
-            dss = StateSpace(*(np.zeros(np.shape(getattr(ss, f))) for f in fields), ss.wheel)
-            drc, s0, dtc = np.zeros(6), np.zeros_like(x0), np.zeros_like(tc)
-        else:
-            if name not in values:
-                raise ParameterError(f"parameter '{name}' is not in the parameter set; "
-                                     f"known parameters: {', '.join(known_parameters())}")
-            cv = _complex_step(values, name)
-            css = state_space(cv, variant)
-            dss = StateSpace(*(np.imag(getattr(css, f)) / COMPLEX_STEP for f in fields), ss.wheel)
-            crc = resistance_coefficients(cv)
-            drc = np.imag(crc) / COMPLEX_STEP
-            ctc = scenario.torque_coefficients(cv)
-            dtc = np.imag(ctc) / COMPLEX_STEP
-            s0 = np.imag(equilibrium_state(cv, variant, ctc @ G0, css, crc)) / COMPLEX_STEP
-        mats.append(ss)
-        dmats.append(dss)
-        rcs.append(rc)
-        drcs.append(drc)
-        x0s.append(x0)
-        s0s.append(s0)
-        tcs.append(np.real(tc))
-        dtcs.append(dtc)
-    n2 = mats[0].A.shape[0]
-    # Van Loan: expm([[A, 0, B, 0], [dA, A, dB, B], [0, 0, 0, 0], [0, 0, 0, 0]]·h) =
-    # [[Ad, 0, Bd, 0], [dAd, Ad, dBd, Bd], [0, 0, I, 0], [0, 0, 0, I]]: the lower-left
-    # blocks are the Fréchet derivatives of the exact discretisation in the direction p.
-    big = np.zeros((len(lanes), 2 * n2 + 4, 2 * n2 + 4))
-    for l, (ss, dss) in enumerate(zip(mats, dmats)):
-        big[l, :n2, :n2] = ss.A
-        big[l, n2:2 * n2, :n2] = dss.A
-        big[l, n2:2 * n2, n2:2 * n2] = ss.A
-        big[l, :n2, 2 * n2:2 * n2 + 2] = ss.B
-        big[l, n2:2 * n2, 2 * n2:2 * n2 + 2] = dss.B
-        big[l, n2:2 * n2, 2 * n2 + 2:] = ss.B
-    e = scipy.linalg.expm(big * h)
-    Ad, dAd = e[:, :n2, :n2], e[:, n2:2 * n2, :n2]
-    Bd, dBd = e[:, :n2, 2 * n2:2 * n2 + 2], e[:, n2:2 * n2, 2 * n2:2 * n2 + 2]
+        if name is not None and name not in values:
+            raise ParameterError(f"parameter '{name}' is not in the parameter set; "
+                                 f"known parameters: {', '.join(known_parameters())}")
+    batch = {k: np.array([values[k] for values, _ in lanes], float) for k in keys}
+    cbatch = {k: col.astype(complex) for k, col in batch.items()}
+    for l, (_, name) in enumerate(lanes):
+        if name is not None:
+            cbatch[name][l] += 1j * COMPLEX_STEP
+    ss, css = System(variant, batch), System(variant, cbatch)
+    tc = np.array([np.real(scenario.torque_coefficients({k: batch[k][l] for k in keys}))
+                   for l in range(len(lanes))])
+    ctc = np.array([scenario.torque_coefficients({k: cbatch[k][l] for k in keys}) for l in range(len(lanes))])
+    dtc = np.imag(ctc) / COMPLEX_STEP
+    x0 = ss.equilibrium(tc @ G0)
+    s0 = np.imag(css.equilibrium(ctc @ G0)) / COMPLEX_STEP
 
-    def stack(seq, f):
-        return _lanes_last(np.array([getattr(o, f) for o in seq]))
+    def d(f):
+        return np.imag(getattr(css, f)) / COMPLEX_STEP
 
-    iw = n2 // 2 + mats[0].wheel   # the wheel speed q11' in the state vector
+    # The augmented system [x; s] = [[A, 0], [dA, A]] [x; s] + [[B, 0], [dB, B]] [u; du]: its
+    # exact discretisation's lower-left blocks are the Fréchet derivatives of (Ad, Bd) along p.
+    n2 = ss.A.shape[1]
+    A_aug = np.zeros((len(lanes), 2 * n2, 2 * n2))
+    A_aug[:, :n2, :n2] = ss.A
+    A_aug[:, n2:, :n2] = d('A')
+    A_aug[:, n2:, n2:] = ss.A
+    B_aug = np.zeros((len(lanes), 2 * n2, 4))
+    B_aug[:, :n2, :2] = ss.B
+    B_aug[:, n2:, :2] = d('B')
+    B_aug[:, n2:, 2:] = ss.B
+    e_A, e_B = zoh(A_aug, B_aug, h)
+    Ad, dAd = e_A[:, :n2, :n2], e_A[:, n2:, :n2]
+    Bd, dBd = e_B[:, :n2, :2], e_B[:, n2:, :2]
+    iw = n2 // 2 + ss.wheel   # the wheel speed q11' in the state vector
     return (_lanes_last(Ad), _lanes_last(Bd), _lanes_last(dAd), _lanes_last(dBd),
-            stack(mats, 'C_a'), stack(mats, 'D_a'), stack(dmats, 'C_a'), stack(dmats, 'D_a'),
-            _lanes_last(rcs), _lanes_last(drcs), variant == 'series', iw,
-            _lanes_last(x0s), _lanes_last(s0s)), (_lanes_last(tcs), _lanes_last(dtcs))
+            _lanes_last(ss.C_a), _lanes_last(ss.D_a), _lanes_last(d('C_a')), _lanes_last(d('D_a')),
+            _lanes_last(ss.rc), _lanes_last(d('rc')), iw,
+            _lanes_last(x0), _lanes_last(s0)), (_lanes_last(tc), _lanes_last(dtc))
 
 
 def simulate_sensitivity(lanes: Sequence[tuple[Mapping[str, float], str | None]], variant: str = 'paper',
@@ -591,8 +457,7 @@ def simulate_sensitivity(lanes: Sequence[tuple[Mapping[str, float], str | None]]
     S : ndarray (len(lanes), n_records)
         ∂a/∂p, (m/s²) per unit of each lane's parameter (:func:`sensitivity_unit`).
     """
-    if variant not in VARIANTS:
-        raise ParameterError(f"model = '{variant}'; expected one of {', '.join(VARIANTS)}")
+    get_variant(variant)
     scenario = scenario or Scenario()
     lanes = list(lanes)
     if not lanes:
@@ -601,19 +466,25 @@ def simulate_sensitivity(lanes: Sequence[tuple[Mapping[str, float], str | None]]
     P, R = len(lanes), scenario.n_records
     a = np.empty((P, R))
     S = np.empty((P, R))
-    for start in range(0, P, LANES):
-        chunk = lanes[start:start + LANES]
-        # A lane's arithmetic is the same in the vectorised loop body and in its scalar
-        # remainder (plain IEEE operations in the same order), so a lane's result does not
-        # depend on the batch it is in (tested).
-        with single_threaded_blas():
-            per_lane, (tc, dtc) = _lane_arrays(chunk, variant, scenario, G0)
-        # records-major output: each record's lanes are written contiguously
-        out_a = np.empty((R, len(chunk)))
-        out_s = np.empty((R, len(chunk)))
-        _run_sensitivity(*per_lane, G, tc, dtc, scenario.steps_per_record, out_a, out_s)
-        a[start:start + len(chunk)] = out_a.T
-        S[start:start + len(chunk)] = out_s.T
+    # lanes with the same parameter names form one batch (a 'c_u' entry replaces eq 9 in its lanes)
+    groups: dict[tuple, list[int]] = {}
+    for i, (values, _) in enumerate(lanes):
+        groups.setdefault(tuple(values), []).append(i)
+    for members in groups.values():
+        for start in range(0, len(members), LANES):
+            idx = members[start:start + LANES]
+            chunk = [lanes[i] for i in idx]
+            # A lane's arithmetic is the same in the vectorised loop body and in its scalar
+            # remainder (plain IEEE operations in the same order), so a lane's result does not
+            # depend on the batch it is in (tested).
+            with single_threaded_blas():
+                per_lane, (tc, dtc) = _lane_arrays(chunk, variant, scenario, G0)
+            # records-major output: each record's lanes are written contiguously
+            out_a = np.empty((R, len(chunk)))
+            out_s = np.empty((R, len(chunk)))
+            _run_sensitivity(*per_lane, G, tc, dtc, scenario.steps_per_record, out_a, out_s)
+            a[idx] = out_a.T
+            S[idx] = out_s.T
     return a, S
 
 

@@ -383,14 +383,8 @@ def analytic_frf(model, frequency_hz, hold_period: float | None = None) -> np.nd
     T = float(hold_period)
     if not (math.isfinite(T) and T > 0):
         raise SpectrumError(f'hold period = {hold_period!r} s; expected a positive number')
-    import scipy.linalg
-    n2 = model.A.shape[0]
-    # Van Loan: expm([[A, b], [0, 0]] T) = [[Ad, bd], [0, 1]], the exact ZOH discretisation.
-    aug = np.zeros((n2 + 1, n2 + 1))
-    aug[:n2, :n2] = model.A
-    aug[:n2, n2] = model.B[:, 0]
-    e = scipy.linalg.expm(aug * T)
-    Ad, bd = e[:n2, :n2], e[:n2, n2]
+    from .discretize import zoh
+    Ad, bd = zoh(model.A, model.B[:, 0], T)   # the exact ZOH discretisation
     lam, V = np.linalg.eig(Ad)
     # Diagonalised once, each frequency is then a cheap division: C V (z - Λ)^-1 V^-1 b.
     left = model.C_a @ V

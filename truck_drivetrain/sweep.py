@@ -39,16 +39,16 @@ from pathlib import Path
 from typing import Callable, Mapping, Sequence
 
 import numpy as np
-import scipy.linalg
 
-from .integrators import _njit
-from .model import JOINTS, VARIANTS
+from .discretize import zoh
+from .model import System, get_variant
+from .model.elements import njit as _njit, q11_lanes
 from .params import ParameterError, Params
-from .sensitivity import (Scenario, StateSpace, check_value, known_parameters, parameter_unit, simulate_sensitivity,
+from .sensitivity import (Scenario, check_value, known_parameters, parameter_unit, simulate_sensitivity,
                           single_threaded_blas)
 
 __all__ = ['OUTPUT_COLUMNS', 'OUTPUT_UNITS', 'MODAL_LANES', 'parse_grid', 'parse_range', 'design',
-           'stacked_second_order_matrices', 'stacked_state_space', 'modal_form', 'modal_batch', 'simulate_batch',
+           'modal_form', 'modal_batch', 'simulate_batch',
            'mode_summary', 'check_columns', 'run_batch', 'run_sweep', 'write_results', 'column_units',
            'comfort_hook', 'TextProgress', 'local_cluster']
 
@@ -207,164 +207,13 @@ def design(grid: Sequence[tuple[str, np.ndarray]] = (), ranges: Sequence[tuple[s
 # The model matrices of a whole batch at once
 # ----------------------------------------------------------------------------------------------
 
-def _batch_size(values: Mapping[str, object]) -> int:
+def _as_batch(values: Mapping[str, object]) -> tuple[dict, int]:
+    # swept parameters as float arrays (P,), the others as Python floats: the System broadcasts the mix
     sizes = {np.shape(v)[0] for v in values.values() if np.ndim(v)}
     if len(sizes) > 1:
         raise ParameterError(f'parameter columns of different lengths {sorted(sizes)}; expected one length')
-    return sizes.pop() if sizes else 1
-
-
-def _as_batch(values: Mapping[str, object]) -> tuple[dict, int]:
-    # swept parameters as float arrays (P,), the others as Python floats: numpy broadcasts the mix
-    P = _batch_size(values)
+    P = sizes.pop() if sizes else 1
     return {k: (np.asarray(v, float) if np.ndim(v) else float(v)) for k, v in values.items()}, P
-
-
-def _stacked_c_sd(v):
-    # the clutch spring c_s in series with the damper spring c_d (model._c_sd), c_d = inf: rigid
-    c_s, c_d = v['c_s'], v['c_d']
-    if not np.ndim(c_d):
-        return c_s if math.isinf(c_d) else c_s * c_d / (c_s + c_d)
-    with np.errstate(invalid='ignore'):
-        return np.where(np.isinf(c_d), c_s, c_s * c_d / (c_s + c_d))
-
-
-def stacked_second_order_matrices(values: Mapping[str, object], variant: str = 'paper'):
-    """M, C, K (P, n, n) and F (P, n, 2) of P parameter sets at once (SI).
-
-    ``values`` maps every parameter name to a number or to an array (P,) of
-    one value per variant (a 'c_u' entry overrides eq 9, as in
-    :func:`~truck_drivetrain.model.second_order_matrices`). The matrices are
-    built with the same operations in the same order as that function builds
-    each variant's (tested equal), so a batch and a single run agree.
-
-    Returns
-    -------
-    M, C, K : ndarray (P, n, n), kg·m², N·m·s/rad, N·m/rad
-    F : ndarray (P, n, 2), dimensionless
-    """
-    if variant not in VARIANTS:
-        raise ParameterError(f"model = '{variant}'; expected one of {', '.join(VARIANTS)}")
-    v, P = _as_batch(values)
-    joints = JOINTS[variant]
-    n = len(joints)
-    ix = {j: k for k, j in enumerate(joints)}
-    C = np.zeros((P, n, n))
-    K = np.zeros((P, n, n))
-
-    def per_variant(x):
-        return x[:, None, None] if np.ndim(x) else x
-
-    def element(coeffs, stiffness, damping=0.0):
-        # energy ½·stiffness·(Σ a_j q_j)², dissipation ½·damping·(Σ a_j q_j')², as in the model
-        a = np.zeros((P, n))
-        for name, coef in coeffs.items():
-            a[:, ix[name]] = coef
-        aa = a[:, :, None] * a[:, None, :]
-        K[...] += per_variant(stiffness) * aa
-        C[...] += per_variant(damping) * aa
-
-    c_sd = _stacked_c_sd(v)
-    c_u = v['c_u'] if 'c_u' in v else 1.0 / (1.0 / v['c_o'] + 1.0 / v['c_t'])
-    J11 = 4.0 * v['I_t'] + v['m'] * v['r_d'] ** 2 / v['eta_u']
-    i1, i2, i3, i4 = v['i1'], v['i2'], v['i3'], v['i4']
-    if variant == 'paper':
-        inertia = [v['I_z'], v['I3'] + i1 ** 2 * v['I4'], v['I5'] + i2 ** 2 * v['I6'],
-                   v['I7'] + i3 ** 2 * v['I8'], v['I9'] + 2.0 * i4 ** 2 * v['I10'], J11]
-        element({'flywheel': -1.0, 'gear3': 1.0}, c_sd, v['k_s'])
-        element({'gear3': i1, 'gear5': 1.0}, v['c1'], v['k1'])
-        element({'gear5': i2, 'gear7': 1.0}, v['c2'], v['k2'])
-        element({'gear7': i3, 'gear9': 1.0}, v['c3'], v['k3'])
-        element({'gear9': i4, 'wheel': 1.0}, 2.0 * c_u, 2.0 * v['k_u'])
-        for joint, (c_key, k_key, i, r) in {
-                'gear3': ('c34', 'k34', i1, v['r4']), 'gear5': ('c56', 'k56', i2, v['r6']),
-                'gear7': ('c78', 'k78', i3, v['r8']), 'gear9': ('c910', 'k910', i4, v['r10'])}.items():
-            factor = 4.0 * i ** 2 * r ** 2
-            element({joint: 1.0}, factor * v[c_key], factor * v[k_key])
-    else:
-        inertia = [v['I_z'], v['I3'], v['I4'], v['I5'], v['I6'], v['I7'], v['I8'], v['I9'],
-                   2.0 * v['I10'], J11]
-        J = dict(zip(joints, inertia))
-        element({'flywheel': -1.0, 'gear3': 1.0}, c_sd, v['k_s'])
-        element({'gear4': -1.0, 'gear5': 1.0}, v['c1'], v['k1'])
-        element({'gear6': -1.0, 'gear7': 1.0}, v['c2'], v['k2'])
-        element({'gear8': -1.0, 'gear9': 1.0}, v['c3'], v['k3'])
-        element({'gear10': -1.0, 'wheel': 1.0}, 2.0 * c_u, 2.0 * v['k_u'])
-        for pinion, driven, i, r_driven in (('gear3', 'gear4', i1, v['r4']),
-                                            ('gear5', 'gear6', i2, v['r6']),
-                                            ('gear7', 'gear8', i3, v['r8']),
-                                            ('gear9', 'gear10', i4, v['r10'])):
-            r_pinion = r_driven / i
-            m_eq = 1.0 / (r_pinion ** 2 / J[pinion] + r_driven ** 2 / J[driven])
-            b = 2.0 * v['zeta_mesh'] * np.sqrt(v['k_mesh'] * m_eq)
-            element({pinion: r_pinion, driven: r_driven}, v['k_mesh'], b)
-    M = np.zeros((P, n, n))
-    M[:, np.arange(n), np.arange(n)] = np.stack([np.broadcast_to(x, (P,)) for x in inertia], axis=1)
-    F = np.zeros((P, n, 2))
-    F[:, ix['flywheel'], 0] = 1.0
-    F[:, ix['wheel'], 1] = 1.0
-    return M, C, K, F
-
-
-def stacked_state_space(values: Mapping[str, object], variant: str = 'paper') -> StateSpace:
-    """:func:`~truck_drivetrain.sensitivity.state_space` of P parameter sets at once.
-
-    ``values`` as for :func:`stacked_second_order_matrices`. Returns a
-    StateSpace whose matrices carry a leading batch axis: A (P, 2n, 2n) in
-    1/s and 1/s², B (P, 2n, 2), C_a (P, 2n), D_a (P, 2), M, C, K (P, n, n),
-    F (P, n, 2); the same operations as the one-variant version.
-    """
-    M, C, K, F = stacked_second_order_matrices(values, variant)
-    P, n, _ = M.shape
-    wheel = JOINTS[variant].index('wheel')
-    Minv = 1.0 / np.diagonal(M, axis1=1, axis2=2)
-    A = np.zeros((P, 2 * n, 2 * n))
-    A[:, :n, n:] = np.eye(n)
-    A[:, n:, :n] = -Minv[:, :, None] * K
-    A[:, n:, n:] = -Minv[:, :, None] * C
-    B = np.zeros((P, 2 * n, 2))
-    B[:, n:, :] = Minv[:, :, None] * F
-    r_d = values['r_d']
-    r_d = np.asarray(r_d, float)[:, None] if np.ndim(r_d) else float(r_d)
-    return StateSpace(A, B, r_d * A[:, n + wheel, :], r_d * B[:, n + wheel, :], M, C, K, F, wheel)
-
-
-def _stacked_resistance(v, P: int) -> np.ndarray:
-    # sensitivity.resistance_coefficients of every variant, (P, 6): the same operations
-    alpha = v['alpha']
-    cos, sin = (np.cos(alpha), np.sin(alpha)) if np.ndim(alpha) else (math.cos(alpha), math.sin(alpha))
-    rc = [v['m'] * v['g'] * v['f'] * cos, v['m'] * v['g'] * sin, v['KA'], v['r_d'], v['eta_u'], v['v_eps']]
-    return np.stack([np.broadcast_to(np.asarray(x, float), (P,)) for x in rc], axis=1)
-
-
-def _stacked_equilibrium(ss: StateSpace, rc: np.ndarray, M_e0: np.ndarray, values, variant: str) -> np.ndarray:
-    """sensitivity.equilibrium_state of every variant, (P, 2n): the run's starting state."""
-    P, n, _ = ss.M.shape
-    if variant == 'paper':
-        force = rc[:, 0] + rc[:, 1] + rc[:, 2] * 0.0 * 0.0
-    else:
-        force = rc[:, 0] * 0.0 + rc[:, 1] + rc[:, 2] * 0.0
-    u0 = np.stack([np.broadcast_to(M_e0, (P,)), -(rc[:, 3] / rc[:, 4]) * force], axis=1)
-    load = np.einsum('pij,pj->pi', ss.F, u0)
-    x0 = np.zeros((P, 2 * n))
-    if variant == 'paper':
-        x0[:, :n] = np.linalg.solve(ss.K, load[:, :, None])[:, :, 0]
-        return x0
-    v, _ = _as_batch(values)
-    one = np.ones(P)
-    phi5 = -one / v['i1']
-    phi7 = -phi5 / v['i2']
-    phi9 = -phi7 / v['i3']
-    phi11 = -phi9 / v['i4']
-    phi = np.stack([one, one, phi5, phi5, phi7, phi7, phi9, phi9, phi11, phi11], axis=1)
-    Mphi = np.einsum('pij,pj->pi', ss.M, phi)
-    alpha = np.sum(phi * load, axis=1) / np.sum(phi * Mphi, axis=1)
-    rhs = load - Mphi * alpha[:, None]
-    keep = np.flatnonzero(np.arange(n) != ss.wheel)
-    q = np.zeros((P, n))
-    q[:, keep] = np.linalg.solve(ss.K[:, keep[:, None], keep[None, :]], rhs[:, keep, None])[:, :, 0]
-    x0[:, :n] = q
-    return x0
 
 
 # ----------------------------------------------------------------------------------------------
@@ -611,19 +460,6 @@ except ImportError:  # pragma: no cover - without numba the loops run as (slow) 
 MODAL_BLOCKS = 6
 
 
-@_njit_dense
-def _q11_lanes(rc, series, speed, q):
-    """q[l] = Q11 at wheel speed speed[l] (rad/s), as integrators._q11 evaluates it, N·m."""
-    if series:
-        for l in range(q.shape[0]):
-            v = rc[3, l] * speed[l]
-            q[l] = -(rc[3, l] / rc[4, l]) * (rc[0, l] * math.tanh(v / rc[5, l]) + rc[1, l] + rc[2, l] * v * abs(v))
-    else:
-        for l in range(q.shape[0]):
-            v = rc[3, l] * speed[l]
-            q[l] = -(rc[3, l] / rc[4, l]) * (rc[0, l] + rc[1, l] + rc[2, l] * v * v)
-
-
 @_njit_modal
 def _run_modal(coef, Caz, dq, dm, y0, tc, chg_k, chg_dG, spr, out, y, w, dme):
     """Advance chunks of L = MODAL_LANES lanes in modal coordinates about the static equilibrium.
@@ -697,7 +533,7 @@ def _run_modal(coef, Caz, dq, dm, y0, tc, chg_k, chg_dG, spr, out, y, w, dme):
 
 
 @_njit_dense
-def _run_dense(Ad, Bd, Ca, Da, rc, series, iw, x0, G, tc, spr, out):
+def _run_dense(Ad, Bd, Ca, Da, rc, iw, x0, G, tc, spr, out):
     """Advance all lanes with the dense ZOH map; arrays lanes-last: Ad (n2, n2, L), x0 (n2, L).
 
     The same sums in the same order as integrators._run_exact, lane by lane.
@@ -716,7 +552,7 @@ def _run_dense(Ad, Bd, Ca, Da, rc, series, iw, x0, G, tc, spr, out):
                 for b in range(nbasis):
                     acc += tc[b, l] * G[b, k]
                 me[l] = acc
-            _q11_lanes(rc, series, x[iw], q)
+            q11_lanes(rc, x[iw], q)
             if st == 0:
                 for l in range(L):
                     out[r, l] = Da[0, l] * me[l] + Da[1, l] * q[l]
@@ -841,8 +677,7 @@ def simulate_batch(value_sets: Sequence[Mapping[str, float]] | Mapping[str, obje
         ``lam`` (P, 2n), ``V`` (P, 2n, 2n): eigenvalues (1/s) and eigenvectors of A;
         ``M`` (P, n, n) mass matrices, kg·m².
     """
-    if variant not in VARIANTS:
-        raise ParameterError(f"model = '{variant}'; expected one of {', '.join(VARIANTS)}")
+    get_variant(variant)
     scenario = scenario or Scenario()
     if isinstance(value_sets, Mapping):
         values = dict(value_sets)
@@ -881,16 +716,18 @@ def _simulate(values: Mapping[str, object], variant: str, scenario: Scenario, mo
     v, P = _as_batch(values)
     R, h, spr = scenario.n_records, scenario.step, scenario.steps_per_record
     G, G0 = _torque_basis(scenario)
-    ss = stacked_state_space(v, variant)
-    n = ss.M.shape[1]
+    ss = System(variant, v)
+    n = ss.n
     n2 = 2 * n
     iw = n + ss.wheel                            # the wheel speed q11' in the state vector
     vt = dict(v, M_emin=np.broadcast_to(v['M_emin'], (P,)), M_emax=np.broadcast_to(v['M_emax'], (P,)))
     tc = np.ascontiguousarray(np.broadcast_to(np.asarray(scenario.torque_coefficients(vt), float).reshape(
         G.shape[0], -1).T, (P, G.shape[0])))
-    rc = _stacked_resistance(v, P)
+    rc = ss.rc
     lam, V = np.linalg.eig(ss.A)
-    if modal and variant == 'paper' and n == MODAL_BLOCKS:
+    # the modal loop's step assumes a grounded driveline (no zero pole) and eq 11's drag as
+    # printed (Q11 = Q11(0) + qb·q11'²), in the paper model's six blocks
+    if modal and ss.rigid_mode is None and ss.resistance.kind == 'as_printed' and n == MODAL_BLOCKS:
         mf = modal_batch(ss.A, ss.B, h, eig=(lam, V), zero_row=iw)
         in_modal = mf['ok']
     else:
@@ -927,16 +764,13 @@ def _simulate(values: Mapping[str, object], variant: str, scenario: Scenario, mo
                    _chunked(tc[pad], nc), chg.astype(np.int64), np.ascontiguousarray(dG[:, chg]), spr, rec,
                    np.empty(2 * MODAL_BLOCKS * MODAL_LANES), np.empty(MODAL_LANES), np.empty(MODAL_LANES))
     if dense.size:
-        x0 = _stacked_equilibrium(ss, rc, tc @ G0, v, variant)
+        x0 = ss.equilibrium(tc @ G0)
         for start in range(0, dense.size, DENSE_LANES):
             d = dense[start:start + DENSE_LANES]
-            big = np.zeros((d.size, n2 + 2, n2 + 2))
-            big[:, :n2, :n2] = ss.A[d]
-            big[:, :n2, n2:] = ss.B[d]
-            ex = scipy.linalg.expm(big * h)   # Van Loan: the exact ZOH of each variant
+            Ad, Bd = zoh(ss.A[d], ss.B[d], h)
             out = np.empty((R, d.size))
-            _run_dense(_lanes_last(ex[:, :n2, :n2]), _lanes_last(ex[:, :n2, n2:]), _lanes_last(ss.C_a[d]),
-                       _lanes_last(ss.D_a[d]), _lanes_last(rc[d]), variant == 'series', iw, _lanes_last(x0[d]),
+            _run_dense(_lanes_last(Ad), _lanes_last(Bd), _lanes_last(ss.C_a[d]),
+                       _lanes_last(ss.D_a[d]), _lanes_last(rc[d]), iw, _lanes_last(x0[d]),
                        G, _lanes_last(tc[d]), spr, out)
             rec[:, Wm + start:Wm + start + d.size] = out
     return {'records': rec, 'column': column, 'modal': in_modal, 'lam': lam, 'V': V, 'M': ss.M}
@@ -1087,8 +921,7 @@ def run_batch(columns: Mapping[str, np.ndarray], base: Mapping[str, float] | Non
     dict name -> array (P,): the columns of :data:`OUTPUT_COLUMNS` and the
     sensitivity columns.
     """
-    if variant not in VARIANTS:
-        raise ParameterError(f"model = '{variant}'; expected one of {', '.join(VARIANTS)}")
+    get_variant(variant)
     scenario = scenario or Scenario()
     base_values = (Params.from_mapping(base) if base is not None else Params()).as_dict()
     cols = check_columns(columns, base_values)
@@ -1206,8 +1039,7 @@ def run_sweep(columns: Mapping[str, np.ndarray], *, params: Params | None = None
     dict name -> array (P,): ``variant`` (row index), the swept parameters,
     then :func:`run_batch`'s columns, in the design's order.
     """
-    if variant not in VARIANTS:
-        raise ParameterError(f"model = '{variant}'; expected one of {', '.join(VARIANTS)}")
+    get_variant(variant)
     if not isinstance(batch_size, int) or batch_size < 1:
         raise ParameterError(f'batch size = {batch_size!r}; expected a whole number >= 1')
     for p in sensitivity:

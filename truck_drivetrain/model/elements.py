@@ -1,0 +1,216 @@
+"""The element kinds a drivetrain variant is built from.
+
+A variant (:mod:`~truck_drivetrain.model.variants`) is a list of inertial
+coordinates and elements acting on them; the assembled system
+(:mod:`~truck_drivetrain.model.system`) adds each element's contribution to
+the matrices, whatever the variant. Two kinds exist:
+
+:class:`SpringDamper`
+    A linear spring and a linear damper on one combination of coordinates,
+    δ = Σ a_j·q_j: potential energy ½·k·δ², dissipation ½·b·δ'² (the
+    paper's eqs 5-10 are all of this form). It adds k·a·aᵀ to K and b·a·aᵀ
+    to C, so both stay symmetric. A shaft's torque, −k·δ with drive torque
+    positive, is an output when ``output`` is set.
+:class:`Resistance`
+    The driving resistance on the wheel coordinate (eq 11), the model's one
+    nonlinear element: a function of the vehicle speed v = r_d·q11' that
+    enters the linear part as the second input u[1] = Q11. Two forms:
+    ``as_printed`` (eq 11 as the paper prints it: constant rolling
+    resistance, drag KA·v²) and ``opposing`` (rolling resistance
+    f·m·g·cos α·tanh(v/v_ε) and drag KA·v·|v|, both against the motion).
+
+Every value may be a Python number, a complex number (a complex-step
+derivative passes through) or an array of shape (P,) (a batch of P
+parameter sets, as sweeps use): the assembly broadcasts.
+
+The resistance has two evaluations, beside each other here: vectorised
+numpy (:meth:`Resistance.torque`, for outputs over whole records) and the
+compiled scalar kernel :func:`q11` that the integrators' loops call with the
+packed :meth:`Resistance.coefficients`. They differ in one respect only:
+numpy's and libm's tanh may differ in the last bit, so each path keeps the
+one it has always used (recordings stay bit-identical).
+
+Units: SI (N·m/rad and N·m·s/rad on angles; N/m and N·s/m on a mesh
+deflection in m, with coefficients in m).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+import numpy as np
+
+from ..errors import TruckDrivetrainError
+
+try:  # numba compiles the step loops; without it they run (slowly) as Python
+    import numba
+    njit = numba.njit(cache=True, fastmath=False, nogil=True)
+    HAVE_NUMBA = True
+except ImportError:  # pragma: no cover - exercised only where numba is missing
+    def njit(fn):
+        return fn
+    HAVE_NUMBA = False
+
+__all__ = ['ModelError', 'SpringDamper', 'Resistance', 'RESISTANCE_KINDS', 'spring', 'q11', 'q11_lanes',
+           'q11_dual_lanes']
+
+
+class ModelError(TruckDrivetrainError, ValueError):
+    """A model definition or value set that cannot be assembled; the message says why."""
+
+
+@dataclass(frozen=True)
+class SpringDamper:
+    """Spring k and damper b on δ = Σ a_j·q_j (energy ½kδ², dissipation ½bδ'²).
+
+    Attributes
+    ----------
+    name : str
+        The element's name (a shaft's output name when ``output`` is set).
+    coeffs : tuple of (joint, a_j)
+        The combination of coordinates: rad per rad for a shaft, m per rad for
+        a gear mesh (the tooth deflection r_i·q_i + r_k·q_k).
+    stiffness : number or array (P,)
+        k, N·m/rad (N/m for a mesh).
+    damping : number or array (P,)
+        b, N·m·s/rad (N·s/m for a mesh).
+    output : bool
+        Its torque −k·δ (N·m, drive torque positive) is one of the model's
+        shaft-torque outputs.
+    """
+
+    name: str
+    coeffs: tuple
+    stiffness: Any
+    damping: Any = 0.0
+    output: bool = False
+
+
+def spring(name: str, coeffs: Mapping[str, Any], stiffness, damping=0.0, output: bool = False
+           ) -> SpringDamper:
+    """A :class:`SpringDamper` named ``name`` on δ = Σ coeffs[j]·q_j (``coeffs``: joint -> a_j).
+
+    ``stiffness`` k (N·m/rad, or N/m on a mesh deflection) and ``damping`` b
+    (N·m·s/rad or N·s/m); ``output``: its torque −k·δ is a shaft-torque output.
+    """
+    return SpringDamper(name, tuple(coeffs.items()), stiffness, damping, output)
+
+
+#: Resistance forms and the code the compiled kernels dispatch on.
+RESISTANCE_KINDS = {'as_printed': 0.0, 'opposing': 1.0}
+
+
+def _abs(v):
+    # |v| for real v; v·sign(Re v) for complex v, the analytic continuation a complex step needs
+    if np.iscomplexobj(v):
+        return v * np.sign(np.real(v))
+    return np.abs(v)
+
+
+@dataclass(frozen=True)
+class Resistance:
+    """Driving resistance Q11 = −(r_d/η_u)·F(v) on the wheel coordinate, v = r_d·q11' (eq 11).
+
+    Attributes
+    ----------
+    rolling : f·m·g·cos α, N
+    grade : m·g·sin α, N
+    KA : aerodynamic drag coefficient, N·s²/m²
+    r_d : dynamic wheel radius, m
+    eta_u : driveline efficiency, dimensionless
+    v_eps : speed scale of the rolling resistance's sign change, m/s (``opposing`` only)
+    kind : 'as_printed' or 'opposing' (see the module docstring)
+    """
+
+    rolling: Any
+    grade: Any
+    KA: Any
+    r_d: Any
+    eta_u: Any
+    v_eps: Any
+    kind: str = 'opposing'
+
+    def __post_init__(self):
+        if self.kind not in RESISTANCE_KINDS:
+            raise ModelError(f"resistance kind '{self.kind}'; expected one of {', '.join(RESISTANCE_KINDS)}")
+
+    @classmethod
+    def from_values(cls, v: Mapping[str, Any], kind: str) -> 'Resistance':
+        """From the parameters m, g, f, alpha, KA, r_d, eta_u, v_eps of ``v``."""
+        alpha = v['alpha']
+        if np.ndim(alpha) or np.iscomplexobj(alpha):
+            cos, sin = np.cos(alpha), np.sin(alpha)
+        else:
+            cos, sin = math.cos(alpha), math.sin(alpha)
+        return cls(v['m'] * v['g'] * v['f'] * cos, v['m'] * v['g'] * sin, v['KA'], v['r_d'],
+                   v['eta_u'], v['v_eps'], kind)
+
+    def force(self, v):
+        """The resisting force F(v), N, for vehicle speed v (m/s; any shape)."""
+        if self.kind == 'as_printed':
+            return self.rolling + self.grade + self.KA * v * v
+        return self.rolling * np.tanh(v / self.v_eps) + self.grade + self.KA * v * _abs(v)
+
+    def torque(self, v):
+        """Q11(v) = −(r_d/η_u)·F(v), N·m, on the wheel coordinate."""
+        return -(self.r_d / self.eta_u) * self.force(v)
+
+    def coefficients(self, speed_index: int, size: int = 1) -> np.ndarray:
+        """Packed constants for :func:`q11`, shape (size, 8).
+
+        [rolling, grade, KA, r_d, η_u, v_ε, kind code, index of the wheel speed in x].
+        """
+        cols = [self.rolling, self.grade, self.KA, self.r_d, self.eta_u, self.v_eps,
+                RESISTANCE_KINDS[self.kind], float(speed_index)]
+        dtype = np.result_type(*[np.asarray(c) for c in cols])
+        return np.stack([np.broadcast_to(np.asarray(c, dtype), (size,)) for c in cols], axis=1)
+
+
+@njit
+def q11(x, rc):
+    """Q11 (N·m) at state x for one row ``rc`` of :meth:`Resistance.coefficients` (compiled)."""
+    v = rc[3] * x[int(rc[7])]
+    if rc[6] > 0.5:
+        force = rc[0] * math.tanh(v / rc[5]) + rc[1] + rc[2] * v * abs(v)
+    else:
+        force = rc[0] + rc[1] + rc[2] * v * v
+    return -(rc[3] / rc[4]) * force
+
+
+@njit
+def q11_lanes(rc, speed, q):
+    """q[l] = Q11 (N·m) at wheel speed speed[l] (rad/s) for lane l of ``rc`` (8, L), as :func:`q11`."""
+    if rc[6, 0] > 0.5:
+        for l in range(q.shape[0]):
+            v = rc[3, l] * speed[l]
+            q[l] = -(rc[3, l] / rc[4, l]) * (rc[0, l] * math.tanh(v / rc[5, l]) + rc[1, l] + rc[2, l] * v * abs(v))
+    else:
+        for l in range(q.shape[0]):
+            v = rc[3, l] * speed[l]
+            q[l] = -(rc[3, l] / rc[4, l]) * (rc[0, l] + rc[1, l] + rc[2, l] * v * v)
+
+
+@njit
+def q11_dual_lanes(rc, drc, speed, dspeed, q, dq):
+    """Q11 and its derivative along a parameter direction, lane by lane (dual numbers).
+
+    ``rc`` (8, L) and ``drc`` (8, L): the packed coefficients and their
+    derivatives; ``speed``, ``dspeed`` (L,): the wheel speed (rad/s) and its
+    derivative. Writes q (N·m) and dq (N·m per unit of the parameter).
+    """
+    opposing = rc[6, 0] > 0.5
+    for l in range(q.shape[0]):
+        R, Gr, KA, r_d, eta, ve = rc[0, l], rc[1, l], rc[2, l], rc[3, l], rc[4, l], rc[5, l]
+        v = r_d * speed[l]
+        dv = drc[3, l] * speed[l] + r_d * dspeed[l]
+        if opposing:
+            th = math.tanh(v / ve)
+            force = R * th + Gr + KA * v * abs(v)
+            dforce = (drc[0, l] * th + R * (1.0 - th * th) * (dv / ve - v * drc[5, l] / (ve * ve))
+                      + drc[1, l] + drc[2, l] * v * abs(v) + 2.0 * KA * abs(v) * dv)
+        else:
+            force = R + Gr + KA * v * v
+            dforce = drc[0, l] + drc[1, l] + drc[2, l] * v * v + 2.0 * KA * v * dv
+        q[l] = -(r_d / eta) * force
+        dq[l] = -((drc[3, l] * eta - r_d * drc[4, l]) / (eta * eta)) * force - (r_d / eta) * dforce

@@ -1,0 +1,241 @@
+"""The model variants, each defined once, as data: coordinates, inertias, elements, resistance.
+
+A :class:`Variant` names its inertial coordinates (joints) and gives a
+``build(values)`` function that returns a :class:`Layout` for a mapping of
+parameter values (numbers, complex numbers or arrays (P,): the assembly in
+:mod:`~truck_drivetrain.model.system` broadcasts). Nothing else in the
+package knows what a variant contains; runners take the assembled system.
+
+Built in (shared/MODEL.md):
+
+``paper``
+    The model the paper computed: gear pairs kinematically rigid (eq 3),
+    q2 massless (eq 13), six coordinates; the tooth springs and dampers of
+    eqs 8 and 10 act on absolute angles, so this driveline is tied to ground
+    (no rigid-body mode): it winds up and vibrates, it does not roll away.
+``series``
+    The physical reading of the same parameters, a driveline that rolls:
+    every gear its own coordinate, gears reduce speed, each mesh a linear
+    spring-damper on the tooth deflection (``k_mesh``, ``zeta_mesh``), the
+    resistance opposing the motion.
+
+A user's own variant is a :class:`Variant` too: pass the object wherever a
+variant name is taken, or register it (:func:`register`), or name it by
+import path, ``'package.module:NAME'`` (how a node started from the command
+line finds it).
+"""
+from __future__ import annotations
+
+import importlib
+import math
+from dataclasses import dataclass, field
+from typing import Any, Callable, Mapping, Sequence
+
+import numpy as np
+
+from .elements import ModelError, Resistance, SpringDamper, spring
+
+__all__ = ['Layout', 'Variant', 'PAPER', 'SERIES', 'VARIANTS', 'get', 'register', 'c_u', 'c_sd']
+
+
+@dataclass(frozen=True)
+class Layout:
+    """What a variant is for one value set (or a batch of them).
+
+    Attributes
+    ----------
+    inertias : sequence, one per joint
+        Inertia of each coordinate, kg·m² (numbers or arrays (P,)).
+    elements : sequence of SpringDamper
+        Springs and dampers, added in this order.
+    resistance : Resistance
+        The driving resistance on the wheel coordinate.
+    kinematics : sequence or None
+        The driveline turning as one body (the gear-train kinematics), rad
+        per rad of the engine joint. For a variant that rolls it is the
+        rigid-body mode (the null vector of K); for one tied to ground it
+        only defines the engine-to-wheel speed ratio.
+    """
+
+    inertias: Sequence[Any]
+    elements: Sequence[SpringDamper]
+    resistance: Resistance
+    kinematics: Sequence[Any] | None = None
+
+
+@dataclass(frozen=True)
+class Variant:
+    """One drivetrain model: its coordinates and how to lay it out from parameter values.
+
+    Attributes
+    ----------
+    name : str
+        The variant's name (the ``model`` parameter, ``--model``).
+    joints : tuple of str
+        Inertial coordinates, in state order; ``engine`` takes M_e,
+        ``wheel`` carries the resistance and gives a = r_d·q''.
+    build : callable
+        values mapping -> :class:`Layout`.
+    rolls : bool
+        Whether the driveline has a rigid-body mode along its kinematics (it
+        can drive away; an initial speed is allowed). Such a variant's
+        layout must give its kinematics.
+    description : str
+        One line for help texts and recordings.
+    """
+
+    name: str
+    joints: tuple
+    build: Callable[[Mapping[str, Any]], Layout] = field(repr=False)
+    rolls: bool = False
+    description: str = ''
+    engine: str = 'flywheel'
+    wheel: str = 'wheel'
+
+    def __post_init__(self):
+        if len(set(self.joints)) != len(self.joints):
+            raise ModelError(f"variant '{self.name}': joint names repeat in {self.joints}")
+        for role in ('engine', 'wheel'):
+            if getattr(self, role) not in self.joints:
+                raise ModelError(f"variant '{self.name}': {role} joint '{getattr(self, role)}' is not "
+                                 f"one of its joints {self.joints}")
+
+    def index(self, joint: str) -> int:
+        """Position of ``joint`` among the coordinates."""
+        return self.joints.index(joint)
+
+
+# -- derived stiffnesses (complex- and batch-safe) --------------------------------------------
+
+def c_u(v: Mapping[str, Any]):
+    """Drive shaft + tyre in series, 1/c_u = 1/c_o + 1/c_t (eq 9), N·m/rad, from the values ``v``.
+
+    A 'c_u' entry of ``v`` overrides eq 9.
+    """
+    if 'c_u' in v:
+        return v['c_u']
+    return 1.0 / (1.0 / v['c_o'] + 1.0 / v['c_t'])
+
+
+def c_sd(v: Mapping[str, Any]):
+    """The clutch c_s in series with the shaft c_d of the values ``v`` (q2 eliminated, eq 13), N·m/rad.
+
+    c_d = inf: a rigid shaft, c_sd = c_s.
+    """
+    c_s, c_d = v['c_s'], v['c_d']
+    if np.ndim(c_d):
+        with np.errstate(invalid='ignore'):
+            return np.where(np.isinf(np.real(c_d)), c_s, c_s * c_d / (c_s + c_d))
+    if not np.iscomplexobj(c_d) and math.isinf(float(np.real(c_d))):
+        return c_s
+    return c_s * c_d / (c_s + c_d)
+
+
+def _wheel_inertia(v):
+    # J11 = 4·I_t + m·r_d²/η_u: four wheels and the vehicle's mass reflected to the wheel angle
+    return 4.0 * v['I_t'] + v['m'] * v['r_d'] ** 2 / v['eta_u']
+
+
+def _paper(v: Mapping[str, Any]) -> Layout:
+    i1, i2, i3, i4 = v['i1'], v['i2'], v['i3'], v['i4']
+    inertias = [v['I_z'], v['I3'] + i1 ** 2 * v['I4'], v['I5'] + i2 ** 2 * v['I6'],
+                v['I7'] + i3 ** 2 * v['I8'], v['I9'] + 2.0 * i4 ** 2 * v['I10'], _wheel_inertia(v)]
+    # Shafts between rigid gear pairs: q4 = -i1 q3 etc. (eq 3), so c1 acts on q5 + i1 q3.
+    elements = [
+        spring('clutch', {'flywheel': -1.0, 'gear3': 1.0}, c_sd(v), v['k_s'], output=True),
+        spring('shaft1', {'gear3': i1, 'gear5': 1.0}, v['c1'], v['k1'], output=True),
+        spring('shaft2', {'gear5': i2, 'gear7': 1.0}, v['c2'], v['k2'], output=True),
+        spring('shaft3', {'gear7': i3, 'gear9': 1.0}, v['c3'], v['k3'], output=True),
+        # two half-shaft/tyre branches: energy c_u (q11 + i4 q9)^2 = ½ (2 c_u)(...)^2
+        spring('half_shafts', {'gear9': i4, 'wheel': 1.0}, 2.0 * c_u(v), 2.0 * v['k_u'], output=True),
+    ]
+    # Tooth terms of eqs 8 and 10: on absolute angles, i.e. to ground.
+    for joint, c_key, k_key, i, r in (('gear3', 'c34', 'k34', i1, v['r4']), ('gear5', 'c56', 'k56', i2, v['r6']),
+                                      ('gear7', 'c78', 'k78', i3, v['r8']), ('gear9', 'c910', 'k910', i4, v['r10'])):
+        factor = 4.0 * i ** 2 * r ** 2
+        elements.append(spring(f'teeth_{joint}', {joint: 1.0}, factor * v[c_key], factor * v[k_key]))
+    # eq 3 makes every stage a speed-up (q_{i+1} = -i_k q_i): as one body the wheel turns
+    # i1·i2·i3·i4 times faster than the engine, same sense
+    kinematics = [1.0, 1.0, -i1, i1 * i2, -(i1 * i2 * i3), i1 * i2 * i3 * i4]
+    return Layout(inertias, elements, Resistance.from_values(v, 'as_printed'), kinematics)
+
+
+def _series(v: Mapping[str, Any]) -> Layout:
+    i1, i2, i3, i4 = v['i1'], v['i2'], v['i3'], v['i4']
+    joints = SERIES_JOINTS
+    inertias = [v['I_z'], v['I3'], v['I4'], v['I5'], v['I6'], v['I7'], v['I8'], v['I9'],
+                2.0 * v['I10'], _wheel_inertia(v)]
+    J = dict(zip(joints, inertias))
+    elements = [
+        spring('clutch', {'flywheel': -1.0, 'gear3': 1.0}, c_sd(v), v['k_s'], output=True),
+        spring('shaft1', {'gear4': -1.0, 'gear5': 1.0}, v['c1'], v['k1'], output=True),
+        spring('shaft2', {'gear6': -1.0, 'gear7': 1.0}, v['c2'], v['k2'], output=True),
+        spring('shaft3', {'gear8': -1.0, 'gear9': 1.0}, v['c3'], v['k3'], output=True),
+        spring('half_shafts', {'gear10': -1.0, 'wheel': 1.0}, 2.0 * c_u(v), 2.0 * v['k_u'], output=True),
+    ]
+    # Meshes on the tooth deflection δ = r_i q_i + r_{i+1} q_{i+1}: the driven gear's radius is
+    # given, the pinion's is r_{i+1}/i_k (reduction gears); damping from zeta_mesh on the pair's m_eq.
+    for pinion, driven, i, r_driven in (('gear3', 'gear4', i1, v['r4']), ('gear5', 'gear6', i2, v['r6']),
+                                        ('gear7', 'gear8', i3, v['r8']), ('gear9', 'gear10', i4, v['r10'])):
+        r_pinion = r_driven / i
+        m_eq = 1.0 / (r_pinion ** 2 / J[pinion] + r_driven ** 2 / J[driven])
+        b = 2.0 * v['zeta_mesh'] * np.sqrt(v['k_mesh'] * m_eq)
+        elements.append(spring(f'mesh_{pinion}_{driven}', {pinion: r_pinion, driven: r_driven},
+                               v['k_mesh'], b))
+    # Rigid-body motion: each reduction stage turns the next shaft 1/i_k as fast, opposite sense.
+    phi5 = -1.0 / i1
+    phi7 = -phi5 / i2
+    phi9 = -phi7 / i3
+    phi11 = -phi9 / i4
+    rigid = [1.0, 1.0, phi5, phi5, phi7, phi7, phi9, phi9, phi11, phi11]
+    return Layout(inertias, elements, Resistance.from_values(v, 'opposing'), rigid)
+
+
+PAPER_JOINTS = ('flywheel', 'gear3', 'gear5', 'gear7', 'gear9', 'wheel')
+SERIES_JOINTS = ('flywheel', 'gear3', 'gear4', 'gear5', 'gear6', 'gear7', 'gear8', 'gear9', 'gear10', 'wheel')
+
+PAPER = Variant('paper', PAPER_JOINTS, _paper, rolls=False,
+                description="the paper's model: rigid gear pairs, tied to ground by the tooth terms")
+SERIES = Variant('series', SERIES_JOINTS, _series, rolls=True,
+                 description='a driveline that rolls: reduction gears, compliant meshes, opposing resistance')
+
+_REGISTRY: dict[str, Variant] = {PAPER.name: PAPER, SERIES.name: SERIES}
+#: The built-in variant names.
+VARIANTS = tuple(_REGISTRY)
+
+
+def register(variant: Variant) -> Variant:
+    """Make ``variant`` known by its name (for ``get`` and every runner that takes a name)."""
+    if not isinstance(variant, Variant):
+        raise ModelError(f'register() takes a Variant, not {type(variant).__name__}')
+    if variant.name in VARIANTS and _REGISTRY[variant.name] is not variant:
+        raise ModelError(f"'{variant.name}' is a built-in variant; choose another name")
+    _REGISTRY[variant.name] = variant
+    return variant
+
+
+def get(variant: str | Variant) -> Variant:
+    """The :class:`Variant` that ``variant`` names.
+
+    ``variant``: a registered name ('paper', 'series', or one given to
+    :func:`register`), an import path 'package.module:NAME', or a Variant
+    (returned as is).
+    """
+    if isinstance(variant, Variant):
+        return variant
+    if not isinstance(variant, str):
+        raise ModelError(f'model = {variant!r}; expected a variant name ({", ".join(_REGISTRY)}) or a Variant')
+    if variant in _REGISTRY:
+        return _REGISTRY[variant]
+    if ':' in variant:
+        module, _, attr = variant.partition(':')
+        try:
+            found = getattr(importlib.import_module(module), attr)
+        except (ImportError, AttributeError) as exc:
+            raise ModelError(f"model = '{variant}': cannot import it ({exc}); expected 'package.module:NAME' "
+                             'naming a Variant') from None
+        if not isinstance(found, Variant):
+            raise ModelError(f"model = '{variant}' is a {type(found).__name__}, not a Variant")
+        return found
+    raise ModelError(f"unknown model variant '{variant}'; expected one of {tuple(_REGISTRY)} "
+                     "or an import path 'package.module:NAME'")
