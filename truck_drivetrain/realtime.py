@@ -92,6 +92,21 @@ class LatenessHistogram:
         if v > self.max_ns:
             self.max_ns = v
 
+    def add_many(self, lateness_ns) -> None:
+        """Count many ticks at once (an array of lateness, ns; negative counts as 0)."""
+        v = np.maximum(np.asarray(lateness_ns, dtype=np.int64), 0)
+        if v.size == 0:
+            return
+        b = np.zeros(v.shape, dtype=np.int64)
+        hi = v >= self._LO
+        if hi.any():
+            b[hi] = np.minimum(1 + ((np.log(v[hi].astype(float)) - self._log_lo) / self._log_g).astype(np.int64),
+                               len(self._counts) - 1)
+        np.add.at(self._counts, b, 1)
+        self.count += int(v.size)
+        self.total_ns += int(v.sum())
+        self.max_ns = max(self.max_ns, int(v.max()))
+
     def percentile(self, q: float) -> float:
         """The q-th percentile (0..100) of lateness, ns (upper edge of its bin; nan if empty)."""
         if self.count == 0:

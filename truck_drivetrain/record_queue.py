@@ -28,7 +28,7 @@ import numpy as np
 
 __all__ = ['RecordQueue']
 
-_STATE, _COMMAND, _MESSAGE = 0, 1, 2
+_STATE, _COMMAND, _MESSAGE, _BLOCK = 0, 1, 2, 3
 
 
 class RecordQueue:
@@ -58,6 +58,9 @@ class RecordQueue:
         self.rows_written = 0
         self.commands_written = 0
         self.messages_written = 0   #: every message in the file (3 per row + commands + others)
+        #: ``on_write(start_ns, end_ns, what)`` after each batch written or flushed (monotonic ns),
+        #: from the writer thread: what the node's stall report compares against.
+        self.on_write = None
         self._thread = threading.Thread(target=self._run, name='record-writer', daemon=True)
         self._thread.start()
 
@@ -65,6 +68,12 @@ class RecordQueue:
     def put_state(self, stamp_ns: int, x: np.ndarray, acceleration: float, torque: float) -> None:
         """Queue one row: state x = [angles (n), speeds (n)] at ``stamp_ns``, a (m/s²), M_e (N·m)."""
         self._put((_STATE, int(stamp_ns), np.array(x, dtype=float), float(acceleration), float(torque)))
+
+    def put_state_block(self, stamps_ns, q, qd, acceleration, torque) -> None:
+        """Queue consecutive rows at once: stamps (m,) ns, angles and speeds (m, n), a and M_e (m,)."""
+        self._put((_BLOCK, np.array(stamps_ns, dtype=np.int64), np.array(q, dtype=float),
+                   np.array(qd, dtype=float), np.array(acceleration, dtype=float),
+                   np.array(torque, dtype=float)))
 
     def put_command(self, topic: str, stamp_ns: int, value: float) -> None:
         """Queue a command as received ('engine/torque' or 'engine/throttle'; NaN too)."""
@@ -143,7 +152,10 @@ class RecordQueue:
                     self._items.clear()
                     closing = self._closing
                     self._busy = bool(items)
+                t0 = time.monotonic_ns()
                 self._write(items)
+                if items and self.on_write is not None:
+                    self.on_write(t0, time.monotonic_ns(), f'recording write ({len(items)} items)')
                 with self._cond:
                     self._busy = False
                     self._cond.notify_all()
@@ -152,7 +164,10 @@ class RecordQueue:
                 if items:
                     dirty = True
                 elif dirty:
+                    t0 = time.monotonic_ns()
                     rec.flush()  # idle (paused, lockstep waiting): close the open chunk now
+                    if self.on_write is not None:
+                        self.on_write(t0, time.monotonic_ns(), 'recording flush')
                     dirty = False
             rec.close()
         except BaseException as exc:  # noqa: BLE001 - handed to the node, which stops with it
@@ -183,6 +198,12 @@ class RecordQueue:
                 self.rows_written += len(rows)
                 self.messages_written += 3 * len(rows)
                 i = j
+            elif kind == _BLOCK:
+                _, stamps, q, qd, acc, tq = items[i]
+                rec.write_states(stamps, q, qd, acc, tq)
+                self.rows_written += len(stamps)
+                self.messages_written += 3 * len(stamps)
+                i += 1
             elif kind == _COMMAND:
                 _, topic, stamp, value = items[i]
                 rec.write_command(topic, stamp, value)

@@ -75,10 +75,11 @@ from ..integrators import UnstableStepError
 from ..packets import Packet, joint_state_packet
 from ..params import PARAM_SPECS, SPEC_BY_NAME, ParameterError, Params, validate_value
 from ..ratelimit import RateLimitedLog
-from ..realtime import (DEFAULT_RT_PRIORITY, DEFAULT_SPIN_NS, DeadlineSchedule, normal_priority,
-                        set_timer_slack, sleep_until, try_realtime_priority)
+from ..realtime import DEFAULT_RT_PRIORITY, DEFAULT_SPIN_NS, set_timer_slack, try_realtime_priority
 from ..record_queue import RecordQueue
 from ..stepper import RunConfig, Stepper
+from . import rclpy_adapter
+from .rt_loop import RtLoopHost, loop_arrangement
 
 __all__ = ['NODE_NAME', 'SimulatorNode', 'main', 'RUN_PARAMETERS']
 
@@ -86,12 +87,6 @@ NODE_NAME = 'truck_drivetrain_sim'
 FRAME_ID = 'base_link'
 DIAGNOSTICS_PERIOD_S = 1.0
 _DRAIN_MAX = 2000   # commands taken per wake-up, at most
-
-try:  # the wait set rclpy's executors and wait_for_message use
-    from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy_impl
-    _WaitSet = _rclpy_impl.WaitSet
-except (ImportError, AttributeError):  # pragma: no cover - then the executor serves commands
-    _WaitSet = None
 
 # Run parameters (shared/INTERFACE.md): name -> (default, description with unit,
 # read_only, floating-point range or None, additional constraints).
@@ -126,6 +121,9 @@ RUN_PARAMETERS = {
                       '(0) the rolling resistance appears as the truck starts and rings the shuffle '
                       'mode; a rolling start (e.g. 1 m/s) has none', True, (-100.0, 100.0), ''),
 }
+
+# Parameters a plain rclpy Node declares itself (an override of them is not ours to take).
+_RCLPY_OWN_PARAMETERS = ('use_sim_time', 'start_type_description_service')
 
 _KIND_RANGE = {
     'inertia': (0.0, _INF), 'stiffness': (0.0, _INF), 'ratio': (0.0, _INF), 'radius': (0.0, _INF),
@@ -217,7 +215,7 @@ class SimulatorNode(Node):
     """
 
     def __init__(self, **kwargs):
-        super().__init__(NODE_NAME, **kwargs)
+        super().__init__(NODE_NAME, automatically_declare_parameters_from_overrides=True, **kwargs)
         self._declare_parameters()
         params, config = self._read_parameters()
         self.config = config
@@ -242,17 +240,16 @@ class SimulatorNode(Node):
         self._published_stamp = 0
         self._started_wall_ns = 0
         self._wall_at_t0 = ''
-        self._sched: DeadlineSchedule | None = None
-        self._fifo = False
-        self._scheduling = 'n/a'
-
-        # In realtime mode every Python thread of the node runs SCHED_FIFO (loop 50,
-        # commands 49, executor 48, writer 47): they share one GIL, and a
-        # normal-priority thread preempted by another process while it holds the
-        # GIL would stall the loop for milliseconds (priority inversion, measured).
+        # realtime: the loop runs in nodes/rt_loop.py (its own process by default);
+        # only it may ask for SCHED_FIFO. This process's threads keep normal scheduling.
+        self._rt: RtLoopHost | None = None
         self._rt_priority = self._rt_priority_setting()
         self._make_interfaces()
         self.record_path = _resolve_record_path(config.record_path)
+        if self.mode == 'realtime':
+            # Its process starts now and imports while this node builds the rest
+            # (it ends by itself if this one never starts it).
+            self._rt = RtLoopHost(self.stepper.n, self.stepper.rate, loop_arrangement())
         self.records: RecordQueue | None = None
         if self.record_path is not None:
             self._open_recording()
@@ -263,9 +260,17 @@ class SimulatorNode(Node):
 
     # ------------------------------------------------------------------ parameters
     def _declare_parameters(self) -> None:
+        # The overrides (-p, --params-file) through rclpy's public API: the node was
+        # built with automatically_declare_parameters_from_overrides, so each one is a
+        # declared parameter of the override's own type; read them, undeclare them, and
+        # declare ours below with their descriptors and the value (ignore_override).
         # A `-p c_s:=20000` override arrives as an integer; the parameters are
         # doubles. Take it as the number it is rather than refuse it.
-        overrides = getattr(self, '_parameter_overrides', {})
+        names = [n for n in self.get_parameters_by_prefix('') if n not in _RCLPY_OWN_PARAMETERS]
+        overrides = {p.name: p for p in self.get_parameters(names)}
+        for name in overrides:
+            self.undeclare_parameter(name)   # qos_overrides.* too: QoSOverridingOptions declares them
+        self._overrides = overrides
         double_names = {s.name for s in PARAM_SPECS} | {
             n for n, spec in RUN_PARAMETERS.items() if isinstance(spec[0], float) or spec[0] is None}
         for name in list(overrides):
@@ -291,22 +296,28 @@ class SimulatorNode(Node):
         # silently leave the default in place. Say which (a warning: a `/**` file
         # may carry other nodes' parameters too).
         unknown = sorted(n for n in overrides if not self.has_parameter(n) and '.' not in n)
+
         if unknown:
             self.get_logger().warning(
                 f"ignoring parameter(s) this node does not have: {', '.join(unknown)} "
                 f'(see `simulator --help` for its parameters)')
 
     def _declare(self, name, default, descriptor) -> None:
+        given = self._overrides.get(name)
+        if given is not None and given.type_.value != descriptor.type:
+            raise ParameterError(f"parameter '{name}' = {given.value!r} is of type "
+                                 f"{given.type_.name.lower()}; expected "
+                                 f'{Parameter.Type(descriptor.type).name.lower()}')
         try:
-            self.declare_parameter(name, default, descriptor)
+            self.declare_parameter(name, default if given is None else given.value, descriptor,
+                                   ignore_override=True)
         except rclpy.exceptions.InvalidParameterTypeException as exc:
             raise ParameterError(f"parameter '{name}': {exc}; expected "
                                  f'{Parameter.Type(descriptor.type).name.lower()}') from None
         except rclpy.exceptions.InvalidParameterValueException as exc:
             rng = descriptor.floating_point_range
             if rng:
-                value = getattr(self, '_parameter_overrides', {}).get(name)
-                value = value.value if value is not None else '?'
+                value = given.value if given is not None else '?'
                 raise ParameterError(
                     f"parameter '{name}' = {value!r} is outside [{rng[0].from_value:g}, "
                     f"{rng[0].to_value:g}]; {descriptor.description}") from None
@@ -366,8 +377,12 @@ class SimulatorNode(Node):
         for p in parameters:
             if p.name == 'torque_limits':
                 self.gate.configure(torque_limits=tuple(p.value))
+                if self._rt is not None:
+                    self._rt.send('gate', {'torque_limits': tuple(p.value)})
             elif p.name == 'command_timeout':
                 self.gate.configure(command_timeout=p.value)
+                if self._rt is not None:
+                    self._rt.send('gate', {'command_timeout': p.value})
             elif p.name == 'initial_torque':
                 self._request('initial_torque', float(p.value))
         if cand is not None:
@@ -416,11 +431,11 @@ class SimulatorNode(Node):
         # costs ~0.3 ms of Python (it rebuilds its wait set from every entity of
         # the node), i.e. 30 % of a core for a 1 kHz controller, and it takes one
         # message per wake-up. raw=True: the double is read from the CDR bytes.
-        self._listener_group = _OwnThread() if _WaitSet is not None else None
+        self._listener_group = _OwnThread() if not rclpy_adapter.public_only() else None
         self._subs = {}
         for topic in (TORQUE, THROTTLE):
             self._subs[topic] = self.create_subscription(
-                Float64, topic, lambda data, topic=topic: self._on_raw_command(topic, data),
+                Float64, topic, lambda data, info, topic=topic: self._on_raw_command(topic, data, info),
                 cmd_qos, raw=True, callback_group=self._listener_group)
         self._listener = (threading.Thread(target=self._listen_commands, name='commands', daemon=True)
                           if self._listener_group is not None else None)
@@ -461,53 +476,43 @@ class SimulatorNode(Node):
                        topics={'joint_states': self.pub_joints.topic_name,
                                'acceleration': self.pub_accel.topic_name,
                                'torque_applied': self.pub_torque.topic_name})
-        prio = self._rt_priority
-        self.records = RecordQueue(rec, self.stepper.n, on_start=(
-            (lambda: try_realtime_priority(prio - 3)) if prio > 3 else None))
+        self.records = RecordQueue(rec, self.stepper.n)
 
     # ------------------------------------------------------------------ callbacks
     def _sim_now_ns(self) -> int:
-        """Simulation time to stamp a command received now with (see module docstring)."""
-        if self.mode == 'realtime' and self._sched is not None and self._sched.anchor_ns is not None:
-            return max(self._published_stamp, self._sched.sim_time_ns())
+        """Simulation time to stamp a command received now with (fast, lockstep: the next state's)."""
         return self.stepper.stamp_of(self.stepper.k)
 
-    def _on_raw_command(self, topic: str, data: bytes) -> None:
-        # The executor's path (only where rclpy has no WaitSet to listen with).
+    def _on_raw_command(self, topic: str, data: bytes, info=None) -> None:
+        # The executor's path (rclpy's public API only, see rclpy_adapter).
+        if self._rt is not None:   # the realtime loop thread takes it from here
+            self._rt.on_raw_command(0 if topic == TORQUE else 1, data, info)
+            return
         self._on_command(topic, _float64(data))
-        self._take_pending(topic)
 
     def _take_pending(self, topic: str) -> None:
-        """Take every command waiting on ``topic`` (up to a bound), with the call
-        rclpy's executor and wait_for_message use (Subscription.handle.take_message)."""
+        """Take every command waiting on ``topic`` (up to a bound; rclpy_adapter.take_raw)."""
         sub = self._subs[topic]
-        with sub.handle:
-            for _ in range(_DRAIN_MAX):
-                taken = sub.handle.take_message(Float64, True)
-                if taken is None:
-                    return
-                self._on_command(topic, _float64(taken[0]))
+        for _ in range(_DRAIN_MAX):
+            taken = rclpy_adapter.take_raw(sub, Float64)
+            if taken is None:
+                return
+            self._on_command(topic, _float64(taken[0]))
 
     def _listen_commands(self) -> None:
         """The command thread: wait on the two subscriptions (GIL released), take all.
 
-        The same wait set rclpy.wait_for_message builds, kept for the node's life.
+        The same wait set rclpy.wait_for_message builds (rclpy_adapter.RawWaitSet),
+        kept for the node's life. Only in ``fast`` and ``lockstep``; the realtime
+        loop takes its commands itself (nodes/rt_loop.py).
         """
-        if self._rt_priority > 1:
-            # Just below the loop: a command waits for the loop's tick, never for the machine.
-            try_realtime_priority(self._rt_priority - 1)
         subs = list(self._subs.items())
-        ws = _WaitSet(len(subs), 0, 0, 0, 0, 0, self.context.handle)
+        ws = rclpy_adapter.RawWaitSet(self.context, [sub for _, sub in subs])
         try:
             while not self._stop.is_set():
-                with self._subs[TORQUE].handle, self._subs[THROTTLE].handle:
-                    ws.clear_entities()
-                    for _, sub in subs:
-                        ws.add_subscription(sub.handle)
-                    ws.wait(100_000_000)   # 0.1 s: how long a stop may wait for this thread
-                    ready = ws.get_ready_entities('subscription')
+                ready = ws.wait(100_000_000)   # 0.1 s: how long a stop may wait for this thread
                 for topic, sub in subs:
-                    if sub.handle.pointer in ready:
+                    if sub in ready:
                         self._take_pending(topic)
         except rclpy.exceptions.InvalidHandle:
             pass   # the node is being destroyed
@@ -533,6 +538,15 @@ class SimulatorNode(Node):
             self._log.log('clamped', 'warn', f'command clamped: {verdict.reason}')
 
     def _request(self, kind: str, payload=None, done: threading.Event | None = None) -> None:
+        if self._rt is not None:   # realtime: the loop's own process or thread applies it
+            if kind == 'params':
+                self._rt.apply_parameters(payload)
+            elif kind == 'pause':
+                self._paused = bool(payload)
+                self._rt.send(kind, payload)
+            else:
+                self._rt.send(kind, payload)
+            return
         with self._cond:
             self._requests.append((kind, payload, done))
             self._cond.notify_all()
@@ -556,6 +570,12 @@ class SimulatorNode(Node):
             response.message = (f"~/step advances the simulation only in lockstep mode or while paused "
                                 f"(clock_mode is '{self.mode}', not paused)")
             return response
+        if self._rt is not None:
+            stamp = self._rt.step(5.0)
+            response.success = stamp is not None
+            response.message = (f'advanced to t = {stamp / 1e9:.6f} s' if stamp is not None
+                                else 'the simulation did not advance within 5 s')
+            return response
         done = threading.Event()
         self._request('step', None, done)
         if done.wait(5.0) and getattr(done, 'stamp', None) is not None:
@@ -568,7 +588,12 @@ class SimulatorNode(Node):
 
     def _emit_log(self, level: str, text: str) -> None:
         logger = self.get_logger()
-        {'info': logger.info, 'warn': logger.warning, 'error': logger.error}[level](text)
+        if level == 'info':   # one call site per severity: rclpy refuses a site that changes it
+            logger.info(text)
+        elif level == 'warn':
+            logger.warning(text)
+        else:
+            logger.error(text)
 
     # ------------------------------------------------------------------ publishing
     def _publish_observation(self, t_ns: int, x: np.ndarray, a: float) -> None:
@@ -613,15 +638,61 @@ class SimulatorNode(Node):
         gc.collect()
         gc.freeze()
         self._started_wall_ns = time.monotonic_ns()
-        if self._listener is not None:
+        if self.mode == 'realtime':
+            self._start_rt()
+        elif self._listener is not None:
             self._listener.start()
         self._thread.start()
+
+    def _start_rt(self) -> None:
+        """Hand stepping, commands and publishing to the real-time loop (nodes/rt_loop.py)."""
+        arrangement = self._rt.arrangement
+        st, gate = self.stepper, self.gate
+        state_pubs = {'joint_states': self.pub_joints, 'acceleration': self.pub_accel,
+                      'torque_applied': self.pub_torque}
+        cmd_subs = {'torque_cmd': self._subs[TORQUE], 'throttle_cmd': self._subs[THROTTLE]}
+        # The names and QoS as this node resolved them (namespace, remaps, QoS overrides).
+        topics = {key: (e.topic_name, rclpy_adapter.qos_to_dict(e.qos_profile))
+                  for key, e in {**state_pubs, **cmd_subs}.items()}
+        spec = {
+            'params': self._live_params, 'config': self.config, 'joints': st.joints,
+            'gate': {'M_emin': gate.M_emin, 'M_emax': gate.M_emax, 'torque_limits': gate.torque_limits,
+                     'command_timeout': gate.command_timeout, 'initial': gate.initial},
+            'topics': topics, 'frame_id': FRAME_ID, 'node_name': f'{self.get_name()}_loop',
+            'namespace': self.get_namespace(), 'domain_id': self.context.get_domain_id(),
+            'rt_priority': self._rt_priority, 'cpus': _rt_cpus(self.get_logger()),
+            'paused': self._paused, 'n_ticks': self.n_ticks, 'spin_ns': DEFAULT_SPIN_NS,
+        }
+        parts = None
+        if arrangement == 'process':
+            # The loop's own node publishes and listens; this one must not (a second
+            # publisher per topic, and KEEP_ALL commands nobody takes would hold the sender up).
+            for pub in state_pubs.values():
+                self.destroy_publisher(pub)
+            for sub in cmd_subs.values():
+                self.destroy_subscription(sub)
+            self.pub_joints = self.pub_accel = self.pub_torque = None
+        else:
+            parts = {'node': self, 'subs': list(cmd_subs.values()), 'pubs': state_pubs}
+        if self.records is not None:
+            self.records.on_write = self._rt.note
+        self._rt.start(spec, self.records, self._parameter_event,
+                       (topics['torque_cmd'][0], topics['throttle_cmd'][0]), parts,
+                       on_finished=self._rt_finished, logger=self._emit_log)
+
+    def _rt_finished(self, reason: str, code: int) -> None:
+        if code:
+            self.exit_code = max(self.exit_code, code)
+            self.get_logger().error(f'simulation stopped: {reason}')
+        self.request_stop(reason)
 
     def request_stop(self, reason: str) -> None:
         """Ask the loop to stop after the current tick (thread- and signal-safe)."""
         if not self.stop_reason:
             self.stop_reason = reason
         self._stop.set()
+        if self._rt is not None and not self._rt.finished.is_set():
+            self._rt.send('stop', reason)
         with self._cond:
             self._cond.notify_all()
 
@@ -700,9 +771,9 @@ class SimulatorNode(Node):
             return True
         return False
 
-    def _parameter_event(self, cand) -> ParameterEvent:
+    def _parameter_event(self, cand, stamp_ns: int | None = None) -> ParameterEvent:
         ev = ParameterEvent()
-        _stamp(ev.stamp, self.stepper.stamp_ns)
+        _stamp(ev.stamp, self.stepper.stamp_ns if stamp_ns is None else stamp_ns)
         ev.node = self.get_fully_qualified_name()
         ev.changed_parameters = [Parameter(k, Parameter.Type.DOUBLE, float(v)).to_parameter_msg()
                                  for k, v in cand.changes.items()]
@@ -725,40 +796,13 @@ class SimulatorNode(Node):
                 done.set()
 
     def _loop_realtime(self) -> None:
-        st = self.stepper
-        # SCHED_FIFO for this thread only (not the executor, command or writer
-        # threads); TRUCK_DRIVETRAIN_RT_PRIORITY=0 switches it off.
-        self._fifo, self._scheduling = try_realtime_priority(self._rt_priority)
-        self.get_logger().info(f'real-time loop thread: {self._scheduling}')
-        behind_since = None
-        sched = self._sched = DeadlineSchedule(st.rate)
-        # Tick 0 a little ahead, so that it is not late by the time spent getting here.
-        self._anchor(time.monotonic_ns() + 20_000_000)
-        while not self._done():
-            if self._serve_requests():
-                continue
-            woke = sleep_until(sched.deadline(st.k), DEFAULT_SPIN_NS, stop=self._stop)
-            if self._stop.is_set():
-                break
-            if self._requests:
-                continue  # apply them first: they act from this tick on
-            late = sched.mark(st.k, woke)
-            self._tick()
+        """realtime: the loop is nodes/rt_loop.py's; this thread publishes /diagnostics."""
+        rt = self._rt
+        while not rt.finished.wait(0.1):
+            self._done()   # a failed recording stops the run
             self._diagnostics()
-            if self._fifo:
-                # Overrunning for a whole second: the work does not fit the period.
-                # A FIFO thread that never sleeps would starve its core; give it up.
-                if late <= sched.period_ns:
-                    behind_since = None
-                elif behind_since is None:
-                    behind_since = woke
-                elif woke - behind_since > 1_000_000_000:
-                    normal_priority()
-                    self._fifo = False
-                    self._scheduling = 'normal scheduling (gave up SCHED_FIFO: overrunning)'
-                    self.get_logger().warning(
-                        f'the loop cannot keep up with {st.rate:g} Hz (overrunning for 1 s); '
-                        'back to normal scheduling')
+        if rt.exit_code:
+            self.exit_code = max(self.exit_code, rt.exit_code)
 
     def _serve_requests(self) -> bool:
         """Apply queued requests between ticks; True while paused (after waiting a little)."""
@@ -772,12 +816,6 @@ class SimulatorNode(Node):
                 self._cond.wait(0.1)
         self._diagnostics()
         return True
-
-    def _anchor(self, anchor_ns: int) -> None:
-        """Put simulation time 0 at monotonic ``anchor_ns`` (and note it as wall time)."""
-        self._sched.start(anchor_ns)
-        wall = time.time_ns() - time.monotonic_ns() + anchor_ns
-        self._wall_at_t0 = f'{wall / 1e9:.6f}'
 
     def _loop_fast(self) -> None:
         st = self.stepper
@@ -855,40 +893,37 @@ class SimulatorNode(Node):
         ``final``: the last one, sent on the way out, says 'stopped: <reason>'.
         """
         st, gate = self.stepper, self.gate
+        k, published, last_torque = st.k, self.messages_published, self._last_torque
+        if self._rt is not None:   # the loop's counters, as its last status said
+            gate = self._rt.gate_view()
+            status = self._rt.status
+            k, published = status.get('k', 0), status.get('published', 0)
+            last_torque = status.get('applied', math.nan)
         wall_ns = time.monotonic_ns()
+        if self._rt is not None:   # the time the loop's counters were taken at
+            wall_ns = self._rt.status.get('mono_ns', wall_ns)
         last_wall, last_k = self._diag_last
-        self._diag_last = (wall_ns, st.k)
+        self._diag_last = (wall_ns, k)
         dt_wall = (wall_ns - last_wall) / 1e9
-        rtf = ((st.k - last_k) / st.rate) / dt_wall if dt_wall > 0 else math.nan
+        rtf = ((k - last_k) / st.rate) / dt_wall if dt_wall > 0 else math.nan
         elapsed = (wall_ns - self._started_wall_ns) / 1e9
         c = gate.snapshot()
-        t_ns = st.stamp_ns
+        t_ns = st.stamp_of(k)
         kv = {
             'clock_mode': self.mode,
             'paused': str(self._paused).lower(),
             'sim_time_s': f'{t_ns / 1e9:.6f}',
             'real_time_factor': f'{rtf:.4g}',
             'real_time_factor_total': f'{(t_ns / 1e9) / elapsed:.4g}' if elapsed > 0 else 'nan',
-            'publish_ticks': str(st.k),
-            'messages_published': str(self.messages_published),
-            'model_steps': str(st.k * st.spr),
+            'publish_ticks': str(k),
+            'messages_published': str(published),
+            'model_steps': str(k * st.spr),
         }
         level, problems = DiagnosticStatus.OK, []
-        if self._sched is not None:
-            win, win_over = self._sched.take_window()
-            tot = self._sched.histogram
-            kv.update({
-                'step_overruns': str(self._sched.overruns),
-                'step_overruns_last_period': str(win_over),
-                'late_step_p50_ms': f'{win.percentile(50) / 1e6:.4f}',
-                'late_step_p99_ms': f'{win.percentile(99) / 1e6:.4f}',
-                'late_step_max_ms': f'{win.max_ns / 1e6:.4f}' if win.count else 'nan',
-                'late_step_p50_total_ms': f'{tot.percentile(50) / 1e6:.4f}',
-                'late_step_p99_total_ms': f'{tot.percentile(99) / 1e6:.4f}',
-                'late_step_max_total_ms': f'{tot.max_ns / 1e6:.4f}' if tot.count else 'nan',
-                'wall_time_at_t0': self._wall_at_t0,
-                'loop_scheduling': self._scheduling,
-            })
+        if self._rt is not None:
+            # lateness p50/p99/p99.9/max, missed deadlines, the longest stall and what it met
+            values, win_over = self._rt.diagnostic_values()
+            kv.update(values)
             if win_over:
                 level = DiagnosticStatus.WARN
                 problems.append(f'{win_over} overruns')
@@ -896,7 +931,7 @@ class SimulatorNode(Node):
             kv.update({'step_overruns': '0', 'late_step_p99_ms': 'n/a (not realtime)'})
         age = gate.age_s(t_ns)
         kv.update({
-            'torque_applied_nm': f'{self._last_torque:g}',
+            'torque_applied_nm': f'{last_torque:g}',
             'commands_received': str(c.received),
             'commands_rejected': str(c.rejected),
             'commands_clamped': str(c.clamped),
@@ -930,6 +965,10 @@ class SimulatorNode(Node):
     def close(self, timeout: float = 1.5) -> None:
         """Stop the loop, write what is queued and close the recording (footer)."""
         self.request_stop(self.stop_reason or 'closed')
+        if self._rt is not None:
+            self._rt.stop(self.stop_reason, timeout)
+            if self._rt.exit_code:
+                self.exit_code = max(self.exit_code, self._rt.exit_code)
         if self._thread.is_alive():
             self._thread.join(timeout)
         if self._listener is not None and self._listener.is_alive():
@@ -942,7 +981,8 @@ class SimulatorNode(Node):
             self.pub_diag.publish(self.diagnostics_message(final=True))
             # Reliable subscribers (the last state messages too) get it before we go.
             for pub in (self.pub_diag, self.pub_torque):
-                pub.wait_for_all_acked(Duration(nanoseconds=100_000_000))
+                if pub is not None:
+                    pub.wait_for_all_acked(Duration(nanoseconds=100_000_000))
         except Exception:  # noqa: BLE001 - shutting down; the recording matters more
             pass
         if self.records is not None:
@@ -971,6 +1011,16 @@ Services: ~/reset (Trigger), ~/pause (SetBool), ~/step (Trigger; lockstep, or wh
 Environment: TRUCK_DRIVETRAIN_RT_PRIORITY = SCHED_FIFO priority of the realtime loop
 (default 50, 0 = normal scheduling; kept only where the system permits it).
 """
+
+
+def _rt_cpus(logger) -> set[int] | None:
+    """TRUCK_DRIVETRAIN_RT_CPUS as a set of CPU numbers (None: not pinned)."""
+    from .rt_loop import _cpus_setting
+    try:
+        return _cpus_setting()
+    except ValueError as exc:
+        logger.warning(f'{exc}; the loop is not pinned')
+        return None
 
 
 def _help_text() -> str:
@@ -1012,7 +1062,7 @@ def main(argv=None) -> int:
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     executor = SingleThreadedExecutor()
     executor.add_node(node)
-    spinner = threading.Thread(target=_spin, args=(executor, node._rt_priority - 2),
+    spinner = threading.Thread(target=_spin, args=(executor, 0),
                                name='ros-executor', daemon=True)
     spinner.start()
     node.get_logger().info(

@@ -1,0 +1,168 @@
+"""The one place the simulator reaches below rclpy's public API, each access with a public fallback.
+
+rclpy (Jazzy, 7.x) has no public call that takes a waiting message without
+an executor, and its executors cost ~0.2-0.4 ms of Python per wake-up
+(measured: ``SingleThreadedExecutor.spin_once(timeout_sec=0)`` on a node
+with two subscriptions, 0.3 ms; ``rclpy.experimental.EventsExecutor``,
+0.19 ms of wall time). A 1 kHz loop cannot pay that every period. rclpy's
+own executors and ``rclpy.wait_for_message`` take messages with
+``Subscription.handle.take_message`` and wait with the implementation's
+``WaitSet``; this module uses the same two calls, and nothing else does:
+
+:func:`take_raw`
+    Take one serialised message waiting on a ``raw=True`` subscription,
+    with its reception time, without blocking (~5 µs).
+:class:`RawWaitSet`
+    Block (GIL released) until any of a few subscriptions has a message.
+
+Version check: both are used only on an rclpy whose major version is in
+:data:`TESTED_RCLPY_MAJOR` and where the calls exist with the expected
+shape (probed once, :func:`internals_available`); anywhere else, or with
+``TRUCK_DRIVETRAIN_RCLPY_PUBLIC_ONLY=1`` in the environment, the callers
+take the public path instead: subscription callbacks run by an executor
+(:func:`public_only` says which applies). test/test_rclpy_adapter.py runs
+the node both ways.
+
+Also here, because rclpy's QoSProfile does not pickle (its durations are
+C objects): :func:`qos_to_dict` / :func:`qos_from_dict`, to hand a profile
+to the real-time loop's process.
+"""
+from __future__ import annotations
+
+import os
+from importlib import metadata
+from typing import Iterable
+
+__all__ = ['TESTED_RCLPY_MAJOR', 'rclpy_version', 'internals_available', 'public_only', 'take_raw',
+           'RawWaitSet', 'qos_to_dict', 'qos_from_dict', 'PUBLIC_ONLY_ENV']
+
+#: rclpy major versions whose internals this module was tested against (7 = Jazzy).
+TESTED_RCLPY_MAJOR = (7,)
+#: Set to 1 to force the public path everywhere (tests, or an untested rclpy that misbehaves).
+PUBLIC_ONLY_ENV = 'TRUCK_DRIVETRAIN_RCLPY_PUBLIC_ONLY'
+
+_probe: tuple[bool, str] | None = None
+
+
+def rclpy_version() -> str:
+    """The installed rclpy's version ('' if no distribution says)."""
+    for dist in ('rclpy', 'ros-jazzy-rclpy', 'ros-rclpy'):
+        try:
+            return metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            continue
+    return ''
+
+
+def public_only() -> bool:
+    """True if the caller must use rclpy's public API only (forced, or internals unavailable)."""
+    return not internals_available()[0]
+
+
+def internals_available() -> tuple[bool, str]:
+    """Whether :func:`take_raw` and :class:`RawWaitSet` may be used, and why (in words)."""
+    global _probe
+    if os.environ.get(PUBLIC_ONLY_ENV, '').strip() not in ('', '0'):
+        return False, f'public rclpy API only ({PUBLIC_ONLY_ENV} is set)'
+    if _probe is None:
+        _probe = _check()
+    return _probe
+
+
+def _check() -> tuple[bool, str]:
+    version = rclpy_version()
+    try:
+        major = int(version.split('.')[0])
+    except ValueError:
+        return False, f"public rclpy API only (rclpy version '{version}' unknown)"
+    if major not in TESTED_RCLPY_MAJOR:
+        return False, (f'public rclpy API only (rclpy {version}: the internals were tested on '
+                       f'{", ".join(map(str, TESTED_RCLPY_MAJOR))}.x)')
+    try:
+        from rclpy.impl.implementation_singleton import rclpy_implementation as impl
+        ws_cls = impl.WaitSet
+        sub_cls = impl.Subscription
+    except (ImportError, AttributeError) as exc:
+        return False, f'public rclpy API only (rclpy {version}: {exc})'
+    for cls, names in ((ws_cls, ('clear_entities', 'add_subscription', 'wait', 'get_ready_entities')),
+                       (sub_cls, ('take_message',))):
+        missing = [n for n in names if not hasattr(cls, n)]
+        if missing:
+            return False, f'public rclpy API only (rclpy {version}: no {cls.__name__}.{missing[0]})'
+    return True, f'rclpy {version} take_message/WaitSet (the calls its executors use)'
+
+
+def take_raw(sub, msg_type) -> tuple[bytes, int] | None:
+    """One serialised message waiting on ``sub`` and its reception time, or None (never blocks).
+
+    ``sub`` is an rclpy Subscription created with ``raw=True``; the time is
+    the middleware's ``received_timestamp`` (ns on the system clock, 0 where
+    the middleware does not say). Only when :func:`internals_available`.
+    """
+    with sub.handle:
+        taken = sub.handle.take_message(msg_type, True)
+    if taken is None:
+        return None
+    data, info = taken
+    try:
+        received = int(info['received_timestamp'])
+    except (TypeError, KeyError, ValueError):
+        received = 0
+    return data, received
+
+
+class RawWaitSet:
+    """A wait set over a few subscriptions, kept for their lifetime (only when internals_available).
+
+    ``wait(timeout_ns)`` blocks with the GIL released until a message waits
+    on one of them (or the timeout), and returns those subscriptions.
+    """
+
+    def __init__(self, context, subscriptions: Iterable):
+        from rclpy.impl.implementation_singleton import rclpy_implementation as impl
+        self._subs = list(subscriptions)
+        self._ws = impl.WaitSet(len(self._subs), 0, 0, 0, 0, 0, context.handle)
+
+    def wait(self, timeout_ns: int) -> list:
+        """The subscriptions with a message waiting after at most ``timeout_ns`` (may be empty)."""
+        handles = [s.handle for s in self._subs]
+        for h in handles:
+            h.__enter__()
+        try:
+            self._ws.clear_entities()
+            for h in handles:
+                self._ws.add_subscription(h)
+            self._ws.wait(int(timeout_ns))
+            ready = self._ws.get_ready_entities('subscription')
+        finally:
+            for h in reversed(handles):
+                h.__exit__(None, None, None)
+        return [s for s in self._subs if s.handle.pointer in ready]
+
+
+_QOS_ENUMS = ('history', 'reliability', 'durability', 'liveliness')
+_QOS_DURATIONS = ('deadline', 'lifespan', 'liveliness_lease_duration')
+
+
+def qos_to_dict(qos) -> dict:
+    """A QoSProfile as plain values (enums as ints, durations as ns) that pickle."""
+    out = {'depth': int(qos.depth),
+           'avoid_ros_namespace_conventions': bool(qos.avoid_ros_namespace_conventions)}
+    for name in _QOS_ENUMS:
+        out[name] = int(getattr(qos, name))
+    for name in _QOS_DURATIONS:
+        out[name] = int(getattr(qos, name).nanoseconds)
+    return out
+
+
+def qos_from_dict(d: dict):
+    """The QoSProfile :func:`qos_to_dict` described."""
+    from rclpy.duration import Duration
+    from rclpy.qos import (DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProfile,
+                           ReliabilityPolicy)
+    kinds = {'history': HistoryPolicy, 'reliability': ReliabilityPolicy,
+             'durability': DurabilityPolicy, 'liveliness': LivelinessPolicy}
+    kw = {name: kinds[name](d[name]) for name in _QOS_ENUMS}
+    kw.update({name: Duration(nanoseconds=d[name]) for name in _QOS_DURATIONS})
+    return QoSProfile(depth=d['depth'], avoid_ros_namespace_conventions=d['avoid_ros_namespace_conventions'],
+                      **kw)

@@ -1,0 +1,1004 @@
+"""The simulator's real-time loop: stepping, command intake and publishing, with nothing beside it.
+
+bench/bench_realtime.py measured the arrangement before this one (a loop
+thread, a command thread, the executor thread and the recording writer in
+one process, one GIL): at 1 kHz with a 1 kHz controller, p99 lateness
+1.8-3 ms, max 120+ ms, 1.5-2 % missed deadlines. A model rebuild for a
+parameter change alone holds the GIL for 25-40 ms. So here the loop runs in
+a **process of its own** (``TRUCK_DRIVETRAIN_RT_LOOP=process``, the
+default), which owns exactly what must be on time:
+
+* the :class:`~truck_drivetrain.stepper.Stepper` and the
+  :class:`~truck_drivetrain.command_input.CommandGate`;
+* the command subscriptions, taken without blocking at each tick
+  (:mod:`.rclpy_adapter`; with rclpy's public API only, the loop's wait
+  is an executor's ``spin_once``);
+* the state publishers (pre-serialised packets).
+
+Its node (``<name>_loop``, same namespace) is built with
+``use_global_arguments=False`` on the topic names and QoS profiles the
+simulator node resolved (namespace, remaps and QoS overrides included),
+and has no services, parameters or timers. Everything else stays in the
+simulator node's process (:class:`RtLoopHost`): parameters (validated and
+built there, the ready model handed over pickled, 0.2 ms to load between
+two ticks), services, /diagnostics, the recording. The loop hands every
+row it publishes, every command as received and every event (parameter
+change applied, garbage collection) to the host through a single-producer
+single-consumer ring in shared memory (:class:`Ring`), in the order they
+happened; requests go the other way over a socket pair, polled between
+ticks. If the host dies (SIGKILL), the socket closes and the loop exits.
+
+``TRUCK_DRIVETRAIN_RT_LOOP=thread`` runs the same :class:`RtLoop` in a
+thread of the node's process instead (the comparison in the benchmark, and
+the arrangement where a second process is not possible).
+
+Scheduling (measured in bench/bench_realtime.py, not assumed):
+``TRUCK_DRIVETRAIN_RT_PRIORITY`` (SCHED_FIFO priority of the loop, 0 =
+normal scheduling) and ``TRUCK_DRIVETRAIN_RT_CPUS`` (CPU numbers the loop
+is pinned to, e.g. ``1``; empty: not pinned).
+
+Lateness of tick k (ns) is its wake time minus its deadline; a tick more
+than one period late has missed its deadline: counted, run at once, never
+skipped (truck_drivetrain.realtime). Units: ns for times, SI otherwise.
+"""
+from __future__ import annotations
+
+import gc
+import math
+import mmap
+import os
+import pickle
+import platform
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections import deque
+from multiprocessing.connection import Connection
+
+import numpy as np
+
+from ..command_input import THROTTLE, TORQUE, CommandCounters, CommandGate
+from ..ratelimit import RateLimitedLog
+from ..realtime import (DEFAULT_SPIN_NS, DeadlineSchedule, LatenessHistogram, normal_priority,
+                        set_timer_slack, try_realtime_priority)
+from . import rclpy_adapter
+
+__all__ = ['Ring', 'RtLoop', 'RtLoopHost', 'loop_arrangement', 'STATE', 'COMMAND', 'PARAMS', 'GC',
+           'ARRANGEMENT_ENV', 'CPUS_ENV']
+
+ARRANGEMENT_ENV = 'TRUCK_DRIVETRAIN_RT_LOOP'
+CPUS_ENV = 'TRUCK_DRIVETRAIN_RT_CPUS'
+
+# Ring row kinds. Integer columns: kind, stamp_ns, a, b; float columns: values.
+STATE = 0     # a = lateness ns, b = wake time (monotonic ns); values = x (2n), acceleration, torque
+COMMAND = 1   # a = topic index (0 torque, 1 throttle), b = reception (monotonic ns); values[0] = value
+PARAMS = 2    # a = request id, b = start of the change (monotonic ns); values[0] = its duration ns
+GC = 3        # a = generation, b = start (monotonic ns); values[0] = duration ns
+_TOPICS = (TORQUE, THROTTLE)
+_DIAG_STATUS_S = 0.1    # the loop sends its counters this often
+
+
+def loop_arrangement() -> str:
+    """'process' or 'thread' (TRUCK_DRIVETRAIN_RT_LOOP; process where the platform allows it)."""
+    text = os.environ.get(ARRANGEMENT_ENV, '').strip().lower() or 'process'
+    if text not in ('process', 'thread'):
+        raise ValueError(f"{ARRANGEMENT_ENV} = '{text}'; expected 'process' or 'thread'")
+    if text == 'process' and not process_possible():
+        return 'thread'
+    return text
+
+
+def process_possible() -> bool:
+    """The ring needs memfd (Linux) and a CPU that keeps stores in order (x86-64)."""
+    return hasattr(os, 'memfd_create') and platform.machine().lower() in ('x86_64', 'amd64')
+
+
+def _cpus_setting() -> set[int] | None:
+    text = os.environ.get(CPUS_ENV, '').strip()
+    if not text:
+        return None
+    try:
+        cpus = {int(c) for c in text.replace(',', ' ').split()}
+    except ValueError:
+        raise ValueError(f"{CPUS_ENV} = '{text}'; expected CPU numbers such as '1' or '0,1'") from None
+    return cpus
+
+
+# ---------------------------------------------------------------------------------------- the ring
+class Ring:
+    """Single-producer single-consumer ring of fixed-width rows on a shared buffer.
+
+    Layout: 8 int64 header words (``[0]`` rows written, ``[1]`` rows read),
+    then ``capacity`` rows of 4 int64 and ``width`` float64. The producer
+    writes a row, then advances the write count; the consumer copies rows
+    up to the write count, then advances the read count. Each side writes
+    only its own count, so no lock is needed; on x86-64 stores become
+    visible in program order (total store order), which is why
+    :func:`process_possible` asks for it.
+    """
+
+    def __init__(self, buf, capacity: int, width: int):
+        self.capacity, self.width = int(capacity), int(width)
+        self.header = np.ndarray((8,), np.int64, buf, 0)
+        off = 64
+        self.ints = np.ndarray((self.capacity, 4), np.int64, buf, off)
+        off += self.capacity * 32
+        self.floats = np.ndarray((self.capacity, self.width), np.float64, buf, off)
+        self._written = int(self.header[0])
+        self._pending: deque = deque()   # rows that found the ring full, in order
+
+    @staticmethod
+    def nbytes(capacity: int, width: int) -> int:
+        return 64 + int(capacity) * (32 + 8 * int(width))
+
+    # producer
+    def put(self, kind: int, stamp: int, a: int, b: int, values=None, extra=()) -> None:
+        """Append one row (``values`` array, then the ``extra`` floats); never blocks, never drops.
+
+        A full ring (the host stalled) keeps rows in a local queue, written
+        first once there is room again.
+        """
+        if self._pending and not self._flush_pending():
+            self._pending.append((kind, stamp, a, b, None if values is None else np.array(values), extra))
+            return
+        if not self._write(kind, stamp, a, b, values, extra):
+            self._pending.append((kind, stamp, a, b, None if values is None else np.array(values), extra))
+
+    def _write(self, kind, stamp, a, b, values, extra) -> bool:
+        w = self._written
+        if w - int(self.header[1]) >= self.capacity:
+            return False
+        i = w % self.capacity
+        self.ints[i] = (kind, stamp, a, b)
+        j = 0
+        if values is not None:
+            j = len(values)
+            self.floats[i, :j] = values
+        for v in extra:
+            self.floats[i, j] = v
+            j += 1
+        self._written = w + 1
+        self.header[0] = w + 1     # after the row: the consumer never sees half a row
+        return True
+
+    def _flush_pending(self) -> bool:
+        while self._pending:
+            if not self._write(*self._pending[0]):
+                return False
+            self._pending.popleft()
+        return True
+
+    def flush(self) -> bool:
+        """Try to write the locally queued rows; True if none is left."""
+        return self._flush_pending()
+
+    @property
+    def pending(self) -> int:
+        return len(self._pending)
+
+    # consumer
+    def take(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """Copies of every row written and not yet taken (ints, floats), or None."""
+        w, r = int(self.header[0]), int(self.header[1])
+        if w == r:
+            return None
+        idx = np.arange(r, w) % self.capacity
+        ints, floats = self.ints[idx], self.floats[idx]   # fancy indexing copies
+        self.header[1] = w
+        return ints, floats
+
+    @property
+    def backlog(self) -> int:
+        return int(self.header[0]) - int(self.header[1])
+
+
+# ---------------------------------------------------------------------------------------- the loop
+class _Intake:
+    """Commands from the two subscriptions into ``on_command(topic_index, value, received_ns)``.
+
+    ``take`` path: every waiting message is taken at each tick without
+    blocking (rclpy_adapter.take_raw). ``executor`` path (public API only):
+    the subscription callbacks queue them, and the loop's waits spin the
+    executor (``wait(deadline)``); in a thread of the node's process the
+    node's own executor runs them.
+    """
+
+    def __init__(self, subs, msg_type, executor=None):
+        self.subs, self.msg_type = subs, msg_type
+        ok, self.how = rclpy_adapter.internals_available()
+        self.take_path = ok
+        self.executor = None if ok else executor
+        self.queue: deque = deque()   # executor path: (index, bytes, received wall ns)
+
+    def on_raw(self, index: int, data: bytes, info=None) -> None:
+        received = 0
+        if info is not None:
+            try:
+                received = int(info['received_timestamp'])
+            except (TypeError, KeyError, ValueError):
+                received = 0
+        self.queue.append((index, data, received))
+
+    def drain(self):
+        """(index, bytes, received wall ns) of every command waiting now."""
+        if self.take_path:
+            for i, sub in enumerate(self.subs):
+                while True:
+                    got = rclpy_adapter.take_raw(sub, self.msg_type)
+                    if got is None:
+                        break
+                    yield (i, *got)
+        q = self.queue
+        while q:
+            yield q.popleft()
+
+
+
+def _float64(data: bytes) -> float:
+    """std_msgs/Float64.data from its CDR bytes (little or big endian); NaN if malformed."""
+    if len(data) < 12:
+        return math.nan
+    return float(np.frombuffer(data, '<f8' if data[1] & 1 else '>f8', 1, 4)[0])
+
+
+class RtLoop:
+    """Tick on time: take commands, publish x_k, a_k, M_e_k, hand the row over, advance.
+
+    Parameters
+    ----------
+    stepper : Stepper
+    gate : CommandGate
+    publish : callable
+        ``publish(t_ns, x, a, M_e)``: send tick k's three state messages.
+    intake : _Intake
+    ring : Ring
+    conn : multiprocessing.connection.Connection
+        Requests in, replies and status out.
+    n_ticks : int or None
+        Stop by itself after this many ticks (``duration``).
+    logger : callable
+        ``logger(level, text)``.
+    paused : bool
+        Start paused (``start_paused``).
+    """
+
+    def __init__(self, stepper, gate: CommandGate, publish, intake: _Intake, ring: Ring, conn,
+                 n_ticks=None, logger=None, paused=False, spin_ns=DEFAULT_SPIN_NS, scheduling=''):
+        self.st, self.gate, self.publish, self.intake = stepper, gate, publish, intake
+        self.ring, self.conn, self.n_ticks = ring, conn, n_ticks
+        self.emit = logger or (lambda level, text: None)
+        self.log = RateLimitedLog(self.emit, 1.0)
+        self.paused = bool(paused)
+        self.spin_ns = int(spin_ns)
+        self.scheduling = scheduling
+        self.sched = DeadlineSchedule(stepper.rate)
+        self.stop_reason = ''
+        self._stop = False
+        self.published_stamp = -1
+        self.published = 0
+        self.applied = math.nan
+        self.wall_minus_mono = 0
+        self.wall_at_t0 = ''
+        self._gc_started = 0
+        self._gc_events: deque = deque()
+        self._status_next = 0.0
+        self._log_next = 0.0
+        self._n = stepper.n
+
+    # -- garbage collection is an event the host hears about -----------------------------
+    def _on_gc(self, phase, info) -> None:
+        now = time.monotonic_ns()
+        if phase == 'start':
+            self._gc_started = now
+        elif self._gc_started:
+            self._gc_events.append((info.get('generation', -1), self._gc_started, now - self._gc_started))
+
+    # -- the loop ----------------------------------------------------------------------------
+    def run(self) -> tuple[str, int]:
+        """Run until stopped; returns (why it stopped, exit code)."""
+        code = 0
+        gc.callbacks.append(self._on_gc)
+        try:
+            set_timer_slack(1000)
+            self._anchor(time.monotonic_ns() + 20_000_000)
+            self._send_status()
+            while not self._stop:
+                if self.n_ticks is not None and self.st.k >= self.n_ticks:
+                    self._stop, self.stop_reason = True, f'duration {self.st.k / self.st.rate:g} s reached'
+                    break
+                if self.paused:
+                    self._take_commands()
+                    self._between_ticks(wait=0.02)
+                    continue
+                st = self.st
+                woke = self._wait(self.sched.deadline(st.k))
+                if self._stop:
+                    break
+                if woke is None:   # paused while waiting
+                    continue
+                late = self.sched.mark(st.k, woke)
+                self._take_commands()
+                self._tick(late, woke)
+                self._between_ticks()
+        except (EOFError, OSError, BrokenPipeError):
+            self._stop, self.stop_reason = True, self.stop_reason or 'the simulator node went away'
+        except Exception as exc:  # noqa: BLE001 - the host logs it and stops with exit code 1
+            code = 1
+            self.stop_reason = f'error: {type(exc).__name__}: {exc}'
+            self.emit('error', f'simulation stopped: {type(exc).__name__}: {exc}')
+        finally:
+            gc.callbacks.remove(self._on_gc)
+            self.log.flush()
+        return self.stop_reason or 'stopped', code
+
+    def _anchor(self, anchor_ns: int) -> None:
+        self.sched.start(anchor_ns)
+        self.wall_minus_mono = time.time_ns() - time.monotonic_ns()
+        self.wall_at_t0 = f'{(self.wall_minus_mono + anchor_ns) / 1e9:.6f}'
+
+    def _tick(self, late: int = 0, woke: int = 0) -> None:
+        st = self.st
+        t = st.stamp_ns
+        M_e, timed_out = self.gate.current(t)
+        if timed_out:
+            self.emit('warn', f'no command for {self.gate.command_timeout:g} s (simulation time): engine '
+                      f'torque back to M_emin = {self.gate.M_emin:g} N·m until the next command')
+        a = st.acceleration(M_e)
+        x = st.x
+        self.publish(t, x, a, M_e)
+        self.published_stamp = t
+        self.published += 3
+        self.applied = M_e
+        self.ring.put(STATE, t, late, woke, x, (a, M_e))
+        st.advance(M_e)
+
+    def _wait(self, deadline_ns: int) -> int | None:
+        """Wait for tick k's deadline; returns the wake time (ns), None if paused meanwhile.
+
+        The sleep is a poll of the request socket (GIL released), so a stop
+        or a pause is seen at once; with rclpy's public API only it is the
+        executor's ``spin_once`` instead, until 0.5 ms before the deadline
+        (its wake-up costs ~0.2 ms). The last ``spin_ns`` are spun: the
+        kernel wakes a sleeper tens of µs late.
+        """
+        spin, ex, conn = self.spin_ns, self.intake.executor, self.conn
+        while not self._stop:
+            left = deadline_ns - time.monotonic_ns() - spin
+            if left <= 0:
+                break
+            if ex is not None and left > 600_000:
+                ex.spin_once(timeout_sec=min(left - 500_000, 50_000_000) / 1e9)
+            elif left > 300_000 and conn.poll(min(left - 200_000, 50_000_000) / 1e9):
+                self._requests()   # a request now acts from this tick on
+                if self.paused:
+                    return None
+            elif left > 0:
+                time.sleep(min(left, 50_000_000) / 1e9)
+        while True:
+            now = time.monotonic_ns()
+            if now >= deadline_ns:
+                return now
+
+    def _requests(self) -> None:
+        conn = self.conn
+        while not self._stop and conn.poll():
+            self._handle(conn.recv())
+
+    def _take_commands(self) -> None:
+        for index, data, received_wall in self.intake.drain():
+            value = _float64(data)
+            now = time.monotonic_ns()
+            # Stamp: the simulation time at which the middleware received it (never
+            # before the last published state; while paused, the state it acts on).
+            if self.paused:
+                stamp = self.st.stamp_ns
+            else:
+                mono = received_wall - self.wall_minus_mono if received_wall > 0 else now
+                stamp = max(self.published_stamp, min(mono, now) - self.sched.anchor_ns, 0)
+            self.ring.put(COMMAND, stamp, index, now, None, (value,))
+            verdict = self.gate.offer(_TOPICS[index], value, stamp)
+            if verdict.outcome == 'rejected':
+                self.log.log('rejected', 'warn', f'command rejected: {verdict.reason}')
+            elif verdict.outcome == 'clamped':
+                self.log.log('clamped', 'warn', f'command clamped: {verdict.reason}')
+
+    def _between_ticks(self, wait: float = 0.0) -> None:
+        """Requests, GC events, status: after the tick's messages are out."""
+        if self.conn.poll(wait):
+            self._requests()
+        while self._gc_events:
+            gen, start, dur = self._gc_events.popleft()
+            self.ring.put(GC, self.st.stamp_ns, gen, start, None, (float(dur),))
+        if self.ring.pending:
+            self.ring.flush()
+        now = time.monotonic()
+        if now >= self._status_next:
+            self._send_status()
+            if now >= self._log_next:
+                self._log_next = now + 1.0
+                self.log.flush()
+
+    def _send_status(self) -> None:
+        self._status_next = time.monotonic() + _DIAG_STATUS_S
+        g = self.gate
+        c = g.snapshot()
+        self.conn.send(('status', {
+            'k': self.st.k, 'stamp_ns': self.st.stamp_ns, 'published': self.published,
+            'applied': self.applied, 'mono_ns': time.monotonic_ns(),
+            'counters': vars(c), 'torque': g.torque, 'timed_out': g.timed_out,
+            'last_command_ns': g._last_ns, 'paused': self.paused, 'wall_time_at_t0': self.wall_at_t0,
+            'scheduling': self.scheduling, 'overruns': self.sched.overruns,
+            'ring_pending': self.ring.pending}))
+
+    def _handle(self, req) -> None:
+        kind = req[0]
+        st = self.st
+        if kind == 'params':
+            _, rid, blob = req
+            t0 = time.monotonic_ns()
+            st.apply(pickle.loads(blob))
+            self.ring.put(PARAMS, st.stamp_ns, rid, t0, None, (float(time.monotonic_ns() - t0),))
+        elif kind == 'reset':
+            st.reset()
+            self.gate.reset(now_ns=st.stamp_ns)
+            self.emit('info', f'reset to the equilibrium at {st.initial_torque:g} N·m at '
+                      f't = {st.stamp_ns / 1e9:.3f} s')
+        elif kind == 'initial_torque':
+            st.initial_torque = req[1]
+            self.gate.initial = req[1]
+        elif kind == 'gate':
+            self.gate.configure(**req[1])
+        elif kind == 'pause':
+            flag = bool(req[1])
+            if flag != self.paused:
+                self.paused = flag
+                self.emit('info', ('paused' if flag else 'resumed') + f' at t = {st.stamp_ns / 1e9:.3f} s')
+                if not flag:
+                    # Resume where the clock stopped: tick k is due now, nothing is owed.
+                    self._anchor(time.monotonic_ns() - st.stamp_ns)
+        elif kind == 'step':
+            _, rid = req
+            if self.n_ticks is None or st.k < self.n_ticks:
+                self._tick()
+            self.conn.send(('stepped', rid, st.stamp_ns))
+        elif kind == 'stop':
+            self._stop = True
+            self.stop_reason = self.stop_reason or req[1]
+        else:  # pragma: no cover - a programming error in the host
+            raise ValueError(f'unknown request {kind!r}')
+
+
+# ---------------------------------------------------------------------------------------- child side
+def _apply_scheduling(priority: int, cpus) -> str:
+    parts = []
+    if cpus:
+        try:
+            os.sched_setaffinity(0, cpus)
+            parts.append(f'pinned to CPU {",".join(map(str, sorted(cpus)))}')
+        except (AttributeError, OSError) as exc:
+            parts.append(f'not pinned ({exc})')
+    ok, text = try_realtime_priority(priority)
+    return ', '.join([text, *parts])
+
+
+def _emitter(logger):
+    """``emit(level, text)`` onto an rclpy logger (one call site per severity, as rclpy requires)."""
+    def emit(level: str, text: str) -> None:
+        if level == 'info':
+            logger.info(text)
+        elif level == 'warn':
+            logger.warning(text)
+        else:
+            logger.error(text)
+    return emit
+
+
+def _build_and_run(spec: dict, conn, ring: Ring, in_thread: bool, node=None, subs=None, pubs=None,
+                   executor=None, intake_ref=None) -> tuple[str, int]:
+    """Build the loop's side (node, publishers, subscriptions, stepper) and run it."""
+    from rclpy.serialization import serialize_message
+    from geometry_msgs.msg import AccelStamped
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64
+
+    from ..packets import Packet, joint_state_packet
+    from ..stepper import Stepper
+
+    st = Stepper(spec['params'], spec['config'])
+    g = spec['gate']
+    gate = CommandGate(g['M_emin'], g['M_emax'], tuple(g['torque_limits']), g['command_timeout'],
+                       g['initial'])
+    owned = node is None
+    if owned:
+        import rclpy
+        from rclpy.context import Context
+        from rclpy.node import Node
+        from rclpy.signals import SignalHandlerOptions
+        from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
+        ctx = Context()
+        rclpy.init(args=[], context=ctx, domain_id=spec['domain_id'],
+                   signal_handler_options=SignalHandlerOptions.NO)
+        node = Node(spec['node_name'], namespace=spec['namespace'], context=ctx,
+                    use_global_arguments=False, start_parameter_services=False,
+                    enable_rosout=True)
+        t = spec['topics']
+        quiet = PublisherEventCallbacks(use_default_callbacks=False)
+        pubs = {key: node.create_publisher(cls, t[key][0], rclpy_adapter.qos_from_dict(t[key][1]),
+                                           event_callbacks=quiet)
+                for key, cls in (('joint_states', JointState), ('acceleration', AccelStamped),
+                                 ('torque_applied', Float64))}
+        public = rclpy_adapter.public_only()
+        subs = []
+        intake_ref = []
+        for i, key in enumerate(('torque_cmd', 'throttle_cmd')):
+            cb = (lambda data, info, i=i: intake_ref[0].on_raw(i, data, info))
+            subs.append(node.create_subscription(
+                Float64, t[key][0], cb, rclpy_adapter.qos_from_dict(t[key][1]), raw=True,
+                event_callbacks=SubscriptionEventCallbacks(use_default_callbacks=False)))
+        if public:
+            from rclpy.executors import SingleThreadedExecutor
+            executor = SingleThreadedExecutor(context=ctx)
+            executor.add_node(node)
+        intake = _Intake(subs, Float64, executor)
+        intake_ref.append(intake)
+    else:
+        intake = _Intake(subs, Float64, None)   # executor path: the node's own executor feeds it
+        intake_ref.append(intake)
+    emit = _emitter(node.get_logger())
+
+    pk_js, off_q, off_qd = joint_state_packet(JointState, serialize_message, st.joints, spec['frame_id'])
+    acc = AccelStamped()
+    acc.header.frame_id = spec['frame_id']
+    pk_acc = Packet(AccelStamped, serialize_message(acc), 'header.stamp')
+    off_a = pk_acc.offset('accel.linear.x')
+    pk_tq = Packet(Float64, serialize_message(Float64()))
+    off_tq = pk_tq.offset('data')
+    p_js, p_acc, p_tq = pubs['joint_states'], pubs['acceleration'], pubs['torque_applied']
+    n = st.n
+
+    def publish(t_ns, x, a, M_e):
+        js = pk_js.stamp(t_ns)
+        js.put_doubles(off_q, x[:n])
+        js.put_doubles(off_qd, x[n:])
+        p_js.publish(js.bytes())
+        pk_acc.stamp(t_ns).put_double(off_a, a)
+        p_acc.publish(pk_acc.bytes())
+        pk_tq.put_double(off_tq, M_e)
+        p_tq.publish(pk_tq.bytes())
+
+    scheduling = _apply_scheduling(spec['rt_priority'], spec['cpus'])
+    where = f'thread of pid {os.getpid()}' if in_thread else f'process pid {os.getpid()}'
+    scheduling = f'{where}, {scheduling}, commands: {intake.how if intake.take_path else "executor (public API)"}'
+    loop = RtLoop(st, gate, publish, intake, ring, conn, n_ticks=spec['n_ticks'],
+                  logger=emit, paused=spec['paused'],
+                  spin_ns=spec['spin_ns'], scheduling=scheduling)
+    emit('info', f'real-time loop: {scheduling}')
+    if not in_thread:
+        # Everything built so far lives as long as the process: frozen, the
+        # collector never walks it again (a full collection of it took 45 ms).
+        gc.collect()
+        gc.freeze()
+    conn.send(('ready', scheduling))
+    try:
+        reason, code = loop.run()
+    finally:
+        if in_thread:
+            normal_priority()
+    if owned:
+        from rclpy.duration import Duration
+        for p in pubs.values():   # reliable subscribers get the last states before we go
+            try:
+                p.wait_for_all_acked(Duration(nanoseconds=100_000_000))
+            except Exception:  # noqa: BLE001 - shutting down
+                pass
+    try:
+        conn.send(('finished', reason, code, loop.published, st.k))
+    except OSError:
+        pass
+    if owned:
+        try:
+            if executor is not None:
+                executor.shutdown(0.1)
+            node.destroy_node()
+            rclpy.try_shutdown(context=node.context)
+        except Exception:  # noqa: BLE001 - the process ends anyway
+            pass
+    return reason, code
+
+
+def _child_main(argv) -> int:
+    """Entry of the loop's process: ``python -m truck_drivetrain.nodes.rt_loop SOCKET_FD RING_FD``."""
+    # The simulator node decides when to stop; a Ctrl-C to the process group is its to handle.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    conn = Connection(int(argv[0]))
+    fd = int(argv[1])
+    # While the node still sets itself up: the imports (rclpy, the compiled model) take seconds.
+    import rclpy  # noqa: F401
+    from .. import stepper  # noqa: F401
+    from ..integrators import Integrator  # noqa: F401
+    try:
+        spec = conn.recv()
+    except (EOFError, OSError):
+        return 0   # the node never started the run (bad parameters): nothing to say
+    mm = mmap.mmap(fd, Ring.nbytes(spec['capacity'], spec['width']))
+    ring = Ring(mm, spec['capacity'], spec['width'])
+    try:
+        _, code = _build_and_run(spec, conn, ring, in_thread=False)
+    except Exception as exc:  # noqa: BLE001 - said to the host, which stops with it
+        try:
+            conn.send(('finished', f'error: the real-time loop could not start: {type(exc).__name__}: {exc}',
+                       1, 0, 0))
+        except OSError:
+            pass
+        code = 1
+    return code
+
+
+# ---------------------------------------------------------------------------------------- host side
+class RtLoopHost:
+    """The simulator node's end of the real-time loop: start it, talk to it, record what it did.
+
+    Built early (``RtLoopHost(n_joints, rate, arrangement)``: for 'process'
+    the loop's process starts at once and imports what it needs while the
+    node sets itself up), then :meth:`start` hands it the run.
+
+    Parameters
+    ----------
+    n_joints : int
+        Coordinates of the model (a row holds 2·n_joints + 2 values).
+    rate : float
+        Publish rate, Hz (a tick more than 1/rate late missed its deadline).
+    arrangement : 'process' or 'thread'
+    """
+
+    def __init__(self, n_joints: int, rate: float, arrangement: str = 'process'):
+        self.arrangement = arrangement
+        self.width = width = 2 * int(n_joints) + 2
+        self.capacity = capacity = 1 << 15   # 16 s at 1 kHz with a 1 kHz controller
+        self.period_ns = 1e9 / rate
+        self.histogram = LatenessHistogram()
+        self.window = LatenessHistogram()
+        self.overruns = 0
+        self.window_overruns = 0
+        self.status: dict = {}
+        self.scheduling = ''
+        self.finished = threading.Event()
+        self.stop_reason = ''
+        self.exit_code = 0
+        self.published_final = None
+        self.longest = (0, 0, 0)          # lateness ns, wake ns, stamp ns of the longest stall
+        self.longest_with = 'nothing yet'
+        self._events: deque = deque(maxlen=512)   # (start ns, end ns, what) of recent happenings
+        self._candidates: dict = {}
+        self._next_id = 0
+        self._steps: dict = {}
+        self._send_lock = threading.Lock()
+        self._ready = threading.Event()
+        self._proc = None
+        self._thread = None
+        self._reader = None
+        self._intake_ref: list = []
+        self._early: list | None = []
+        self.rows = 0
+        self.records = None
+        nbytes = Ring.nbytes(capacity, width)
+        a, b = socket.socketpair()
+        self.conn = Connection(os.dup(a.fileno()))
+        a.close()
+        if arrangement == 'process':
+            self._fd = os.memfd_create('truck_drivetrain_rt_ring')
+            os.ftruncate(self._fd, nbytes)
+            self._mm = mmap.mmap(self._fd, nbytes)
+            child_fd = os.dup(b.fileno())
+            b.close()
+            self._proc = subprocess.Popen(
+                [sys.executable, '-m', 'truck_drivetrain.nodes.rt_loop', str(child_fd), str(self._fd)],
+                pass_fds=(child_fd, self._fd))
+            os.close(child_fd)
+            self._child_conn = None
+        else:
+            self._fd = None
+            self._mm = bytearray(nbytes)
+            self._child_conn = Connection(os.dup(b.fileno()))
+            b.close()
+        self.ring = Ring(self._mm, capacity, width)
+        gc.callbacks.append(self._on_gc)
+        self._gc_t = 0
+
+    def _on_gc(self, phase, info) -> None:
+        now = time.monotonic_ns()
+        if phase == 'start':
+            self._gc_t = now
+        elif self._gc_t:
+            self._events.append((self._gc_t, now, f'garbage collection in the node process '
+                                 f'(generation {info.get("generation")}, {(now - self._gc_t) / 1e6:.1f} ms)'))
+
+    # -- life cycle ----------------------------------------------------------------------
+    def start(self, spec: dict, records, parameter_event, command_topics, thread_parts=None,
+              on_finished=None, logger=None, timeout: float = 60.0) -> None:
+        """Hand the loop its run and wait until it runs (its first tick is 20 ms later).
+
+        ``spec``: what the loop builds from (SimulatorNode._start_rt): params,
+        config, gate settings, topics with QoS, frame id, node name and
+        namespace, domain id, priority, CPUs, start paused, n_ticks.
+        ``records``: the RecordQueue rows and commands go to (or None);
+        ``parameter_event(candidate, stamp_ns)``: the message recorded on
+        /parameter_events when a change took effect; ``command_topics``: the
+        names the commands are recorded under; ``thread_parts``: for
+        'thread', the node, publishers and subscriptions to use;
+        ``on_finished(reason, exit_code)``, called from the reader thread.
+        """
+        self.spec = {**spec, 'width': self.width, 'capacity': self.capacity}
+        self.records = records
+        self.parameter_event = parameter_event
+        self.command_topics = tuple(command_topics)
+        self.on_finished = on_finished or (lambda reason, code: None)
+        self.emit = logger or (lambda level, text: None)
+        if self._proc is not None:
+            self.send_spec()
+        else:
+            with self._send_lock:
+                early, self._early = self._early, None
+                for req in early:
+                    self.conn.send(req)
+            self._thread = threading.Thread(
+                target=self._run_thread, args=(self._child_conn, thread_parts or {}), name='sim-loop',
+                daemon=True)
+            self._thread.start()
+        self._reader = threading.Thread(target=self._read, name='rt-reader', daemon=True)
+        self._reader.start()
+        deadline = time.monotonic() + timeout
+        while not self._ready.wait(0.05):
+            if self.finished.is_set():
+                raise RuntimeError(f'the real-time loop did not start: {self.stop_reason}')
+            if time.monotonic() > deadline:
+                raise RuntimeError(f'the real-time loop did not start within {timeout:g} s')
+
+    def send_spec(self) -> None:
+        with self._send_lock:
+            self.conn.send(self.spec)
+            for req in self._early:   # requests made before the run was handed over
+                self.conn.send(req)
+            self._early = None
+
+    def _run_thread(self, conn, parts) -> None:
+        try:
+            _build_and_run(self.spec, conn, self.ring, in_thread=True, node=parts['node'],
+                           subs=parts['subs'], pubs=parts['pubs'], intake_ref=self._intake_ref)
+        except Exception as exc:  # noqa: BLE001 - said to the host
+            conn.send(('finished', f'error: {type(exc).__name__}: {exc}', 1, 0, 0))
+
+    def on_raw_command(self, index: int, data: bytes, info=None) -> None:
+        """Thread arrangement with the public API only: the node's executor hands commands in."""
+        if self._intake_ref:
+            self._intake_ref[0].on_raw(index, data, info)
+
+    def send(self, *req) -> None:
+        """A request to the loop (applied between two ticks)."""
+        with self._send_lock:
+            if self._early is not None:
+                self._early.append(req)
+                return
+            try:
+                self.conn.send(req)
+            except OSError:
+                pass   # the loop is gone; finished says why
+
+    def apply_parameters(self, cand) -> None:
+        """Hand a validated, built model to the loop; recorded when it takes effect."""
+        self._next_id += 1
+        rid = self._next_id
+        self._candidates[rid] = cand
+        self.send('params', rid, pickle.dumps(cand, protocol=pickle.HIGHEST_PROTOCOL))
+
+    def step(self, timeout: float = 5.0) -> int | None:
+        """One tick while paused; the stamp it advanced to, or None."""
+        self._next_id += 1
+        rid = self._next_id
+        done = threading.Event()
+        self._steps[rid] = [done, None]
+        self.send('step', rid)
+        ok = done.wait(timeout)
+        stamp = self._steps.pop(rid)[1]
+        return stamp if ok else None
+
+    def stop(self, reason: str, timeout: float = 1.5) -> None:
+        """Ask the loop to stop; wait for it and for its last rows to be handed over."""
+        self.send('stop', reason)
+        self.finished.wait(timeout)
+        if self._proc is not None:
+            try:
+                self._proc.wait(max(0.1, timeout / 2))
+            except subprocess.TimeoutExpired:
+                self._proc.kill()
+                self._proc.wait(2)
+        if self._thread is not None:
+            self._thread.join(timeout)
+        if self._reader is not None:
+            self._reader.join(timeout)
+        self._drain()
+        if self.ring.pending:   # thread arrangement: rows that found the ring full
+            self.ring.flush()
+            self._drain()
+
+    # -- the reader thread ----------------------------------------------------------------
+    def _read(self) -> None:
+        conn = self.conn
+        try:
+            while not self.finished.is_set():
+                if conn.poll(0.02):
+                    while conn.poll():
+                        self._reply(conn.recv())
+                self._drain()
+                if self._proc is not None and self._proc.poll() is not None and not self.finished.is_set():
+                    self._finish(f'error: the real-time loop process exited with {self._proc.returncode}', 1)
+        except (EOFError, OSError):
+            if not self.finished.is_set():
+                self._finish('error: the real-time loop went away', 1)
+        except Exception as exc:  # noqa: BLE001 - the node stops with it
+            self._finish(f'error: recording the real-time loop failed: {type(exc).__name__}: {exc}', 1)
+
+    def _reply(self, msg) -> None:
+        kind = msg[0]
+        if kind == 'status':
+            self.status = msg[1]
+            self.scheduling = msg[1].get('scheduling', self.scheduling)
+        elif kind == 'ready':
+            self.scheduling = msg[1]
+            self._ready.set()
+        elif kind == 'stepped':
+            entry = self._steps.get(msg[1])
+            if entry is not None:
+                self._drain()   # the stepped row first, so the caller sees it recorded
+                entry[1] = msg[2]
+                entry[0].set()
+        elif kind == 'finished':
+            _, reason, code, published, k = msg
+            self._drain()
+            self.published_final = published
+            self.status = {**self.status, 'published': published, 'k': k}
+            self._finish(reason, code)
+
+    def _finish(self, reason: str, code: int) -> None:
+        if not self.stop_reason:
+            self.stop_reason = reason
+        self.exit_code = max(self.exit_code, code)
+        self.finished.set()
+        self.on_finished(reason, code)
+
+    def _drain(self) -> None:
+        got = self.ring.take()
+        if got is None:
+            return
+        ints, floats = got
+        rec = self.records
+        kinds = ints[:, 0]
+        n2 = self.spec['width'] - 2
+        # Consecutive state rows go to the writer as one block; the rest in their place.
+        i, count = 0, len(kinds)
+        while i < count:
+            kind = kinds[i]
+            if kind == STATE:
+                j = i
+                while j < count and kinds[j] == STATE:
+                    j += 1
+                self._lateness(ints[i:j])
+                if rec is not None:
+                    n = n2 // 2
+                    rec.put_state_block(ints[i:j, 1], floats[i:j, :n], floats[i:j, n:n2], floats[i:j, n2],
+                                        floats[i:j, n2 + 1])
+                self.rows += j - i
+                i = j
+                continue
+            row, vals = ints[i], floats[i]
+            if kind == COMMAND:
+                if rec is not None:
+                    rec.put_command(self.command_topics[int(row[2])], int(row[1]), float(vals[0]))
+            elif kind == PARAMS:
+                cand = self._candidates.pop(int(row[2]), None)
+                start, dur = int(row[3]), int(vals[0])
+                self._events.append((start, start + dur, f'parameter change ({dur / 1e6:.2f} ms to apply)'))
+                if rec is not None and cand is not None:
+                    rec.put_message('/parameter_events', self.parameter_event(cand, int(row[1])), int(row[1]))
+            elif kind == GC:
+                start, dur = int(row[3]), int(vals[0])
+                self._events.append((start, start + dur, f'garbage collection in the loop (generation '
+                                     f'{int(row[2])}, {dur / 1e6:.2f} ms)'))
+            i += 1
+
+    def _lateness(self, ints: np.ndarray) -> None:
+        late = ints[:, 2]
+        self.histogram.add_many(late)
+        self.window.add_many(late)
+        over = int(np.count_nonzero(late > self.period_ns))
+        self.overruns += over
+        self.window_overruns += over
+        j = int(np.argmax(late))
+        if late[j] > self.longest[0]:
+            self.longest = (int(late[j]), int(ints[j, 3]), int(ints[j, 1]))
+            self.longest_with = None   # worked out when asked (the events may still come)
+
+    def note(self, start_ns: int, end_ns: int, what: str) -> None:
+        """Something that happened in the node's process (a recording flush, ...)."""
+        self._events.append((start_ns, end_ns, what))
+
+    def coincided_with(self) -> str:
+        """What overlapped the longest stall, as far as anyone saw."""
+        if self.longest_with is None:
+            late, woke, _ = self.longest
+            lo, hi = woke - late - 2_000_000, woke
+            hits = [what for s, e, what in list(self._events) if s <= hi and e >= lo]
+            self.longest_with = '; '.join(dict.fromkeys(hits)) if hits else 'nothing the node saw'
+        return self.longest_with
+
+    # -- what /diagnostics shows -----------------------------------------------------------
+    def diagnostic_values(self) -> dict:
+        win, win_over = self.window, self.window_overruns
+        self.window, self.window_overruns = LatenessHistogram(), 0
+        tot = self.histogram
+        ms = lambda ns: f'{ns / 1e6:.4f}'  # noqa: E731
+        late, _, stamp = self.longest
+        st = self.status
+        return {
+            'step_overruns': str(self.overruns),
+            'missed_deadlines': str(self.overruns),
+            'step_overruns_last_period': str(win_over),
+            'late_step_p50_ms': ms(win.percentile(50)),
+            'late_step_p99_ms': ms(win.percentile(99)),
+            'late_step_p999_ms': ms(win.percentile(99.9)),
+            'late_step_max_ms': ms(win.max_ns) if win.count else 'nan',
+            'late_step_p50_total_ms': ms(tot.percentile(50)),
+            'late_step_p99_total_ms': ms(tot.percentile(99)),
+            'late_step_p999_total_ms': ms(tot.percentile(99.9)),
+            'late_step_max_total_ms': ms(tot.max_ns) if tot.count else 'nan',
+            'longest_stall_ms': ms(late),
+            'longest_stall_at_sim_s': f'{stamp / 1e9:.6f}',
+            'longest_stall_coincided_with': self.coincided_with() if tot.count else 'nothing yet',
+            'wall_time_at_t0': st.get('wall_time_at_t0', ''),
+            'loop_scheduling': self.scheduling,
+            'loop_arrangement': self.arrangement,
+            'loop_ring_backlog': str(self.ring.backlog + int(st.get('ring_pending', 0))),
+        }, win_over
+
+    def gate_view(self) -> 'RemoteGate':
+        return RemoteGate(self.status)
+
+    def close(self) -> None:
+        try:
+            gc.callbacks.remove(self._on_gc)
+        except ValueError:
+            pass
+        try:
+            self.conn.close()
+        except OSError:
+            pass
+
+
+class RemoteGate:
+    """The loop's command gate as its last status showed it (for /diagnostics)."""
+
+    def __init__(self, status: dict):
+        self._s = status
+
+    def snapshot(self) -> CommandCounters:
+        return CommandCounters(**self._s.get('counters', {}))
+
+    def age_s(self, now_ns: int) -> float:
+        last = self._s.get('last_command_ns')
+        return math.inf if last is None else max(0, now_ns - last) / 1e9
+
+    @property
+    def timed_out(self) -> bool:
+        return bool(self._s.get('timed_out', False))
+
+    @property
+    def torque(self) -> float:
+        return float(self._s.get('torque', math.nan))
+
+
+if __name__ == '__main__':
+    sys.exit(_child_main(sys.argv[1:]))
