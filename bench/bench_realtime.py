@@ -1,26 +1,38 @@
-"""Benchmark of issue 3: the simulator's real-time loop (lateness, missed steps, CPU).
+"""Benchmark of issue 11: the simulator's real-time loop at 1 kHz (lateness, missed deadlines, CPU).
 
-    python bench/bench_realtime.py [--seconds 60] [--baseline-seconds 20] [--no-commands]
+    python bench/bench_realtime.py [--seconds 60] [--short 20] [--only NAME ...] [--old-tree /work/main]
 
-Runs, one after the other, each in its own process over real DDS (localhost):
+Each run is the simulator in its own process over real DDS (localhost),
+1 ms step, recording to MCAP, a 1 kHz engine/torque stream from this
+process (a controller), measured from the node's own /diagnostics
+(lateness of every tick against its absolute deadline: p50, p99, p99.9,
+max; missed deadlines = ticks more than one period late) and CPU (psutil,
+user + system of the node's process and its children, after a 2 s warm-up).
 
-1. baseline: an empty rclpy node with a 100 Hz timer (SingleThreadedExecutor),
-   its CPU % of one core;
-2. the simulator node, 1 ms step, 1 kHz publish, recording to MCAP, for
-   ``--seconds``: step lateness p50/p99/max and overruns (from its own
-   /diagnostics), CPU % (psutil, user + system, after a 2 s warm-up);
-3. the same at 100 Hz publish;
-4. for comparison, ``--baseline-seconds`` each: the same node at 1 kHz with
-   its loop thread on normal scheduling (TRUCK_DRIVETRAIN_RT_PRIORITY=0),
-   and the arrangement the node does *not* use: the same work (stepper +
-   three publishes per tick) in an rclpy timer callback under a
-   MultiThreadedExecutor, its lateness against the same absolute deadlines.
+Runs (``--only`` picks some):
 
-In 2-4 a second process publishes engine/torque at 1 kHz (a controller),
-so the loop competes with subscription callbacks (``--no-commands`` to
-switch that off). Targets (issue 3): p99 lateness <= 0.2 ms, no missed
-steps, CPU <= 25 % at 100 Hz publish. The machine is shared: the load
-average is printed with the numbers.
+``timer``     baseline: an empty rclpy node with a 1 kHz timer, its CPU % of one core;
+``process``   the node as it runs by default: the loop in a process of its own, SCHED_FIFO 50,
+              1 kHz publish (``--seconds``);
+``process-100hz``  the same at 100 Hz publish (``--seconds``);
+``process-load``   1 kHz, plus a parameter change every 100 ms through the parameter service
+              (from this process) and a 1 kHz subscriber on every published topic (another
+              process) (``--seconds``);
+``process-normal`` the loop's process on normal scheduling (TRUCK_DRIVETRAIN_RT_PRIORITY=0);
+``process-pinned`` SCHED_FIFO and pinned to CPU 1 (TRUCK_DRIVETRAIN_RT_CPUS=1);
+``process-prio80`` SCHED_FIFO 80 instead of 50 (above the kernel's interrupt threads, 50);
+``thread``    the same loop in a thread of the node's process (TRUCK_DRIVETRAIN_RT_LOOP=thread),
+              the recording writer and the executor beside it;
+``old``       with ``--old-tree DIR``: the simulator of that source tree (e.g. /work/main, the
+              arrangement before issue 11: loop thread, command thread, executor, writer).
+
+Also measured first, as the floor any loop stands on here: a bare 1 kHz
+loop (no ROS, no work) waiting the same way at the same priority.
+
+The comparison runs take ``--short`` s each. Targets (issue 11, 10-minute runs):
+1 kHz p99 <= 0.2 ms, max <= 2 ms, missed <= 1 in 100,000; 100 Hz no missed
+deadline and CPU <= 25 % of a core; the loaded run within the same bounds.
+The machine is shared: the load average is printed beside every figure.
 """
 from __future__ import annotations
 
@@ -45,75 +57,91 @@ import psutil  # noqa: E402
 from nodetools import PYTHON, RosHarness, SimulatorProcess  # noqa: E402
 
 _EMPTY_TIMER_NODE = """
-import rclpy, sys
+import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 rclpy.init()
 n = Node('empty_timer_baseline')
-n.create_timer(0.01, lambda: None)
+n.create_timer(0.001, lambda: None)
 try:
     rclpy.spin(n)
 except (KeyboardInterrupt, ExternalShutdownException):
     pass
 """
 
-_TIMER_ARRANGEMENT = """
-import json, sys, time, rclpy, numpy as np
+# The machine's floor: a bare 1 kHz loop (no ROS, no work), the node loop's way of waiting
+# (sleep to 0.2 ms before an absolute deadline, then spin), at the same priority.
+_FLOOR_LOOP = """
+import json, os, sys, time
+from truck_drivetrain.realtime import (DEFAULT_SPIN_NS, LatenessHistogram, set_timer_slack, sleep_until,
+                                       try_realtime_priority)
+prio, seconds = int(sys.argv[1]), float(sys.argv[2])
+ok, how = try_realtime_priority(prio)
+set_timer_slack(1000)
+h, missed = LatenessHistogram(), 0
+t0 = time.monotonic_ns() + 10_000_000
+for k in range(int(seconds * 1000)):
+    d = t0 + k * 1_000_000
+    late = sleep_until(d, DEFAULT_SPIN_NS) - d
+    h.add(late)
+    missed += late > 1_000_000
+print(json.dumps({'p50_ms': h.percentile(50) / 1e6, 'p99_ms': h.percentile(99) / 1e6,
+                  'p999_ms': h.percentile(99.9) / 1e6, 'max_ms': h.max_ns / 1e6, 'missed': missed,
+                  'ticks': h.count, 'scheduling': how}))
+"""
+
+# A subscriber on every topic the simulator publishes (raw, on rclpy's C++ events
+# executor so that this process costs the machine little); prints its counts at exit.
+_SUBSCRIBERS = """
+import signal, sys, rclpy
 from rclpy.node import Node
-from rclpy.executors import MultiThreadedExecutor
-from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-from std_msgs.msg import Float64
+from rclpy.experimental import EventsExecutor
+from rclpy.qos import QoSProfile, ReliabilityPolicy
 from geometry_msgs.msg import AccelStamped
 from sensor_msgs.msg import JointState
-from truck_drivetrain.params import Params
-from truck_drivetrain.stepper import Stepper, RunConfig
-from truck_drivetrain.realtime import LatenessHistogram, stamp_ns
-rate, seconds = float(sys.argv[1]), float(sys.argv[2])
+from std_msgs.msg import Float64
 rclpy.init()
-node = Node('timer_arrangement')
-st = Stepper(Params(), RunConfig(publish_rate=rate))
-pj = node.create_publisher(JointState, 'drivetrain/joint_states', 10)
-pa = node.create_publisher(AccelStamped, 'vehicle/acceleration', 10)
-pt = node.create_publisher(Float64, 'engine/torque_applied', 10)
-cmd = [150.0]
-node.create_subscription(Float64, 'engine/torque', lambda m: cmd.__setitem__(0, m.data), 100,
-                         callback_group=MutuallyExclusiveCallbackGroup())
-hist, overruns = LatenessHistogram(), [0]
-js = JointState(name=list(st.joints))
-t0 = [None]
-def tick():
-    now = time.monotonic_ns()
-    if t0[0] is None:
-        t0[0] = now
-    late = now - (t0[0] + stamp_ns(st.k, rate))
-    hist.add(late)
-    if late > 1e9 / rate:
-        overruns[0] += 1
-    M_e = cmd[0]
-    a = st.acceleration(M_e)
-    js.position = st.x[:st.n].tolist(); js.velocity = st.x[st.n:].tolist(); pj.publish(js)
-    m = AccelStamped(); m.accel.linear.x = a; pa.publish(m)
-    pt.publish(Float64(data=M_e))
-    st.advance(M_e)
-node.create_timer(1.0 / rate, tick, callback_group=MutuallyExclusiveCallbackGroup())
-ex = MultiThreadedExecutor(num_threads=2)
-ex.add_node(node)
-import threading, os
-threading.Thread(target=ex.spin, daemon=True).start()
-time.sleep(seconds)
-print(json.dumps({'p50_ms': hist.percentile(50) / 1e6, 'p99_ms': hist.percentile(99) / 1e6,
-                  'max_ms': hist.max_ns / 1e6, 'ticks': hist.count, 'overruns': overruns[0],
-                  'due': int(seconds * rate)}), flush=True)
-os._exit(0)
+n = Node('bench_subscribers')
+counts = {}
+q = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+for topic, cls in (('/drivetrain/joint_states', JointState), ('/vehicle/acceleration', AccelStamped),
+                   ('/engine/torque_applied', Float64)):
+    counts[topic] = 0
+    n.create_subscription(cls, topic, lambda m, t=topic: counts.__setitem__(t, counts[t] + 1), q, raw=True)
+ex = EventsExecutor()
+ex.add_node(n)
+stop = [False]
+signal.signal(signal.SIGINT, lambda *a: stop.__setitem__(0, True))
+while not stop[0]:
+    ex.spin_once(timeout_sec=0.1)
+print(' '.join(f'{t}={c}' for t, c in counts.items()), flush=True)
 """
 
 
-def cpu_percent(proc: psutil.Process, seconds: float) -> float:
-    """CPU % of one core used by ``proc`` (and its threads) over the next ``seconds``."""
-    c0, t0 = proc.cpu_times(), time.monotonic()
-    time.sleep(seconds)
-    c1, t1 = proc.cpu_times(), time.monotonic()
-    return 100.0 * ((c1.user - c0.user) + (c1.system - c0.system)) / (t1 - t0)
+def load() -> str:
+    a = os.getloadavg()
+    return f'load {a[0]:.2f}/{a[1]:.2f}/{a[2]:.2f}'
+
+
+def cpu_percent(proc: psutil.Process, seconds: float, stop: threading.Event | None = None) -> float:
+    """CPU % of one core used by ``proc`` and its children over the next ``seconds``."""
+    def times():
+        ps = [proc] + proc.children(recursive=True)
+        total = 0.0
+        for p in ps:
+            try:
+                c = p.cpu_times()
+                total += c.user + c.system
+            except psutil.Error:
+                pass
+        return total
+    c0, t0 = times(), time.monotonic()
+    if stop is None:
+        time.sleep(seconds)
+    else:
+        stop.wait(seconds)
+    c1, t1 = times(), time.monotonic()
+    return 100.0 * (c1 - c0) / (t1 - t0)
 
 
 def baseline_cpu(seconds: float) -> float:
@@ -157,13 +185,71 @@ class CommandStream:
         self.thread.join(2)
 
 
-def run_node(rate: float, seconds: float, commands: bool, rt_priority: int | None = None) -> dict:
-    """The simulator at ``rate`` Hz publish; ``rt_priority`` None: the node's default (FIFO 50)."""
+class ParameterChanger:
+    """c_s set through the parameter service every ``period`` s, alternating two values."""
+
+    def __init__(self, ros: RosHarness, node_name: str, period: float = 0.1):
+        from rcl_interfaces.srv import SetParameters
+        from rclpy.parameter import Parameter
+        self.client = ros.node.create_client(SetParameters, f'{node_name}/set_parameters')
+        self.Parameter, self.SetParameters = Parameter, SetParameters
+        self.period = period
+        self.stop = threading.Event()
+        self.sent = self.accepted = 0
+        self.thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self):
+        self.client.wait_for_service(timeout_sec=10)
+        t0 = time.monotonic()
+        k = 0
+        while not self.stop.is_set():
+            k += 1
+            req = self.SetParameters.Request()
+            value = 14300.0 if k % 2 else 15300.0
+            req.parameters = [self.Parameter('c_s', self.Parameter.Type.DOUBLE, value).to_parameter_msg()]
+            fut = self.client.call_async(req)
+            self.sent += 1
+            end = time.monotonic() + 2.0
+            while not fut.done() and time.monotonic() < end:
+                time.sleep(0.002)
+            if fut.done() and fut.result().results[0].successful:
+                self.accepted += 1
+            delay = t0 + k * self.period - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+
+    def __enter__(self):
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self.stop.set()
+        self.thread.join(3)
+
+
+def floor_loop(seconds: float, priority: int) -> dict:
+    out = subprocess.run([PYTHON, '-c', _FLOOR_LOOP, str(priority), str(seconds)], capture_output=True,
+                         text=True, timeout=seconds + 60, cwd=str(HERE.parent))
+    r = json.loads(out.stdout.strip().splitlines()[-1])
+    r['load'] = os.getloadavg()[0]
+    return r
+
+
+def run_node(rate: float, seconds: float, env=None, params_every=None, subscribers=False,
+             tree: str | None = None) -> dict:
+    """The simulator at ``rate`` Hz publish with a 1 kHz command stream, recording, for ``seconds``."""
     from diagnostic_msgs.msg import DiagnosticArray
     tmp = Path(tempfile.mkdtemp(prefix='bench_rt_'))
-    env = {'TRUCK_DRIVETRAIN_RT_PRIORITY': str(rt_priority)} if rt_priority is not None else None
+    env = dict(env or {})
+    cwd = None
+    if tree:
+        env['PYTHONPATH'] = tree
+        cwd = str(tmp)    # so that `python -m` does not find this tree's package first
     sim = SimulatorProcess(params={'publish_rate': rate, 'record_path': str(tmp / 'run.mcap')},
-                           env=env).start()
+                           env=env, cwd=cwd).start()
+    subs = None
+    sub_out = ''
+    changer = None
     try:
         with RosHarness('bench_rt_probe') as ros:
             def ours(m):
@@ -171,43 +257,68 @@ def run_node(rate: float, seconds: float, commands: bool, rt_priority: int | Non
                     if s.name.endswith('simulator'):
                         return {kv.key: kv.value for kv in s.values}
             diag = ros.subscribe('/diagnostics', DiagnosticArray, keep=ours)
-            sim.wait_ready(ros)
-            stream = CommandStream(ros) if commands else None
-            if stream:
-                ros.wait_for_subscribers(stream.pub)
-                stream.__enter__()
+            sim.wait_ready(ros, timeout=60)
+            if subscribers:
+                subs = subprocess.Popen([PYTHON, '-c', _SUBSCRIBERS], stdout=subprocess.PIPE, text=True)
+            stream = CommandStream(ros)
+            ros.wait_for_subscribers(stream.pub, timeout=30)
+            stream.__enter__()
+            changer = ParameterChanger(ros, sim.node_name, params_every) if params_every else None
+            if changer:
+                changer.__enter__()
             time.sleep(2.0)                          # warm-up before measuring CPU
+            n0 = len(diag)
+            diag.wait_for(n0 + 1, timeout=5)
+            first = diag.last()
+            load0 = os.getloadavg()[0]
             cpu = cpu_percent(psutil.Process(sim.pid), seconds)
-            if stream:
-                stream.__exit__()
+            load1 = os.getloadavg()[0]
+            if changer:
+                changer.__exit__()
+            stream.__exit__()
             n = len(diag)
-            diag.wait_for(n + 1, timeout=3)
+            diag.wait_for(n + 1, timeout=5)
             d = diag.last()
         rc = sim.stop()
     finally:
         sim.stop()
-    return {'rate_hz': rate, 'cpu_percent': cpu, 'p50_ms': float(d['late_step_p50_total_ms']),
-            'p99_ms': float(d['late_step_p99_total_ms']), 'max_ms': float(d['late_step_max_total_ms']),
-            'overruns': int(d['step_overruns']), 'ticks': int(d['publish_ticks']),
-            'commands_received': int(d['commands_received']), 'scheduling': d['loop_scheduling'],
-            'exit_code': rc}
-
-
-def run_timer_arrangement(rate: float, seconds: float, commands: bool) -> dict:
-    p = subprocess.Popen([PYTHON, '-c', _TIMER_ARRANGEMENT, str(rate), str(seconds)],
-                         stdout=subprocess.PIPE, text=True)
-    with RosHarness('bench_timer_probe') as ros:
-        stream = CommandStream(ros) if commands else None
-        if stream:
+        if subs is not None:
+            subs.send_signal(signal.SIGINT)
             try:
-                ros.wait_for_subscribers(stream.pub, timeout=10)
-                stream.__enter__()
-            except TimeoutError:
-                stream = None
-        out, _ = p.communicate(timeout=seconds + 60)
-        if stream:
-            stream.__exit__()
-    return {'rate_hz': rate, **json.loads(out.strip().splitlines()[-1])}
+                sub_out, _ = subs.communicate(timeout=10)
+            except subprocess.TimeoutExpired:
+                subs.kill()
+    # The counters since the warm-up: lateness percentiles over the whole run (the node's
+    # totals; the warm-up ticks are 2 % of a 60 s run), missed deadlines as a difference.
+    f = lambda key: float(d.get(key, 'nan')) if d.get(key, 'n/a') not in ('n/a', '') else float('nan')  # noqa: E731
+    ticks = int(d['publish_ticks']) - int(first['publish_ticks'])
+    missed = int(d['step_overruns']) - int(first['step_overruns'])
+    out = {'rate_hz': rate, 'cpu_percent': cpu, 'p50_ms': f('late_step_p50_total_ms'),
+           'p99_ms': f('late_step_p99_total_ms'), 'p999_ms': f('late_step_p999_total_ms'),
+           'max_ms': f('late_step_max_total_ms'), 'missed': missed, 'ticks': ticks,
+           'missed_total': int(d['step_overruns']), 'ticks_total': int(d['publish_ticks']),
+           'commands_received': int(d['commands_received']),
+           'scheduling': d.get('loop_scheduling', '?'),
+           'stall': d.get('longest_stall_coincided_with', 'n/a'),
+           'load': (load0 + load1) / 2, 'exit_code': rc}
+    if changer:
+        out['param_changes'] = f'{changer.accepted} of {changer.sent} parameter changes accepted'
+    if subs is not None:
+        out['subscribers'] = sub_out.strip()
+    return out
+
+
+def show(name: str, r: dict, base: float) -> str:
+    extra = ''
+    if 'param_changes' in r:
+        extra += f'; {r["param_changes"]}'
+    if 'subscribers' in r:
+        extra += f'; subscriber counts {r["subscribers"]}'
+    return (f'{name:15s} {r["rate_hz"]:6g} Hz: lateness p50 {r["p50_ms"]:.4f} ms, p99 {r["p99_ms"]:.4f} ms, '
+            f'p99.9 {r["p999_ms"]:.4f} ms, max {r["max_ms"]:.3f} ms; missed {r["missed"]} of {r["ticks"]} '
+            f'ticks; CPU {r["cpu_percent"]:.1f} % ({r["cpu_percent"] / base:.2f}x the empty 1 kHz timer '
+            f'node); {r["commands_received"]} commands; load {r["load"]:.2f}; longest stall with: '
+            f'{r["stall"]}; loop: {r["scheduling"]}; exit {r["exit_code"]}{extra}')
 
 
 def verdict(ok: bool) -> str:
@@ -216,47 +327,65 @@ def verdict(ok: bool) -> str:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument('--seconds', type=float, default=60.0, help='per simulator run (issue: 60)')
-    ap.add_argument('--baseline-seconds', type=float, default=20.0)
-    ap.add_argument('--no-commands', action='store_true', help='no 1 kHz command stream')
+    ap.add_argument('--seconds', type=float, default=60.0, help='per main run (issue: 600)')
+    ap.add_argument('--short', type=float, default=20.0, help='per comparison run')
+    ap.add_argument('--baseline-seconds', type=float, default=10.0)
+    ap.add_argument('--only', nargs='+', default=None,
+                    choices=['process', 'process-100hz', 'process-load', 'process-normal',
+                             'process-pinned', 'process-prio80', 'thread', 'old'])
+    ap.add_argument('--old-tree', default=None, help='a source tree whose simulator to compare with')
     args = ap.parse_args(argv)
-    commands = not args.no_commands
-    load0 = os.getloadavg()
-    print(f'machine: {os.cpu_count()} cores, load average {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f}'
-          f' at start; command stream: {"1 kHz engine/torque" if commands else "none"}')
-
+    print(f'machine: {os.cpu_count()} cores, {load()} at start')
     base = baseline_cpu(args.baseline_seconds)
-    print(f'baseline: empty rclpy 100 Hz timer node: CPU {base:.2f} % of one core '
-          f'({args.baseline_seconds:g} s)')
+    print(f'baseline: empty rclpy 1 kHz timer node: CPU {base:.2f} % of one core '
+          f'({args.baseline_seconds:g} s; {load()})', flush=True)
+    prio = int(os.environ.get('TRUCK_DRIVETRAIN_RT_PRIORITY', '50') or 0)
+    fl = floor_loop(args.short, prio)
+    print(f'floor: a bare 1 kHz loop, no ROS, same wait, {fl["scheduling"]}: lateness p50 '
+          f'{fl["p50_ms"]:.4f} ms, p99 {fl["p99_ms"]:.4f} ms, p99.9 {fl["p999_ms"]:.4f} ms, max '
+          f'{fl["max_ms"]:.3f} ms; missed {fl["missed"]} of {fl["ticks"]} ({args.short:g} s; load '
+          f'{fl["load"]:.2f}): what this machine gives any loop now', flush=True)
+    runs = {
+        'process': (1000.0, args.seconds, {}, {}),
+        'process-100hz': (100.0, args.seconds, {}, {}),
+        'process-load': (1000.0, args.seconds, {}, {'params_every': 0.1, 'subscribers': True}),
+        'process-normal': (1000.0, args.short, {'TRUCK_DRIVETRAIN_RT_PRIORITY': '0'}, {}),
+        'process-pinned': (1000.0, args.short, {'TRUCK_DRIVETRAIN_RT_CPUS': '1'}, {}),
+        'process-prio80': (1000.0, args.short, {'TRUCK_DRIVETRAIN_RT_PRIORITY': '80'}, {}),
+        'thread': (1000.0, args.short, {'TRUCK_DRIVETRAIN_RT_LOOP': 'thread'}, {}),
+    }
+    if args.old_tree:
+        runs['old'] = (1000.0, args.short, {}, {'tree': args.old_tree})
+    chosen = args.only or list(runs)
     results = {}
-    for rate in (1000.0, 100.0):
-        r = run_node(rate, args.seconds, commands)
-        results[rate] = r
-        print(f'simulator, 1 ms step, {rate:g} Hz publish, recording, {args.seconds:g} s, loop thread '
-              f'{r["scheduling"]}: lateness p50 {r["p50_ms"]:.4f} ms, p99 {r["p99_ms"]:.4f} ms, '
-              f'max {r["max_ms"]:.3f} ms; overruns (missed deadlines) {r["overruns"]} of {r["ticks"]} '
-              f'ticks; CPU {r["cpu_percent"]:.1f} % ({r["cpu_percent"] / base:.1f}x the empty timer node); '
-              f'{r["commands_received"]} commands received; exit {r["exit_code"]}')
-    plain = run_node(1000.0, args.baseline_seconds, commands, rt_priority=0)
-    print(f'comparison, the same loop thread without SCHED_FIFO, 1 kHz, {args.baseline_seconds:g} s: '
-          f'lateness p50 {plain["p50_ms"]:.4f} ms, p99 {plain["p99_ms"]:.4f} ms, max {plain["max_ms"]:.3f} ms; '
-          f'overruns {plain["overruns"]} of {plain["ticks"]}; CPU {plain["cpu_percent"]:.1f} %')
-    alt = run_timer_arrangement(1000.0, args.baseline_seconds, commands)
-    print(f'comparison, rclpy timer in a MultiThreadedExecutor, same work at 1 kHz, '
-          f'{args.baseline_seconds:g} s: lateness p50 {alt["p50_ms"]:.4f} ms, p99 {alt["p99_ms"]:.4f} ms, '
-          f'max {alt["max_ms"]:.3f} ms, overruns {alt["overruns"]}; {alt["ticks"]} ticks ran of '
-          f'{alt["due"]} due')
-    r1, r100 = results[1000.0], results[100.0]
-    print(f'ratios at 1 kHz, p99 lateness against the loop thread as the node runs it: '
-          f'without SCHED_FIFO {plain["p99_ms"] / max(r1["p99_ms"], 1e-6):.1f}x, '
-          f'rclpy timer {alt["p99_ms"] / max(r1["p99_ms"], 1e-6):.1f}x')
-    load1 = os.getloadavg()
-    print(f'load average at end {load1[0]:.2f} {load1[1]:.2f} {load1[2]:.2f}')
-    print('targets:')
-    for rate, r in results.items():
-        print(f'  {rate:g} Hz: p99 lateness <= 0.2 ms: {r["p99_ms"]:.4f} ms {verdict(r["p99_ms"] <= 0.2)}; '
-              f'no missed steps: {r["overruns"]} {verdict(r["overruns"] == 0)}')
-    print(f'  CPU <= 25 % at 100 Hz publish: {r100["cpu_percent"]:.1f} % {verdict(r100["cpu_percent"] <= 25)}')
+    for name in chosen:
+        if name not in runs:
+            print(f'{name}: skipped (needs --old-tree)')
+            continue
+        rate, seconds, env, kw = runs[name]
+        r = run_node(rate, seconds, env=env, **kw)
+        results[name] = r
+        print(show(name, r, base) + f' ({seconds:g} s); p99 {r["p99_ms"] / max(fl["p99_ms"], 1e-4):.1f}x '
+              f'the floor\'s', flush=True)
+    if 'process' in results:
+        ref = results['process']
+        for name, r in results.items():
+            if name != 'process' and r['rate_hz'] == 1000.0:
+                print(f'ratio {name} / process at 1 kHz: p99 {r["p99_ms"] / max(ref["p99_ms"], 1e-6):.2f}x, '
+                      f'max {r["max_ms"] / max(ref["max_ms"], 1e-6):.2f}x, '
+                      f'CPU {r["cpu_percent"] / max(ref["cpu_percent"], 1e-6):.2f}x')
+    print(f'{load()} at end')
+    print('targets (issue 11):')
+    for name in ('process', 'process-load'):
+        r = results.get(name)
+        if r:
+            print(f'  {name} 1 kHz: p99 <= 0.2 ms: {r["p99_ms"]:.4f} {verdict(r["p99_ms"] <= 0.2)}; '
+                  f'max <= 2 ms: {r["max_ms"]:.3f} {verdict(r["max_ms"] <= 2.0)}; missed <= 1e-5: '
+                  f'{r["missed"]} of {r["ticks"]} {verdict(r["missed"] <= max(r["ticks"], 1) * 1e-5)}')
+    r = results.get('process-100hz')
+    if r:
+        print(f'  100 Hz: no missed deadline: {r["missed"]} {verdict(r["missed"] == 0)}; CPU <= 25 %: '
+              f'{r["cpu_percent"]:.1f} % {verdict(r["cpu_percent"] <= 25)}')
     return 0
 
 
