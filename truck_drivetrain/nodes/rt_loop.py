@@ -284,6 +284,7 @@ class RtLoop:
         self.wall_at_t0 = ''
         self._gc_started = 0
         self._gc_events: deque = deque()
+        self._held: deque = deque()   # commands that arrived after the deadline of the tick at hand
         self._status_next = 0.0
         self._log_next = 0.0
         self._n = stepper.n
@@ -342,6 +343,9 @@ class RtLoop:
     def _tick(self, late: int = 0, woke: int = 0) -> None:
         st = self.st
         t = st.stamp_ns
+        held = self._held
+        while held and held[0][2] <= t:
+            self._offer(*held.popleft())
         M_e, timed_out = self.gate.current(t)
         if timed_out:
             self.emit('warn', f'no command for {self.gate.command_timeout:g} s (simulation time): engine '
@@ -399,11 +403,19 @@ class RtLoop:
                 mono = received_wall - self.wall_minus_mono if received_wall > 0 else now
                 stamp = max(self.published_stamp, min(mono, now) - self.sched.anchor_ns, 0)
             self.ring.put(COMMAND, stamp, index, now, None, (value,))
-            verdict = self.gate.offer(_TOPICS[index], value, stamp)
-            if verdict.outcome == 'rejected':
-                self.log.log('rejected', 'warn', f'command rejected: {verdict.reason}')
-            elif verdict.outcome == 'clamped':
-                self.log.log('clamped', 'warn', f'command clamped: {verdict.reason}')
+            if stamp > self.st.stamp_ns or self._held:
+                # It came after tick k's deadline (the tick woke late): it acts from the
+                # next tick on, never on a state stamped before it arrived.
+                self._held.append((index, value, stamp))
+            else:
+                self._offer(index, value, stamp)
+
+    def _offer(self, index: int, value: float, stamp: int) -> None:
+        verdict = self.gate.offer(_TOPICS[index], value, stamp)
+        if verdict.outcome == 'rejected':
+            self.log.log('rejected', 'warn', f'command rejected: {verdict.reason}')
+        elif verdict.outcome == 'clamped':
+            self.log.log('clamped', 'warn', f'command clamped: {verdict.reason}')
 
     def _between_ticks(self, wait: float = 0.0) -> None:
         """Requests, GC events, status: after the tick's messages are out."""

@@ -1,0 +1,204 @@
+"""The real-time loop's parts (ring, histogram, rclpy adapter) and the node run each way it can.
+
+Over real DDS: the loop in its own process (the default), in a thread of the
+node's process, and on rclpy's public API only (TRUCK_DRIVETRAIN_RCLPY_PUBLIC_ONLY=1,
+the adapter's fallback), each taking commands, publishing, recording them.
+"""
+import math
+import signal
+import time
+
+import numpy as np
+import psutil
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import AccelStamped
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from std_msgs.msg import Float64
+
+from nodetools import RosHarness, SimulatorProcess, stamp_ns
+from truck_drivetrain.nodes import rclpy_adapter
+from truck_drivetrain.nodes.rt_loop import COMMAND, STATE, Ring
+from truck_drivetrain.realtime import LatenessHistogram
+from truck_drivetrain.recording import BagReader
+
+
+# -- ring ---------------------------------------------------------------------------------------
+def test_the_ring_hands_over_every_row_in_order_across_wrap_around_and_a_full_ring():
+    cap, width = 8, 4
+    ring = Ring(bytearray(Ring.nbytes(cap, width)), cap, width)
+    got = []
+    k = 0
+    for burst in (3, 8, 13, 1, 20):           # 13 and 20 overfill it: kept locally, never dropped
+        for _ in range(burst):
+            ring.put(STATE if k % 3 else COMMAND, k, -k, 2 * k, np.arange(2.0) + k, (k + 0.5, k + 0.25))
+            k += 1
+        while True:
+            t = ring.take()
+            if t is None:
+                if not ring.pending:
+                    break
+                ring.flush()
+                continue
+            got.extend(zip(t[0].tolist(), t[1].tolist()))
+    assert [g[0][1] for g in got] == list(range(k))
+    for ints, floats in got:
+        j = ints[1]
+        assert ints == [STATE if j % 3 else COMMAND, j, -j, 2 * j]
+        assert floats == [j, j + 1.0, j + 0.5, j + 0.25]
+    assert ring.backlog == 0 and ring.pending == 0
+
+
+def test_the_histogram_counts_many_at_once_as_one_by_one():
+    rng = np.random.default_rng(1)
+    late = np.concatenate([rng.integers(-1000, 50, 100), rng.lognormal(10, 2, 5000).astype(np.int64)])
+    one, many = LatenessHistogram(), LatenessHistogram()
+    for v in late:
+        one.add(int(v))
+    many.add_many(late)
+    assert many.count == one.count and many.max_ns == one.max_ns and many.total_ns == one.total_ns
+    for q in (50, 99, 99.9, 100):
+        assert many.percentile(q) == one.percentile(q)
+
+
+# -- the adapter ----------------------------------------------------------------------------------
+def test_the_adapter_uses_the_internals_only_on_a_tested_rclpy_and_can_be_told_not_to(monkeypatch):
+    ok, why = rclpy_adapter.internals_available()
+    major = int(rclpy_adapter.rclpy_version().split('.')[0])
+    assert ok == (major in rclpy_adapter.TESTED_RCLPY_MAJOR), why
+    monkeypatch.setenv(rclpy_adapter.PUBLIC_ONLY_ENV, '1')
+    ok, why = rclpy_adapter.internals_available()
+    assert not ok and rclpy_adapter.PUBLIC_ONLY_ENV in why and rclpy_adapter.public_only()
+
+
+def test_a_qos_profile_survives_the_trip_to_the_loop_process():
+    from rclpy.duration import Duration
+    q = QoSProfile(depth=7, reliability=ReliabilityPolicy.BEST_EFFORT,
+                   durability=DurabilityPolicy.TRANSIENT_LOCAL, deadline=Duration(nanoseconds=12345))
+    back = rclpy_adapter.qos_from_dict(rclpy_adapter.qos_to_dict(q))
+    assert back == q
+
+
+# -- the node, each arrangement ----------------------------------------------------------------------
+def _diag(msg):
+    for st in msg.status:
+        if st.name.endswith('truck_drivetrain_sim: simulator'):
+            return {kv.key: kv.value for kv in st.values}
+    return {}
+
+
+ARRANGEMENTS = {
+    'process': {},
+    'thread': {'TRUCK_DRIVETRAIN_RT_LOOP': 'thread'},
+    'process-public-api': {rclpy_adapter.PUBLIC_ONLY_ENV: '1'},
+    'thread-public-api': {'TRUCK_DRIVETRAIN_RT_LOOP': 'thread', rclpy_adapter.PUBLIC_ONLY_ENV: '1'},
+}
+
+
+@pytest.mark.parametrize('name', list(ARRANGEMENTS))
+def test_each_arrangement_takes_commands_publishes_and_records_them(tmp_path, name):
+    path = tmp_path / 'run.mcap'
+    sim = SimulatorProcess(params={'record_path': str(path), 'publish_rate': 1000.0},
+                           env=ARRANGEMENTS[name]).start()
+    try:
+        with RosHarness('arrangement_probe') as ros:
+            tq = ros.subscribe('/engine/torque_applied', Float64, keep=lambda m: m.data)
+            acc = ros.subscribe('/vehicle/acceleration', AccelStamped, keep=stamp_ns)
+            diag = ros.subscribe('/diagnostics', DiagnosticArray, keep=_diag)
+            pub = ros.publisher('/engine/torque', Float64, 100)
+            sim.wait_ready(ros, timeout=60)
+            ros.wait_for_subscribers(pub, timeout=30)
+            assert acc.wait_for(100, timeout=20), sim.output
+            for v in (300.0, 400.0, 500.0):
+                pub.publish(Float64(data=v))
+                assert tq.wait_for(where=lambda x, v=v: x == v, timeout=5), sim.output[-2000:]
+            # a parameter change takes effect and is recorded where it did
+            res = ros.set_parameters(sim.node_name, {'c_s': 15000.0})[0]
+            assert res.successful, res.reason
+            d = {}
+            assert ros.wait_until(lambda: (d.update(diag.last() or {}) or True)
+                                  and int(d.get('commands_received', 0)) >= 3, 10)
+            assert diag.wait_for(len(diag) + 1, timeout=5)
+            d = diag.last()
+            for key in ('late_step_p50_ms', 'late_step_p99_ms', 'late_step_p999_ms', 'late_step_max_ms',
+                        'missed_deadlines', 'longest_stall_ms', 'longest_stall_coincided_with'):
+                assert key in d, key
+            assert d['loop_arrangement'] == name.split('-')[0]
+            public = 'public-api' in name
+            assert ('executor (public API)' in d['loop_scheduling']) == public, d['loop_scheduling']
+            stamps = acc.snapshot()
+            assert np.all(np.diff(stamps[-200:]) == 1_000_000)
+        assert sim.stop() == 0, sim.output[-3000:]
+    finally:
+        sim.stop()
+    with BagReader(path) as bag:
+        cmd = bag.read_signal('/engine/torque')
+        applied = bag.read_signal('/engine/torque_applied')
+        events = list(bag.messages('/parameter_events'))
+        a = bag.read_signal('/vehicle/acceleration')
+    assert cmd.values.tolist() == [300.0, 400.0, 500.0]
+    assert np.all(np.diff(a.t_ns) == 1_000_000) and a.t_ns[0] == 0 and len(a) == len(applied)
+    # each command recorded at the simulation time it arrived: before the tick that applied it
+    for t, v in zip(cmd.t_ns, cmd.values):
+        first = applied.t_ns[np.argmax(applied.values == v)]
+        assert 0 <= first - t <= 50_000_000, (t, first)   # causal: never a state stamped before it
+    assert len(events) == 1
+
+
+def test_the_loop_process_ends_with_the_node_even_on_sigkill(tmp_path):
+    sim = SimulatorProcess(params={'record_path': str(tmp_path / 'k.mcap')}).start()
+    try:
+        with RosHarness('kill_probe') as ros:
+            acc = ros.subscribe('/vehicle/acceleration', AccelStamped)
+            sim.wait_ready(ros, timeout=60)
+            assert acc.wait_for(10, timeout=20)
+        children = psutil.Process(sim.pid).children(recursive=True)
+        assert children, 'the loop runs in a process of its own'
+        assert sim.kill() == -signal.SIGKILL
+        gone, alive = psutil.wait_procs(children, timeout=5)
+        assert not alive, f'left behind: {alive}'
+    finally:
+        sim.stop()
+
+
+def test_a_stall_is_reported_with_what_it_coincided_with(tmp_path):
+    # Parameter changes at 20 Hz: the loop loads each new model between two ticks; the
+    # longest stall is reported with a cause or with 'nothing the node saw', never empty.
+    sim = SimulatorProcess(params={'publish_rate': 1000.0}).start()
+    try:
+        with RosHarness('stall_probe') as ros:
+            diag = ros.subscribe('/diagnostics', DiagnosticArray, keep=_diag)
+            sim.wait_ready(ros, timeout=60)
+            for k in range(20):
+                assert ros.set_parameters(sim.node_name, {'c_s': 14000.0 + 100 * k})[0].successful
+                time.sleep(0.05)
+            assert diag.wait_for(len(diag) + 2, timeout=5)
+            d = diag.last()
+        assert sim.stop() == 0
+    finally:
+        sim.stop()
+    assert float(d['longest_stall_ms']) >= 0 and math.isfinite(float(d['late_step_p999_total_ms']))
+    assert d['longest_stall_coincided_with'] and d['longest_stall_coincided_with'] != 'nothing yet'
+    assert int(d['missed_deadlines']) == int(d['step_overruns'])
+
+
+def test_lockstep_on_the_public_api_only_closes_the_loop(tmp_path):
+    path = tmp_path / 'lockstep.mcap'
+    sim = SimulatorProcess(params={'clock_mode': 'lockstep', 'duration': 0.5, 'record_path': str(path)},
+                           env={rclpy_adapter.PUBLIC_ONLY_ENV: '1'}).start()
+    try:
+        with RosHarness('public_controller') as ctl:
+            torque = ctl.publisher('/engine/torque', Float64, 10)
+            latest = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                                durability=DurabilityPolicy.TRANSIENT_LOCAL)
+            seen = ctl.subscribe('/vehicle/acceleration', AccelStamped, latest, keep=stamp_ns)
+            seen.callbacks.append(lambda m: torque.publish(Float64(data=150.0 + stamp_ns(m) / 1e7)))
+            assert sim.wait_exit(timeout=60) == 0, sim.output[-3000:]
+    finally:
+        sim.stop()
+    with BagReader(path) as bag:
+        cmd = bag.read_signal('/engine/torque')
+        applied = bag.read_signal('/engine/torque_applied')
+    assert len(applied) == 50 and len(cmd) >= 50
+    # tick k applies the command answering state k
+    np.testing.assert_array_equal(applied.values, 150.0 + np.arange(50))
