@@ -1,6 +1,6 @@
-"""Benchmark of issue 3: command-to-effect latency of the simulator over DDS.
+"""Benchmark of issues 3 and 11: command-to-effect latency of the simulator over DDS.
 
-    python bench/bench_latency.py [--trials 200] [--rates 100 1000]
+    python bench/bench_latency.py [--trials 200] [--rates 100 1000] [--old-tree DIR]
 
 For each publish rate, ``--trials`` times: ``~/reset`` (the truck at rest in
 its equilibrium at 150 N·m, the acceleration constant to the bit), wait a
@@ -18,10 +18,12 @@ period), note the wall time, publish engine/torque = 825 N·m, and wait for
 Latency is measured on CLOCK_MONOTONIC, shared by the processes; the probe
 and the echo node run SCHED_FIFO 40 where allowed (``--no-rt``: not), so
 that the instrument's own scheduling on a busy machine is not what is
-measured. Target
-(issue 3): p99 of *applied* <= 1.5 ms + one publish period. Baseline in
-the same run: the round trip through a minimal rclpy echo node (subscribe,
+measured. Targets: issue 3, p99 of *applied* <= 1.5 ms + one publish
+period; issue 11, at 1 kHz, p99 of *applied* <= 1.5 ms. Baseline in the
+same run: the round trip through a minimal rclpy echo node (subscribe,
 publish back), the floor any node's reaction over DDS stands on.
+``--old-tree DIR`` also measures the simulator of another source tree (e.g.
+/work/main before issue 11) at 1 kHz, in the same run.
 """
 from __future__ import annotations
 
@@ -93,19 +95,21 @@ def echo_baseline(trials: int, rt: bool) -> list[float]:
         p.wait(10)
 
 
-def sim_latency(rate: float, trials: int) -> dict:
+def sim_latency(rate: float, trials: int, tree: str | None = None) -> dict:
+    import tempfile
     from geometry_msgs.msg import AccelStamped
     from std_msgs.msg import Float64
     from std_srvs.srv import Trigger
-    sim = SimulatorProcess(params={'publish_rate': rate}).start()
+    env, cwd = ({'PYTHONPATH': tree}, tempfile.mkdtemp(prefix='bench_lat_')) if tree else (None, None)
+    sim = SimulatorProcess(params={'publish_rate': rate}, env=env, cwd=cwd).start()
     try:
         with RosHarness('latency_probe') as ros:
             applied = ros.subscribe('/engine/torque_applied', Float64, keep=lambda m: m.data)
             acc = ros.subscribe('/vehicle/acceleration', AccelStamped,
                                 keep=lambda m: (stamp_ns(m), m.accel.linear.x))
             pub = ros.publisher('/engine/torque', Float64, 10)
-            sim.wait_ready(ros)
-            ros.wait_for_subscribers(pub)
+            sim.wait_ready(ros, timeout=60)
+            ros.wait_for_subscribers(pub, timeout=30)
             assert acc.wait_for(10, timeout=10)
             reset = ros.node.create_client(Trigger, f'{sim.node_name}/reset')
             reset.wait_for_service(timeout_sec=10)
@@ -141,6 +145,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--trials', type=int, default=200)
     ap.add_argument('--rates', type=float, nargs='+', default=[100.0, 1000.0])
+    ap.add_argument('--old-tree', default=None, help='also measure the simulator of this source tree')
     ap.add_argument('--no-rt', action='store_true',
                     help='run the probe and the echo node on normal scheduling')
     args = ap.parse_args(argv)
@@ -159,8 +164,15 @@ def main(argv=None) -> int:
     print(f'baseline: round trip through an rclpy echo node: p50 {pct(echo, 50):.3f} ms, '
           f'p99 {pct(echo, 99):.3f} ms ({len(echo)} trials)')
     verdicts = []
-    for rate in args.rates:
-        r = sim_latency(rate, args.trials)
+    runs = [(rate, None) for rate in args.rates] + ([(1000.0, args.old_tree)] if args.old_tree else [])
+    for rate, tree in runs:
+        r = sim_latency(rate, args.trials, tree)
+        if tree:
+            a = r['applied']
+            print(f'the simulator of {tree} at {rate:g} Hz ({len(a)} trials): command -> tick applying it: '
+                  f'p50 {pct(a, 50):.3f} ms, p99 {pct(a, 99):.3f} ms, max {max(a):.3f} ms; '
+                  f'load {os.getloadavg()[0]:.2f}')
+            continue
         period = 1e3 / rate
         a, m = r['applied'], r['moved']
         target = 1.5 + period
@@ -169,11 +181,14 @@ def main(argv=None) -> int:
               f'(waiting for the next tick alone: uniform 0-{period:g} ms); '
               f'-> first acceleration that moves: p50 {pct(m, 50):.3f} ms, p99 {pct(m, 99):.3f} ms '
               f'({int(np.median(r["ticks_after"]))} tick(s) after the applying one)')
-        print(f'  ratio: p99 (applied) minus one period / echo round-trip p99 = '
-              f'{(pct(a, 99) - period) / pct(echo, 99):.2f}')
-        verdicts.append(f'  {rate:g} Hz: p99 {pct(a, 99):.3f} ms <= {target:.1f} ms: '
+        print(f'  ratio: p99 (applied) / echo round-trip p99 = {pct(a, 99) / pct(echo, 99):.2f}; '
+              f'load {os.getloadavg()[0]:.2f}')
+        verdicts.append(f'  {rate:g} Hz: p99 {pct(a, 99):.3f} ms <= {target:.1f} ms (issue 3): '
                         f'{"MET" if pct(a, 99) <= target else "NOT MET"}')
-    print('targets (p99 command-to-effect <= 1.5 ms + one publish period):')
+        if rate == 1000.0:
+            verdicts.append(f'  1 kHz: p99 {pct(a, 99):.3f} ms <= 1.5 ms (issue 11): '
+                            f'{"MET" if pct(a, 99) <= 1.5 else "NOT MET"}')
+    print('targets (p99 command-to-effect):')
     print('\n'.join(verdicts))
     load1 = os.getloadavg()
     print(f'load average at end {load1[0]:.2f} {load1[1]:.2f} {load1[2]:.2f}')

@@ -49,6 +49,7 @@ import mmap
 import os
 import pickle
 import platform
+import select
 import signal
 import socket
 import subprocess
@@ -284,7 +285,8 @@ class RtLoop:
         self.wall_at_t0 = ''
         self._gc_started = 0
         self._gc_events: deque = deque()
-        self._held: deque = deque()   # commands that arrived after the deadline of the tick at hand
+        self._held: deque = deque()
+        self._fds = [conn.fileno()]   # commands that arrived after the deadline of the tick at hand
         self._status_next = 0.0
         self._log_next = 0.0
         self._n = stepper.n
@@ -368,19 +370,22 @@ class RtLoop:
         (its wake-up costs ~0.2 ms). The last ``spin_ns`` are spun: the
         kernel wakes a sleeper tens of µs late.
         """
-        spin, ex, conn = self.spin_ns, self.intake.executor, self.conn
+        spin, ex, fds = self.spin_ns, self.intake.executor, self._fds
         while not self._stop:
             left = deadline_ns - time.monotonic_ns() - spin
             if left <= 0:
                 break
             if ex is not None and left > 600_000:
                 ex.spin_once(timeout_sec=min(left - 500_000, 50_000_000) / 1e9)
-            elif left > 300_000 and conn.poll(min(left - 200_000, 50_000_000) / 1e9):
-                self._requests()   # a request now acts from this tick on
-                if self.paused:
-                    return None
-            elif left > 0:
-                time.sleep(min(left, 50_000_000) / 1e9)
+            # select(): its timeout is in µs (Connection.poll's poll() rounds to whole ms,
+            # measured as 0.5 ms median lateness)
+            elif left > 300_000:
+                if select.select(fds, (), (), min(left - 200_000, 50_000_000) / 1e9)[0]:
+                    self._requests()   # a request now acts from this tick on
+                    if self.paused:
+                        return None
+            else:
+                time.sleep(left / 1e9)
         while True:
             now = time.monotonic_ns()
             if now >= deadline_ns:
