@@ -44,7 +44,7 @@ def test_the_ring_hands_over_every_row_in_order_across_wrap_around_and_a_full_ri
     assert [g[0][1] for g in got] == list(range(k))
     for ints, floats in got:
         j = ints[1]
-        assert ints == [STATE if j % 3 else COMMAND, j, -j, 2 * j]
+        assert ints == [STATE if j % 3 else COMMAND, j, -j, 2 * j, 0, 0]
         assert floats == [j, j + 1.0, j + 0.5, j + 0.25]
     assert ring.backlog == 0 and ring.pending == 0
 

@@ -35,7 +35,9 @@ the arrangement where a second process is not possible).
 Scheduling (measured in bench/bench_realtime.py, not assumed):
 ``TRUCK_DRIVETRAIN_RT_PRIORITY`` (SCHED_FIFO priority of the loop, 0 =
 normal scheduling) and ``TRUCK_DRIVETRAIN_RT_CPUS`` (CPU numbers the loop
-is pinned to, e.g. ``1``; empty: not pinned).
+is pinned to, e.g. ``1``; empty: not pinned) and
+``TRUCK_DRIVETRAIN_RT_DDS_PRIORITY`` (SCHED_FIFO priority the loop process's
+middleware threads inherit; 0, the default: normal scheduling).
 
 Lateness of tick k (ns) is its wake time minus its deadline; a tick more
 than one period late has missed its deadline: counted, run at once, never
@@ -49,6 +51,7 @@ import mmap
 import os
 import pickle
 import platform
+import resource
 import select
 import signal
 import socket
@@ -72,9 +75,12 @@ __all__ = ['Ring', 'RtLoop', 'RtLoopHost', 'loop_arrangement', 'STATE', 'COMMAND
 
 ARRANGEMENT_ENV = 'TRUCK_DRIVETRAIN_RT_LOOP'
 CPUS_ENV = 'TRUCK_DRIVETRAIN_RT_CPUS'
+DDS_PRIORITY_ENV = 'TRUCK_DRIVETRAIN_RT_DDS_PRIORITY'
 
-# Ring row kinds. Integer columns: kind, stamp_ns, a, b; float columns: values.
-STATE = 0     # a = lateness ns, b = wake time (monotonic ns); values = x (2n), acceleration, torque
+# Ring row kinds. Integer columns: kind, stamp_ns, a, b, c, d; float columns: values.
+STATE = 0     # a = lateness ns, b = wake time (monotonic ns), c = the previous tick's work ns,
+#               d = involuntary context switches of the loop since the previous tick;
+#               values = x (2n), acceleration, torque
 COMMAND = 1   # a = topic index (0 torque, 1 throttle), b = reception (monotonic ns); values[0] = value
 PARAMS = 2    # a = request id, b = start of the change (monotonic ns); values[0] = its duration ns
 GC = 3        # a = generation, b = start (monotonic ns); values[0] = duration ns
@@ -97,6 +103,15 @@ def process_possible() -> bool:
     return hasattr(os, 'memfd_create') and platform.machine().lower() in ('x86_64', 'amd64')
 
 
+def _dds_priority_setting() -> int:
+    """TRUCK_DRIVETRAIN_RT_DDS_PRIORITY: SCHED_FIFO priority of the loop process's middleware threads."""
+    text = os.environ.get(DDS_PRIORITY_ENV, '').strip() or '0'
+    try:
+        return max(0, min(int(text), 98))
+    except ValueError:
+        return 0
+
+
 def _cpus_setting() -> set[int] | None:
     text = os.environ.get(CPUS_ENV, '').strip()
     if not text:
@@ -113,7 +128,7 @@ class Ring:
     """Single-producer single-consumer ring of fixed-width rows on a shared buffer.
 
     Layout: 8 int64 header words (``[0]`` rows written, ``[1]`` rows read),
-    then ``capacity`` rows of 4 int64 and ``width`` float64. The producer
+    then ``capacity`` rows of 6 int64 and ``width`` float64. The producer
     writes a row, then advances the write count; the consumer copies rows
     up to the write count, then advances the read count. Each side writes
     only its own count, so no lock is needed; on x86-64 stores become
@@ -125,35 +140,36 @@ class Ring:
         self.capacity, self.width = int(capacity), int(width)
         self.header = np.ndarray((8,), np.int64, buf, 0)
         off = 64
-        self.ints = np.ndarray((self.capacity, 4), np.int64, buf, off)
-        off += self.capacity * 32
+        self.ints = np.ndarray((self.capacity, 6), np.int64, buf, off)
+        off += self.capacity * 48
         self.floats = np.ndarray((self.capacity, self.width), np.float64, buf, off)
         self._written = int(self.header[0])
         self._pending: deque = deque()   # rows that found the ring full, in order
 
     @staticmethod
     def nbytes(capacity: int, width: int) -> int:
-        return 64 + int(capacity) * (32 + 8 * int(width))
+        return 64 + int(capacity) * (48 + 8 * int(width))
 
     # producer
-    def put(self, kind: int, stamp: int, a: int, b: int, values=None, extra=()) -> None:
+    def put(self, kind: int, stamp: int, a: int, b: int, values=None, extra=(), c: int = 0,
+            d: int = 0) -> None:
         """Append one row (``values`` array, then the ``extra`` floats); never blocks, never drops.
 
         A full ring (the host stalled) keeps rows in a local queue, written
         first once there is room again.
         """
         if self._pending and not self._flush_pending():
-            self._pending.append((kind, stamp, a, b, None if values is None else np.array(values), extra))
+            self._pending.append((kind, stamp, a, b, None if values is None else np.array(values), extra, c, d))
             return
-        if not self._write(kind, stamp, a, b, values, extra):
-            self._pending.append((kind, stamp, a, b, None if values is None else np.array(values), extra))
+        if not self._write(kind, stamp, a, b, values, extra, c, d):
+            self._pending.append((kind, stamp, a, b, None if values is None else np.array(values), extra, c, d))
 
-    def _write(self, kind, stamp, a, b, values, extra) -> bool:
+    def _write(self, kind, stamp, a, b, values, extra, c=0, d=0) -> bool:
         w = self._written
         if w - int(self.header[1]) >= self.capacity:
             return False
         i = w % self.capacity
-        self.ints[i] = (kind, stamp, a, b)
+        self.ints[i] = (kind, stamp, a, b, c, d)
         j = 0
         if values is not None:
             j = len(values)
@@ -238,6 +254,14 @@ class _Intake:
 
 
 
+def _preemptions() -> int:
+    """Involuntary context switches of the calling thread so far (0 where unknown)."""
+    try:
+        return resource.getrusage(resource.RUSAGE_THREAD).ru_nivcsw
+    except (AttributeError, OSError):
+        return 0
+
+
 def _float64(data: bytes) -> float:
     """std_msgs/Float64.data from its CDR bytes (little or big endian); NaN if malformed."""
     if len(data) < 12:
@@ -286,6 +310,8 @@ class RtLoop:
         self._gc_started = 0
         self._gc_events: deque = deque()
         self._held: deque = deque()
+        self._work_ns = 0
+        self._switches = _preemptions()
         self._fds = [conn.fileno()]   # commands that arrived after the deadline of the tick at hand
         self._status_next = 0.0
         self._log_next = 0.0
@@ -325,6 +351,7 @@ class RtLoop:
                 late = self.sched.mark(st.k, woke)
                 self._take_commands()
                 self._tick(late, woke)
+                self._work_ns = time.monotonic_ns() - woke
                 self._between_ticks()
         except (EOFError, OSError, BrokenPipeError):
             self._stop, self.stop_reason = True, self.stop_reason or 'the simulator node went away'
@@ -358,7 +385,9 @@ class RtLoop:
         self.published_stamp = t
         self.published += 3
         self.applied = M_e
-        self.ring.put(STATE, t, late, woke, x, (a, M_e))
+        switches = _preemptions()
+        self.ring.put(STATE, t, late, woke, x, (a, M_e), self._work_ns, switches - self._switches)
+        self._switches = switches
         st.advance(M_e)
 
     def _wait(self, deadline_ns: int) -> int | None:
@@ -536,6 +565,12 @@ def _build_and_run(spec: dict, conn, ring: Ring, in_thread: bool, node=None, sub
         from rclpy.signals import SignalHandlerOptions
         from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
         ctx = Context()
+        dds_priority = _dds_priority_setting()
+        if dds_priority > 0:
+            # The middleware's threads start with the context and inherit this policy: at
+            # SCHED_FIFO just below the loop, no normal task can preempt one of them while it
+            # holds a lock the loop's publish waits for.
+            try_realtime_priority(dds_priority)
         rclpy.init(args=[], context=ctx, domain_id=spec['domain_id'],
                    signal_handler_options=SignalHandlerOptions.NO)
         node = Node(spec['node_name'], namespace=spec['namespace'], context=ctx,
@@ -587,6 +622,8 @@ def _build_and_run(spec: dict, conn, ring: Ring, in_thread: bool, node=None, sub
         p_tq.publish(pk_tq.bytes())
 
     scheduling = _apply_scheduling(spec['rt_priority'], spec['cpus'])
+    if owned and _dds_priority_setting() > 0:
+        scheduling += f', middleware threads SCHED_FIFO {_dds_priority_setting()}'
     where = f'thread of pid {os.getpid()}' if in_thread else f'process pid {os.getpid()}'
     scheduling = f'{where}, {scheduling}, commands: {intake.how if intake.take_path else "executor (public API)"}'
     loop = RtLoop(st, gate, publish, intake, ring, conn, n_ticks=spec['n_ticks'],
@@ -689,6 +726,7 @@ class RtLoopHost:
         self.published_final = None
         self.longest = (0, 0, 0)          # lateness ns, wake ns, stamp ns of the longest stall
         self.longest_with = 'nothing yet'
+        self._longest_loop = (0, 0)       # the previous tick's work ns, preemptions
         self._events: deque = deque(maxlen=512)   # (start ns, end ns, what) of recent happenings
         self._candidates: dict = {}
         self._next_id = 0
@@ -937,6 +975,7 @@ class RtLoopHost:
         j = int(np.argmax(late))
         if late[j] > self.longest[0]:
             self.longest = (int(late[j]), int(ints[j, 3]), int(ints[j, 1]))
+            self._longest_loop = (int(ints[j, 4]), int(ints[j, 5]))
             self.longest_with = None   # worked out when asked (the events may still come)
 
     def note(self, start_ns: int, end_ns: int, what: str) -> None:
@@ -948,8 +987,19 @@ class RtLoopHost:
         if self.longest_with is None:
             late, woke, _ = self.longest
             lo, hi = woke - late - 2_000_000, woke
-            hits = [what for s, e, what in list(self._events) if s <= hi and e >= lo]
-            self.longest_with = '; '.join(dict.fromkeys(hits)) if hits else 'nothing the node saw'
+            kinds: dict = {}
+            for s, e, what in list(self._events):
+                if s <= hi and e >= lo:
+                    kind = what.split(' (')[0]
+                    kinds[kind] = kinds.get(kind, 0) + 1
+            hits = [k if n == 1 else f'{k} x{n}' for k, n in kinds.items()]
+            work, preempted = self._longest_loop
+            if work > self.period_ns:
+                hits.append(f'the tick before took {work / 1e6:.2f} ms')
+            if preempted:
+                hits.append(f'the loop was preempted ({preempted} involuntary context switch'
+                            f'{"es" if preempted > 1 else ""})')
+            self.longest_with = '; '.join(hits) if hits else 'nothing the node saw'
         return self.longest_with
 
     # -- what /diagnostics shows -----------------------------------------------------------

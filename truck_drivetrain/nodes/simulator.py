@@ -12,18 +12,16 @@ parameter swaps), commands go through truck_drivetrain.command_input,
 deadlines and lateness are truck_drivetrain.realtime, the file is written
 by truck_drivetrain.record_queue in front of truck_drivetrain.recording.
 
-Threads. The loop runs in its own thread, not in an rclpy timer: it sleeps
-to an absolute deadline (GIL released), spins the last 0.2 ms, then steps
-and publishes; in ``realtime`` mode it asks for SCHED_FIFO 50 (as
-ros2_control does; TRUCK_DRIVETRAIN_RT_PRIORITY=0 turns that off). The
-commands have a thread of their own, blocked on a wait set holding the two
-command subscriptions, that takes every waiting command at once; services
-and parameters run in a SingleThreadedExecutor in a third thread, and the
-MCAP writer in a fourth (truck_drivetrain.record_queue). Callbacks only
-touch small structures under a lock; the switch interval is lowered to
-0.1 ms so a waking loop gets the GIL quickly. bench/bench_realtime.py
-measures this arrangement against an rclpy timer in a MultiThreadedExecutor
-and against the same loop without SCHED_FIFO.
+Arrangement. In ``realtime`` mode the loop (stepping, command intake,
+publishing) runs in a process of its own, nodes/rt_loop.py, beside nothing
+that could hold it up; this node keeps parameters (validated and built
+here, handed over ready), services, /diagnostics and the recording, fed
+through a shared-memory ring (bench/bench_realtime.py has the numbers, and
+the in-process alternatives they were measured against). In ``fast`` and
+``lockstep`` the loop is a thread of this node, the commands have a thread
+of their own blocked on a wait set (nodes/rclpy_adapter.py; with rclpy's
+public API only, the executor serves them), services and parameters run
+in a SingleThreadedExecutor, the MCAP writer in truck_drivetrain.record_queue.
 
 Time. Every message is stamped with simulation time: t_k = k/publish_rate,
 from 0 at the first state, in every clock mode (so a node run and an offline
@@ -1009,7 +1007,10 @@ Model parameters (Table 1; * = changeable at run time):
 
 Services: ~/reset (Trigger), ~/pause (SetBool), ~/step (Trigger; lockstep, or while paused).
 Environment: TRUCK_DRIVETRAIN_RT_PRIORITY = SCHED_FIFO priority of the realtime loop
-(default 50, 0 = normal scheduling; kept only where the system permits it).
+(default 50, 0 = normal scheduling; kept only where the system permits it);
+TRUCK_DRIVETRAIN_RT_CPUS = CPUs to pin the realtime loop to (e.g. 1; default: not pinned);
+TRUCK_DRIVETRAIN_RT_LOOP = process (default) or thread (the loop in this process);
+TRUCK_DRIVETRAIN_RCLPY_PUBLIC_ONLY = 1: rclpy's public API only (no take_message/WaitSet).
 """
 
 
