@@ -13,7 +13,7 @@ Runs (``--only`` picks some):
 
 ``timer``     baseline: an empty rclpy node with a 1 kHz timer, its CPU % of one core;
 ``process``   the node as it runs by default: the loop in a process of its own, SCHED_FIFO 50,
-              1 kHz publish (``--seconds``);
+              its middleware threads SCHED_FIFO 45, 1 kHz publish (``--seconds``);
 ``process-100hz``  the same at 100 Hz publish (``--seconds``);
 ``process-load``   1 kHz, plus a parameter change every 100 ms through the parameter service
               (from this process) and a 1 kHz subscriber on every published topic (another
@@ -21,8 +21,8 @@ Runs (``--only`` picks some):
 ``process-normal`` the loop's process on normal scheduling (TRUCK_DRIVETRAIN_RT_PRIORITY=0);
 ``process-pinned`` SCHED_FIFO and pinned to CPU 1 (TRUCK_DRIVETRAIN_RT_CPUS=1);
 ``process-prio80`` SCHED_FIFO 80 instead of 50 (above the kernel's interrupt threads, 50);
-``process-ddsfifo`` the loop process's middleware threads at SCHED_FIFO 45
-              (TRUCK_DRIVETRAIN_RT_DDS_PRIORITY=45) instead of normal scheduling;
+``process-ddsnormal`` the loop process's middleware threads on normal scheduling
+              (TRUCK_DRIVETRAIN_RT_DDS_PRIORITY=0) instead of SCHED_FIFO 45 (the default);
 ``thread``    the same loop in a thread of the node's process (TRUCK_DRIVETRAIN_RT_LOOP=thread),
               the recording writer and the executor beside it;
 ``old``       with ``--old-tree DIR``: the simulator of that source tree (e.g. /work/main, the
@@ -334,7 +334,7 @@ def main(argv=None) -> int:
     ap.add_argument('--baseline-seconds', type=float, default=10.0)
     ap.add_argument('--only', nargs='+', default=None,
                     choices=['process', 'process-100hz', 'process-load', 'process-normal',
-                             'process-pinned', 'process-prio80', 'process-ddsfifo', 'thread', 'old'])
+                             'process-pinned', 'process-prio80', 'process-ddsnormal', 'thread', 'old'])
     ap.add_argument('--old-tree', default=None, help='a source tree whose simulator to compare with')
     args = ap.parse_args(argv)
     print(f'machine: {os.cpu_count()} cores, {load()} at start')
@@ -354,7 +354,7 @@ def main(argv=None) -> int:
         'process-normal': (1000.0, args.short, {'TRUCK_DRIVETRAIN_RT_PRIORITY': '0'}, {}),
         'process-pinned': (1000.0, args.short, {'TRUCK_DRIVETRAIN_RT_CPUS': '1'}, {}),
         'process-prio80': (1000.0, args.short, {'TRUCK_DRIVETRAIN_RT_PRIORITY': '80'}, {}),
-        'process-ddsfifo': (1000.0, args.short, {'TRUCK_DRIVETRAIN_RT_DDS_PRIORITY': '45'}, {}),
+        'process-ddsnormal': (1000.0, args.short, {'TRUCK_DRIVETRAIN_RT_DDS_PRIORITY': '0'}, {}),
         'thread': (1000.0, args.short, {'TRUCK_DRIVETRAIN_RT_LOOP': 'thread'}, {}),
     }
     if args.old_tree:

@@ -37,7 +37,7 @@ Scheduling (measured in bench/bench_realtime.py, not assumed):
 normal scheduling) and ``TRUCK_DRIVETRAIN_RT_CPUS`` (CPU numbers the loop
 is pinned to, e.g. ``1``; empty: not pinned) and
 ``TRUCK_DRIVETRAIN_RT_DDS_PRIORITY`` (SCHED_FIFO priority the loop process's
-middleware threads inherit; 0, the default: normal scheduling).
+middleware threads inherit; default 5 below the loop's, 0: normal scheduling).
 
 Lateness of tick k (ns) is its wake time minus its deadline; a tick more
 than one period late has missed its deadline: counted, run at once, never
@@ -103,9 +103,17 @@ def process_possible() -> bool:
     return hasattr(os, 'memfd_create') and platform.machine().lower() in ('x86_64', 'amd64')
 
 
-def _dds_priority_setting() -> int:
-    """TRUCK_DRIVETRAIN_RT_DDS_PRIORITY: SCHED_FIFO priority of the loop process's middleware threads."""
-    text = os.environ.get(DDS_PRIORITY_ENV, '').strip() or '0'
+def _dds_priority_setting(loop_priority: int) -> int:
+    """SCHED_FIFO priority of the loop process's middleware threads (0: normal scheduling).
+
+    TRUCK_DRIVETRAIN_RT_DDS_PRIORITY where set, else 5 below the loop's when
+    the loop has one: measured in bench/bench_realtime.py (``process-ddsfifo``
+    against ``process``), normal-priority middleware threads let a tick's
+    publish wait 10-25 ms for a lock one of them held while preempted.
+    """
+    text = os.environ.get(DDS_PRIORITY_ENV, '').strip()
+    if not text:
+        return max(0, int(loop_priority) - 5) if loop_priority > 5 else 0
     try:
         return max(0, min(int(text), 98))
     except ValueError:
@@ -565,7 +573,7 @@ def _build_and_run(spec: dict, conn, ring: Ring, in_thread: bool, node=None, sub
         from rclpy.signals import SignalHandlerOptions
         from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
         ctx = Context()
-        dds_priority = _dds_priority_setting()
+        dds_priority = _dds_priority_setting(spec['rt_priority'])
         if dds_priority > 0:
             # The middleware's threads start with the context and inherit this policy: at
             # SCHED_FIFO just below the loop, no normal task can preempt one of them while it
@@ -622,8 +630,9 @@ def _build_and_run(spec: dict, conn, ring: Ring, in_thread: bool, node=None, sub
         p_tq.publish(pk_tq.bytes())
 
     scheduling = _apply_scheduling(spec['rt_priority'], spec['cpus'])
-    if owned and _dds_priority_setting() > 0:
-        scheduling += f', middleware threads SCHED_FIFO {_dds_priority_setting()}'
+    if owned:
+        dds = _dds_priority_setting(spec['rt_priority'])
+        scheduling += f', middleware threads SCHED_FIFO {dds}' if dds else ', middleware threads normal'
     where = f'thread of pid {os.getpid()}' if in_thread else f'process pid {os.getpid()}'
     scheduling = f'{where}, {scheduling}, commands: {intake.how if intake.take_path else "executor (public API)"}'
     loop = RtLoop(st, gate, publish, intake, ring, conn, n_ticks=spec['n_ticks'],
