@@ -126,6 +126,8 @@ def _run_exact(Ad, Bd, rc, x, torque, steps_per_record, out):
 
 @_njit
 def _deriv(A, B, rc, x, me, out):
+    # The same sums as _run_exact's step, which keeps them inline: a shared helper, even
+    # inlined by numba, made the exact loop 1.6x slower (bench: thread time per step).
     n2 = x.shape[0]
     q = _q11(x, rc)
     for i in range(n2):
