@@ -37,6 +37,7 @@ import numpy as np
 
 from . import spectra
 from .spectra import SpectralEstimate, SpectrumError
+from .errors import TruckDrivetrainError
 
 __all__ = ['AnalysisError', 'Resampled', 'nominal_rate',
            'resample_pair', 'channel_of', 'Analysis', 'analyse_signals', 'write_spectra_csv',
@@ -58,7 +59,7 @@ _TORQUE_TOPICS = re.compile(r'(^|/)engine/torque(_applied)?$')
 _ACCEL_TOPIC = re.compile(r'(^|/)vehicle/acceleration$')
 
 
-class AnalysisError(ValueError):
+class AnalysisError(TruckDrivetrainError, ValueError):
     """Data or settings the analysis cannot use; the message names the thing and what was expected."""
 
 

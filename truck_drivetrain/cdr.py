@@ -24,6 +24,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .errors import TruckDrivetrainError
+
 __all__ = ['CdrError', 'Leaf', 'Layout', 'walk', 'wire_bytes', 'ENCAPSULATION_CDR_LE']
 
 #: the encapsulation header rmw_fastrtps writes (CDR, little endian, no options)
@@ -40,7 +42,7 @@ _BASIC = {
 _U32 = struct.Struct('<I')
 
 
-class CdrError(ValueError):
+class CdrError(TruckDrivetrainError, ValueError):
     """Bytes that do not follow the message type's CDR layout, or a type it cannot walk."""
 
 

@@ -15,7 +15,9 @@ import importlib
 import os
 import sys
 
-__all__ = ['main', 'InputError', 'COMMANDS']
+from .errors import InputError, TruckDrivetrainError
+
+__all__ = ['main', 'InputError', 'TruckDrivetrainError', 'COMMANDS', 'BAD_INPUT']
 
 #: subcommand -> module under truck_drivetrain.commands
 COMMANDS = {
@@ -30,29 +32,18 @@ COMMANDS = {
 }
 
 
-class InputError(Exception):
-    """Bad input from the user: printed as one line, exit code 2."""
+#: What the CLI reports as bad input (exit 2, one line): the package's own errors, and the
+#: operating system's answer to a path the user gave that cannot be read or written.
+BAD_INPUT = (TruckDrivetrainError, FileNotFoundError, IsADirectoryError, PermissionError)
 
 
-def _bad_input_types():
-    from .params import ParameterError
-    types = [InputError, ParameterError, FileNotFoundError, IsADirectoryError, PermissionError]
-    try:
-        from .integrators import UnstableStepError
-        types.append(UnstableStepError)
-    except ImportError:  # pragma: no cover
-        pass
-    try:
-        from .recording import BagError, RecordingError
-        types.extend([BagError, RecordingError])
-    except ImportError:
-        pass
-    try:
-        from .profiles import ProfileError
-        types.append(ProfileError)
-    except ImportError:
-        pass
-    return tuple(types)
+def _reason(exc: BaseException) -> str:
+    """The first line of an error's message (its class name if it has none), with the file name."""
+    text = str(exc).strip()
+    msg = text.splitlines()[0] if text else type(exc).__name__
+    if isinstance(exc, OSError) and exc.filename and str(exc.filename) not in msg:
+        msg = f'{msg}: {exc.filename}'
+    return msg
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -74,28 +65,26 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    # `run NAME --ros-args ...` hands everything after NAME to the node untouched.
-    if argv[:1] == ['run']:
-        from .commands.run import run_executable
-        return run_executable(argv[1:])
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    command = argv[0] if argv else ''
     try:
+        # `run NAME --ros-args ...` hands everything after NAME to the node untouched.
+        if command == 'run':
+            from .commands.run import run_executable
+            return run_executable(argv[1:])
+        args = build_parser().parse_args(argv)
+        command = args.command
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
-        print(f'truck-drivetrain {args.command}: interrupted', file=sys.stderr)
+        print(f'truck-drivetrain {command}: interrupted', file=sys.stderr)
         return 130
     except BrokenPipeError:
         # stdout closed early (`... | head`): not an error of ours; silence the final flush too
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
-    except _bad_input_types() as exc:
+    except BAD_INPUT as exc:
         if os.environ.get('TRUCK_DRIVETRAIN_DEBUG'):
             raise
-        msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        if isinstance(exc, OSError) and exc.filename and str(exc.filename) not in msg:
-            msg = f'{msg}: {exc.filename}'
-        print(f'truck-drivetrain {args.command}: error: {msg}', file=sys.stderr)
+        print(f'truck-drivetrain {command}: error: {_reason(exc)}', file=sys.stderr)
         return 2
 
 

@@ -58,6 +58,8 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.signal
 
+from .errors import TruckDrivetrainError
+
 __all__ = ['WD', 'Weighting', 'ComfortError', 'wd_response', 'wd_sos', 'ComfortMeter',
            'metrics', 'resample_uniform', 'METRIC_KEYS', 'BILINEAR_MIN_RATE', 'MIN_RATE']
 
@@ -69,7 +71,7 @@ BILINEAR_MIN_RATE = 1000.0
 MIN_RATE = 10.0
 
 
-class ComfortError(ValueError):
+class ComfortError(TruckDrivetrainError, ValueError):
     """A signal or setting the comfort metrics cannot use; the message says why."""
 
 

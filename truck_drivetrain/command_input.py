@@ -19,6 +19,8 @@ import math
 import threading
 from dataclasses import dataclass
 
+from .params import ParameterError
+
 __all__ = ['CommandGate', 'Verdict', 'CommandCounters', 'validate_torque_limits', 'TORQUE', 'THROTTLE']
 
 TORQUE = 'engine/torque'
@@ -52,14 +54,14 @@ def validate_torque_limits(limits, M_emax: float | None = None) -> tuple[float, 
     try:
         values = [float(v) for v in limits]
     except (TypeError, ValueError):
-        raise ValueError(f'torque_limits = {limits!r}; expected two numbers [low, high] in N·m') from None
+        raise ParameterError(f'torque_limits = {limits!r}; expected two numbers [low, high] in N·m') from None
     if len(values) != 2:
-        raise ValueError(f'torque_limits = {values!r} has {len(values)} values; expected [low, high] in N·m')
+        raise ParameterError(f'torque_limits = {values!r} has {len(values)} values; expected [low, high] in N·m')
     lo, hi = values
     if not (math.isfinite(lo) and math.isfinite(hi)):
-        raise ValueError(f'torque_limits = {values!r}; expected finite numbers in N·m')
+        raise ParameterError(f'torque_limits = {values!r}; expected finite numbers in N·m')
     if lo > hi:
-        raise ValueError(f'torque_limits = {values!r}; expected low <= high')
+        raise ParameterError(f'torque_limits = {values!r}; expected low <= high')
     return lo, hi
 
 
@@ -97,7 +99,7 @@ class CommandGate:
     def _check_timeout(value) -> float:
         v = float(value)
         if not (math.isfinite(v) and v >= 0):
-            raise ValueError(f'command_timeout = {value!r} s; expected a number >= 0 (0 disables)')
+            raise ParameterError(f'command_timeout = {value!r} s; expected a number >= 0 (0 disables)')
         return v
 
     # -- configuration (run-time parameter changes) -------------------------
@@ -147,7 +149,7 @@ class CommandGate:
             elif topic == TORQUE:
                 torque = v
             else:
-                raise ValueError(f"unknown command topic '{topic}'; expected '{TORQUE}' or '{THROTTLE}'")
+                raise ParameterError(f"unknown command topic '{topic}'; expected '{TORQUE}' or '{THROTTLE}'")
             lo, hi = self.torque_limits
             limited = min(max(torque, lo), hi)
             if limited != torque:

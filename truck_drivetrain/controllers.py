@@ -41,11 +41,13 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg
 
+from .errors import TruckDrivetrainError
+
 __all__ = ['ComfortControlLaw', 'ControllerError', 'speed_ratio', 'shuffle_mode',
            'loop_spectral_radius', 'simulate_loop']
 
 
-class ControllerError(ValueError):
+class ControllerError(TruckDrivetrainError, ValueError):
     """A controller setting or input that cannot be used; the message says why."""
 
 

@@ -27,6 +27,8 @@ import numpy as np
 import scipy.linalg
 
 from .model import DrivetrainModel
+from .params import ParameterError
+from .errors import TruckDrivetrainError
 
 try:  # numba compiles the inner loops; without it they run (slowly) as Python
     import numba
@@ -57,7 +59,7 @@ _TABLEAU = {
 _MERSON_ERROR = np.array([2.0, 0.0, -9.0, 8.0, -1.0]) / 30.0
 
 
-class UnstableStepError(ValueError):
+class UnstableStepError(TruckDrivetrainError, ValueError):
     """An explicit integrator step the model's fastest poles make unstable."""
 
 
@@ -84,7 +86,7 @@ def largest_stable_step(model: DrivetrainModel, method: str) -> float:
     ``inf`` for ``exact``. Stability: |R(hλ)| <= 1 for every pole λ of A.
     """
     if method not in METHODS:
-        raise ValueError(f"unknown integrator '{method}'; expected one of {METHODS}")
+        raise ParameterError(f"unknown integrator '{method}'; expected one of {METHODS}")
     if method == 'exact':
         return math.inf
     lam = model.poles()
@@ -204,9 +206,9 @@ class Integrator:
 
     def __init__(self, model: DrivetrainModel, method: str = 'exact', step: float = 0.001):
         if method not in METHODS:
-            raise ValueError(f"unknown integrator '{method}'; expected one of {', '.join(METHODS)}")
+            raise ParameterError(f"unknown integrator '{method}'; expected one of {', '.join(METHODS)}")
         if not (isinstance(step, (int, float)) and math.isfinite(step) and step > 0):
-            raise ValueError(f'integrator step = {step!r}; expected a positive number of seconds')
+            raise ParameterError(f'integrator step = {step!r}; expected a positive number of seconds')
         self.model, self.method, self.h = model, method, float(step)
         h_max = largest_stable_step(model, method)
         if self.h > h_max:

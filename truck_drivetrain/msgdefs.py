@@ -21,6 +21,8 @@ import re
 import sys
 from pathlib import Path
 
+from .errors import TruckDrivetrainError
+
 __all__ = ['MessageDefinitionError', 'normalize_type', 'type_name_of', 'share_directory',
            'msg_text', 'full_definition', 'type_hash', 'message_class']
 
@@ -35,7 +37,7 @@ _PRIMITIVES = frozenset({'bool', 'byte', 'char', 'float32', 'float64', 'int8', '
                          'uint16', 'int32', 'uint32', 'int64', 'uint64', 'string'})
 
 
-class MessageDefinitionError(LookupError):
+class MessageDefinitionError(TruckDrivetrainError, LookupError):
     """A message type whose definition or Python class cannot be found."""
 
 

@@ -16,11 +16,13 @@ from typing import Any, Mapping
 
 import yaml
 
+from .errors import TruckDrivetrainError
+
 __all__ = ['Params', 'ParamSpec', 'PARAM_SPECS', 'RUN_KEYS', 'ParameterError',
            'load_params', 'validate_value']
 
 
-class ParameterError(ValueError):
+class ParameterError(TruckDrivetrainError, ValueError):
     """A parameter value or file that cannot be used; the message says why."""
 
 

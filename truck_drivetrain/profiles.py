@@ -13,10 +13,12 @@ from pathlib import Path
 
 import numpy as np
 
+from .errors import TruckDrivetrainError
+
 __all__ = ['Profile', 'ProfileError', 'paper_pulse', 'step', 'ramp', 'from_csv', 'from_knots']
 
 
-class ProfileError(ValueError):
+class ProfileError(TruckDrivetrainError, ValueError):
     """A torque profile that cannot be used; the message says why."""
 
 

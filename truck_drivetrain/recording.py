@@ -47,6 +47,7 @@ import yaml
 from numba import njit
 
 from . import cdr, msgdefs
+from .errors import TruckDrivetrainError
 
 __all__ = ['Recorder', 'RecordingError', 'BagError', 'BagReader', 'TopicInfo', 'Signal',
            'read_signal', 'parse_signal_spec', 'DEFAULT_QOS', 'qos_profiles_yaml',
@@ -83,11 +84,11 @@ _QOS_CHOICES = {
 _QOS_DURATIONS = ('deadline', 'lifespan', 'liveliness_lease_duration')
 
 
-class RecordingError(ValueError):
+class RecordingError(TruckDrivetrainError, ValueError):
     """Bad input to the :class:`Recorder` (shapes, stamps, names); the message says which."""
 
 
-class BagError(Exception):
+class BagError(TruckDrivetrainError):
     """A bag that cannot be read as asked: missing, not MCAP, no such topic or field."""
 
 

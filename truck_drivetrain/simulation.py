@@ -20,7 +20,7 @@ import numpy as np
 
 from .integrators import METHODS, Integrator, simulate_adaptive
 from .model import VARIANTS, DrivetrainModel
-from .params import Params
+from .params import ParameterError, Params
 from .profiles import Profile, paper_pulse
 
 __all__ = ['RunSpec', 'SimulationResult', 'Block', 'steps_per_record', 'simulate',
@@ -36,15 +36,15 @@ def steps_per_record(step: float, rate: float) -> int:
     Raises ValueError unless it is a whole number.
     """
     if not (math.isfinite(step) and step > 0):
-        raise ValueError(f'step = {step!r} s; expected a positive number of seconds')
+        raise ParameterError(f'step = {step!r} s; expected a positive number of seconds')
     if not (math.isfinite(rate) and rate > 0):
-        raise ValueError(f'rate = {rate!r} Hz; expected a positive number')
+        raise ParameterError(f'rate = {rate!r} Hz; expected a positive number')
     ratio = 1.0 / (step * rate)
     n = round(ratio)
     if n < 1 or abs(ratio - n) > 1e-9 * max(1.0, ratio):
-        raise ValueError(f'rate {rate:g} Hz is not a whole number of {step * 1e3:g} ms steps '
-                         f'({ratio:.4g} steps per record); choose a rate that divides 1/step = '
-                         f'{1 / step:g} Hz')
+        raise ParameterError(f'rate {rate:g} Hz is not a whole number of {step * 1e3:g} ms steps '
+                             f'({ratio:.4g} steps per record); choose a rate that divides 1/step = '
+                             f'{1 / step:g} Hz')
     return n
 
 
@@ -67,23 +67,23 @@ class RunSpec:
 
     def __post_init__(self):
         if self.variant not in VARIANTS:
-            raise ValueError(f"model = '{self.variant}'; expected one of {', '.join(VARIANTS)}")
+            raise ParameterError(f"model = '{self.variant}'; expected one of {', '.join(VARIANTS)}")
         if self.method not in METHODS:
-            raise ValueError(f"integrator = '{self.method}'; expected one of {', '.join(METHODS)}")
+            raise ParameterError(f"integrator = '{self.method}'; expected one of {', '.join(METHODS)}")
         if self.adaptive and self.method != 'kutta-merson':
-            raise ValueError("adaptive stepping needs integrator 'kutta-merson'")
+            raise ParameterError("adaptive stepping needs integrator 'kutta-merson'")
         steps_per_record(self.step, self.rate)
         if not (math.isfinite(self.duration) and self.duration > 0):
-            raise ValueError(f'duration = {self.duration!r} s; expected a positive number')
+            raise ParameterError(f'duration = {self.duration!r} s; expected a positive number')
         n = self.duration * self.rate
         if abs(n - round(n)) > 1e-6:
-            raise ValueError(f'duration {self.duration:g} s is not a whole number of records at '
-                             f'{self.rate:g} Hz')
+            raise ParameterError(f'duration {self.duration:g} s is not a whole number of records at '
+                                 f'{self.rate:g} Hz')
         if self.initial_speed != 0.0 and self.variant == 'paper':
-            raise ValueError(f"initial speed = {self.initial_speed:g} m/s: the 'paper' model is tied "
-                             "to ground and cannot roll; use --model series or 0")
+            raise ParameterError(f"initial speed = {self.initial_speed:g} m/s: the 'paper' model is tied "
+                                 "to ground and cannot roll; use --model series or 0")
         if self.initial_speed != 0.0 and self.start_at_rest:
-            raise ValueError('an initial speed and start-at-rest contradict each other; give one')
+            raise ParameterError('an initial speed and start-at-rest contradict each other; give one')
         if self.method != 'exact' and not self.adaptive:
             # refuse an unstable explicit step before anything is run or written
             Integrator(DrivetrainModel(self.params, self.variant), self.method, self.step)

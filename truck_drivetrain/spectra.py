@@ -38,6 +38,8 @@ from typing import Any
 import numpy as np
 import scipy.signal
 
+from .errors import TruckDrivetrainError
+
 __all__ = ['SpectrumError', 'SpectralEstimate', 'Peak', 'PAPER_SEGMENT', 'PAPER_OVERLAP',
            'DETRENDS', 'segment_count', 'effective_averages', 'welch_estimate', 'random_errors',
            'find_peaks', 'analytic_frf', 'mode_marks', 'frf_agreement']
@@ -49,7 +51,7 @@ PAPER_OVERLAP = 0.0
 DETRENDS = ('constant', 'linear', 'none')
 
 
-class SpectrumError(ValueError):
+class SpectrumError(TruckDrivetrainError, ValueError):
     """Settings or data a spectral estimate cannot use; the message says why."""
 
 

@@ -17,13 +17,15 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
+from ..errors import TruckDrivetrainError
+
 __all__ = ['NodeInputError', 'declare', 'coerce_integers', 'run_node', 'subscribe_when_published']
 
 _TYPES = {bool: Parameter.Type.BOOL, int: Parameter.Type.INTEGER, float: Parameter.Type.DOUBLE,
           str: Parameter.Type.STRING}
 
 
-class NodeInputError(ValueError):
+class NodeInputError(TruckDrivetrainError, ValueError):
     """A parameter value a node cannot start (or go on) with; the message says why."""
 
 

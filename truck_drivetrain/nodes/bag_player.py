@@ -45,6 +45,8 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.time import Time
 
+from ..errors import TruckDrivetrainError
+
 __all__ = ['NODE_NAME', 'DEFAULT_TOPICS', 'PLAYER_QOS', 'BagPlayerNode', 'PlaybackError', 'main']
 
 NODE_NAME = 'truck_drivetrain_bag_player'
@@ -58,7 +60,7 @@ PLAYER_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
 _BURST = PLAYER_QOS.depth // 2
 
 
-class PlaybackError(ValueError):
+class PlaybackError(TruckDrivetrainError, ValueError):
     """A bag or parameters the player cannot use; the message says why."""
 
 
