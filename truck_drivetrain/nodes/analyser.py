@@ -133,9 +133,8 @@ class AnalyserNode(Node):
         import argparse
 
         from ..analysis import AnalysisError, run_report
-        from ..cli import _bad_input_types
+        from ..cli import BAD_INPUT
         from ..commands.analyse import _window
-        from ..spectra import SpectrumError
 
         bag = str(self._p('bag_path'))
         try:
@@ -151,7 +150,7 @@ class AnalyserNode(Node):
                 float(self._p('overlap')), window,
                 detrend=str(self._p('detrend')), paper_settings=bool(self._p('paper_settings')),
                 formats=('png', 'svg') if self._p('svg') else ('png',))
-        except (AnalysisError, SpectrumError, *_bad_input_types()) as exc:
+        except BAD_INPUT as exc:
             msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
             self.get_logger().error(f'analysis of {bag or "(no bag)"} failed: {msg}')
             st = DiagnosticStatus(level=DiagnosticStatus.ERROR, name=f'{NODE_NAME}: {Path(bag).name}',
