@@ -1,19 +1,15 @@
 """Build script: an ament_python package that also installs with plain pip."""
+import runpy
 from glob import glob
+from pathlib import Path
 
 from setuptools import find_packages, setup
 
 PACKAGE = 'truck_drivetrain'
 
-# ROS 2 executables (`ros2 run truck_drivetrain NAME`, or `truck-drivetrain run NAME`).
-NODES = {
-    'simulator': 'truck_drivetrain.nodes.simulator:main',
-    'analyser': 'truck_drivetrain.nodes.analyser:main',
-    'bag_player': 'truck_drivetrain.nodes.bag_player:main',
-    'torque_profile': 'truck_drivetrain.nodes.torque_profile:main',
-    'comfort_controller': 'truck_drivetrain.nodes.comfort_controller:main',
-    'comfort_monitor': 'truck_drivetrain.nodes.comfort_monitor:main',
-}
+# ROS 2 executables (`ros2 run truck_drivetrain NAME`, or `truck-drivetrain run NAME`): one
+# list, shared with the `run` command; read as a file, since numpy and rclpy may not be there yet.
+NODES = runpy.run_path(str(Path(__file__).resolve().parent / PACKAGE / 'nodes' / 'registry.py'))['EXECUTABLES']
 
 setup(
     name=PACKAGE,

@@ -6,16 +6,15 @@ build; here for a pip install, where there is no `ros2` CLI.
 from __future__ import annotations
 
 import importlib
-import sys
 
-EXECUTABLES = ('simulator', 'analyser', 'bag_player', 'torque_profile',
-               'comfort_controller', 'comfort_monitor')
+from ..errors import InputError
+from ..nodes.registry import EXECUTABLES
 
 
 def register(sub):
     p = sub.add_parser('run', help='start a ROS 2 executable of this package (simulator, ...)',
                        description='Start a ROS 2 executable: truck-drivetrain run NAME [--ros-args ...]')
-    p.add_argument('name', choices=EXECUTABLES)
+    p.add_argument('name', choices=list(EXECUTABLES))
     p.add_argument('args', nargs='*', help='passed to the node (e.g. --ros-args -p step:=0.001)')
     p.set_defaults(func=lambda a: run_executable([a.name, *a.args]))
 
@@ -27,14 +26,12 @@ def run_executable(argv) -> int:
         return 0 if argv else 2
     name, rest = argv[0], argv[1:]
     if name not in EXECUTABLES:
-        print(f"truck-drivetrain run: error: unknown executable '{name}'; "
-              f"expected one of {', '.join(EXECUTABLES)}", file=sys.stderr)
-        return 2
+        raise InputError(f"unknown executable '{name}'; expected one of {', '.join(EXECUTABLES)}")
+    module, _, function = EXECUTABLES[name].partition(':')
     try:
-        mod = importlib.import_module(f'truck_drivetrain.nodes.{name}')
+        mod = importlib.import_module(module)
     except ModuleNotFoundError as exc:
-        if exc.name == f'truck_drivetrain.nodes.{name}':
-            print(f"truck-drivetrain run: error: executable '{name}' is not built yet", file=sys.stderr)
-            return 2
+        if exc.name == module:
+            raise InputError(f"executable '{name}' is not built yet") from None
         raise
-    return int(mod.main([f'truck-drivetrain-{name}', *rest]) or 0)
+    return int(getattr(mod, function)([f'truck-drivetrain-{name}', *rest]) or 0)
