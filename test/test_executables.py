@@ -39,3 +39,11 @@ def test_every_entry_point_is_a_main_that_takes_argv():
         main = getattr(importlib.import_module(module), function)
         assert callable(main), name
 
+
+
+def test_every_node_prints_its_documentation_for_help():
+    for name in EXECUTABLES:
+        res = subprocess.run([sys.executable, '-m', 'truck_drivetrain', 'run', name, '--help'],
+                             capture_output=True, text=True, timeout=120)
+        assert res.returncode == 0, (name, res.stderr)
+        assert len(res.stdout.strip().splitlines()) >= 3, (name, res.stdout)

@@ -2,24 +2,21 @@
 
 Declaring parameters with descriptors that state the unit and range, taking
 ``-p k_d:=100`` (an integer on the command line) for a double parameter,
-and a ``main`` that turns bad input into one line and exit code 2.
+and subscribing with the QoS a publisher offers. Their ``main`` is :func:`._main.run_node`.
 """
 from __future__ import annotations
 
 import math
-import sys
-from typing import Callable
 
 import rclpy
 import rclpy.exceptions
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from ..errors import TruckDrivetrainError
 
-__all__ = ['NodeInputError', 'declare', 'coerce_integers', 'run_node', 'subscribe_when_published']
+__all__ = ['NodeInputError', 'declare', 'coerce_integers', 'subscribe_when_published']
 
 _TYPES = {bool: Parameter.Type.BOOL, int: Parameter.Type.INTEGER, float: Parameter.Type.DOUBLE,
           str: Parameter.Type.STRING}
@@ -82,45 +79,6 @@ def check(name, value, unit='', *, low=None, high=None, choices=None):
             raise NodeInputError(f"parameter '{name}' = {value!r}{u}; expected >= {low:g}{u}")
         if high is not None and value > high:
             raise NodeInputError(f"parameter '{name}' = {value!r}{u}; expected <= {high:g}{u}")
-
-
-def run_node(factory: Callable, argv, prog: str, bad_input=(NodeInputError,)) -> int:
-    """Initialise rclpy, build the node, spin it until it finishes or is stopped.
-
-    A node that cannot start prints ``prog: error: <reason>`` and gives 2.
-    The node may set ``finished`` (a threading.Event) and ``exit_code``
-    to end the spin by itself. SIGINT/SIGTERM end it with 0.
-    """
-    argv = list(sys.argv if argv is None else argv)
-    user_args = argv[1:argv.index('--ros-args')] if '--ros-args' in argv else argv[1:]
-    if any(a in ('-h', '--help') for a in user_args):
-        module = sys.modules.get(getattr(factory, '__module__', ''), None)
-        print((module.__doc__ or prog).strip())
-        return 0
-    rclpy.init(args=argv)
-    node = None
-    try:
-        try:
-            node = factory()
-        except bad_input as exc:
-            msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-            print(f'{prog}: error: {msg}', file=sys.stderr)
-            return 2
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
-        finished = getattr(node, 'finished', None)
-        while rclpy.ok() and not (finished is not None and finished.is_set()):
-            executor.spin_once(timeout_sec=0.1)
-        return int(getattr(node, 'exit_code', 0) or 0)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        return 0
-    finally:
-        if node is not None:
-            close = getattr(node, 'close', None)
-            if close is not None:
-                close()
-            node.destroy_node()
-        rclpy.try_shutdown()
 
 
 def subscribe_when_published(node, msg_type, topic: str, callback, depth: int = 10):

@@ -19,12 +19,12 @@ import time
 from pathlib import Path
 
 import rclpy
-import rclpy.exceptions
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from ._main import run_node
 
 __all__ = ['NODE_NAME', 'SUMMARY_TOPIC', 'SUMMARY_QOS', 'AnalyserNode', 'summary_status', 'main']
 
@@ -172,29 +172,19 @@ class AnalyserNode(Node):
 
 
 def main(argv=None) -> int:
-    argv = list(sys.argv if argv is None else argv)
-    rclpy.init(args=argv)
-    code = 1
-    node = None
-    try:
-        try:
-            node = AnalyserNode()
-        except rclpy.exceptions.ParameterException as exc:
-            print(f'{NODE_NAME}: error: {str(exc).splitlines()[0]}', file=sys.stderr)
-            return 2
-        code = node.analyse()
-        # Stay up so that the transient-local summary reaches subscribers that join late.
-        deadline = time.monotonic() + float(node.get_parameter('linger').value)
-        while rclpy.ok() and time.monotonic() < deadline:
-            rclpy.spin_once(node, timeout_sec=min(0.1, max(0.0, deadline - time.monotonic())))
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        if rclpy.ok():
-            rclpy.shutdown()
-    return code
+    """Analyse, publish the summary, stay up ``linger`` s; 0, or 2 for bad input."""
+    return run_node(AnalyserNode, argv, NODE_NAME, work=_analyse_and_linger)
+
+
+def _analyse_and_linger(node, executor) -> int:
+    node.exit_code = 1   # if stopped before the analysis answers
+    node.exit_code = node.analyse()
+    # Stay up so that the transient-local summary reaches subscribers that join late.
+    deadline = time.monotonic() + float(node.get_parameter('linger').value)
+    while rclpy.ok() and time.monotonic() < deadline:
+        executor.spin_once(timeout_sec=min(0.1, max(0.0, deadline - time.monotonic())))
+    return node.exit_code
+
 
 
 if __name__ == '__main__':

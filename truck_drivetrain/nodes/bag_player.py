@@ -40,12 +40,12 @@ import rclpy
 import rclpy.exceptions
 from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, ParameterType
 from rclpy.duration import Duration
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.time import Time
 
 from ..errors import TruckDrivetrainError
+from ._main import run_node
 
 __all__ = ['NODE_NAME', 'DEFAULT_TOPICS', 'PLAYER_QOS', 'BagPlayerNode', 'PlaybackError', 'main']
 
@@ -237,51 +237,19 @@ class BagPlayerNode(Node):
 
 
 def main(argv=None) -> int:
-    argv = list(sys.argv if argv is None else argv)
-    rclpy.init(args=argv)
+    """Play the bag (the executor thread serves /clock and parameters meanwhile); 0, or 2 for bad input."""
+    return run_node(BagPlayerNode, argv, NODE_NAME, work=_play, spin_in_thread=True)
+
+
+def _play(node, executor) -> int:
     stop = threading.Event()
     rclpy.get_default_context().on_shutdown(stop.set)
-    node = None
-    executor = None
-    code = 0
-    try:
-        try:
-            node = BagPlayerNode()
-        except (PlaybackError, rclpy.exceptions.ParameterException) as exc:
-            print(f'{NODE_NAME}: error: {str(exc).splitlines()[0]}', file=sys.stderr)
-            return 2
-        # The executor serves /clock (use_sim_time) and parameter services while we play.
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
-        spinner = threading.Thread(target=_spin, args=(executor,), name='bag_player-spin', daemon=True)
-        spinner.start()
-        node._spinner = spinner
-        n = node.play(stop)
-        if not stop.is_set():
-            node.drain()
-        node.get_logger().info(f'published {n} messages')
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        stop.set()
-        if executor is not None:
-            executor.shutdown(timeout_sec=1.0)
-            spinner = getattr(node, '_spinner', None)
-            if spinner is not None:
-                spinner.join(2.0)
-        if node is not None:
-            node.close()
-            node.destroy_node()
-        if rclpy.ok():
-            rclpy.shutdown()
-    return code
+    n = node.play(stop)
+    if not stop.is_set():
+        node.drain()
+    node.get_logger().info(f'published {n} messages')
+    return 0
 
-
-def _spin(executor) -> None:
-    try:
-        executor.spin()
-    except (ExternalShutdownException, rclpy.executors.ShutdownException):
-        pass
 
 
 if __name__ == '__main__':

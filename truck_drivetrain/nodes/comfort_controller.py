@@ -45,8 +45,8 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64
 
 from ..controllers import ComfortControlLaw, ControllerError
-from ._node_params import (NodeInputError, check, coerce_integers, declare, run_node,
-                           subscribe_when_published)
+from ._main import run_node
+from ._node_params import NodeInputError, check, coerce_integers, declare, subscribe_when_published
 
 __all__ = ['NODE_NAME', 'ComfortControllerNode', 'main']
 

@@ -47,7 +47,8 @@ from rclpy.qos import QoSProfile
 from std_srvs.srv import Trigger
 
 from ..comfort import MIN_RATE, ComfortError, ComfortMeter
-from ._node_params import NodeInputError, coerce_integers, declare, run_node, subscribe_when_published
+from ._main import run_node
+from ._node_params import NodeInputError, coerce_integers, declare, subscribe_when_published
 
 __all__ = ['NODE_NAME', 'ComfortMonitorNode', 'main', 'annex_c_reaction']
 

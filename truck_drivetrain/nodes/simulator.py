@@ -52,19 +52,16 @@ from pathlib import Path
 import numpy as np
 import rclpy
 import rclpy.exceptions
-import rclpy.executors
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import AccelStamped
 from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, ParameterEvent, SetParametersResult
 from rclpy.callback_groups import CallbackGroup
 from rclpy.duration import Duration
 from rclpy.event_handler import PublisherEventCallbacks
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import serialize_message
-from rclpy.signals import SignalHandlerOptions
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64
@@ -79,6 +76,7 @@ from ..realtime import (DEFAULT_RT_PRIORITY, DEFAULT_SPIN_NS, DeadlineSchedule, 
                         set_timer_slack, sleep_until, try_realtime_priority)
 from ..record_queue import RecordQueue
 from ..stepper import RunConfig, Stepper
+from ._main import run_node
 
 __all__ = ['NODE_NAME', 'SimulatorNode', 'main', 'RUN_PARAMETERS']
 
@@ -988,60 +986,39 @@ def main(argv=None) -> int:
     0 on a clean stop, 2 for parameters it cannot run with (one line on
     stderr), 1 if the simulation or the recording failed.
     """
-    argv = list(sys.argv if argv is None else argv)
-    user_args = argv[1:argv.index('--ros-args')] if '--ros-args' in argv else argv[1:]
-    if any(a in ('-h', '--help') for a in user_args):
-        print(_help_text())
-        return 0
-    # rclpy's own handlers would shut the context down under the loop thread;
-    # ours stop the loop first, then close the recording, then shut down.
-    rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
     sys.setswitchinterval(1e-4)   # a waiting loop thread gets the GIL within 0.1 ms
-    try:
-        node = SimulatorNode()
-    except (ParameterError, UnstableStepError, OSError) as exc:
-        print(f'{NODE_NAME}: error: {exc}', file=sys.stderr)
-        rclpy.try_shutdown()
-        return 2
+    # Our own signal handlers, not rclpy's (which would shut the context down under the
+    # loop thread): they stop the loop; closing then ends the recording, then ROS shuts down.
+    return run_node(SimulatorNode, argv, NODE_NAME, help_text=_help_text,
+                    bad_input=(ParameterError, UnstableStepError, OSError),
+                    work=_start_and_wait, spin_in_thread=True, thread_start=_executor_priority,
+                    on_signal=_on_signal, close=_close)
 
-    def on_signal(signum, frame):
-        if node.stop_reason.startswith('signal'):
-            os._exit(130)   # a second signal while closing: give up at once
-        node.request_stop(f'signal {signal.Signals(signum).name}')
 
-    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    executor = SingleThreadedExecutor()
-    executor.add_node(node)
-    spinner = threading.Thread(target=_spin, args=(executor, node._rt_priority - 2),
-                               name='ros-executor', daemon=True)
-    spinner.start()
+def _on_signal(node, signum) -> None:
+    if node.stop_reason.startswith('signal'):
+        os._exit(130)   # a second signal while closing: give up at once
+    node.request_stop(f'signal {signal.Signals(signum).name}')
+
+
+def _executor_priority(node) -> None:
+    if node._rt_priority - 2 > 0:
+        try_realtime_priority(node._rt_priority - 2)
+
+
+def _start_and_wait(node, executor) -> None:
     node.get_logger().info(
         f'{node.config.model} model, {node.config.integrator} at {node.config.step * 1e3:g} ms, '
         f'publishing at {node.config.publish_rate:g} Hz, clock_mode {node.mode}'
         + (f', recording to {node.record_path}' if node.record_path else ''))
     node.start()
-    try:
-        while not node.finished.wait(0.1):
-            pass
-    finally:
-        node.close()
-        node.get_logger().info(f'stopped: {node.stop_reason}')
-        for s, h in old.items():
-            signal.signal(s, h)
-        executor.shutdown(timeout_sec=1.0)
-        node.destroy_node()
-        rclpy.try_shutdown()
-        spinner.join(1.0)
-    return node.exit_code
-
-
-def _spin(executor, priority: int = 0) -> None:
-    if priority > 0:
-        try_realtime_priority(priority)
-    try:
-        executor.spin()
-    except (ExternalShutdownException, rclpy.executors.ShutdownException):
+    while not node.finished.wait(0.1):
         pass
+
+
+def _close(node) -> None:
+    node.close()
+    node.get_logger().info(f'stopped: {node.stop_reason}')
 
 
 if __name__ == '__main__':

@@ -39,7 +39,8 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from std_msgs.msg import Float64
 
 from ..manoeuvres import DEFAULTS, MANOEUVRES, ManoeuvreError, build
-from ._node_params import NodeInputError, coerce_integers, declare, run_node
+from ._main import run_node
+from ._node_params import NodeInputError, coerce_integers, declare
 
 __all__ = ['NODE_NAME', 'TorqueProfileNode', 'main']
 
