@@ -31,7 +31,7 @@ from rclpy.signals import SignalHandlerOptions
 
 from ..errors import TruckDrivetrainError
 
-__all__ = ['run_node', 'wait_until_finished', 'BAD_NODE_INPUT']
+__all__ = ['run_node', 'BAD_NODE_INPUT']
 
 #: What a node reports as bad input (one line, exit 2) when it cannot be built.
 BAD_NODE_INPUT = (TruckDrivetrainError, rclpy.exceptions.ParameterException, OSError)
@@ -47,7 +47,7 @@ def _reason(exc: BaseException) -> str:
     return text.splitlines()[0] if text else type(exc).__name__
 
 
-def wait_until_finished(node, executor, spinning_here: bool) -> None:
+def _wait_until_finished(node, executor, spinning_here: bool) -> None:
     """The default work: until the node sets ``finished`` (if it has one) or the context ends."""
     finished = getattr(node, 'finished', None)
     while rclpy.ok() and not (finished is not None and finished.is_set()):
@@ -141,7 +141,7 @@ def run_node(factory: Callable, argv=None, prog: str = '', *,
                                        name='ros-executor', daemon=True)
             spinner.start()
         if work is None:
-            wait_until_finished(node, executor, spinning_here=not spin_in_thread)
+            _wait_until_finished(node, executor, spinning_here=not spin_in_thread)
         else:
             code = work(node, executor)
     except (KeyboardInterrupt, ExternalShutdownException):
