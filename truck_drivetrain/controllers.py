@@ -43,6 +43,8 @@ import numpy as np
 from .discretize import zoh
 from .errors import TruckDrivetrainError
 
+from .errors import TruckDrivetrainError
+
 __all__ = ['ComfortControlLaw', 'ControllerError', 'speed_ratio', 'shuffle_mode',
            'loop_spectral_radius', 'simulate_loop']
 

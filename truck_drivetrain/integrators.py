@@ -27,6 +27,8 @@ import numpy as np
 
 from .errors import TruckDrivetrainError
 from .model import DrivetrainModel
+from .params import ParameterError
+from .errors import TruckDrivetrainError
 
 from .discretize import zoh
 from .model.elements import HAVE_NUMBA, njit as _njit, q11 as _q11
@@ -78,7 +80,7 @@ def largest_stable_step(model: DrivetrainModel, method: str) -> float:
     ``inf`` for ``exact``. Stability: |R(hλ)| <= 1 for every pole λ of A.
     """
     if method not in METHODS:
-        raise ValueError(f"unknown integrator '{method}'; expected one of {METHODS}")
+        raise ParameterError(f"unknown integrator '{method}'; expected one of {METHODS}")
     if method == 'exact':
         return math.inf
     lam = model.poles()
@@ -187,9 +189,9 @@ class Integrator:
 
     def __init__(self, model: DrivetrainModel, method: str = 'exact', step: float = 0.001):
         if method not in METHODS:
-            raise ValueError(f"unknown integrator '{method}'; expected one of {', '.join(METHODS)}")
+            raise ParameterError(f"unknown integrator '{method}'; expected one of {', '.join(METHODS)}")
         if not (isinstance(step, (int, float)) and math.isfinite(step) and step > 0):
-            raise ValueError(f'integrator step = {step!r}; expected a positive number of seconds')
+            raise ParameterError(f'integrator step = {step!r}; expected a positive number of seconds')
         self.model, self.method, self.h = model, method, float(step)
         h_max = largest_stable_step(model, method)
         if self.h > h_max:
