@@ -33,9 +33,10 @@ import numpy as np
 import scipy.signal
 
 from truck_drivetrain import analysis
-from truck_drivetrain.profiles import from_knots
+from truck_drivetrain.manoeuvres import from_knots
 from truck_drivetrain.recording import BagReader
-from truck_drivetrain.simulation import RunSpec, record
+from truck_drivetrain.run import Run
+from truck_drivetrain.simulation import record
 
 TARGET_S = 30.0
 
@@ -79,7 +80,7 @@ def main() -> int:
     with tempfile.TemporaryDirectory(dir=args.keep) as tmp:
         tmp = Path(tmp)
         bag = tmp / 'hour.mcap'
-        spec = RunSpec(rate=args.rate, duration=3600.0 * args.hours, profile=drive(args.hours))
+        spec = Run(rate=args.rate, duration=3600.0 * args.hours, manoeuvre=drive(args.hours))
         t0 = time.perf_counter()
         summary = record(spec, bag, progress=False)
         n = summary['records']

@@ -66,12 +66,13 @@ from std_msgs.msg import Float64
 from geometry_msgs.msg import AccelStamped
 from sensor_msgs.msg import JointState
 from truck_drivetrain.params import Params
-from truck_drivetrain.stepper import Stepper, RunConfig
+from truck_drivetrain.run import Run
+from truck_drivetrain.stepper import Stepper
 from truck_drivetrain.realtime import LatenessHistogram, stamp_ns
 rate, seconds = float(sys.argv[1]), float(sys.argv[2])
 rclpy.init()
 node = Node('timer_arrangement')
-st = Stepper(Params(), RunConfig(publish_rate=rate))
+st = Stepper(Params(), Run(rate=rate, duration=0.0))
 pj = node.create_publisher(JointState, 'drivetrain/joint_states', 10)
 pa = node.create_publisher(AccelStamped, 'vehicle/acceleration', 10)
 pt = node.create_publisher(Float64, 'engine/torque_applied', 10)

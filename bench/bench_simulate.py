@@ -29,13 +29,14 @@ def paper_vs_solve_ivp():
 
     from truck_drivetrain.integrators import _q11, resistance_coefficients
     from truck_drivetrain.model import DrivetrainModel
-    from truck_drivetrain.simulation import RunSpec, simulate
+    from truck_drivetrain.run import Run
+    from truck_drivetrain.simulation import simulate
 
-    simulate(RunSpec(duration=1.0))  # compile/load the loops before timing
+    simulate(Run(duration=1.0))  # compile/load the loops before timing
     t0 = time.perf_counter()
-    ours = simulate(RunSpec())
+    ours = simulate(Run())
     t_ours = time.perf_counter() - t0
-    ref = simulate(RunSpec(step=0.0001))  # exact is step-independent but for the held drag
+    ref = simulate(Run(step=0.0001))  # exact is step-independent but for the held drag
 
     model = DrivetrainModel()
     rc = resistance_coefficients(model)
@@ -72,11 +73,12 @@ def paper_vs_solve_ivp():
 
 
 def hour_run(hours: float):
-    from truck_drivetrain.simulation import RunSpec, iter_simulation, record
+    from truck_drivetrain.run import Run
+    from truck_drivetrain.simulation import iter_simulation, record
 
     duration = 3600.0 * hours
-    spec = RunSpec(duration=duration, rate=100.0, step=0.001)
-    list(iter_simulation(RunSpec(duration=1.0)))  # warm-up
+    spec = Run(duration=duration, rate=100.0, step=0.001)
+    list(iter_simulation(Run(duration=1.0)))  # warm-up
     t0 = time.perf_counter()
     n = sum(len(b.t) for b in iter_simulation(spec))
     t_sim = time.perf_counter() - t0
@@ -97,9 +99,10 @@ def hour_run(hours: float):
 
 _CHILD = r'''
 import resource, sys, tempfile, os
-from truck_drivetrain.simulation import RunSpec, record
+from truck_drivetrain.run import Run
+from truck_drivetrain.simulation import record
 with tempfile.TemporaryDirectory() as tmp:
-    record(RunSpec(duration=float(sys.argv[1])), os.path.join(tmp, 'r.mcap'), progress=False)
+    record(Run(duration=float(sys.argv[1])), os.path.join(tmp, 'r.mcap'), progress=False)
 print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
 '''
 

@@ -46,9 +46,10 @@ MB = 1024 * 1024
 
 def offline_baseline(sim_seconds: float, tmp: Path) -> float:
     """Real-time factor of the offline recording of the same run."""
-    from truck_drivetrain.simulation import RunSpec, record
-    from truck_drivetrain.profiles import from_knots
-    spec = RunSpec(duration=sim_seconds, profile=from_knots([0.0], [150.0]))
+    from truck_drivetrain.manoeuvres import from_knots
+    from truck_drivetrain.run import Run
+    from truck_drivetrain.simulation import record
+    spec = Run(duration=sim_seconds, manoeuvre=from_knots([0.0], [150.0]))
     out = record(spec, tmp / 'offline.mcap', progress=False)
     return out['real_time_factor']
 

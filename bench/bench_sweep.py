@@ -33,8 +33,9 @@ import numpy as np
 def bench_table2():
     from truck_drivetrain import sensitivity as sens
     from truck_drivetrain.params import Params
+    from truck_drivetrain.run import Run
 
-    sens.table2(points=2, scenario=sens.Scenario(duration=0.1))   # load the compiled loops
+    sens.table2(points=2, run=Run(duration=0.1))   # load the compiled loops
     t0 = time.perf_counter()
     rows = sens.table2()
     t_batched = time.perf_counter() - t0
@@ -50,7 +51,7 @@ def bench_table2():
     t_single = time.perf_counter() - t0
     # the classical way: central differences, two runs of the simulator per value (not exact:
     # the step trades truncation against rounding; see test_sensitivity), on every 7th lane
-    from truck_drivetrain.simulation import RunSpec, simulate
+    from truck_drivetrain.simulation import simulate
     sub = lanes[::7]
     t0 = time.perf_counter()
     for values, name in sub:
@@ -58,7 +59,7 @@ def bench_table2():
             continue
         h = 1e-4 * values[name]
         for sign in (1, -1):
-            simulate(RunSpec(params=P.replace(**{name: values[name] + sign * h})))
+            simulate(Run(), params=P.replace(**{name: values[name] + sign * h}))
     t_fd = (time.perf_counter() - t0) / sum(1 for _, n in sub if n != 'c_u') * len(lanes)
     n = len(lanes)
     return {
@@ -76,10 +77,11 @@ def one_by_one(columns, k):
     """Variant k the plain way: a full simulation, the model's modes, the comfort metrics."""
     from truck_drivetrain import comfort
     from truck_drivetrain.params import Params
-    from truck_drivetrain.simulation import RunSpec, simulate
+    from truck_drivetrain.run import Run
+    from truck_drivetrain.simulation import simulate
 
     p = Params().replace(**{name: float(col[k]) for name, col in columns.items()})
-    run = simulate(RunSpec(params=p))
+    run = simulate(Run(), params=p)
     a = run.acceleration
     modes = [m for m in run.model.modes() if m.kind == 'oscillatory']
     m = comfort.metrics(run.t, a)

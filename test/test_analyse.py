@@ -14,9 +14,10 @@ import scipy.signal
 
 from truck_drivetrain import analysis, cli, spectra
 from truck_drivetrain.commands import analyse as analyse_cmd
-from truck_drivetrain.profiles import paper_pulse
+from truck_drivetrain.manoeuvres import paper
 from truck_drivetrain.recording import BagReader, Recorder
-from truck_drivetrain.simulation import RunSpec, record, simulate
+from truck_drivetrain.run import Run
+from truck_drivetrain.simulation import record, simulate
 
 CLI = [sys.executable, '-m', 'truck_drivetrain']
 INTERFACE_KEYS = {'input', 'output', 'sample_rate_hz', 'n_samples', 'segment', 'overlap', 'window',
@@ -28,7 +29,7 @@ PNG_MAGIC = b'\x89PNG\r\n\x1a\n'
 def paper_bag(tmp_path_factory):
     """What `truck-drivetrain simulate` writes for the paper scenario."""
     path = tmp_path_factory.mktemp('paper') / 'run.mcap'
-    record(RunSpec(), path, progress=False)
+    record(Run(), path, progress=False)
     return path
 
 
@@ -371,8 +372,8 @@ def test_a_bag_recorded_by_the_node_in_real_time_analyses_to_the_offline_peaks(t
     assert commands.values.size > 500 and np.std(np.diff(commands.t)) > 1e-4, 'received with jitter'
     # The offline run of the pulse the node actually applied.
     high = applied.t[applied.values > 500]
-    spec = RunSpec(duration=round(applied.t[-1] + 0.01, 2),
-                   profile=paper_pulse(t_on=float(high[0]), t_off=float(high[-1]) + 0.01))
+    spec = Run(duration=round(applied.t[-1] + 0.01, 2),
+               manoeuvre=paper(t_on=float(high[0]), t_off=float(high[-1]) + 0.01))
     offline_bag = tmp_path / 'offline.mcap'
     record(spec, offline_bag, progress=False)
     reports = {}
@@ -394,7 +395,7 @@ def test_a_bag_recorded_by_the_node_in_real_time_analyses_to_the_offline_peaks(t
 
 def test_svg_on_request_and_the_model_variant_from_the_bag(tmp_path, capsys):
     bag = tmp_path / 'series.mcap'
-    record(RunSpec(variant='series', duration=20.48), bag, progress=False)
+    record(Run(model='series', duration=20.48), bag, progress=False)
     code, _, err = analyse(capsys, bag, '--svg', '--out', tmp_path / 'r')
     assert code == 0, err
     rep = json.loads((tmp_path / 'r' / 'report.json').read_text())

@@ -9,7 +9,7 @@ from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64
 
 from nodetools import NodeProcess, RosHarness, SimulatorProcess
-from truck_drivetrain.profiles import paper_pulse
+from truck_drivetrain.manoeuvres import paper
 from truck_drivetrain.recording import BagReader, Recorder
 
 PERIOD_NS = 10_000_000
@@ -120,7 +120,7 @@ def test_bag_player_into_a_running_simulator_reproduces_a_recorded_runs_accelera
     """Record a lockstep drive (the paper pulse, compressed), replay its commands into a fresh
     simulator, and get the same acceleration to the last bit."""
     n = 800
-    values = paper_pulse(t_on=2.0, t_off=5.0)(np.arange(n) * 0.01 + 1e-9)
+    values = paper(t_on=2.0, t_off=5.0)(np.arange(n) * 0.01 + 1e-9)
     first, second = tmp_path / 'drive.mcap', tmp_path / 'replayed.mcap'
     sim_params = {'clock_mode': 'lockstep', 'duration': n * 0.01}
     with RosHarness('probe_replay') as ros:

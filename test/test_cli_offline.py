@@ -44,7 +44,7 @@ def test_modes_table_for_series():
     (['simulate', '--config', 'missing.yaml', '--out', 'x.mcap'], ['missing.yaml not found']),
     (['simulate', '--step', '-0.001', '--out', 'x.mcap'], ['--step = -0.001', 'positive']),
     (['simulate', '--step', 'abc', '--out', 'x.mcap'], ["--step = 'abc' is not a number"]),
-    (['simulate', '--rate', '300', '--out', 'x.mcap'], ['rate 300 Hz is not a whole number of 1 ms steps']),
+    (['simulate', '--rate', '300', '--out', 'x.mcap'], ['rate = 300 Hz is not a whole number of 1 ms steps']),
     (['simulate', '--profile', 'nothere.csv', '--out', 'x.mcap'], ['nothere.csv not found']),
     (['simulate', '--model', 'series', '--integrator', 'rk4', '--out', 'x.mcap'],
      ['unstable', 'largest stable step is 0.7']),

@@ -5,7 +5,7 @@ import re
 
 import pytest
 
-MODULES = ['params', 'model', 'integrators', 'profiles', 'simulation', 'recording', 'spectra',
+MODULES = ['params', 'model', 'integrators', 'run', 'simulation', 'recording', 'spectra',
            'analysis', 'plots', 'sensitivity', 'sweep', 'comfort', 'manoeuvres', 'controllers']
 
 

@@ -7,12 +7,13 @@ from truck_drivetrain.integrators import (Integrator, UnstableStepError, largest
                                           stability_function)
 from truck_drivetrain.model import DrivetrainModel
 from truck_drivetrain.params import Params
-from truck_drivetrain.simulation import RunSpec, simulate
+from truck_drivetrain.run import Run
+from truck_drivetrain.simulation import simulate
 
 
 @pytest.fixture(scope='module')
 def exact_run():
-    return simulate(RunSpec())
+    return simulate(Run())
 
 
 def test_paper_scenario_has_4096_samples_over_40_96_s(exact_run):
@@ -39,14 +40,14 @@ def test_explicit_methods_agree_with_exact_and_converge_at_order_4(exact_run, me
     peak = np.abs(exact_run.acceleration).max()
     errs = []
     for h in (0.001, 0.0005):
-        run = simulate(RunSpec(method=method, step=h))
+        run = simulate(Run(integrator=method, step=h))
         errs.append(np.abs(run.acceleration - exact_run.acceleration).max() / peak)
     assert errs[0] < 1e-3
     assert 12 < errs[0] / errs[1] < 20       # 2^4 = 16
 
 
 def test_exact_is_independent_of_the_step_for_the_linear_part(exact_run):
-    fine = simulate(RunSpec(step=0.0001))
+    fine = simulate(Run(step=0.0001))
     peak = np.abs(exact_run.acceleration).max()
     # only the resistance torque is held over a step; in the paper model it barely varies
     assert np.abs(fine.acceleration - exact_run.acceleration).max() / peak < 1e-9
@@ -55,7 +56,7 @@ def test_exact_is_independent_of_the_step_for_the_linear_part(exact_run):
 def test_adaptive_kutta_merson_within_its_tolerance(exact_run):
     errs = {}
     for rtol in (1e-8, 1e-10):
-        run = simulate(RunSpec(method='kutta-merson', adaptive=True, rtol=rtol))
+        run = simulate(Run(integrator='kutta-merson', adaptive=True, rtol=rtol))
         scale = np.abs(exact_run.states).max(axis=0)
         errs[rtol] = (np.abs(run.states - exact_run.states).max(axis=0) / scale).max()
     # Global error is bounded by the local tolerance summed over the ~5e4 steps taken,

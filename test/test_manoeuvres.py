@@ -3,19 +3,20 @@
 import numpy as np
 import pytest
 
-from truck_drivetrain import manoeuvres, profiles, spectra
+from truck_drivetrain import manoeuvres, spectra
 from truck_drivetrain.comfort import ComfortMeter
 from truck_drivetrain.controllers import (ComfortControlLaw, ControllerError, loop_spectral_radius,
                                           shuffle_mode, simulate_loop, speed_ratio)
 from truck_drivetrain.manoeuvres import ManoeuvreError, build
 from truck_drivetrain.model import DrivetrainModel
-from truck_drivetrain.simulation import RunSpec, simulate
+from truck_drivetrain.run import Run
+from truck_drivetrain.simulation import simulate
 
 T = np.arange(0, 50, 0.001)
 
 
 def test_paper_manoeuvre_is_the_papers_pulse():
-    np.testing.assert_array_equal(build('paper')(T), profiles.paper_pulse()(T))
+    np.testing.assert_array_equal(build('paper')(T), manoeuvres.from_knots([0, 5, 5, 8, 8], [150, 150, 825, 825, 150])(T))
     assert build('paper').breakpoints == (5.0, 8.0)
 
 
@@ -105,7 +106,7 @@ def test_looped_manoeuvre_repeats_with_its_length():
 def test_chirp_run_transfer_function_matches_the_model_where_coherent():
     """Offline: a chirp through the series model; H1 (Welch) against the analytic FRF."""
     ch = manoeuvres.chirp(0.2, 20.0, 50.0, 400.0, t_on=0.0, sweep_time=60.0)
-    res = simulate(RunSpec(variant='series', duration=60.0, profile=ch, initial_torque=400.0))
+    res = simulate(Run(model='series', duration=60.0, manoeuvre=ch, initial_torque=400.0))
     est = spectra.welch_estimate(res.torque, res.acceleration, 100.0, segment=1024, overlap=0.5)
     H = res.model.frf(est.frequency_hz)
     sel = (est.coherence > 0.9) & (est.frequency_hz > 0)

@@ -16,8 +16,9 @@ from truck_drivetrain.ratelimit import RateLimitedLog
 from truck_drivetrain.realtime import DeadlineSchedule, LatenessHistogram, sleep_until, stamp_ns
 from truck_drivetrain.record_queue import RecordQueue
 from truck_drivetrain.recording import BagReader, Recorder
-from truck_drivetrain.simulation import RunSpec, simulate
-from truck_drivetrain.stepper import RunConfig, Stepper, steps_per_publish
+from truck_drivetrain.run import Run, steps_per_record
+from truck_drivetrain.simulation import simulate
+from truck_drivetrain.stepper import NodeConfig, Stepper
 
 
 class FakeClock:
@@ -31,7 +32,7 @@ class FakeClock:
 # -- realtime ------------------------------------------------------------------------------
 
 def test_stamps_are_the_offline_runs_stamps():
-    run = simulate(RunSpec(duration=3.0, rate=300.0, step=1 / 3000))
+    run = simulate(Run(duration=3.0, rate=300.0, step=1 / 3000))
     assert [stamp_ns(k, 300.0) for k in range(len(run.stamps_ns))] == run.stamps_ns.tolist()
 
 
@@ -200,19 +201,21 @@ def test_a_recorder_failure_is_kept_for_the_node_to_stop_on(tmp_path):
 # -- stepper ---------------------------------------------------------------------------------
 
 def test_publish_rate_must_be_a_whole_number_of_steps():
-    assert steps_per_publish(0.001, 100.0) == 10 and steps_per_publish(0.0005, 1000.0) == 2
+    assert steps_per_record(0.001, 100.0) == 10 and steps_per_record(0.0005, 1000.0) == 2
     with pytest.raises(ParameterError, match=r'publish_rate = 300 Hz is not a whole number of 1 ms steps'):
-        steps_per_publish(0.001, 300.0)
+        steps_per_record(0.001, 300.0, {'rate': 'publish_rate'})
+    with pytest.raises(ParameterError, match=r'publish_rate = 300 Hz is not a whole number of 1 ms steps'):
+        NodeConfig.from_parameters({'publish_rate': 300.0})
     with pytest.raises(ParameterError, match='expected a rate that divides'):
-        RunConfig(publish_rate=3000.0)
+        NodeConfig(Run(rate=3000.0, duration=0.0))
     with pytest.raises(ParameterError, match="clock_mode = 'warp'"):
-        RunConfig(clock_mode='warp')
+        NodeConfig(clock_mode='warp')
 
 
 def test_the_stepper_gives_the_offline_run_to_the_bit():
-    spec = RunSpec(duration=12.0)
+    spec = Run(duration=12.0)
     offline = simulate(spec)
-    st = Stepper(Params(), RunConfig())
+    st = Stepper(Params(), NodeConfig())
     states = []
     for k, M_e in enumerate(offline.torque):
         assert st.stamp_ns == offline.stamps_ns[k]
@@ -222,7 +225,7 @@ def test_the_stepper_gives_the_offline_run_to_the_bit():
 
 
 def test_a_parameter_change_is_validated_built_and_swapped_between_ticks():
-    st = Stepper(Params(), RunConfig(model='series', integrator='rk4', step=0.0005))
+    st = Stepper(Params(), Run(model='series', integrator='rk4', step=0.0005))
     x_before = st.x.copy()
     with pytest.raises(UnstableStepError, match=r"k_mesh = 1600000000.0 refused: .*largest stable step"):
         st.candidate({'k_mesh': 1.6e9})
@@ -238,19 +241,19 @@ def test_a_parameter_change_is_validated_built_and_swapped_between_ticks():
 
 
 def test_reset_returns_to_the_equilibrium_and_the_clock_runs_on():
-    st = Stepper(Params(), RunConfig(initial_torque=300.0))
+    st = Stepper(Params(), Run(initial_torque=300.0))
     x0 = st.x.copy()
     for _ in range(50):
         st.advance(825.0)
     assert not np.array_equal(st.x, x0)
     st.reset()
     assert np.array_equal(st.x, x0) and st.k == 50
-    assert np.array_equal(Stepper(Params(), RunConfig(start_at_rest=True)).x, np.zeros(12))
+    assert np.array_equal(Stepper(Params(), Run(start_at_rest=True)).x, np.zeros(12))
 
 
 def test_an_unstable_configuration_is_refused_at_start():
     with pytest.raises(UnstableStepError, match="'rk4' with step 0.001 s is unstable for the 'series'"):
-        Stepper(Params(), RunConfig(model='series', integrator='rk4', step=0.001))
+        Stepper(Params(), Run(model='series', integrator='rk4', step=0.001))
 
 
 # -- packets -------------------------------------------------------------------------------
@@ -284,7 +287,7 @@ def test_packets_are_the_bytes_rclpy_would_send():
 def test_integrator_step_and_the_compiled_loop_agree():
     # The node advances with Integrator.run (the compiled loop the offline run uses);
     # the per-step Python path gives the same to rounding.
-    st = Stepper(Params(), RunConfig())
+    st = Stepper(Params(), Run())
     integ = Integrator(st.model, 'exact', 0.001)
     x = st.x.copy()
     for _ in range(10):
@@ -310,6 +313,6 @@ def test_the_acceleration_has_no_direct_feedthrough_of_the_engine_torque(variant
     # Lockstep publishes x_k and a_k before the controller's command M_e_k arrives;
     # that is exact only because a_k does not depend on M_e_k (the engine drives
     # the flywheel, the acceleration is the wheel's).
-    st = Stepper(Params(), RunConfig(model=variant))
+    st = Stepper(Params(), Run(model=variant))
     assert st.model.D_a[0] == 0.0
     assert st.acceleration(150.0) == st.acceleration(825.0) == st.acceleration(-1e6)

@@ -13,7 +13,8 @@ from truck_drivetrain import sensitivity as sens
 from truck_drivetrain.cli import main as cli_main
 from truck_drivetrain.model import DrivetrainModel
 from truck_drivetrain.params import ParameterError, Params
-from truck_drivetrain.simulation import RunSpec, simulate
+from truck_drivetrain.run import Run
+from truck_drivetrain.simulation import simulate
 
 P = Params()
 DATA = Path(__file__).parent / 'data'
@@ -82,7 +83,7 @@ def test_equilibrium_derivative_is_k_inverse_of_load_change_minus_stiffness_chan
 
 def test_nominal_acceleration_is_the_simulators():
     a, S = sens.simulate_sensitivity([(P.as_dict(), 'c_s')])
-    ref = simulate(RunSpec()).acceleration
+    ref = simulate(Run()).acceleration
     assert np.max(np.abs(a[0] - ref)) <= 1e-9 * np.max(np.abs(ref))
 
 
@@ -112,14 +113,14 @@ def test_forward_sensitivity_equals_central_differences_on_the_paper_scenario():
 
 def test_forward_sensitivity_equals_central_differences_in_the_series_model():
     # the rolling truck: tanh rolling resistance (v_eps, f), the constrained equilibrium (c_s, r_d)
-    scenario = sens.Scenario(duration=10.24)
+    scenario = Run(model='series', duration=10.24)
     steps = {'c_s': 3e-4, 'r_d': 3e-4, 'f': 1e-2, 'v_eps': 1e-2}
     lanes, hs = [], {}
     for name, rel in steps.items():
         lanes.append((sens.variant_values(P, {name: nominal(name)}), name))
         hs[name], fd_lanes = fd_stencil_lanes(name, rel)
         lanes += fd_lanes
-    a, S = sens.simulate_sensitivity(lanes, 'series', scenario)
+    a, S = sens.simulate_sensitivity(lanes, scenario)
     for k, name in enumerate(steps):
         S_p = S[5 * k]
         err = np.max(np.abs(fd_derivative(a[5 * k + 1:5 * k + 5], hs[name]) - S_p)) / np.max(np.abs(S_p))
@@ -128,8 +129,8 @@ def test_forward_sensitivity_equals_central_differences_in_the_series_model():
 
 def test_c_u_sensitivity_is_the_chain_rule_through_c_o_and_c_t():
     # dc_u/dc_o = (c_u/c_o)^2 (eq 9): S_c_o = S_c_u (c_u/c_o)^2
-    r_u = sens.sensitivity('c_u', [P.c_u], scenario=sens.Scenario(duration=10.24))
-    r_o = sens.sensitivity('c_o', [P.c_o], scenario=sens.Scenario(duration=10.24))
+    r_u = sens.sensitivity('c_u', [P.c_u], run=Run(duration=10.24))
+    r_o = sens.sensitivity('c_o', [P.c_o], run=Run(duration=10.24))
     chain = r_u.sensitivity[0] * (P.c_u / P.c_o) ** 2
     assert np.max(np.abs(r_o.sensitivity[0] - chain)) <= 1e-9 * np.max(np.abs(chain))
 
@@ -139,9 +140,9 @@ def test_c_u_sensitivity_is_the_chain_rule_through_c_o_and_c_t():
     ('series', ['c34', 'c56', 'c78', 'c910', 'k34', 'k56', 'k78', 'k910']),  # paper-only tooth terms
 ])
 def test_parameter_without_a_path_to_the_acceleration_has_exactly_zero_sensitivity(variant, names):
-    scenario = sens.Scenario(duration=10.24)
+    scenario = Run(model=variant, duration=10.24)
     lanes = [(P.as_dict(), name) for name in names] + [(P.as_dict(), 'c_s')]
-    a, S = sens.simulate_sensitivity(lanes, variant, scenario)
+    a, S = sens.simulate_sensitivity(lanes, scenario)
     assert np.all(S[:-1] == 0.0)
     assert np.max(np.abs(S[-1])) > 0   # while one with a path has some
 
@@ -157,7 +158,7 @@ def test_units_of_the_sensitivity_are_what_table_2s_note_prints():
 
 
 def test_normalised_form_is_p_over_max_a_times_s():
-    r = sens.sensitivity('k34', [5000.0, 7000.0], scenario=sens.Scenario(duration=10.24))
+    r = sens.sensitivity('k34', [5000.0, 7000.0], run=Run(duration=10.24))
     amax = np.max(np.abs(r.acceleration), axis=1)
     assert np.allclose(r.normalised, r.values[:, None] / amax[:, None] * r.sensitivity, rtol=1e-15, atol=0)
     d = r.as_dict()
@@ -166,10 +167,10 @@ def test_normalised_form_is_p_over_max_a_times_s():
 
 
 def test_lane_results_do_not_depend_on_the_batch():
-    scenario = sens.Scenario(duration=5.12)
+    scenario = Run(duration=5.12)
     lanes = [(sens.variant_values(P, {'c2': v}), 'c2') for v in np.linspace(5e5, 9e5, 11)]
-    a_all, s_all = sens.simulate_sensitivity(lanes, scenario=scenario)
-    a_one, s_one = sens.simulate_sensitivity(lanes[3:4], scenario=scenario)
+    a_all, s_all = sens.simulate_sensitivity(lanes, run=scenario)
+    a_one, s_one = sens.simulate_sensitivity(lanes[3:4], run=scenario)
     assert np.array_equal(a_all[3], a_one[0]) and np.array_equal(s_all[3], s_one[0])
 
 
@@ -251,7 +252,7 @@ def test_cli_json_object_has_the_issues_keys(capsys):
         assert key in d
     assert d['parameter'] == 'k34' and d['values'] == [4200.0, 6300.0, 8400.0]   # Table 2's range
     assert len(d['max_abs_sensitivity']) == 3
-    direct = sens.sensitivity('k34', [4200.0, 6300.0, 8400.0], scenario=sens.Scenario(duration=10.24))
+    direct = sens.sensitivity('k34', [4200.0, 6300.0, 8400.0], run=Run(duration=10.24))
     assert d['max_abs_sensitivity'] == list(direct.max_abs_sensitivity)
     assert d['max'] == direct.max and d['at_value'] == direct.at_value
 

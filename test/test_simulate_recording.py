@@ -11,7 +11,8 @@ from geometry_msgs.msg import AccelStamped
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64
 
-from truck_drivetrain.simulation import RunSpec, simulate
+from truck_drivetrain.run import Run
+from truck_drivetrain.simulation import simulate
 
 TYPES = {'/drivetrain/joint_states': ('sensor_msgs/msg/JointState', JointState),
          '/vehicle/acceleration': ('geometry_msgs/msg/AccelStamped', AccelStamped),
@@ -61,7 +62,7 @@ def test_header_schemas_and_channels_are_rosbag2s(paper_bag):
 
 def test_counts_stamps_and_values_match_the_offline_model(paper_bag):
     _, _, msgs = read_all(paper_bag)
-    ref = simulate(RunSpec())
+    ref = simulate(Run())
     stamps = ref.stamps_ns
     for topic, (_, cls) in TYPES.items():
         rows = msgs[topic]

@@ -11,10 +11,11 @@ from truck_drivetrain import sensitivity as sens
 from truck_drivetrain.cli import main as cli_main
 from truck_drivetrain.model import DrivetrainModel
 from truck_drivetrain.params import ParameterError, Params
-from truck_drivetrain.simulation import RunSpec, simulate
+from truck_drivetrain.run import Run
+from truck_drivetrain.simulation import simulate
 
 P = Params()
-SHORT = sens.Scenario(duration=10.24)
+SHORT = Run(duration=10.24)
 
 
 # -- the design ---------------------------------------------------------------------------------------
@@ -86,16 +87,16 @@ def test_batched_modal_runs_equal_the_simulator_one_by_one():
     res = sweep.simulate_batch([sens.variant_values(P, {'c_s': c}) for c in values])
     assert res['modal'].all()
     for c, a in zip(values, res['a']):
-        ref = simulate(RunSpec(params=P.replace(c_s=c))).acceleration
+        ref = simulate(Run(), params=P.replace(c_s=c)).acceleration
         assert np.max(np.abs(a - ref)) <= 1e-9 * np.max(np.abs(ref))
 
 
 def test_the_rolling_series_truck_runs_the_dense_map_and_equals_the_simulator():
     values = [10000.0, 20000.0]
-    res = sweep.simulate_batch([sens.variant_values(P, {'c_s': c}) for c in values], 'series', SHORT)
+    res = sweep.simulate_batch([sens.variant_values(P, {'c_s': c}) for c in values], SHORT.replace(model='series'))
     assert not res['modal'].any()
     for c, a in zip(values, res['a']):
-        ref = simulate(RunSpec(params=P.replace(c_s=c), variant='series', duration=10.24)).acceleration
+        ref = simulate(Run(model='series', duration=10.24), params=P.replace(c_s=c)).acceleration
         assert np.max(np.abs(a - ref)) <= 1e-8 * np.max(np.abs(ref))
 
 
@@ -195,39 +196,39 @@ def test_modal_and_dense_maps_agree_on_random_trucks_and_a_mixed_batch_keeps_eac
     rng = np.random.default_rng(2)
     values = random_values(rng, 12)
     values['k_u'] = np.where(np.arange(12) == 5, 1e6, 0.0)      # variant 5 needs the dense map
-    fast = sweep.simulate_batch(values, scenario=SHORT)
-    ref = sweep.simulate_batch(values, scenario=SHORT, modal=False)
+    fast = sweep.simulate_batch(values, run=SHORT)
+    ref = sweep.simulate_batch(values, run=SHORT, modal=False)
     assert fast['modal'].tolist() == [i != 5 for i in range(12)] and not ref['modal'].any()
     for a, b in zip(fast['a'], ref['a']):
         assert np.max(np.abs(a - b)) <= 1e-9 * np.max(np.abs(b))
     assert np.array_equal(fast['a'][5], ref['a'][5])
     # the summaries of a mixed batch go to the right rows
-    out = sweep.run_batch({k: v for k, v in values.items() if np.ndim(v)}, scenario=SHORT)
+    out = sweep.run_batch({k: v for k, v in values.items() if np.ndim(v)}, run=SHORT)
     assert out['modal'].tolist() == fast['modal'].tolist()
     assert np.array_equal(out['peak_abs_a_mps2'], np.max(np.abs(fast['a']), axis=1))
 
 
 def test_a_torque_that_changes_every_step_from_t0_runs_exactly():
     # a ramp from t = 0: the first step's torque is not M_e(0), and M_e changes every step
-    from truck_drivetrain.profiles import from_knots
+    from truck_drivetrain.manoeuvres import from_knots
     prof = from_knots([0.0, 2.0, 3.0, 6.0, 10.24], [200.0, 700.0, 700.0, 250.0, 300.0])
-    scen = sens.Scenario(profile=prof, duration=10.24)
-    res = sweep.simulate_batch([sens.variant_values(P, {'k34': k}) for k in (3000.0, 9000.0)], scenario=scen)
+    scen = Run(manoeuvre=prof, duration=10.24)
+    res = sweep.simulate_batch([sens.variant_values(P, {'k34': k}) for k in (3000.0, 9000.0)], run=scen)
     assert res['modal'].all()
     for k, a in zip((3000.0, 9000.0), res['a']):
-        ref = simulate(RunSpec(params=P.replace(k34=k), profile=prof, duration=10.24)).acceleration
+        ref = simulate(Run(manoeuvre=prof, duration=10.24), params=P.replace(k34=k)).acceleration
         assert np.max(np.abs(a - ref)) <= 1e-9 * np.max(np.abs(ref))
 
 
 def test_a_variant_gives_the_same_bits_in_any_lane_of_any_chunk():
     rng = np.random.default_rng(3)
     values = random_values(rng, 3)
-    alone = sweep.simulate_batch(values, scenario=SHORT)['a']
+    alone = sweep.simulate_batch(values, run=SHORT)['a']
     for shift in (1, 61, 64, 100):
         filler = random_values(rng, shift)
         mixed = {k: np.concatenate([np.broadcast_to(filler[k], (shift,)), np.broadcast_to(values[k], (3,))])
                  for k in values}
-        assert np.array_equal(sweep.simulate_batch(mixed, scenario=SHORT)['a'][shift:], alone), shift
+        assert np.array_equal(sweep.simulate_batch(mixed, run=SHORT)['a'][shift:], alone), shift
 
 
 def test_comfort_hook_equals_the_comfort_module_record_by_record():
@@ -252,13 +253,13 @@ def test_comfort_hook_equals_the_comfort_module_record_by_record():
 ])
 def test_bad_columns_name_the_variant_and_the_value(columns, fragment):
     with pytest.raises(ParameterError) as exc:
-        sweep.run_batch({k: np.array(v) for k, v in columns.items()}, scenario=SHORT)
+        sweep.run_batch({k: np.array(v) for k, v in columns.items()}, run=SHORT)
     assert fragment in str(exc.value)
 
 
 def test_summary_modes_are_the_models_modes():
     cols = {'c_s': np.array([10000.0, 14300.0]), 'I_z': np.array([3.73, 5.0])}
-    out = sweep.run_batch(cols, scenario=SHORT)
+    out = sweep.run_batch(cols, run=SHORT)
     for i in range(2):
         m = DrivetrainModel(P.replace(c_s=cols['c_s'][i], I_z=cols['I_z'][i]))
         modes = [md for md in m.modes() if md.kind == 'oscillatory']
@@ -272,24 +273,24 @@ def test_summary_modes_are_the_models_modes():
 
 def test_summary_signals_equal_their_definitions_and_the_comfort_module():
     cols = {'k34': np.array([3000.0, 9000.0])}
-    out = sweep.run_batch(cols, scenario=SHORT, sensitivity=['c_s', 'c_u'])
+    out = sweep.run_batch(cols, run=SHORT, sensitivity=['c_s', 'c_u'])
     for i, k in enumerate(cols['k34']):
-        a = simulate(RunSpec(params=P.replace(k34=k), duration=10.24)).acceleration
+        a = simulate(Run(duration=10.24), params=P.replace(k34=k)).acceleration
         assert out['peak_abs_a_mps2'][i] == pytest.approx(np.max(np.abs(a)), rel=1e-9)
         assert out['rms_a_mps2'][i] == pytest.approx(np.sqrt(np.mean(a * a)), rel=1e-9)
         m = comfort.metrics(np.arange(len(a)) / 100.0, a)
         for col, key in (('a_w_mps2', 'a_w'), ('vdv_mps175', 'vdv'), ('mtvv_mps2', 'mtvv')):
             assert out[col][i] == pytest.approx(m[key], rel=1e-9)
         for p in ('c_s', 'c_u'):
-            r = sens.sensitivity(p, [P.c_u if p == 'c_u' else P.c_s], params=P.replace(k34=k), scenario=SHORT)
+            r = sens.sensitivity(p, [P.c_u if p == 'c_u' else P.c_s], params=P.replace(k34=k), run=SHORT)
             assert out[f'max_abs_S_{p}'][i] == pytest.approx(r.max_abs_sensitivity[0], rel=1e-12)
             assert out[f'max_abs_S_{p}_normalised'][i] == pytest.approx(r.max_abs_normalised[0], rel=1e-12)
 
 
 def test_results_do_not_depend_on_the_batch_size():
     cols = sweep.design(ranges=[('c_s', 1e4, 2e4), ('c2', 4e5, 9e5)], n_random=40, seed=11)
-    a = sweep.run_sweep(cols, scenario=SHORT, batch_size=40)
-    b = sweep.run_sweep(cols, scenario=SHORT, batch_size=7)
+    a = sweep.run_sweep(cols, run=SHORT, batch_size=40)
+    b = sweep.run_sweep(cols, run=SHORT, batch_size=7)
     assert list(a) == list(b)
     for k in a:
         assert np.array_equal(a[k], b[k]), k
@@ -297,8 +298,8 @@ def test_results_do_not_depend_on_the_batch_size():
 
 def test_results_do_not_depend_on_the_number_of_threads():
     cols = sweep.design(ranges=[('c_s', 1e4, 2e4), ('k_u', 0.0, 1e6)], n_random=60, seed=12)  # modal and dense
-    a = sweep.run_sweep(cols, scenario=SHORT, batch_size=60)
-    b = sweep.run_sweep(cols, scenario=SHORT, batch_size=9, threads=2)
+    a = sweep.run_sweep(cols, run=SHORT, batch_size=60)
+    b = sweep.run_sweep(cols, run=SHORT, batch_size=9, threads=2)
     assert 0 < a['modal'].sum() < 60
     for k in a:
         assert np.array_equal(a[k], b[k]), k
@@ -323,7 +324,7 @@ def test_a_thousand_variants_on_a_two_worker_local_cluster_equal_the_in_process_
 
 def test_csv_and_parquet_hold_the_table_and_its_units(tmp_path):
     cols = {'c_s': np.array([12000.0, 16000.0])}
-    table = sweep.run_sweep(cols, scenario=SHORT, sensitivity=['k34'])
+    table = sweep.run_sweep(cols, run=SHORT, sensitivity=['k34'])
     sweep.write_results(table, tmp_path / 'r.csv')
     with (tmp_path / 'r.csv').open() as fh:
         rows = list(csv.DictReader(fh))

@@ -48,8 +48,8 @@ def _bad_input_types():
     except ImportError:
         pass
     try:
-        from .profiles import ProfileError
-        types.append(ProfileError)
+        from .manoeuvres import ManoeuvreError
+        types.append(ManoeuvreError)
     except ImportError:
         pass
     return tuple(types)

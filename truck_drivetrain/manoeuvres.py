@@ -1,8 +1,8 @@
-"""Named engine-torque manoeuvres M_e(t) (N·m, t in s) for the torque_profile node and offline runs.
+"""Engine-torque manoeuvres M_e(t) (N·m, t in s): the one torque input of every run.
 
-Built on :mod:`truck_drivetrain.profiles` (piecewise-linear knots) where a
-manoeuvre is made of steps and ramps, and analytic or generated signals for
-the rest:
+The same :class:`Manoeuvre` drives an offline run (:func:`truck_drivetrain.simulation.simulate`,
+``truck-drivetrain simulate --profile/--manoeuvre``), a sensitivity study, a sweep and the
+``torque_profile`` node:
 
 ==============  ==============================================================
 ``paper``       the paper's Fig 6 pulse: low, high at t_on, low again at t_off
@@ -15,28 +15,34 @@ the rest:
 ``random``      offset + Gaussian noise band-limited to [f0, f1] with r.m.s.
                 ``amplitude``, seeded, for identification (from t_on, for
                 ``sweep_time`` s)
-``csv``         a ``time_s,torque_nm`` file (:func:`profiles.from_csv`)
+``csv``         a ``time_s,torque_nm`` file (:func:`from_csv`)
 ==============  ==============================================================
+
+Steps, ramps and CSV files are piecewise linear through knots ``(t_k, M_k)``
+(:func:`from_knots`): two knots at the same time make a step; before the
+first knot the first value holds, after the last the last value.
 
 A :class:`Manoeuvre` is vectorised (``m(t)``), knows when it ends, the
 highest frequency it is made of (for a chirp or random signal) and its jump
-times; :meth:`Manoeuvre.check_rate` refuses a publish rate whose Nyquist
-frequency lies below that content. ``loop=True`` repeats it with period
-``end_time``.
+times (:attr:`Manoeuvre.breakpoints`, which adaptive Kutta-Merson must not
+step across); :meth:`Manoeuvre.check_rate` refuses a publish rate whose
+Nyquist frequency lies below that content. ``loop=True`` repeats it with
+period ``end_time``. :meth:`Manoeuvre.held` is what a node run applies: the
+value at each publish instant, held for one period.
 """
 from __future__ import annotations
 
+import csv
 import math
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
-from . import profiles
-from .profiles import Profile, ProfileError
-
-__all__ = ['MANOEUVRES', 'Manoeuvre', 'ManoeuvreError', 'build', 'paper', 'tip_in', 'tip_out',
-           'tip_in_out', 'ramp', 'chirp', 'band_limited_random', 'from_csv', 'DEFAULTS']
+__all__ = ['MANOEUVRES', 'Manoeuvre', 'ManoeuvreError', 'build', 'from_knots', 'step', 'paper',
+           'tip_in', 'tip_out', 'tip_in_out', 'ramp', 'chirp', 'band_limited_random', 'from_csv',
+           'DEFAULTS']
 
 MANOEUVRES = ('paper', 'tip_in', 'tip_out', 'tip_in_out', 'ramp', 'chirp', 'random', 'csv')
 
@@ -57,8 +63,8 @@ DEFAULTS = {
 }
 
 
-class ManoeuvreError(ProfileError):
-    """A manoeuvre that cannot be built or published; the message says why."""
+class ManoeuvreError(ValueError):
+    """A manoeuvre that cannot be built, run or published; the message says why."""
 
 
 @dataclass(frozen=True)
@@ -68,13 +74,17 @@ class Manoeuvre:
     Attributes
     ----------
     name : str
+        What it is called in errors and run descriptions (a CSV: its path).
+    signal : callable
+        M_e of an array of times (s) over one period, N·m.
     end_time : float
         Time after which the value no longer changes (the loop period), s.
     max_frequency_hz : float
         The highest frequency the signal is made of (0 for steps, ramps and
         CSV files, which are not band-limited by construction), Hz.
     breakpoints : tuple of float
-        Times of jumps, s (an adaptive integrator must not step across them).
+        Times of jumps within one period, s (an adaptive integrator must not
+        step across them; :meth:`jumps` lists them over a whole run).
     loop : bool
         Repeat with period ``end_time``.
     """
@@ -94,14 +104,25 @@ class Manoeuvre:
         return out if out.ndim else float(out)
 
     def looped(self, loop: bool = True) -> 'Manoeuvre':
-        """The same manoeuvre, repeated (or not) with period ``end_time``."""
+        """The same manoeuvre, repeated (``loop`` True) or not with period ``end_time``."""
         if loop and not self.end_time > 0:
             raise ManoeuvreError(f'{self.name}: cannot loop a manoeuvre of length {self.end_time} s')
         return Manoeuvre(self.name, self.signal, self.end_time, self.max_frequency_hz,
                          self.breakpoints, loop)
 
+    def jumps(self, until: float) -> tuple[float, ...]:
+        """Every jump time t < ``until`` (s) of the run, loop repeats and loop seams included."""
+        if not self.loop:
+            return tuple(b for b in self.breakpoints if b < until)
+        T = self.end_time
+        seam = () if float(self.signal(np.asarray(T))) == float(self.signal(np.asarray(0.0))) else (0.0,)
+        out = []
+        for r in range(int(math.ceil(until / T)) + 1):
+            out += [r * T + b for b in self.breakpoints + (seam if r else ())]
+        return tuple(sorted(b for b in set(out) if 0 < b < until))
+
     def check_rate(self, rate: float) -> None:
-        """Refuse a publish rate (Hz) whose Nyquist frequency is not above the content."""
+        """Refuse a publish ``rate`` (Hz) whose Nyquist frequency is not above the content."""
         if not (isinstance(rate, (int, float)) and math.isfinite(rate) and rate > 0):
             raise ManoeuvreError(f'publish rate = {rate!r} Hz; expected a positive number')
         if self.max_frequency_hz >= 0.5 * rate:
@@ -110,8 +131,37 @@ class Manoeuvre:
                 f'frequency {0.5 * rate:g} Hz of the {rate:g} Hz publish rate; expected f1 < '
                 f'{0.5 * rate:g} Hz or a rate above {2 * self.max_frequency_hz:g} Hz')
 
+    def held(self, rate: float) -> 'Manoeuvre':
+        """What a node run applies: M_e(t_k) at each publish instant t_k, held for 1/``rate`` s.
+
+        t_k is the node's stamp of tick k (integer ns, ``round(k·10⁹/rate)``)
+        in seconds, the time the ``torque_profile`` node evaluates the
+        manoeuvre at in lockstep; so an offline run on ``m.held(rate)`` is
+        the node run on ``m`` to the bit. The holds jump at every t_k
+        (breakpoints) up to the end of the manoeuvre.
+        """
+        if not (isinstance(rate, (int, float)) and math.isfinite(rate) and rate > 0):
+            raise ManoeuvreError(f'hold rate = {rate!r} Hz; expected a positive number')
+        if self.loop:
+            raise ManoeuvreError(f'{self.name}: hold the manoeuvre before looping it, not after')
+        inner, period_ns = self, 1e9 / rate
+
+        def signal(t):
+            # a time within a millionth of a period of an instant belongs to it (binary fractions)
+            k = np.floor(np.asarray(t, dtype=float) * rate + 1e-6)
+            return inner(np.round(np.maximum(k, 0.0) * period_ns) / 1e9)
+
+        n = int(math.ceil(self.end_time * rate - 1e-6))
+        ends = [int(round(k * period_ns)) / 1e9 for k in range(1, n + 1)]
+        return Manoeuvre(f'{self.name} held at {rate:g} Hz', signal, ends[-1] if ends else 0.0,
+                         self.max_frequency_hz, tuple(ends))
+
     def per_step(self, dt: float, n_steps: int) -> np.ndarray:
-        """M_e at k·dt for k < n_steps, N·m (a jump at t takes effect in the step starting at t)."""
+        """M_e at k·dt for k < ``n_steps``, N·m, ``dt`` in s (a jump at t acts from the step at t).
+
+        Times are nudged by a millionth of a step so that a jump at 5 s takes
+        effect in the step that starts at 5 s despite binary fractions.
+        """
         return self(np.arange(n_steps) * dt + dt * 1e-6)
 
 
@@ -126,8 +176,55 @@ def _finite(name: str, value, unit: str, *, positive=False, nonneg=False) -> flo
     return float(value)
 
 
-def _from_profile(name: str, prof: Profile, max_frequency_hz: float = 0.0) -> Manoeuvre:
-    return Manoeuvre(name, prof, prof.end_time, max_frequency_hz, prof.breakpoints)
+class _Knots:
+    """Piecewise-linear M_e through knots (times s, torques N·m); a repeated time is a step."""
+
+    def __init__(self, times: np.ndarray, torques: np.ndarray):
+        self.times, self.torques = times, torques
+
+    def __call__(self, t):
+        tk, mk = self.times, self.torques
+        # Index of the last knot at or before t: a step (repeated time) takes its later value.
+        i = np.searchsorted(tk, t, side='right') - 1
+        i_lo = np.clip(i, 0, len(tk) - 1)
+        i_hi = np.clip(i + 1, 0, len(tk) - 1)
+        t0, t1 = tk[i_lo], tk[i_hi]
+        span = np.where(t1 > t0, t1 - t0, 1.0)
+        w = np.where((i >= 0) & (i + 1 < len(tk)) & (t1 > t0), (t - t0) / span, 0.0)
+        out = mk[i_lo] + w * (mk[i_hi] - mk[i_lo])
+        return np.where(i < 0, mk[0], out)
+
+
+def from_knots(times, torques, name: str = 'profile') -> Manoeuvre:
+    """A piecewise-linear manoeuvre through knots ``times`` (s) and ``torques`` (N·m).
+
+    ``name`` labels it in errors. Checked: finite, same length, time
+    non-decreasing (a repeated time is a step, listed in ``breakpoints``).
+    """
+    t = np.asarray(times, dtype=float).ravel()
+    m = np.asarray(torques, dtype=float).ravel()
+    if t.size == 0 or t.size != m.size:
+        raise ManoeuvreError(f'{name}: need the same number (>= 1) of times and torques, '
+                             f'got {t.size} and {m.size}')
+    bad = np.flatnonzero(~np.isfinite(t) | ~np.isfinite(m))
+    if bad.size:
+        k = int(bad[0])
+        raise ManoeuvreError(f'{name}: row {k + 1} has a non-finite value (time {t[k]}, torque {m[k]}); '
+                             'expected finite numbers')
+    dec = np.flatnonzero(np.diff(t) < 0)
+    if dec.size:
+        k = int(dec[0])
+        raise ManoeuvreError(f'{name}: time decreases at row {k + 2} ({t[k]} s then {t[k + 1]} s); '
+                             'expected non-decreasing times (repeat a time for a step)')
+    jumps = tuple(float(x) for x in t[1:][np.diff(t) == 0])
+    return Manoeuvre(name, _Knots(t, m), float(t[-1]), 0.0, jumps)
+
+
+def step(t0: float, before: float, after: float, name: str = 'step') -> Manoeuvre:
+    """A torque step at ``t0`` (s) from ``before`` to ``after`` (N·m), called ``name``."""
+    t0 = _finite('t_on' if name != 'step' else 't0', t0, 's', nonneg=True)
+    before, after = _finite('before', before, 'N·m'), _finite('after', after, 'N·m')
+    return from_knots([0.0, t0, t0], [before, before, after], name)
 
 
 def paper(low: float = 150.0, high: float = 825.0, t_on: float = 5.0, t_off: float = 8.0) -> Manoeuvre:
@@ -145,22 +242,17 @@ def tip_in_out(t_on: float = 5.0, t_off: float = 8.0, low: float = 150.0, high: 
     low, high = _finite('low', low, 'N·m'), _finite('high', high, 'N·m')
     if not t_off > t_on:
         raise ManoeuvreError(f'{name}: t_off = {t_off} s must come after t_on = {t_on} s')
-    return _from_profile(name, profiles.from_knots([0.0, t_on, t_on, t_off, t_off],
-                                                   [low, low, high, high, low], name))
+    return from_knots([0.0, t_on, t_on, t_off, t_off], [low, low, high, high, low], name)
 
 
 def tip_in(t_on: float = 5.0, low: float = 150.0, high: float = 825.0) -> Manoeuvre:
     """A step from ``low`` to ``high`` (N·m) at t_on (s)."""
-    t_on = _finite('t_on', t_on, 's', nonneg=True)
-    return _from_profile('tip_in', profiles.from_knots(
-        [0.0, t_on, t_on], [_finite('low', low, 'N·m'), low, _finite('high', high, 'N·m')], 'tip_in'))
+    return step(t_on, _finite('low', low, 'N·m'), _finite('high', high, 'N·m'), 'tip_in')
 
 
 def tip_out(t_on: float = 5.0, high: float = 825.0, low: float = 150.0) -> Manoeuvre:
     """A step from ``high`` down to ``low`` (N·m) at t_on (s)."""
-    t_on = _finite('t_on', t_on, 's', nonneg=True)
-    return _from_profile('tip_out', profiles.from_knots(
-        [0.0, t_on, t_on], [_finite('high', high, 'N·m'), high, _finite('low', low, 'N·m')], 'tip_out'))
+    return step(t_on, _finite('high', high, 'N·m'), _finite('low', low, 'N·m'), 'tip_out')
 
 
 def ramp(t_on: float = 5.0, low: float = 150.0, high: float = 825.0,
@@ -169,8 +261,7 @@ def ramp(t_on: float = 5.0, low: float = 150.0, high: float = 825.0,
     t_on = _finite('t_on', t_on, 's', nonneg=True)
     rate = _finite('ramp_rate', ramp_rate, 'N·m/s', positive=True)
     low, high = _finite('low', low, 'N·m'), _finite('high', high, 'N·m')
-    prof = profiles.from_knots([0.0, t_on, t_on + abs(high - low) / rate], [low, low, high], 'ramp')
-    return _from_profile('ramp', prof)
+    return from_knots([0.0, t_on, t_on + abs(high - low) / rate], [low, low, high], 'ramp')
 
 
 def chirp(f0: float = 0.1, f1: float = 20.0, amplitude: float = 100.0, offset: float = 400.0,
@@ -245,14 +336,46 @@ def band_limited_random(f0: float = 0.1, f1: float = 20.0, amplitude: float = 10
     return Manoeuvre('random', signal, t_on + T, f1)
 
 
-def from_csv(path) -> Manoeuvre:
-    """The ``time_s,torque_nm`` CSV at ``path`` (header required; time non-decreasing) as a manoeuvre."""
+def from_csv(path: str | Path) -> Manoeuvre:
+    """The ``time_s,torque_nm`` CSV at ``path`` (header line required), checked row by row.
+
+    Piecewise linear through its rows (a repeated time is a step); named by its path.
+    """
+    path = Path(path)
     try:
-        return _from_profile('csv', profiles.from_csv(path))
-    except ManoeuvreError:
-        raise
-    except ProfileError as exc:
-        raise ManoeuvreError(str(exc)) from None
+        fh = path.open(newline='')
+    except FileNotFoundError:
+        raise ManoeuvreError(f'torque profile {path} not found') from None
+    except OSError as exc:
+        raise ManoeuvreError(f'cannot read torque profile {path}: {exc.strerror}') from None
+    times, torques = [], []
+    with fh:
+        reader = csv.reader(fh)
+        header = next(reader, None)
+        if header is None:
+            raise ManoeuvreError(f'{path}: empty file; expected a header "time_s,torque_nm" and rows')
+        cols = [h.strip() for h in header]
+        if cols[:2] != ['time_s', 'torque_nm']:
+            raise ManoeuvreError(f'{path}: header is {",".join(cols)!r}; expected "time_s,torque_nm"')
+        for lineno, row in enumerate(reader, start=2):
+            if not row or all(not c.strip() for c in row):
+                continue
+            if len(row) < 2:
+                raise ManoeuvreError(f'{path}, line {lineno}: expected 2 columns, got {len(row)}')
+            try:
+                t, m = float(row[0]), float(row[1])
+            except ValueError:
+                raise ManoeuvreError(f'{path}, line {lineno}: {",".join(row)!r} is not two numbers') from None
+            if not (math.isfinite(t) and math.isfinite(m)):
+                raise ManoeuvreError(f'{path}, line {lineno}: non-finite value {",".join(row)!r}')
+            if times and t < times[-1]:
+                raise ManoeuvreError(f'{path}, line {lineno}: time {t} s is before the previous '
+                                     f'{times[-1]} s; expected non-decreasing times')
+            times.append(t)
+            torques.append(m)
+    if not times:
+        raise ManoeuvreError(f'{path}: no data rows; expected "time_s,torque_nm" rows')
+    return from_knots(times, torques, str(path))
 
 
 def build(name: str, **settings) -> Manoeuvre:

@@ -51,11 +51,11 @@ import numpy as np
 import scipy.linalg
 
 from .integrators import _njit
-from .model import JOINTS, VARIANTS, second_order_matrices
+from .model import JOINTS, second_order_matrices
 from .params import PARAM_SPECS, SPEC_BY_NAME, ParameterError, Params, validate_value
-from .profiles import Profile, from_csv, paper_pulse
+from .run import Run
 
-__all__ = ['Scenario', 'StateSpace', 'SensitivityResult', 'Table2Row', 'TABLE2', 'TABLE2_COLUMNS', 'COMPLEX_STEP',
+__all__ = ['StateSpace', 'SensitivityResult', 'Table2Row', 'TABLE2', 'TABLE2_COLUMNS', 'COMPLEX_STEP',
            'known_parameters', 'parameter_unit', 'sensitivity_unit', 'variant_values',
            'check_value', 'parameter_grid', 'default_range', 'state_space', 'resistance_coefficients',
            'equilibrium_state', 'simulate_sensitivity', 'single_threaded_blas', 'sensitivity', 'table2', 'table2_grid',
@@ -199,103 +199,17 @@ def default_range(name: str, params: Params) -> tuple[float, float]:
     return lo, hi
 
 
-# ----------------------------------------------------------------------------------------------
-# The scenario
-# ----------------------------------------------------------------------------------------------
+def _run_for(run: Run | None, by: str) -> Run:
+    """``run`` (default: the paper's, Run()), refused unless it is what sensitivities compute along.
 
-@dataclass(frozen=True)
-class Scenario:
-    """The run along which sensitivities and sweep outputs are computed (SI units).
-
-    Parameters
-    ----------
-    profile : Profile or None
-        Engine torque M_e(t), N·m. ``None``: the paper's pulse (Fig 6) built
-        from each variant's own M_emin and M_emax (150 -> 825 N·m at 5 s,
-        back at 8 s with Table 1), so that M_emin and M_emax are parameters
-        like any other.
-    duration : float
-        Simulated time, s (default 40.96: the paper's 4096 points at 0.01 s).
-    step : float
-        Integrator step h, s (exact zero-order hold).
-    rate : float
-        Output rate, Hz; 1/(rate·step) must be a whole number.
-
-    The run starts in the static equilibrium under M_e(0).
+    The run's manoeuvre (default the paper's pulse at each variant's own
+    M_emin and M_emax, so that those are parameters like any other) from
+    the static equilibrium under M_e(0), exact zero-order hold.
     """
-
-    profile: Profile | None = None
-    duration: float = 40.96
-    step: float = 0.001
-    rate: float = 100.0
-    name: str = 'paper'
-
-    def __post_init__(self):
-        from .simulation import steps_per_record
-        try:
-            steps_per_record(self.step, self.rate)
-        except ValueError as exc:
-            raise ParameterError(str(exc)) from None
-        if not (isinstance(self.duration, (int, float)) and math.isfinite(self.duration) and self.duration > 0):
-            raise ParameterError(f'duration = {self.duration!r} s; expected a positive number of seconds')
-        n = self.duration * self.rate
-        if abs(n - round(n)) > 1e-6 or round(n) < 1:
-            raise ParameterError(f'duration {self.duration:g} s is not a whole number of records at '
-                                 f'{self.rate:g} Hz')
-
-    @classmethod
-    def from_name(cls, name: str, **kwargs) -> 'Scenario':
-        """'paper' or the path of a ``time_s,torque_nm`` CSV file."""
-        if name == 'paper':
-            return cls(None, name='paper', **kwargs)
-        return cls(from_csv(name), name=str(name), **kwargs)
-
-    @property
-    def steps_per_record(self) -> int:
-        return int(round(1.0 / (self.step * self.rate)))
-
-    @property
-    def n_records(self) -> int:
-        return int(round(self.duration * self.rate))
-
-    @property
-    def n_steps(self) -> int:
-        return self.n_records * self.steps_per_record
-
-    @property
-    def t(self) -> np.ndarray:
-        """Output instants, s."""
-        return np.arange(self.n_records) / self.rate
-
-    def torque_basis(self) -> tuple[np.ndarray, np.ndarray]:
-        """M_e per step as a combination of fixed shapes: M_e,k = Σ_b c_b·G[b, k].
-
-        Returns ``G`` (n_basis, n_steps) and ``G0`` (n_basis,), the shapes at
-        t = 0 for the starting equilibrium. The paper pulse is
-        M_emin·(low shape) + M_emax·(high shape), exactly (shapes of 0 and 1),
-        so its coefficients are the parameters M_emin, M_emax; a CSV profile
-        is one shape with coefficient 1.
-        """
-        n, h = self.n_steps, self.step
-        if self.profile is None:
-            low, high = paper_pulse(1.0, 0.0), paper_pulse(0.0, 1.0)
-            G = np.vstack([low.per_step(h, n), high.per_step(h, n)])
-            G0 = np.array([float(low(0.0)), float(high(0.0))])
-        else:
-            G = self.profile.per_step(h, n)[None, :]
-            G0 = np.array([float(self.profile(0.0))])
-        return np.ascontiguousarray(G), G0
-
-    def torque_coefficients(self, values: Mapping[str, float]) -> np.ndarray:
-        """The c_b of :meth:`torque_basis` for one parameter set (complex-safe)."""
-        if self.profile is None:
-            return np.array([values['M_emin'], values['M_emax']])
-        return np.array([1.0])
-
-    def torque(self, values: Mapping[str, float]) -> np.ndarray:
-        """M_e at the output instants, N·m, for one parameter set."""
-        G, _ = self.torque_basis()
-        return self.torque_coefficients(values) @ G[:, ::self.steps_per_record]
+    run = Run() if run is None else run
+    if not isinstance(run, Run):
+        raise ParameterError(f'run = {run!r}; expected a truck_drivetrain.run.Run')
+    return run.exact_from_equilibrium(by)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -513,7 +427,7 @@ def _lanes_last(stack: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(np.moveaxis(np.asarray(stack), 0, -1))
 
 
-def _lane_arrays(lanes, variant: str, scenario: Scenario, G0: np.ndarray) -> tuple:
+def _lane_arrays(lanes, variant: str, scenario: Run, G0: np.ndarray) -> tuple:
     """Every per-lane input of :func:`_run_sensitivity` up to ``x0, s0``, then ``tc, dtc``; lanes last."""
     h = scenario.step
     fields = ('A', 'B', 'C_a', 'D_a', 'M', 'C', 'K', 'F')
@@ -572,17 +486,18 @@ def _lane_arrays(lanes, variant: str, scenario: Scenario, G0: np.ndarray) -> tup
             _lanes_last(x0s), _lanes_last(s0s)), (_lanes_last(tcs), _lanes_last(dtcs))
 
 
-def simulate_sensitivity(lanes: Sequence[tuple[Mapping[str, float], str | None]], variant: str = 'paper',
-                         scenario: Scenario | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """a(t) and S_p(t) for many (parameter set, parameter) lanes, at the scenario's output instants.
+def simulate_sensitivity(lanes: Sequence[tuple[Mapping[str, float], str | None]],
+                         run: Run | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """a(t) and S_p(t) for many (parameter set, parameter) lanes, at the run's record instants.
 
     Parameters
     ----------
     lanes : sequence of (values, name)
         ``values``: a full parameter dict (see :func:`variant_values`);
         ``name``: the parameter to differentiate by, or None (S = 0).
-    variant : {'paper', 'series'}
-    scenario : Scenario, default the paper's
+    run : Run, default the paper's (``Run()``)
+        Model variant (``run.model``), manoeuvre, duration, step and rate;
+        exact zero-order hold from the equilibrium (anything else is refused).
 
     Returns
     -------
@@ -591,9 +506,8 @@ def simulate_sensitivity(lanes: Sequence[tuple[Mapping[str, float], str | None]]
     S : ndarray (len(lanes), n_records)
         ∂a/∂p, (m/s²) per unit of each lane's parameter (:func:`sensitivity_unit`).
     """
-    if variant not in VARIANTS:
-        raise ParameterError(f"model = '{variant}'; expected one of {', '.join(VARIANTS)}")
-    scenario = scenario or Scenario()
+    scenario = _run_for(run, 'a sensitivity')
+    variant = scenario.model
     lanes = list(lanes)
     if not lanes:
         raise ParameterError('no parameter sets to run; expected at least one')
@@ -711,16 +625,17 @@ class SensitivityResult:
         }
 
 
-def sensitivity(name: str, values, *, params: Params | None = None, variant: str = 'paper',
-                scenario: Scenario | None = None) -> SensitivityResult:
-    """S_p(t) = ∂a/∂p of parameter ``name`` at each of ``values`` (SI), along ``scenario``.
+def sensitivity(name: str, values, *, params: Params | None = None,
+                run: Run | None = None) -> SensitivityResult:
+    """S_p(t) = ∂a/∂p of parameter ``name`` at each of ``values`` (SI), along ``run``.
 
     Every other parameter keeps its value in ``params`` (default Table 1);
-    ``variant`` is the model, ``scenario`` the run (default the paper's).
+    ``run`` is the model variant, manoeuvre, duration, step and rate
+    (default the paper's, ``Run()``).
 
     Examples
     --------
-    >>> r = sensitivity('c2', [693000.0], scenario=Scenario(duration=10.0))
+    >>> r = sensitivity('c2', [693000.0], run=Run(duration=10.0))
     >>> r.sensitivity_unit
     'rad/(N·s²)'
     """
@@ -728,11 +643,11 @@ def sensitivity(name: str, values, *, params: Params | None = None, variant: str
     _check_name(name)
     values = np.atleast_1d(np.asarray(values, dtype=float))
     lanes = [(variant_values(params, {name: float(v)}), name) for v in values]
-    scenario = scenario or Scenario()
-    a, S = simulate_sensitivity(lanes, variant, scenario)
-    torque = np.array([scenario.torque(v) for v, _ in lanes])
-    return SensitivityResult(name, parameter_unit(name), sensitivity_unit(name), values, scenario.t,
-                             torque, a, S, variant, scenario.name)
+    run = _run_for(run, 'a sensitivity')
+    a, S = simulate_sensitivity(lanes, run)
+    torque = np.array([run.torque(v) for v, _ in lanes])
+    return SensitivityResult(name, parameter_unit(name), sensitivity_unit(name), values, run.t,
+                             torque, a, S, run.model, run.name)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -784,30 +699,31 @@ def table2_grid(row: Table2Row, points: int = 21) -> np.ndarray:
     return parameter_grid(row.name, float(row.minimum), float(row.maximum), points)
 
 
-def table2(points: int = 21, *, params: Params | None = None, variant: str = 'paper',
-           scenario: Scenario | None = None, rows: Sequence[Table2Row] = TABLE2) -> list[dict]:
+def table2(points: int = 21, *, params: Params | None = None, run: Run | None = None,
+           rows: Sequence[Table2Row] = TABLE2) -> list[dict]:
     """Recompute Table 2: for each row, max_t |S_p| over its printed range and where it peaks.
 
     All rows run as one batch (13 x ``points`` lanes, plus each row's
     starting value), with every other parameter as in ``params`` (default
-    Table 1), the model ``variant`` along ``scenario`` (default the paper's).
+    Table 1), along ``run`` (model variant, manoeuvre, duration, step, rate;
+    default the paper's, ``Run()``); ``rows`` are the Table 2 rows to compute.
     Returns one dict per row with the keys of :data:`TABLE2_COLUMNS` (SI;
     normalised values dimensionless).
     """
     params = params or Params()
-    scenario = scenario or Scenario()
+    run = _run_for(run, 'Table 2')
     grids = [table2_grid(row, points) for row in rows]
     lanes = []
     for row, grid in zip(rows, grids):
         lanes += [(variant_values(params, {row.name: float(v)}), row.name) for v in grid]
         lanes.append((variant_values(params, {row.name: float(row.starting)}), row.name))
-    a, S = simulate_sensitivity(lanes, variant, scenario)
+    a, S = simulate_sensitivity(lanes, run)
     out, k = [], 0
     for row, grid in zip(rows, grids):
         n = len(grid) + 1
         res = SensitivityResult(row.name, parameter_unit(row.name), sensitivity_unit(row.name),
-                                np.append(grid, float(row.starting)), scenario.t, None, a[k:k + n],
-                                S[k:k + n], variant, scenario.name)
+                                np.append(grid, float(row.starting)), run.t, None, a[k:k + n],
+                                S[k:k + n], run.model, run.name)
         k += n
         raw, norm = res.max_abs_sensitivity, res.max_abs_normalised
         i_raw = int(np.argmax(raw[:-1]))

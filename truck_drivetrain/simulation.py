@@ -1,4 +1,4 @@
-"""Offline runs of a scenario: model + integrator + torque profile, as fast as they go.
+"""Offline runs of a :class:`~truck_drivetrain.run.Run`: model + integrator + manoeuvre, as fast as they go.
 
 :func:`simulate` returns the record as arrays; :func:`iter_simulation` streams it
 block by block (flat memory for hour-long runs); :func:`record` writes it to
@@ -13,90 +13,17 @@ from __future__ import annotations
 import math
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable, Iterator
 
 import numpy as np
 
-from .integrators import METHODS, Integrator, simulate_adaptive
-from .model import VARIANTS, DrivetrainModel
+from .integrators import Integrator, simulate_adaptive
+from .model import DrivetrainModel
 from .params import Params
-from .profiles import Profile, paper_pulse
+from .run import PAPER_DURATION, Run
 
-__all__ = ['RunSpec', 'SimulationResult', 'Block', 'steps_per_record', 'simulate',
-           'iter_simulation', 'record']
-
-#: The paper's record: 4096 points at 0.01 s.
-PAPER_DURATION = 40.96
-
-
-def steps_per_record(step: float, rate: float) -> int:
-    """Model steps per record (publish) period for ``step`` (s) and ``rate`` (Hz).
-
-    Raises ValueError unless it is a whole number.
-    """
-    if not (math.isfinite(step) and step > 0):
-        raise ValueError(f'step = {step!r} s; expected a positive number of seconds')
-    if not (math.isfinite(rate) and rate > 0):
-        raise ValueError(f'rate = {rate!r} Hz; expected a positive number')
-    ratio = 1.0 / (step * rate)
-    n = round(ratio)
-    if n < 1 or abs(ratio - n) > 1e-9 * max(1.0, ratio):
-        raise ValueError(f'rate {rate:g} Hz is not a whole number of {step * 1e3:g} ms steps '
-                         f'({ratio:.4g} steps per record); choose a rate that divides 1/step = '
-                         f'{1 / step:g} Hz')
-    return n
-
-
-@dataclass(frozen=True)
-class RunSpec:
-    """What to run (SI units): model variant, integrator, steps, scenario."""
-
-    params: Params = field(default_factory=Params)
-    variant: str = 'paper'
-    method: str = 'exact'
-    step: float = 0.001            #: integrator step, s
-    rate: float = 100.0            #: record (publish) rate, Hz
-    duration: float = PAPER_DURATION  #: simulated time, s
-    profile: Profile | None = None  #: engine torque M_e(t), N·m; None: the paper pulse
-    initial_torque: float | None = None  #: N·m for the starting equilibrium; None: profile(0)
-    start_at_rest: bool = False    #: start from x = 0 (the paper's start-up transient)
-    initial_speed: float = 0.0     #: m/s, vehicle speed at t = 0 (series only; see equilibrium)
-    adaptive: bool = False         #: kutta-merson with step-size control (offline only)
-    rtol: float = 1e-8             #: adaptive tolerance, relative
-
-    def __post_init__(self):
-        if self.variant not in VARIANTS:
-            raise ValueError(f"model = '{self.variant}'; expected one of {', '.join(VARIANTS)}")
-        if self.method not in METHODS:
-            raise ValueError(f"integrator = '{self.method}'; expected one of {', '.join(METHODS)}")
-        if self.adaptive and self.method != 'kutta-merson':
-            raise ValueError("adaptive stepping needs integrator 'kutta-merson'")
-        steps_per_record(self.step, self.rate)
-        if not (math.isfinite(self.duration) and self.duration > 0):
-            raise ValueError(f'duration = {self.duration!r} s; expected a positive number')
-        n = self.duration * self.rate
-        if abs(n - round(n)) > 1e-6:
-            raise ValueError(f'duration {self.duration:g} s is not a whole number of records at '
-                             f'{self.rate:g} Hz')
-        if self.initial_speed != 0.0 and self.variant == 'paper':
-            raise ValueError(f"initial speed = {self.initial_speed:g} m/s: the 'paper' model is tied "
-                             "to ground and cannot roll; use --model series or 0")
-        if self.initial_speed != 0.0 and self.start_at_rest:
-            raise ValueError('an initial speed and start-at-rest contradict each other; give one')
-        if self.method != 'exact' and not self.adaptive:
-            # refuse an unstable explicit step before anything is run or written
-            Integrator(DrivetrainModel(self.params, self.variant), self.method, self.step)
-
-    @property
-    def torque_profile(self) -> Profile:
-        if self.profile is not None:
-            return self.profile
-        return paper_pulse(self.params.M_emin, self.params.M_emax)
-
-    @property
-    def n_records(self) -> int:
-        return int(round(self.duration * self.rate))
+__all__ = ['SimulationResult', 'Block', 'simulate', 'iter_simulation', 'record', 'PAPER_DURATION']
 
 
 @dataclass
@@ -115,7 +42,7 @@ class SimulationResult(Block):
     """The whole record of a run, with the model it came from."""
 
     model: DrivetrainModel = None
-    spec: RunSpec = None
+    run: Run = None
 
     @property
     def positions(self) -> np.ndarray:
@@ -131,11 +58,10 @@ class SimulationResult(Block):
         return self.states[:, self.model.wheel]
 
 
-def _initial_state(model: DrivetrainModel, spec: RunSpec) -> np.ndarray:
-    if spec.start_at_rest:
+def _initial_state(model: DrivetrainModel, run: Run) -> np.ndarray:
+    if run.start_at_rest:
         return np.zeros(2 * model.n)
-    m0 = spec.initial_torque if spec.initial_torque is not None else float(spec.torque_profile(0.0))
-    return model.equilibrium(m0, spec.initial_speed)
+    return model.equilibrium(run.start_torque(model.params), run.initial_speed)
 
 
 def _make_block(model, r0, states, torque, rate) -> Block:
@@ -144,42 +70,54 @@ def _make_block(model, r0, states, torque, rate) -> Block:
                  model.acceleration(states, torque))
 
 
-def iter_simulation(spec: RunSpec, block_records: int = 10000,
-                    model: DrivetrainModel | None = None) -> Iterator[Block]:
-    """Run ``spec`` and yield the record in blocks of at most ``block_records``.
+def _prepare(run: Run, params: Params | None, model: DrivetrainModel | None):
+    # Everything that can refuse the run, before anything is run or written.
+    run.offline()
+    model = model or DrivetrainModel(params or Params(), run.model)
+    integ = None if run.adaptive else Integrator(model, run.integrator, run.step)  # UnstableStepError
+    return model, integ
 
-    ``model`` may be passed when the caller has built it already (same params and variant).
+
+def iter_simulation(run: Run, block_records: int = 10000, model: DrivetrainModel | None = None, *,
+                    params: Params | None = None) -> Iterator[Block]:
+    """Run ``run`` and yield the record in blocks of at most ``block_records``.
+
+    ``params`` is the truck (default Table 1); ``model`` may be passed
+    instead when the caller has built it already (its params, ``run.model``).
     """
-    model = model or DrivetrainModel(spec.params, spec.variant)
-    x0 = _initial_state(model, spec)
-    profile = spec.torque_profile
-    n_rec = spec.n_records
-    if spec.adaptive:
-        t_rec = np.arange(n_rec) / spec.rate
-        states, _ = simulate_adaptive(model, x0, profile, t_rec, rtol=spec.rtol, h0=spec.step,
-                                      breakpoints=[b for b in profile.breakpoints if b < spec.duration])
-        torque = profile(t_rec + 1e-9 / spec.rate)
+    model, integ = _prepare(run, params, model)
+    yield from _blocks(run, model, integ, block_records)
+
+
+def _blocks(run: Run, model: DrivetrainModel, integ: Integrator | None, block_records: int):
+    x0 = _initial_state(model, run)
+    profile = run.torque_input(model.params)
+    n_rec = run.n_records
+    if run.adaptive:
+        t_rec = np.arange(n_rec) / run.rate
+        states, _ = simulate_adaptive(model, x0, profile, t_rec, rtol=run.rtol, h0=run.step,
+                                      breakpoints=profile.jumps(run.duration))
+        torque = profile(t_rec + 1e-9 / run.rate)
         for r0 in range(0, n_rec, block_records):
             sl = slice(r0, r0 + block_records)
-            yield _make_block(model, r0, states[sl], torque[sl], spec.rate)
+            yield _make_block(model, r0, states[sl], torque[sl], run.rate)
         return
-    integ = Integrator(model, spec.method, spec.step)
-    spr = steps_per_record(spec.step, spec.rate)
+    spr = run.steps_per_record
     x = x0
     for r0 in range(0, n_rec, block_records):
         count = min(block_records, n_rec - r0)
         k0 = r0 * spr
-        t_steps = (k0 + np.arange(count * spr)) * spec.step
-        torque_steps = profile(t_steps + spec.step * 1e-6)
+        t_steps = (k0 + np.arange(count * spr)) * run.step
+        torque_steps = profile(t_steps + run.step * 1e-6)
         states, torque = next(integ.run(x, torque_steps, spr, block_records=count))
         x = integ.final_state
-        yield _make_block(model, r0, states, torque, spec.rate)
+        yield _make_block(model, r0, states, torque, run.rate)
 
 
-def simulate(spec: RunSpec | None = None, **kwargs) -> SimulationResult:
-    """Run a scenario and return its whole record.
+def simulate(run: Run | None = None, *, params: Params | None = None, **fields) -> SimulationResult:
+    """Run ``run`` on the truck ``params`` (default Table 1) and return its whole record.
 
-    Give a :class:`RunSpec` as ``spec``, or its fields as ``kwargs``.
+    Give a :class:`~truck_drivetrain.run.Run` as ``run``, or its fields as ``fields``.
 
     Examples
     --------
@@ -187,12 +125,12 @@ def simulate(spec: RunSpec | None = None, **kwargs) -> SimulationResult:
     >>> res.acceleration.shape
     (100,)
     """
-    spec = spec or RunSpec(**kwargs)
-    model = DrivetrainModel(spec.params, spec.variant)
-    blocks = list(iter_simulation(spec, model=model))
+    run = run or Run(**fields)
+    model, integ = _prepare(run, params, None)
+    blocks = list(_blocks(run, model, integ, 10000))
     cat = {k: np.concatenate([getattr(b, k) for b in blocks])
            for k in ('t', 'stamps_ns', 'states', 'torque', 'acceleration')}
-    return SimulationResult(**cat, model=model, spec=spec)
+    return SimulationResult(**cat, model=model, run=run)
 
 
 class _Progress:
@@ -219,34 +157,36 @@ class _Progress:
             self.stream.write('\n')
 
 
-def record(spec: RunSpec, path, *, progress: bool | Callable[[float], None] = True,
+def record(run: Run, path, *, params: Params | None = None,
+           progress: bool | Callable[[float], None] = True,
            metadata: dict[str, str] | None = None) -> dict:
-    """Run ``spec`` and write the MCAP recording the simulator node would write to ``path``.
+    """Run ``run`` on the truck ``params`` (default Table 1) and write the node's MCAP recording to ``path``.
 
     ``progress``: True shows a progress line on stderr for runs longer than a
     few seconds, a callable gets the simulated seconds done. ``metadata``
-    (str -> str) is added to the file's metadata record. Returns a summary: path, records, simulated and wall seconds, real-time factor.
+    (str -> str) is added to the file's metadata record. Returns a summary:
+    path, records, simulated and wall seconds, real-time factor.
     """
     from .recording import Recorder  # the writer pulls in rclpy's serialisation
 
-    model = DrivetrainModel(spec.params, spec.variant)
-    meta = {'model': spec.variant, 'integrator': spec.method, 'step': repr(spec.step),
-            'rate': repr(spec.rate), 'source': 'truck-drivetrain simulate'}
+    model, integ = _prepare(run, params, None)   # refuse before the file exists
+    meta = {'model': run.model, 'integrator': run.integrator, 'step': repr(run.step),
+            'rate': repr(run.rate), 'source': 'truck-drivetrain simulate'}
     meta.update(metadata or {})
-    bar = _Progress(spec.duration) if progress is True else None
+    bar = _Progress(run.duration) if progress is True else None
     t0 = time.perf_counter()
     n = 0
     with Recorder(path, model.joints, metadata=meta) as rec:
-        for b in iter_simulation(spec, model=model):
+        for b in _blocks(run, model, integ, 10000):
             rec.write_states(b.stamps_ns, b.states[:, :model.n], b.states[:, model.n:],
                              b.acceleration, b.torque)
             n += len(b.t)
             if bar:
-                bar.update(n / spec.rate)
+                bar.update(n / run.rate)
             elif callable(progress):
-                progress(n / spec.rate)
+                progress(n / run.rate)
     wall = time.perf_counter() - t0
     if bar:
         bar.close()
-    return {'path': str(path), 'records': n, 'simulated_s': n / spec.rate, 'wall_s': wall,
-            'real_time_factor': (n / spec.rate) / wall if wall > 0 else math.inf}
+    return {'path': str(path), 'records': n, 'simulated_s': n / run.rate, 'wall_s': wall,
+            'real_time_factor': (n / run.rate) / wall if wall > 0 else math.inf}

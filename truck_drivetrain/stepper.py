@@ -1,7 +1,8 @@
 """The simulator's core: the model advanced one publish period at a time.
 
-Everything the simulator node does to the physics, without ROS: the run
-configuration checked (:class:`RunConfig`), the model and integrator built
+Everything the simulator node does to the physics, without ROS: the node's
+settings (:class:`NodeConfig`, holding the :class:`~truck_drivetrain.run.Run`
+it runs), the model and integrator built
 from :class:`~truck_drivetrain.params.Params` (an unstable explicit step is
 refused with :class:`~truck_drivetrain.integrators.UnstableStepError`), one
 publish tick at a time (:meth:`Stepper.sample`, :meth:`Stepper.advance`),
@@ -10,7 +11,7 @@ ticks (:meth:`Stepper.apply`), and a reset to the starting equilibrium.
 
 What tick k carries, exactly as the offline run records it
 (truck_drivetrain.simulation): the state x_k at t_k = k/rate, the torque M_e_k
-held from t_k over the next ``steps_per_publish`` model steps, and
+held from t_k over the next ``run.steps_per_record`` model steps, and
 a_k = model.acceleration(x_k, M_e_k). The period's steps run through the
 compiled loop of :meth:`Integrator.run`, the same code the offline run uses,
 so a node run and an offline run on the recorded torque give the same states
@@ -26,93 +27,78 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from .integrators import METHODS, Integrator, UnstableStepError
-from .model import VARIANTS, DrivetrainModel
+from .integrators import Integrator, UnstableStepError
+from .model import DrivetrainModel
 from .params import SPEC_BY_NAME, ParameterError, Params
 from .realtime import stamp_ns
+from .run import Run
 
-__all__ = ['CLOCK_MODES', 'RunConfig', 'Candidate', 'Stepper', 'steps_per_publish']
+__all__ = ['CLOCK_MODES', 'NODE_NAMES', 'NodeConfig', 'Candidate', 'Stepper']
 
 CLOCK_MODES = ('realtime', 'fast', 'lockstep')
 
+#: How the node's ROS parameters spell the Run's fields (shared/INTERFACE.md), where they differ.
+NODE_NAMES = {'rate': 'publish_rate'}
 
-def steps_per_publish(step: float, publish_rate: float) -> int:
-    """Model steps in one publish period; raises ParameterError unless a whole number.
-
-    ``step`` in s, ``publish_rate`` in Hz: 1/(step·rate) must be an integer
-    >= 1 (to 1e-9 relative), e.g. 10 for 1 ms and 100 Hz.
-    """
-    if not (isinstance(step, (int, float)) and math.isfinite(step) and step > 0):
-        raise ParameterError(f'step = {step!r} s; expected a positive number of seconds')
-    if not (isinstance(publish_rate, (int, float)) and math.isfinite(publish_rate) and publish_rate > 0):
-        raise ParameterError(f'publish_rate = {publish_rate!r} Hz; expected a positive number')
-    ratio = 1.0 / (step * publish_rate)
-    n = round(ratio)
-    if n < 1 or abs(ratio - n) > 1e-9 * max(1.0, ratio):
-        raise ParameterError(
-            f'publish_rate = {publish_rate:g} Hz is not a whole number of {step * 1e3:g} ms steps '
-            f'({ratio:.6g} steps per publish); expected a rate that divides 1/step = {1 / step:g} Hz, '
-            f'e.g. {1 / step:g}, {1 / (2 * step):g} or {1 / (10 * step):g}')
-    return int(n)
+#: Run fields that are node parameters (with their INTERFACE.md names, see NODE_NAMES).
+_RUN_FIELDS = ('model', 'integrator', 'step', 'rate', 'duration', 'initial_torque', 'initial_speed',
+               'start_at_rest')
 
 
 @dataclass(frozen=True)
-class RunConfig:
-    """The simulator's run parameters (shared/INTERFACE.md), checked on construction.
+class NodeConfig:
+    """The simulator node's settings: the :class:`~truck_drivetrain.run.Run` and what only a node has.
 
-    Attributes are the ROS parameter names; units: s, Hz, N·m.
+    Attributes
+    ----------
+    run : Run
+        What runs: model, integrator, step, rate (``publish_rate``), duration
+        (0: until stopped), initial torque and speed, start at rest. Its
+        manoeuvre is unused: the torque comes from commands.
+    clock_mode : str
+        One of :data:`CLOCK_MODES`.
+    command_timeout : float
+        s of simulation time without a command before the torque returns to M_emin; 0 disables.
+    torque_limits : tuple or None
+        (low, high) clamp of engine/torque commands, N·m; None: (0, M_emax).
+    record_path : str
+        MCAP file (or directory) to record to; empty: no recording.
     """
 
-    model: str = 'paper'
-    integrator: str = 'exact'
-    step: float = 0.001                 #: internal fixed step, s
-    publish_rate: float = 100.0         #: Hz; a whole number of steps per publish
+    run: Run = field(default_factory=lambda: Run(duration=0.0))
     clock_mode: str = 'realtime'
-    initial_torque: float | None = None  #: N·m; None: M_emin
-    command_timeout: float = 0.0        #: s; 0 disables
-    torque_limits: tuple | None = None  #: (low, high) N·m; None: (0, M_emax)
+    command_timeout: float = 0.0
+    torque_limits: tuple | None = None
     record_path: str = ''
-    duration: float = 0.0               #: s of simulated time; 0: until stopped
-    start_at_rest: bool = False         #: start from x = 0 instead of the equilibrium
-    initial_speed: float = 0.0          #: m/s at t = 0 and after ~/reset (series only)
 
     def __post_init__(self):
-        if self.model not in VARIANTS:
-            raise ParameterError(f"model = '{self.model}'; expected one of {', '.join(VARIANTS)}")
-        if self.integrator not in METHODS:
-            raise ParameterError(f"integrator = '{self.integrator}'; expected one of {', '.join(METHODS)}")
+        if not isinstance(self.run, Run):
+            raise ParameterError(f'run = {self.run!r}; expected a truck_drivetrain.run.Run')
         if self.clock_mode not in CLOCK_MODES:
             raise ParameterError(f"clock_mode = '{self.clock_mode}'; expected one of {', '.join(CLOCK_MODES)}")
-        steps_per_publish(self.step, self.publish_rate)
-        if self.initial_torque is not None and not math.isfinite(self.initial_torque):
-            raise ParameterError(f'initial_torque = {self.initial_torque!r} N·m; expected a finite number')
-        if not math.isfinite(self.initial_speed):
-            raise ParameterError(f'initial_speed = {self.initial_speed!r} m/s; expected a finite number')
-        if self.initial_speed != 0.0 and self.model == 'paper':
-            raise ParameterError(f"initial_speed = {self.initial_speed:g} m/s: the 'paper' model is tied "
-                                 "to ground and cannot roll; use model 'series' or 0")
-        if self.initial_speed != 0.0 and self.start_at_rest:
-            raise ParameterError('initial_speed and start_at_rest contradict each other; give one')
-        if not (math.isfinite(self.command_timeout) and self.command_timeout >= 0):
+        if not (isinstance(self.command_timeout, (int, float)) and math.isfinite(self.command_timeout)
+                and self.command_timeout >= 0):
             raise ParameterError(
                 f'command_timeout = {self.command_timeout!r} s; expected a number >= 0 (0 disables)')
-        if not (math.isfinite(self.duration) and self.duration >= 0):
-            raise ParameterError(f'duration = {self.duration!r} s; expected a number >= 0 (0: run until stopped)')
-        if self.duration > 0:
-            n = self.duration * self.publish_rate
-            if abs(n - round(n)) > 1e-6 or round(n) < 1:
-                raise ParameterError(
-                    f'duration = {self.duration:g} s is not a whole number of publish periods at '
-                    f'{self.publish_rate:g} Hz; expected a multiple of {1 / self.publish_rate:g} s')
 
-    @property
-    def steps_per_publish(self) -> int:
-        return steps_per_publish(self.step, self.publish_rate)
+    @classmethod
+    def from_parameters(cls, values: Mapping[str, Any]) -> 'NodeConfig':
+        """The config of the node's run parameters ``values`` (INTERFACE.md names: ``publish_rate``, ...).
+
+        Errors name the parameter as the node spells it.
+        """
+        values = dict(values)
+        run_fields = {f: values.pop(NODE_NAMES.get(f, f)) for f in _RUN_FIELDS
+                      if NODE_NAMES.get(f, f) in values}
+        run = Run.named(NODE_NAMES, **run_fields)
+        if 'torque_limits' in values and values['torque_limits'] is not None:
+            values['torque_limits'] = tuple(values['torque_limits'])
+        return cls(run=run, **values)
 
     @property
     def n_ticks(self) -> int | None:
         """Publish ticks in the run (``duration``·rate), None if open-ended."""
-        return int(round(self.duration * self.publish_rate)) if self.duration > 0 else None
+        return None if self.run.open_ended else self.run.n_records
 
 
 @dataclass(frozen=True)
@@ -140,8 +126,9 @@ class Stepper:
     ----------
     params : Params
         The truck (SI).
-    config : RunConfig
-        Model variant, integrator, step, publish rate, initial torque.
+    run : Run or NodeConfig
+        Model variant, integrator, step, publish rate (``run.rate``), initial
+        torque, speed or start at rest (a NodeConfig: its ``run``).
 
     Attributes
     ----------
@@ -151,14 +138,17 @@ class Stepper:
         State [angles rad, speeds rad/s].
     """
 
-    def __init__(self, params: Params, config: RunConfig):
-        self.config = config
-        self.rate = float(config.publish_rate)
-        self.spr = config.steps_per_publish
+    def __init__(self, params: Params, run: Run | NodeConfig):
+        run = run.run if isinstance(run, NodeConfig) else run
+        if not isinstance(run, Run):
+            raise ParameterError(f'run = {run!r}; expected a truck_drivetrain.run.Run')
+        self.run = run
+        self.rate = float(run.rate)
+        self.spr = run.steps_per_record
         self.params = params
-        self.model, self.integrator = _build(params, config.model, config.integrator, config.step)
-        self.initial_torque = (params.M_emin if config.initial_torque is None
-                               else float(config.initial_torque))
+        self.model, self.integrator = _build(params, run.model, run.integrator, run.step)
+        # the node's torque comes from commands: M_emin before the first (the paper pulse at t = 0)
+        self.initial_torque = run.start_torque(params)
         self._torque_buf = np.empty(self.spr)
         self.k = 0
         self.x = self.initial_state()
@@ -191,9 +181,9 @@ class Stepper:
 
     def initial_state(self) -> np.ndarray:
         """x at t = 0: the equilibrium under ``initial_torque`` (or zeros with start_at_rest)."""
-        if self.config.start_at_rest:
+        if self.run.start_at_rest:
             return np.zeros(2 * self.model.n)
-        return self.model.equilibrium(self.initial_torque, self.config.initial_speed)
+        return self.model.equilibrium(self.initial_torque, self.run.initial_speed)
 
     def reset(self, initial_torque: float | None = None) -> None:
         """Back to the starting equilibrium of the current model; the clock (k) runs on."""
@@ -236,7 +226,7 @@ class Stepper:
         params = base.replace(**dict(changes))
         desc = ', '.join(f'{k} = {v!r}' for k, v in changes.items())
         try:
-            model, integ = _build(params, self.config.model, self.config.integrator, self.config.step)
+            model, integ = _build(params, self.run.model, self.run.integrator, self.run.step)
         except UnstableStepError as exc:
             raise UnstableStepError(f'{desc} refused: {exc}') from None
         except (ValueError, np.linalg.LinAlgError) as exc:

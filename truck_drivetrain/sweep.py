@@ -44,7 +44,8 @@ import scipy.linalg
 from .integrators import _njit
 from .model import JOINTS, VARIANTS
 from .params import ParameterError, Params
-from .sensitivity import (Scenario, StateSpace, check_value, known_parameters, parameter_unit, simulate_sensitivity,
+from .run import Run
+from .sensitivity import (StateSpace, check_value, known_parameters, parameter_unit, simulate_sensitivity,
                           single_threaded_blas)
 
 __all__ = ['OUTPUT_COLUMNS', 'OUTPUT_UNITS', 'MODAL_LANES', 'parse_grid', 'parse_range', 'design',
@@ -816,9 +817,9 @@ def _chunked(stack: np.ndarray, n_chunks: int) -> np.ndarray:
 # One batch of variants
 # ----------------------------------------------------------------------------------------------
 
-def simulate_batch(value_sets: Sequence[Mapping[str, float]] | Mapping[str, object], variant: str = 'paper',
-                   scenario: Scenario | None = None, modal: bool = True) -> dict[str, np.ndarray]:
-    """Run P parameter sets along the scenario, batched; SI.
+def simulate_batch(value_sets: Sequence[Mapping[str, float]] | Mapping[str, object], run: Run | None = None,
+                   modal: bool = True) -> dict[str, np.ndarray]:
+    """Run P parameter sets along ``run``, batched; SI.
 
     Parameters
     ----------
@@ -826,8 +827,9 @@ def simulate_batch(value_sets: Sequence[Mapping[str, float]] | Mapping[str, obje
         P full parameter dicts (see :func:`~truck_drivetrain.sensitivity.variant_values`),
         or one mapping of every parameter to a number or an array (P,) (as for
         :func:`stacked_second_order_matrices`; values already validated).
-    variant : {'paper', 'series'}
-    scenario : Scenario, default the paper's
+    run : Run, default the paper's (``Run()``)
+        Model variant (``run.model``), manoeuvre, duration, step and rate;
+        exact zero-order hold from the equilibrium (anything else is refused).
     modal : bool
         Run the modal form wherever it is well-conditioned (default). False:
         the dense map for every variant (the reference the modal form is
@@ -841,9 +843,8 @@ def simulate_batch(value_sets: Sequence[Mapping[str, float]] | Mapping[str, obje
         ``lam`` (P, 2n), ``V`` (P, 2n, 2n): eigenvalues (1/s) and eigenvectors of A;
         ``M`` (P, n, n) mass matrices, kg·m².
     """
-    if variant not in VARIANTS:
-        raise ParameterError(f"model = '{variant}'; expected one of {', '.join(VARIANTS)}")
-    scenario = scenario or Scenario()
+    scenario = _run_for(run)
+    variant = scenario.model
     if isinstance(value_sets, Mapping):
         values = dict(value_sets)
     else:
@@ -858,22 +859,30 @@ def simulate_batch(value_sets: Sequence[Mapping[str, float]] | Mapping[str, obje
     return res
 
 
-def _torque_basis(scenario: Scenario):
-    # Scenario.torque_basis, kept for the paper pulse (sampling 40,960 steps costs ~3 ms a batch)
-    if scenario.profile is not None:
+def _run_for(run: Run | None) -> Run:
+    # the default run, and a refusal of what the batched loops do not compute (never ignored)
+    run = Run() if run is None else run
+    if not isinstance(run, Run):
+        raise ParameterError(f'run = {run!r}; expected a truck_drivetrain.run.Run')
+    return run.exact_from_equilibrium('a sweep')
+
+
+def _torque_basis(scenario: Run):
+    # Run.torque_basis, kept for the paper pulse (sampling 40,960 steps costs ~3 ms a batch)
+    if scenario.manoeuvre is not None:
         return scenario.torque_basis()
     return _paper_torque_basis(scenario.duration, scenario.step, scenario.rate)
 
 
 @functools.lru_cache(maxsize=4)
 def _paper_torque_basis(duration: float, step: float, rate: float):
-    G, G0 = Scenario(None, duration, step, rate).torque_basis()
+    G, G0 = Run(duration=duration, step=step, rate=rate).torque_basis()
     G.setflags(write=False)
     G0.setflags(write=False)
     return G, G0
 
 
-def _simulate(values: Mapping[str, object], variant: str, scenario: Scenario, modal: bool = True
+def _simulate(values: Mapping[str, object], variant: str, scenario: Run, modal: bool = True
               ) -> dict[str, np.ndarray]:
     # The batch: matrices, eigen-decomposition and modal maps stacked, then the loops.
     # 'records' (R, W) is records-major, as the loops write it: the modal lanes in whole
@@ -1065,8 +1074,7 @@ def check_columns(columns: Mapping[str, np.ndarray], base: Mapping[str, float]) 
 
 
 def run_batch(columns: Mapping[str, np.ndarray], base: Mapping[str, float] | None = None,
-              variant: str = 'paper', scenario: Scenario | None = None,
-              sensitivity: Sequence[str] = ()) -> dict[str, np.ndarray]:
+              run: Run | None = None, sensitivity: Sequence[str] = ()) -> dict[str, np.ndarray]:
     """Simulate and summarise one batch of variants (the unit of work of a Dask task).
 
     Parameters
@@ -1075,8 +1083,8 @@ def run_batch(columns: Mapping[str, np.ndarray], base: Mapping[str, float] | Non
         The swept parameters of each variant (SI).
     base : mapping, optional
         Every other parameter (default Table 1); ``Params.as_dict()`` form.
-    variant : {'paper', 'series'}
-    scenario : Scenario, default the paper's
+    run : Run, default the paper's (``Run()``)
+        Model variant, manoeuvre, duration, step and rate.
     sensitivity : sequence of str
         Parameters p for which to add ``max_abs_S_<p>`` (max_t |∂a/∂p|, in
         :func:`~truck_drivetrain.sensitivity.sensitivity_unit` of p) and
@@ -1087,9 +1095,8 @@ def run_batch(columns: Mapping[str, np.ndarray], base: Mapping[str, float] | Non
     dict name -> array (P,): the columns of :data:`OUTPUT_COLUMNS` and the
     sensitivity columns.
     """
-    if variant not in VARIANTS:
-        raise ParameterError(f"model = '{variant}'; expected one of {', '.join(VARIANTS)}")
-    scenario = scenario or Scenario()
+    scenario = _run_for(run)
+    variant = scenario.model
     base_values = (Params.from_mapping(base) if base is not None else Params()).as_dict()
     cols = check_columns(columns, base_values)
     if not cols or not len(next(iter(cols.values()))):
@@ -1112,7 +1119,7 @@ def run_batch(columns: Mapping[str, np.ndarray], base: Mapping[str, float] | Non
         sets = [{**base_values, **{k: float(c[i]) for k, c in cols.items()}} for i in range(P)]
         for p in sensitivity:
             lanes = [(_with_parameter(s, p), p) for s in sets]
-            a_s, S = simulate_sensitivity(lanes, variant, scenario)
+            a_s, S = simulate_sensitivity(lanes, scenario)
             raw = np.max(np.abs(S), axis=1)
             pv = np.array([s[p] for s, _ in lanes])
             amax = np.max(np.abs(a_s), axis=1)
@@ -1176,8 +1183,8 @@ def local_cluster(n_workers: int):
                         silence_logs=logging.WARNING)
 
 
-def run_sweep(columns: Mapping[str, np.ndarray], *, params: Params | None = None, variant: str = 'paper',
-              scenario: Scenario | None = None, sensitivity: Sequence[str] = (), batch_size: int = 256,
+def run_sweep(columns: Mapping[str, np.ndarray], *, params: Params | None = None, run: Run | None = None,
+              sensitivity: Sequence[str] = (), batch_size: int = 256,
               client=None, threads: int = 1, progress: bool | TextProgress = False) -> dict[str, np.ndarray]:
     """Run every variant of ``columns`` (see :func:`design`) and return the result table.
 
@@ -1186,8 +1193,8 @@ def run_sweep(columns: Mapping[str, np.ndarray], *, params: Params | None = None
     columns : mapping name -> array (P,), SI
     params : Params
         The values of every parameter not swept (default Table 1).
-    variant : {'paper', 'series'}
-    scenario : Scenario, default the paper's
+    run : Run, default the paper's (``Run()``)
+        Model variant, manoeuvre, duration, step and rate.
     sensitivity : sequence of str
         Add max_t |∂a/∂p| columns for these parameters (see :func:`run_batch`).
     client : distributed.Client, optional
@@ -1206,8 +1213,7 @@ def run_sweep(columns: Mapping[str, np.ndarray], *, params: Params | None = None
     dict name -> array (P,): ``variant`` (row index), the swept parameters,
     then :func:`run_batch`'s columns, in the design's order.
     """
-    if variant not in VARIANTS:
-        raise ParameterError(f"model = '{variant}'; expected one of {', '.join(VARIANTS)}")
+    run = _run_for(run)
     if not isinstance(batch_size, int) or batch_size < 1:
         raise ParameterError(f'batch size = {batch_size!r}; expected a whole number >= 1')
     for p in sensitivity:
@@ -1218,14 +1224,13 @@ def run_sweep(columns: Mapping[str, np.ndarray], *, params: Params | None = None
         raise ParameterError(f'threads = {threads!r}; expected a whole number >= 1')
     if not columns or not len(next(iter(columns.values()))):
         raise ParameterError('no variants to run')
-    scenario = scenario or Scenario()
     params = params or Params()
     base = params.as_dict()
     columns = check_columns(columns, base)     # bad input is refused before any batch starts
     batches = _batches(columns, batch_size)
     P = sum(len(next(iter(b.values()))) for b in batches)
     bar = progress if isinstance(progress, TextProgress) else TextProgress(P, enabled=bool(progress))
-    kwargs = dict(base=base, variant=variant, scenario=scenario, sensitivity=tuple(sensitivity))
+    kwargs = dict(base=base, run=run, sensitivity=tuple(sensitivity))
     if client is None and threads == 1:
         results = []
         for b in batches:

@@ -10,7 +10,8 @@ import json
 from pathlib import Path
 
 from ..model import DrivetrainModel
-from ..simulation import RunSpec, record
+from ..run import Run
+from ..simulation import record
 from .common import add_model_options, params_from_args
 
 
@@ -28,11 +29,11 @@ def run(args) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     params = params_from_args(args)
-    spec = RunSpec(params=params, variant=args.model)
+    run = Run(model=args.model)
     bag = out / 'paper.mcap'
-    summary = record(spec, bag)
-    print(f"simulated the paper scenario: {summary['records']} samples at {spec.rate:g} Hz over "
-          f"{summary['simulated_s']:g} s ({spec.variant} model, {spec.method} at {spec.step * 1e3:g} ms) "
+    summary = record(run, bag, params=params)
+    print(f"simulated the paper scenario: {summary['records']} samples at {run.rate:g} Hz over "
+          f"{summary['simulated_s']:g} s ({run.model} model, {run.integrator} at {run.step * 1e3:g} ms) "
           f"in {summary['wall_s']:.2f} s")
     print(f'recording:  {bag}')
 

@@ -7,6 +7,7 @@ import sys
 
 from ..cli import InputError
 from .common import add_model_options, params_from_args
+from .simulate import add_manoeuvre_options, run_from_args
 
 
 def _number(option: str, text: str) -> float:
@@ -27,21 +28,16 @@ def _count(option: str, text: str) -> int:
 
 
 def add_scenario_options(p):
-    """--scenario, --duration, --step, --rate (shared with `sweep`)."""
-    p.add_argument('--scenario', default='paper', metavar='paper|FILE.csv',
-                   help="engine torque: 'paper' (M_emin -> M_emax at 5 s, back at 8 s; 150 -> 825 N·m "
-                        "with Table 1) or a CSV with columns time_s,torque_nm (default paper)")
+    """--scenario (or --manoeuvre), --duration, --step, --rate (shared with `sweep`)."""
+    add_manoeuvre_options(p, '--scenario')
     p.add_argument('--duration', default='40.96', help='simulated time, s (default 40.96)')
     p.add_argument('--step', default='0.001', help='integrator step, s, exact zero-order hold (default 0.001)')
     p.add_argument('--rate', default='100', help='output rate, Hz (default 100)')
 
 
 def scenario_from_args(args):
-    from ..sensitivity import Scenario
-    duration = _number('--duration', args.duration)
-    step = _number('--step', args.step)
-    rate = _number('--rate', args.rate)
-    return Scenario.from_name(args.scenario, duration=duration, step=step, rate=rate)
+    """The Run these options (and ``--model``) describe, from ``args``."""
+    return run_from_args(args)
 
 
 def register(sub):
@@ -93,7 +89,7 @@ def run(args) -> int:
     if vmin is None or vmax is None:
         sens.check_value(name, 1.0)  # unknown name: the error lists the known ones
     values = sens.parameter_grid(name, vmin, vmax, points)
-    result = sens.sensitivity(name, values, params=params, variant=args.model, scenario=scenario)
+    result = sens.sensitivity(name, values, params=params, run=scenario)
     if args.plot:
         sens.plot_sensitivity(result, args.plot)
     if args.json:
@@ -128,7 +124,7 @@ def _print_text(result, scenario):
 
 
 def _run_table(args, sens, params, scenario, points):
-    rows = sens.table2(points, params=params, variant=args.model, scenario=scenario)
+    rows = sens.table2(points, params=params, run=scenario)
     note = (f'Computed with the {args.model} model along scenario {scenario.name} '
             f'({scenario.duration:g} s, step {scenario.step * 1e3:g} ms, output {scenario.rate:g} Hz), '
             f'{points} values per row.')

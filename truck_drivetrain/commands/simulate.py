@@ -1,26 +1,77 @@
-"""`truck-drivetrain simulate`: an offline run, as fast as it goes, recorded to MCAP."""
+"""`truck-drivetrain simulate`: an offline run, as fast as it goes, recorded to MCAP.
+
+Also the run options other subcommands share: the manoeuvre (``--profile``
+paper|CSV or ``--manoeuvre NAME KEY=VALUE ...``) and the parsing of a
+:class:`~truck_drivetrain.run.Run` from the command line, whose errors name
+the flags (``--rate``, ``--step``, ...).
+"""
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 from ..cli import InputError
-from ..integrators import METHODS, UnstableStepError
-from ..profiles import from_csv, paper_pulse
-from ..simulation import PAPER_DURATION, RunSpec, record
-from .common import add_model_options, params_from_args
+from ..integrators import METHODS
+from ..manoeuvres import DEFAULTS, MANOEUVRES, build, from_csv
+from ..run import PAPER_DURATION, Run
+from .common import add_model_options
+
+#: How the command line spells the Run's fields.
+CLI_NAMES = {'model': '--model', 'integrator': '--integrator', 'step': '--step', 'rate': '--rate',
+             'duration': '--duration', 'manoeuvre': '--manoeuvre', 'initial_speed': '--initial-speed',
+             'start_at_rest': '--start-at-rest', 'adaptive': '--adaptive', 'rtol': '--rtol'}
 
 
-def _positive(kind):
-    def parse(text):
-        try:
-            v = float(text)
-        except ValueError:
-            raise InputError(f'{kind} = {text!r} is not a number') from None
-        if not (math.isfinite(v) and v > 0):
-            raise InputError(f'{kind} = {text}; expected a positive number')
-        return v
-    return parse
+def number(option: str, text: str) -> float:
+    """``text`` of ``option`` as a float; what values are allowed is the Run's to say."""
+    try:
+        return float(text)
+    except ValueError:
+        raise InputError(f'{option} = {text!r} is not a number') from None
+
+
+def add_manoeuvre_options(p, profile_flag: str = '--profile'):
+    """The torque input: ``profile_flag`` paper|FILE.csv, or ``--manoeuvre NAME [KEY=VALUE ...]``."""
+    p.add_argument(profile_flag, default=None, metavar='paper|FILE.csv', dest='profile',
+                   help="engine torque: 'paper' (M_emin -> M_emax at 5 s, back at 8 s; 150 -> 825 N·m with "
+                        'Table 1) or a CSV file with columns time_s,torque_nm (default paper)')
+    p.add_argument('--manoeuvre', nargs='+', metavar=('NAME', 'KEY=VALUE'),
+                   help=f"a named manoeuvre instead: {', '.join(MANOEUVRES)}, with settings "
+                        f"{', '.join(DEFAULTS)} (SI; e.g. --manoeuvre chirp f0=0.2 f1=20 amplitude=50 "
+                        f"sweep_time=60); the same manoeuvres the torque_profile node publishes")
+    p.set_defaults(profile_flag=profile_flag)
+
+
+def manoeuvre_from_args(args):
+    """The Manoeuvre the options ``args`` ask for, or None: the paper pulse at the truck's M_emin, M_emax."""
+    if args.manoeuvre and args.profile is not None:
+        raise InputError(f'give either {args.profile_flag} or --manoeuvre, not both')
+    if args.manoeuvre:
+        name, *pairs = args.manoeuvre
+        settings = {}
+        for pair in pairs:
+            key, eq, text = pair.partition('=')
+            if not eq or key not in DEFAULTS:
+                raise InputError(f"--manoeuvre {name}: setting {pair!r}; expected KEY=VALUE with KEY one of "
+                                 f"{', '.join(DEFAULTS)}")
+            kind = type(DEFAULTS[key][0])
+            if kind is str:
+                settings[key] = text
+            else:
+                v = number(f'--manoeuvre {key}', text)
+                settings[key] = int(v) if kind is int and v == int(v) else v
+        return build(name, **settings)
+    if args.profile in (None, 'paper'):
+        return None
+    return from_csv(args.profile)
+
+
+def run_from_args(args, **fields) -> Run:
+    """The Run of the parsed options ``args`` and any other ``fields`` (checked; errors name the flags)."""
+    given = {'model': args.model, 'manoeuvre': manoeuvre_from_args(args)}
+    for f in ('step', 'rate', 'duration'):
+        given[f] = number(CLI_NAMES[f], getattr(args, f))
+    given.update(fields)
+    return Run.named(CLI_NAMES, **given).offline(CLI_NAMES)
 
 
 def add_run_options(p):
@@ -30,9 +81,7 @@ def add_run_options(p):
     p.add_argument('--step', default='0.001', help='integrator step, s (default 0.001)')
     p.add_argument('--rate', default='100', help='record rate, Hz; a whole number of steps per record '
                                                  '(default 100)')
-    p.add_argument('--profile', default='paper',
-                   help="engine torque: 'paper' (150 -> 825 N·m at 5 s, back at 8 s) or a CSV file "
-                        'with columns time_s,torque_nm (default paper)')
+    add_manoeuvre_options(p)
     p.add_argument('--duration', default=str(PAPER_DURATION),
                    help=f'simulated time, s (default {PAPER_DURATION}: the paper\'s 4096 points at 0.01 s)')
     p.add_argument('--start-at-rest', action='store_true',
@@ -43,32 +92,6 @@ def add_run_options(p):
     p.add_argument('--adaptive', action='store_true',
                    help='kutta-merson with step-size control (--step is the initial step)')
     p.add_argument('--rtol', type=float, default=1e-8, help='adaptive tolerance, relative (default 1e-8)')
-
-
-def spec_from_args(args) -> RunSpec:
-    params = params_from_args(args)
-    step = _positive('--step')(args.step)
-    rate = _positive('--rate')(args.rate)
-    duration = _positive('--duration')(args.duration)
-    try:
-        initial_speed = float(args.initial_speed)
-    except ValueError:
-        raise InputError(f'--initial-speed = {args.initial_speed!r} is not a number') from None
-    if args.profile == 'paper':
-        profile = paper_pulse(params.M_emin, params.M_emax)
-    else:
-        profile = from_csv(args.profile)
-    if args.adaptive and args.integrator != 'kutta-merson':
-        raise InputError('--adaptive needs --integrator kutta-merson')
-    try:
-        return RunSpec(params=params, variant=args.model, method=args.integrator, step=step, rate=rate,
-                       duration=duration, profile=profile, start_at_rest=args.start_at_rest,
-                       initial_speed=initial_speed,
-                       adaptive=args.adaptive, rtol=args.rtol)
-    except UnstableStepError:
-        raise
-    except ValueError as exc:
-        raise InputError(str(exc)) from None
 
 
 def register(sub):
@@ -82,14 +105,20 @@ def register(sub):
 
 
 def run(args) -> int:
-    spec = spec_from_args(args)
+    from .common import params_from_args
+    from ..simulation import record
+
+    params = params_from_args(args)
+    spec = run_from_args(args, integrator=args.integrator, start_at_rest=args.start_at_rest,
+                         initial_speed=number('--initial-speed', args.initial_speed),
+                         adaptive=args.adaptive, rtol=args.rtol)
     out = Path(args.out)
     if out.is_dir():
         raise InputError(f'--out {out} is a directory; expected a file name like RUN.mcap')
     out.parent.mkdir(parents=True, exist_ok=True)
-    summary = record(spec, out)
+    summary = record(spec, out, params=params)
     print(f"recorded {summary['records']} samples ({summary['simulated_s']:g} s simulated, "
-          f"model {spec.variant}, {spec.method} at {spec.step * 1e3:g} ms, {spec.rate:g} Hz) in "
+          f"model {spec.model}, {spec.integrator} at {spec.step * 1e3:g} ms, {spec.rate:g} Hz) in "
           f"{summary['wall_s']:.2f} s wall ({summary['real_time_factor']:,.0f}x real time)")
     print(f'recording: {out}')
     return 0

@@ -112,7 +112,7 @@ def run(args) -> int:
         raise InputError(f'--threads {threads}; expected a whole number >= 1')
     try:
         t0 = time.perf_counter()
-        table = sweep.run_sweep(columns, params=params, variant=args.model, scenario=scenario,
+        table = sweep.run_sweep(columns, params=params, run=scenario,
                                 sensitivity=args.sensitivity, batch_size=batch, client=client,
                                 progress=not args.no_progress, threads=threads)
         wall = time.perf_counter() - t0

@@ -78,7 +78,7 @@ from ..ratelimit import RateLimitedLog
 from ..realtime import (DEFAULT_RT_PRIORITY, DEFAULT_SPIN_NS, DeadlineSchedule, normal_priority,
                         set_timer_slack, sleep_until, try_realtime_priority)
 from ..record_queue import RecordQueue
-from ..stepper import RunConfig, Stepper
+from ..stepper import NodeConfig, Stepper
 
 __all__ = ['NODE_NAME', 'SimulatorNode', 'main', 'RUN_PARAMETERS']
 
@@ -312,16 +312,12 @@ class SimulatorNode(Node):
                     f"{rng[0].to_value:g}]; {descriptor.description}") from None
             raise ParameterError(f"parameter '{name}': {exc}") from None
 
-    def _read_parameters(self) -> tuple[Params, RunConfig]:
+    def _read_parameters(self) -> tuple[Params, NodeConfig]:
         values = {s.name: self.get_parameter(s.name).value for s in PARAM_SPECS}
         params = Params.from_mapping(values, source='parameters')
-        g = lambda n: self.get_parameter(n).value  # noqa: E731
-        config = RunConfig(model=g('model'), integrator=g('integrator'), step=g('step'),
-                           publish_rate=g('publish_rate'), clock_mode=g('clock_mode'),
-                           initial_torque=g('initial_torque'), command_timeout=g('command_timeout'),
-                           torque_limits=tuple(g('torque_limits')), record_path=g('record_path'),
-                           duration=g('duration'), start_at_rest=g('start_at_rest'),
-                           initial_speed=g('initial_speed'))
+        config = NodeConfig.from_parameters({n: self.get_parameter(n).value for n in (
+            'model', 'integrator', 'step', 'publish_rate', 'duration', 'initial_torque', 'initial_speed',
+            'start_at_rest', 'clock_mode', 'command_timeout', 'torque_limits', 'record_path')})
         try:
             validate_torque_limits(config.torque_limits)
         except ValueError as exc:
@@ -445,11 +441,12 @@ class SimulatorNode(Node):
     def _open_recording(self) -> None:
         from ..recording import Recorder  # pulls in the MCAP writer only when recording
         cfg = self.config
-        meta = {'source': f'{NODE_NAME} node', 'model': cfg.model, 'integrator': cfg.integrator,
-                'step': repr(cfg.step), 'rate': repr(cfg.publish_rate), 'clock_mode': cfg.clock_mode,
+        run = cfg.run
+        meta = {'source': f'{NODE_NAME} node', 'model': run.model, 'integrator': run.integrator,
+                'step': repr(run.step), 'rate': repr(run.rate), 'clock_mode': cfg.clock_mode,
                 'initial_torque': repr(self.stepper.initial_torque),
-                'start_at_rest': str(cfg.start_at_rest).lower(),
-                'initial_speed': repr(cfg.initial_speed)}
+                'start_at_rest': str(run.start_at_rest).lower(),
+                'initial_speed': repr(run.initial_speed)}
         q = self.qos
         offered = {'history': 'keep_last', 'depth': q.depth,
                    'reliability': 'reliable' if q.reliability == ReliabilityPolicy.RELIABLE else 'best_effort',
@@ -641,7 +638,7 @@ class SimulatorNode(Node):
 
     def _done(self) -> bool:
         if self.n_ticks is not None and self.stepper.k >= self.n_ticks:
-            self.request_stop(f'duration {self.config.duration:g} s reached')
+            self.request_stop(f'duration {self.config.run.duration:g} s reached')
         if self.records is not None and self.records.error is not None:
             raise RuntimeError(f'recording to {self.record_path} failed: {self.records.error}')
         return self._stop.is_set()
@@ -1015,9 +1012,10 @@ def main(argv=None) -> int:
     spinner = threading.Thread(target=_spin, args=(executor, node._rt_priority - 2),
                                name='ros-executor', daemon=True)
     spinner.start()
+    run = node.config.run
     node.get_logger().info(
-        f'{node.config.model} model, {node.config.integrator} at {node.config.step * 1e3:g} ms, '
-        f'publishing at {node.config.publish_rate:g} Hz, clock_mode {node.mode}'
+        f'{run.model} model, {run.integrator} at {run.step * 1e3:g} ms, '
+        f'publishing at {run.rate:g} Hz, clock_mode {node.mode}'
         + (f', recording to {node.record_path}' if node.record_path else ''))
     node.start()
     try:
