@@ -165,3 +165,12 @@ def test_simulate_cli_refuses_bad_run_options_in_one_line(tmp_path, args, fragme
     lines = res.stderr.strip().splitlines()
     assert len(lines) == 1 and fragment in lines[0], res.stderr
     assert not (tmp_path / 'x.mcap').exists()
+
+
+def test_docstring_examples_run():
+    import doctest
+
+    from truck_drivetrain import manoeuvres, run, simulation
+    for mod in (run, manoeuvres, simulation):
+        result = doctest.testmod(mod)
+        assert result.failed == 0 and result.attempted > 0, mod.__name__

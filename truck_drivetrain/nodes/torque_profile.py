@@ -11,7 +11,9 @@ on the node's clock, the wall clock or, with ``use_sim_time:=true``, the
 simulator's /clock. The first message goes out at once (τ = 0), then one
 every 1/rate s of that clock, so in a lockstep simulation, which advances
 one publish period per command, the profile and the simulator step
-together (give both the same rate). Before starting, the node waits
+together (give both the same rate); the simulator holds each value for one
+publish period, so the offline twin of such a run is ``simulate`` on
+``manoeuvre.held(rate)`` (test/test_run_lockstep.py). Before starting, the node waits
 ``start_delay`` s of wall time (for a recorder to come up) and, with
 ``wait_for_subscriber``, until someone subscribes to its topic; with
 ``use_sim_time``, also until a /clock publisher has been discovered and
