@@ -33,7 +33,7 @@ CLASSES = package_exception_classes()
 def test_the_walk_finds_the_package_errors():
     # a walk that found nothing would pass the next test vacuously
     names = {c.__name__ for c in CLASSES.values()}
-    assert {'TruckDrivetrainError', 'ParameterError', 'ProfileError', 'SpectrumError',
+    assert {'TruckDrivetrainError', 'ParameterError', 'ManoeuvreError', 'RunError', 'ModelError', 'SpectrumError',
             'UnstableStepError', 'NodeInputError', 'BagError', 'CdrError'} <= names, sorted(names)
     assert len(CLASSES) >= 15, sorted(CLASSES)
 
@@ -56,11 +56,11 @@ def test_the_built_in_bases_are_kept():
 
 
 def test_run_checks_raise_the_package_error_with_their_message():
-    from truck_drivetrain.simulation import RunSpec, steps_per_record
-    with pytest.raises(TruckDrivetrainError, match='rate 300 Hz is not a whole number of 1 ms steps'):
+    from truck_drivetrain.run import Run, steps_per_record
+    with pytest.raises(TruckDrivetrainError, match='rate = 300 Hz is not a whole number of 1 ms steps'):
         steps_per_record(0.001, 300.0)
     with pytest.raises(TruckDrivetrainError, match="integrator = 'euler'; expected one of"):
-        RunSpec(method='euler')
+        Run(integrator='euler')
     from truck_drivetrain.command_input import validate_torque_limits
     with pytest.raises(TruckDrivetrainError, match='expected low <= high'):
         validate_torque_limits([900.0, 100.0])
@@ -71,7 +71,13 @@ def test_cli_maps_every_package_error_to_its_one_line_reason(monkeypatch, capsys
     import truck_drivetrain.commands.modes as modes
     for cls in sorted(set(CLASSES.values()), key=lambda c: c.__name__):
         def fail(args, cls=cls):
-            raise cls(f'{cls.__name__}: the value and what was expected\nsecond line, not shown')
+            msg = f'{cls.__name__}: the value and what was expected\nsecond line, not shown'
+            try:
+                exc = cls(msg)
+            except TypeError:   # an error whose constructor takes more (RunError: field, template)
+                exc = cls.__new__(cls)
+                Exception.__init__(exc, msg)
+            raise exc
         monkeypatch.setattr(modes, 'run', fail)
         assert cli.main(['modes']) == 2, cls
         err = capsys.readouterr().err
@@ -85,7 +91,7 @@ def run_cli(*args, cwd=None):
 
 @pytest.mark.parametrize('args,reason', [
     (['simulate', '--rate', '300', '--out', 'x.mcap'],
-     'truck-drivetrain simulate: error: rate 300 Hz is not a whole number of 1 ms steps'),
+     'truck-drivetrain simulate: error: --rate = 300 Hz is not a whole number of 1 ms steps'),
     (['run', 'no_such_node'],
      "truck-drivetrain run: error: unknown executable 'no_such_node'; expected one of simulator, "),
 ])

@@ -25,12 +25,10 @@ from typing import Iterator
 
 import numpy as np
 
+from .discretize import zoh
 from .errors import TruckDrivetrainError
 from .model import DrivetrainModel
 from .params import ParameterError
-from .errors import TruckDrivetrainError
-
-from .discretize import zoh
 from .model.elements import HAVE_NUMBA, njit as _njit, q11 as _q11
 
 __all__ = ['METHODS', 'Integrator', 'UnstableStepError', 'largest_stable_step',
