@@ -55,16 +55,19 @@ import rclpy.exceptions
 import rclpy.executors
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import AccelStamped
-from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, ParameterEvent, SetParametersResult
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterEvent, SetParametersResult
 from rclpy.callback_groups import CallbackGroup
 from rclpy.duration import Duration
 from rclpy.event_handler import PublisherEventCallbacks
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from rclpy.publisher import Publisher
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos_overriding_options import QoSOverridingOptions, QoSPolicyKind
 from rclpy.serialization import serialize_message
 from rclpy.signals import SignalHandlerOptions
+from rclpy.subscription import Subscription
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64
@@ -127,6 +130,26 @@ RUN_PARAMETERS = {
                       'mode; a rolling start (e.g. 1 m/s) has none', True, (-100.0, 100.0), ''),
 }
 
+# Start gating and live view (shared/INTERFACE.md, "Additions"): name -> (default,
+# description with unit, integer range or None). Read-only; kept apart from
+# RUN_PARAMETERS, which describe the simulated run itself (and go into RunConfig).
+START_PARAMETERS = {
+    'start_paused': (False, "the loop waits for ~/pause (false) before its first step "
+                     "(simulator_managed: before its first step after activate)", None),
+    'wait_for_subscribers': (0, "'fast' and 'lockstep': wait until this many subscribers match "
+                             'vehicle/acceleration before the first step (a late use_sim_time '
+                             'node then gets /clock from t = 0); 0: start at once', (0, 10_000)),
+    'foxglove_port': (0, 'TCP port of a Foxglove WebSocket server serving every published topic '
+                      'live (ros2msg schemas, cdr); 0: no server', (0, 65535)),
+    'foxglove_host': ('127.0.0.1', 'address the Foxglove server listens on (0.0.0.0: every '
+                      'interface)', None),
+}
+
+#: The QoS policies the standard ``qos_overrides.<topic>.<publisher|subscription>.<policy>``
+#: parameters may set on the command subscriptions and the state publishers.
+QOS_OVERRIDES = QoSOverridingOptions(policy_kinds=(
+    QoSPolicyKind.HISTORY, QoSPolicyKind.DEPTH, QoSPolicyKind.RELIABILITY, QoSPolicyKind.DURABILITY))
+
 _KIND_RANGE = {
     'inertia': (0.0, _INF), 'stiffness': (0.0, _INF), 'ratio': (0.0, _INF), 'radius': (0.0, _INF),
     'mass': (0.0, _INF), 'positive': (0.0, _INF), 'damping': (0.0, _INF), 'nonneg': (0.0, _INF),
@@ -157,6 +180,14 @@ def _run_descriptor(name, default, description, read_only, rng, constraints) -> 
     return d
 
 
+def _start_descriptor(name, default, description, rng) -> ParameterDescriptor:
+    kind = {str: Parameter.Type.STRING, bool: Parameter.Type.BOOL, int: Parameter.Type.INTEGER}[type(default)]
+    d = ParameterDescriptor(name=name, type=kind.value, description=description, read_only=True)
+    if rng is not None:
+        d.integer_range = [IntegerRange(from_value=rng[0], to_value=rng[1], step=1)]
+    return d
+
+
 _LE_DOUBLE, _BE_DOUBLE = struct.Struct('<d'), struct.Struct('>d')
 
 
@@ -179,6 +210,15 @@ class _OwnThread(CallbackGroup):
 
     def ending_execution(self, entity) -> None:
         pass
+
+
+def _offered_qos(q: QoSProfile) -> dict:
+    """A publisher's QoS as rosbag2's offered_qos_profiles keys (history, depth, reliability, durability)."""
+    return {'history': 'keep_all' if q.history == HistoryPolicy.KEEP_ALL else 'keep_last',
+            'depth': int(q.depth),
+            'reliability': 'reliable' if q.reliability == ReliabilityPolicy.RELIABLE else 'best_effort',
+            'durability': ('transient_local' if q.durability == DurabilityPolicy.TRANSIENT_LOCAL
+                           else 'volatile')}
 
 
 def _stamp(msg_stamp, t_ns: int) -> None:
@@ -216,9 +256,32 @@ class SimulatorNode(Node):
         the value and what was expected.
     """
 
+    #: Build the model, the interfaces and the recording in __init__ (the plain
+    #: node); the lifecycle node (simulator_managed) builds them at configure.
+    _BUILD_AT_INIT = True
+
     def __init__(self, **kwargs):
         super().__init__(NODE_NAME, **kwargs)
         self._declare_parameters()
+        self.stepper: Stepper | None = None   # None until built (lifecycle: unconfigured)
+        self.records: RecordQueue | None = None
+        self.live = None                      # the Foxglove server (foxglove_port > 0)
+        self._staged = None                   # candidate between on-set and post-set
+        self._log = RateLimitedLog(self._emit_log, 1.0)
+        self._entities = []                   # publishers, subscriptions, services (to tear down)
+        if self._BUILD_AT_INIT:
+            self._build()
+        self.add_pre_set_parameters_callback(self._coerce_numbers)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.add_post_set_parameters_callback(self._post_set_parameters)
+
+    def _build(self) -> None:
+        """Model, command gate, loop state, publishers/subscriptions/services, recording.
+
+        What the plain node does in ``__init__`` and the lifecycle node at
+        configure. Raises ParameterError / UnstableStepError / OSError for a
+        parameter set that cannot run.
+        """
         params, config = self._read_parameters()
         self.config = config
         self.stepper = Stepper(params, config)
@@ -228,8 +291,7 @@ class SimulatorNode(Node):
         self.gate = CommandGate(params.M_emin, params.M_emax, validate_torque_limits(limits),
                                 config.command_timeout, self.stepper.initial_torque)
         self._live_params = params            # after the last accepted change
-        self._staged = None                   # candidate between on-set and post-set
-        self._log = RateLimitedLog(self._emit_log, 1.0)
+        self._staged = None
 
         # Loop state shared with callbacks (the executor thread).
         self._cond = threading.Condition()
@@ -238,11 +300,15 @@ class SimulatorNode(Node):
         self.finished = threading.Event()
         self.stop_reason = ''
         self.exit_code = 0
-        self._paused = False
+        self._start_paused = bool(self.get_parameter('start_paused').value)
+        self._paused = self._start_paused
+        self._wait_for = int(self.get_parameter('wait_for_subscribers').value)
         self._published_stamp = 0
         self._started_wall_ns = 0
         self._wall_at_t0 = ''
         self._sched: DeadlineSchedule | None = None
+        self._diag_next = time.monotonic()
+        self._diag_last = (time.monotonic_ns(), 0)
         self._fifo = False
         self._scheduling = 'n/a'
 
@@ -253,13 +319,24 @@ class SimulatorNode(Node):
         self._rt_priority = self._rt_priority_setting()
         self._make_interfaces()
         self.record_path = _resolve_record_path(config.record_path)
-        self.records: RecordQueue | None = None
+        self.records = None
         if self.record_path is not None:
             self._open_recording()
-        self.add_pre_set_parameters_callback(self._coerce_numbers)
-        self.add_on_set_parameters_callback(self._on_set_parameters)
-        self.add_post_set_parameters_callback(self._post_set_parameters)
+        self._start_live()
         self._thread = threading.Thread(target=self._loop, name='sim-loop', daemon=True)
+
+    def _teardown(self) -> None:
+        """Destroy what :meth:`_build` made (after :meth:`close`): back to unconfigured."""
+        for entity in reversed(self._entities):
+            if isinstance(entity, Publisher):
+                self.destroy_publisher(entity)
+            elif isinstance(entity, Subscription):
+                self.destroy_subscription(entity)
+            else:
+                self.destroy_service(entity)
+        self._entities = []
+        self.stepper = None
+        self.records = None
 
     # ------------------------------------------------------------------ parameters
     def _declare_parameters(self) -> None:
@@ -287,6 +364,8 @@ class SimulatorNode(Node):
             elif name == 'torque_limits':
                 default = [0.0, float(M_emax)]
             self._declare(name, default, _run_descriptor(name, default, *rest))
+        for name, (default, text, rng) in START_PARAMETERS.items():
+            self._declare(name, default, _start_descriptor(name, default, text, rng))
         # rclpy ignores overrides nobody declares: a typo in a params file would
         # silently leave the default in place. Say which (a warning: a `/**` file
         # may carry other nodes' parameters too).
@@ -303,7 +382,7 @@ class SimulatorNode(Node):
             raise ParameterError(f"parameter '{name}': {exc}; expected "
                                  f'{Parameter.Type(descriptor.type).name.lower()}') from None
         except rclpy.exceptions.InvalidParameterValueException as exc:
-            rng = descriptor.floating_point_range
+            rng = descriptor.floating_point_range or descriptor.integer_range
             if rng:
                 value = getattr(self, '_parameter_overrides', {}).get(name)
                 value = value.value if value is not None else '?'
@@ -353,8 +432,9 @@ class SimulatorNode(Node):
                 elif p.name == 'initial_torque':
                     if not math.isfinite(p.value):
                         raise ParameterError(f'initial_torque = {p.value!r} N·m; expected a finite number')
+            # Not built (simulator_managed, unconfigured): the values are read at configure.
             self._staged = (self.stepper.candidate(changes, base=self._live_params)
-                            if changes else None)
+                            if changes and self.stepper is not None else None)
         except (ParameterError, UnstableStepError, ValueError) as exc:
             self._staged = None
             self._log.log('param', 'warn', f'parameter change refused: {exc}')
@@ -363,6 +443,8 @@ class SimulatorNode(Node):
 
     def _post_set_parameters(self, parameters) -> None:
         cand, self._staged = self._staged, None
+        if self.stepper is None:
+            return
         for p in parameters:
             if p.name == 'torque_limits':
                 self.gate.configure(torque_limits=tuple(p.value))
@@ -382,22 +464,29 @@ class SimulatorNode(Node):
         if self.mode == 'lockstep':
             # The state a lockstep controller acts on is the latest one: a late
             # joiner (TRANSIENT_LOCAL) gets exactly it, never an older one.
-            qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
-                             reliability=ReliabilityPolicy.RELIABLE,
-                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+            state_qos = lambda: QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,  # noqa: E731
+                                           reliability=ReliabilityPolicy.RELIABLE,
+                                           durability=DurabilityPolicy.TRANSIENT_LOCAL)
         else:
-            qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
-                             reliability=ReliabilityPolicy.RELIABLE,
-                             durability=DurabilityPolicy.VOLATILE)
-        self.qos = qos
+            state_qos = lambda: QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,  # noqa: E731
+                                           reliability=ReliabilityPolicy.RELIABLE,
+                                           durability=DurabilityPolicy.VOLATILE)
         # Without the default QoS-event handlers: each is a waitable the executor
         # walks on every wake-up (about 30 µs each), and a publisher's only
         # event, a subscriber asking for more than it offers, is the subscriber's to report.
         quiet = PublisherEventCallbacks(use_default_callbacks=False)
-        pub = lambda t, name, q: self.create_publisher(t, name, q, event_callbacks=quiet)  # noqa: E731
-        self.pub_joints = pub(JointState, 'drivetrain/joint_states', qos)
-        self.pub_accel = pub(AccelStamped, 'vehicle/acceleration', qos)
-        self.pub_torque = pub(Float64, 'engine/torque_applied', qos)
+        ents = self._entities
+
+        def pub(msg_type, name, qos, overridable=False):
+            # A fresh profile each: rclpy applies qos_overrides.* to the profile in place.
+            p = self.create_publisher(msg_type, name, qos, event_callbacks=quiet,
+                                      qos_overriding_options=QOS_OVERRIDES if overridable else None)
+            ents.append(p)
+            return p
+        self.pub_joints = pub(JointState, 'drivetrain/joint_states', state_qos(), True)
+        self.pub_accel = pub(AccelStamped, 'vehicle/acceleration', state_qos(), True)
+        self.pub_torque = pub(Float64, 'engine/torque_applied', state_qos(), True)
+        self.qos = self.pub_accel.qos_profile   # as offered, overrides applied
         # /clock: depth 1 (only the latest time matters). Reliable, so that reliable
         # subscribers match too; rclpy's TimeSource and rclcpp's ClockQoS subscribe
         # best effort, which costs a reliable writer nothing extra (measured).
@@ -408,9 +497,10 @@ class SimulatorNode(Node):
         # Commands: reliable and KEEP_ALL, so a burst that cannot be taken at once
         # slows the sender down (DDS flow control) instead of losing commands. A
         # best-effort publisher does not match a reliable subscription: publish
-        # commands reliably (the rclpy and `ros2 topic pub` default).
-        cmd_qos = QoSProfile(history=HistoryPolicy.KEEP_ALL, depth=1,
-                             reliability=ReliabilityPolicy.RELIABLE)
+        # commands reliably (the rclpy and `ros2 topic pub` default), or say
+        # qos_overrides./engine/torque.subscription.reliability:=best_effort.
+        cmd_qos = lambda: QoSProfile(history=HistoryPolicy.KEEP_ALL, depth=1,  # noqa: E731
+                                     reliability=ReliabilityPolicy.RELIABLE)
         # The command subscriptions are served by the node's own thread
         # (_listen_commands), not by the executor: a wake-up of rclpy's executor
         # costs ~0.3 ms of Python (it rebuilds its wait set from every entity of
@@ -421,12 +511,14 @@ class SimulatorNode(Node):
         for topic in (TORQUE, THROTTLE):
             self._subs[topic] = self.create_subscription(
                 Float64, topic, lambda data, topic=topic: self._on_raw_command(topic, data),
-                cmd_qos, raw=True, callback_group=self._listener_group)
+                cmd_qos(), raw=True, callback_group=self._listener_group,
+                qos_overriding_options=QOS_OVERRIDES)
+            ents.append(self._subs[topic])
         self._listener = (threading.Thread(target=self._listen_commands, name='commands', daemon=True)
                           if self._listener_group is not None else None)
-        self.create_service(Trigger, '~/reset', self._srv_reset)
-        self.create_service(SetBool, '~/pause', self._srv_pause)
-        self.create_service(Trigger, '~/step', self._srv_step)
+        ents.append(self.create_service(Trigger, '~/reset', self._srv_reset))
+        ents.append(self.create_service(SetBool, '~/pause', self._srv_pause))
+        ents.append(self.create_service(Trigger, '~/step', self._srv_step))
 
         # The state messages are published as bytes patched into serialised
         # templates (truck_drivetrain.packets): 4 µs a message instead of 19.
@@ -450,20 +542,40 @@ class SimulatorNode(Node):
                 'initial_torque': repr(self.stepper.initial_torque),
                 'start_at_rest': str(cfg.start_at_rest).lower(),
                 'initial_speed': repr(cfg.initial_speed)}
-        q = self.qos
-        offered = {'history': 'keep_last', 'depth': q.depth,
-                   'reliability': 'reliable' if q.reliability == ReliabilityPolicy.RELIABLE else 'best_effort',
-                   'durability': ('transient_local' if q.durability == DurabilityPolicy.TRANSIENT_LOCAL
-                                  else 'volatile')}
+        offered = {key: _offered_qos(p.qos_profile) for key, p in (
+            ('joint_states', self.pub_joints), ('acceleration', self.pub_accel),
+            ('torque_applied', self.pub_torque))}
+        if len({tuple(sorted(q.items())) for q in offered.values()}) > 1:
+            # Recorder takes one profile for the three state channels.
+            self.get_logger().warning(
+                'the state publishers have different QoS (qos_overrides); the recording lists '
+                f"vehicle/acceleration's for all three: {offered['acceleration']}")
         # the names the publishers really use, so a remapped topic is recorded where it is published
         rec = Recorder(str(self.record_path), self.stepper.joints, namespace=self.get_namespace(),
-                       frame_id=FRAME_ID, qos=offered, metadata=meta,
+                       frame_id=FRAME_ID, qos=offered['acceleration'], metadata=meta,
                        topics={'joint_states': self.pub_joints.topic_name,
                                'acceleration': self.pub_accel.topic_name,
                                'torque_applied': self.pub_torque.topic_name})
         prio = self._rt_priority
         self.records = RecordQueue(rec, self.stepper.n, on_start=(
             (lambda: try_realtime_priority(prio - 3)) if prio > 3 else None))
+
+    def _start_live(self) -> None:
+        """The Foxglove WebSocket server (foxglove_port > 0): every published topic, live."""
+        self.live = None
+        port = int(self.get_parameter('foxglove_port').value)
+        if port <= 0:
+            return
+        from .foxglove_live import LiveServer
+        host = str(self.get_parameter('foxglove_host').value)
+        self.live = LiveServer(host, port, name=self.get_fully_qualified_name())
+        # The channels of the recording: same topic names, schemas and CDR bytes.
+        self._live_joints = self.live.channel(self.pub_joints.topic_name, 'sensor_msgs/msg/JointState')
+        self._live_accel = self.live.channel(self.pub_accel.topic_name, 'geometry_msgs/msg/AccelStamped')
+        self._live_torque = self.live.channel(self.pub_torque.topic_name, 'std_msgs/msg/Float64')
+        self._live_clock = (self.live.channel(self.pub_clock.topic_name, 'rosgraph_msgs/msg/Clock')
+                            if self.pub_clock is not None else None)
+        self.get_logger().info(f'Foxglove WebSocket server at ws://{host}:{self.live.port}')
 
     # ------------------------------------------------------------------ callbacks
     def _sim_now_ns(self) -> int:
@@ -630,6 +742,9 @@ class SimulatorNode(Node):
             set_timer_slack(1000)
             self._diag_next = time.monotonic()
             self._diag_last = (time.monotonic_ns(), 0)
+            self._gate_start()
+            if self._stop.is_set():
+                return
             {'realtime': self._loop_realtime, 'fast': self._loop_fast,
              'lockstep': self._loop_lockstep}[self.mode]()
         except Exception as exc:  # noqa: BLE001 - the node stops and says why
@@ -638,6 +753,60 @@ class SimulatorNode(Node):
             self.get_logger().error(f'simulation stopped: {type(exc).__name__}: {exc}')
         finally:
             self.finished.set()
+
+    def _gate_start(self) -> None:
+        """Hold the first step: until wait_for_subscribers match (fast, lockstep); say start_paused.
+
+        The pause itself is the loops' (a paused loop serves requests and does
+        not step), so ~/pause false, ~/step and a stop work as at any other time.
+        """
+        if self._wait_for > 0:
+            if self.mode == 'realtime':
+                self.get_logger().warning(
+                    f'wait_for_subscribers = {self._wait_for} has no effect in realtime mode (the '
+                    "simulation runs with the wall clock); it holds 'fast' and 'lockstep'")
+            else:
+                self._await_subscribers(self._wait_for)
+        if self._paused and not self._stop.is_set():
+            self.get_logger().info(f'start_paused: waiting at t = {self.stepper.stamp_ns / 1e9:g} s for '
+                                   f'~/pause false ({self.get_fully_qualified_name()}/pause)')
+
+    def _await_subscribers(self, need: int) -> None:
+        """Wait until ``need`` subscriptions match vehicle/acceleration, then for discovery to settle."""
+        topic = self.pub_accel.topic_name
+        self.get_logger().info(f'waiting for {need} subscriber(s) of {topic} before the first step')
+        while not self._stop.is_set() and self.pub_accel.get_subscription_count() < need:
+            self._stop.wait(0.01)
+            self._diagnostics()
+        # A subscriber's other endpoints (its /clock subscription above all) are
+        # matched in the same discovery exchange but not at the same instant: wait
+        # (at most 1 s) until each publisher is matched with every subscription the
+        # graph knows of on its topic, so the first /clock reaches them too.
+        pubs = [p for p in (self.pub_clock, self.pub_joints, self.pub_accel, self.pub_torque)
+                if p is not None]
+        deadline = time.monotonic() + 1.0
+        while not self._stop.is_set() and time.monotonic() < deadline:
+            if all(p.get_subscription_count() >= self.count_subscribers(p.topic_name) for p in pubs):
+                break
+            self._stop.wait(0.01)
+        if not self._stop.is_set():
+            self.get_logger().info(f'{self.pub_accel.get_subscription_count()} subscriber(s) of '
+                                   f'{topic}: starting')
+
+    def _await_acks(self, timeout_s: float = 2.0) -> None:
+        """After the first state (wait_for_subscribers): until reliable readers have it.
+
+        A writer matches a reader before the reader has matched the writer (two
+        discovery messages); what the reader gets in between it drops, and asks
+        for again once it knows the writer. Holding here until the t = 0
+        messages are acknowledged makes sure they are not overwritten first.
+        Best-effort readers (rclpy's /clock TimeSource) cannot acknowledge.
+        """
+        deadline = time.monotonic() + timeout_s
+        for p in (self.pub_clock, self.pub_accel, self.pub_joints, self.pub_torque):
+            if p is not None and not self._stop.is_set():
+                left = max(0.0, deadline - time.monotonic())
+                p.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9)))
 
     def _done(self) -> bool:
         if self.n_ticks is not None and self.stepper.k >= self.n_ticks:
@@ -781,10 +950,14 @@ class SimulatorNode(Node):
 
     def _loop_fast(self) -> None:
         st = self.stepper
+        first = self._wait_for > 0
         while not self._done():
             if self._serve_requests():
                 continue
             self._tick()
+            if first:
+                first = False
+                self._await_acks()
             if self.records is not None and self.records.backlog > self.records.max_rows:
                 self.records.wait_for_room()
             if st.k % 64 == 0:
@@ -793,6 +966,8 @@ class SimulatorNode(Node):
     def _loop_lockstep(self) -> None:
         st = self.stepper
         self._publish_observation(st.stamp_ns, st.x, st.acceleration(self.gate.torque))
+        if self._wait_for > 0:
+            self._await_acks()
         while not self._done():
             with self._cond:
                 if not self._requests and not self._stop.is_set():
@@ -929,6 +1104,8 @@ class SimulatorNode(Node):
     # ------------------------------------------------------------------ shutdown
     def close(self, timeout: float = 1.5) -> None:
         """Stop the loop, write what is queued and close the recording (footer)."""
+        if self.stepper is None:
+            return   # never built, or torn down already
         self.request_stop(self.stop_reason or 'closed')
         if self._thread.is_alive():
             self._thread.join(timeout)
@@ -954,6 +1131,9 @@ class SimulatorNode(Node):
             else:
                 self.get_logger().info(f'recording closed: {self.record_path} '
                                        f'({self.records.messages_written} messages)')
+        if self.live is not None:
+            self.live.close()
+            self.live = None
 
 
 _HELP = """usage: simulator [-h] [--ros-args [-p NAME:=VALUE ...] [--params-file FILE] ...]
@@ -963,6 +1143,13 @@ e.g. --ros-args --params-file config/truck.yaml -p clock_mode:=fast -p record_pa
 
 Run parameters:
 {run}
+
+Start gating and live view:
+{start}
+
+QoS: qos_overrides.<topic>.<publisher|subscription>.<history|depth|reliability|durability>
+on /engine/torque, /engine/throttle (subscription) and the three state topics (publisher),
+e.g. -p qos_overrides./engine/torque.subscription.reliability:=best_effort
 
 Model parameters (Table 1; * = changeable at run time):
 {model}
@@ -979,7 +1166,8 @@ def _help_text() -> str:
                     for n, (d, desc, *_) in RUN_PARAMETERS.items())
     model = '\n'.join(f'  {s.name:9s}{"*" if s.runtime else " "} {s.default!r:>12}  {s.unit:22s} {s.description}'
                       for s in PARAM_SPECS)
-    return _HELP.format(node=NODE_NAME, run=run, model=model)
+    start = '\n'.join(f'  {n:20s} {d!r:>12}  {desc}' for n, (d, desc, _) in START_PARAMETERS.items())
+    return _HELP.format(node=NODE_NAME, run=run, model=model, start=start)
 
 
 def main(argv=None) -> int:
