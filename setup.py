@@ -8,6 +8,7 @@ PACKAGE = 'truck_drivetrain'
 # ROS 2 executables (`ros2 run truck_drivetrain NAME`, or `truck-drivetrain run NAME`).
 NODES = {
     'simulator': 'truck_drivetrain.nodes.simulator:main',
+    'simulator_managed': 'truck_drivetrain.nodes.simulator_managed:main',
     'analyser': 'truck_drivetrain.nodes.analyser:main',
     'bag_player': 'truck_drivetrain.nodes.bag_player:main',
     'torque_profile': 'truck_drivetrain.nodes.torque_profile:main',

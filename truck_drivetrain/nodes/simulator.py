@@ -311,6 +311,8 @@ class SimulatorNode(Node):
         self._diag_last = (time.monotonic_ns(), 0)
         self._fifo = False
         self._scheduling = 'n/a'
+        self._thread = threading.Thread(target=self._loop, name='sim-loop', daemon=True)
+        self._listener = None
 
         # In realtime mode every Python thread of the node runs SCHED_FIFO (loop 50,
         # commands 49, executor 48, writer 47): they share one GIL, and a
@@ -323,7 +325,6 @@ class SimulatorNode(Node):
         if self.record_path is not None:
             self._open_recording()
         self._start_live()
-        self._thread = threading.Thread(target=self._loop, name='sim-loop', daemon=True)
 
     def _teardown(self) -> None:
         """Destroy what :meth:`_build` made (after :meth:`close`): back to unconfigured."""

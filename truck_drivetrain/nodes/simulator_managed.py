@@ -1,0 +1,181 @@
+"""The simulator as a lifecycle (managed) node (executable ``simulator_managed``).
+
+The same node as ``simulator`` (truck_drivetrain.nodes.simulator: name
+``truck_drivetrain_sim``, parameters, topics, services, recording), driven
+by the ROS 2 lifecycle (rclpy.lifecycle) instead of starting at once:
+
+============  =================================================================
+transition    what the simulator does
+============  =================================================================
+configure     reads the parameters, builds the model, creates the publishers,
+              subscriptions and services, opens the recording (``record_path``)
+activate      runs the loop (the first time: starts it, from t = 0; later:
+              resumes where it stopped, as ``~/pause false``)
+deactivate    pauses the loop (no step, nothing published or recorded)
+cleanup       stops the loop, closes the recording (footer written), destroys
+              the publishers, subscriptions and services: back to unconfigured
+shutdown      as cleanup, then the process exits (code 0)
+============  =================================================================
+
+Parameters can be changed while unconfigured (``ros2 param set``, except the
+read-only ones); configure reads them. A record_path that names a file makes
+a second configure (after cleanup) fail, because a recording is never
+overwritten: give a directory to get a new timestamped file each time.
+
+Driven with the lifecycle_msgs services ``~/change_state`` and ``~/get_state``
+(``ros2 lifecycle set /truck_drivetrain_sim configure``, or a launch file's
+lifecycle events). SIGINT/SIGTERM in any state close the recording and exit.
+"""
+from __future__ import annotations
+
+import os
+import signal
+import sys
+import threading
+import time
+
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
+from rclpy.signals import SignalHandlerOptions
+
+from ..integrators import UnstableStepError
+from ..params import ParameterError
+from .simulator import NODE_NAME, SimulatorNode, _help_text, _spin
+
+__all__ = ['ManagedSimulatorNode', 'main']
+
+_PAUSE_TIMEOUT_S = 2.0   # how long deactivate waits for the loop to finish its tick
+
+
+class ManagedSimulatorNode(SimulatorNode, LifecycleNode):
+    """:class:`~truck_drivetrain.nodes.simulator.SimulatorNode` as a lifecycle node.
+
+    Built at ``configure`` (not in ``__init__``); see the module docstring
+    for what each transition does.
+
+    Attributes
+    ----------
+    exit_requested : threading.Event
+        Set by the shutdown transition (and by SIGINT/SIGTERM in :func:`main`).
+    """
+
+    _BUILD_AT_INIT = False
+
+    def __init__(self, **kwargs):
+        self.exit_requested = threading.Event()
+        self.exit_code = 0
+        self._loop_started = False
+        super().__init__(**kwargs)
+
+    # -- transitions ------------------------------------------------------------------------
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        try:
+            self._build()
+        except (ParameterError, UnstableStepError, OSError, ValueError) as exc:
+            self.get_logger().error(f'configure failed: {exc}')
+            self._discard()
+            return TransitionCallbackReturn.FAILURE
+        self._loop_started = False
+        cfg = self.config
+        self.get_logger().info(
+            f'configured: {cfg.model} model, {cfg.integrator} at {cfg.step * 1e3:g} ms, publishing at '
+            f'{cfg.publish_rate:g} Hz, clock_mode {self.mode}'
+            + (f', recording to {self.record_path}' if self.record_path else ''))
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        if not self._loop_started:
+            self._loop_started = True
+            self.start()   # start_paused still holds this first start
+        else:
+            self._request('pause', False)
+        self.get_logger().info('active: the loop runs')
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._request('pause', True)
+        # The pause is applied between ticks: return once it is, so that nothing is
+        # published or recorded after "inactive" is reported.
+        deadline = time.monotonic() + _PAUSE_TIMEOUT_S
+        while not self._paused and self._thread.is_alive() and time.monotonic() < deadline:
+            time.sleep(0.001)
+        if not self._paused and self._thread.is_alive():
+            self.get_logger().error(f'deactivate: the loop did not pause within {_PAUSE_TIMEOUT_S:g} s')
+            return TransitionCallbackReturn.FAILURE
+        self.get_logger().info(f'inactive: paused at t = {self.stepper.stamp_ns / 1e9:.3f} s')
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._discard()
+        self.get_logger().info('cleaned up: unconfigured')
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._discard()
+        self.get_logger().info('shut down: finalized')
+        self.exit_requested.set()
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_error(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self.get_logger().error(f'error in a transition from {state.label}: cleaning up')
+        self._discard()
+        return TransitionCallbackReturn.SUCCESS
+
+    def _discard(self) -> None:
+        """Stop the loop, close the recording, destroy what configure made (if anything)."""
+        if self.stepper is None and not self._entities:
+            return
+        if self.stepper is not None:
+            self.close()
+        self._teardown()
+
+
+def main(argv=None) -> int:
+    """Run the managed simulator until the shutdown transition or SIGINT/SIGTERM; the exit code.
+
+    0 on a clean exit, 2 for parameters it cannot declare, 1 if the
+    recording could not be closed.
+    """
+    argv = list(sys.argv if argv is None else argv)
+    user_args = argv[1:argv.index('--ros-args')] if '--ros-args' in argv else argv[1:]
+    if any(a in ('-h', '--help') for a in user_args):
+        print(__doc__.strip() + '\n\n' + _help_text().replace('usage: simulator', 'usage: simulator_managed'))
+        return 0
+    rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
+    sys.setswitchinterval(1e-4)   # a waiting loop thread gets the GIL within 0.1 ms
+    try:
+        node = ManagedSimulatorNode()
+    except (ParameterError, UnstableStepError, OSError) as exc:
+        print(f'{NODE_NAME}: error: {exc}', file=sys.stderr)
+        rclpy.try_shutdown()
+        return 2
+
+    def on_signal(signum, frame):
+        if node.exit_requested.is_set():
+            os._exit(130)   # a second signal while closing: give up at once
+        node.exit_requested.set()
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    spinner = threading.Thread(target=_spin, args=(executor,), name='ros-executor', daemon=True)
+    spinner.start()
+    node.get_logger().info(f'unconfigured; waiting for lifecycle transitions on '
+                           f'{node.get_fully_qualified_name()}/change_state')
+    try:
+        while not node.exit_requested.wait(0.1):
+            pass
+    finally:
+        executor.shutdown(timeout_sec=1.0)
+        node._discard()   # after SIGINT in any state: the recording is closed all the same
+        for s, h in old.items():
+            signal.signal(s, h)
+        node.destroy_node()
+        rclpy.try_shutdown()
+        spinner.join(1.0)
+    return node.exit_code
+
+
+if __name__ == '__main__':
+    sys.exit(main())
