@@ -38,12 +38,13 @@ setup(
         'dask[distributed]>=2024.1',
         'pyarrow>=12',          # sweep results as Parquet
         'threadpoolctl>=3',     # one BLAS thread for many small matrices in sweeps
+        'foxglove-sdk>=0.30',   # the nodes' live Foxglove WebSocket server (foxglove_port)
         # ROS 2 Jazzy from PyPI wheels; on a colcon/apt install these are already present.
         'ros-jazzy-rclpy',
         'ros-jazzy-common-interfaces',
         'ros-jazzy-rmw-fastrtps-cpp',
     ],
-    extras_require={'test': ['pytest>=7', 'colcon-common-extensions', 'psutil']},  # psutil: bench/
+    extras_require={'test': ['pytest>=7', 'colcon-common-extensions', 'psutil', 'websockets']},  # psutil: bench/
     zip_safe=True,
     maintainer='truck_drivetrain developers',
     maintainer_email='dev@truck-drivetrain.invalid',

@@ -25,8 +25,14 @@ waits a further fixed time. At the end the node waits until subscribers have
 acknowledged everything (at most 5 s) and exits 0. A bad parameter or bag is
 one logged line and exit code 2.
 
+With ``foxglove_port`` > 0 the played topics are also served on a Foxglove
+WebSocket server (truck_drivetrain.nodes.foxglove_live, as the simulator's
+``foxglove_port``): replay ``topics:=[/vehicle/acceleration, ...]`` and the
+layout made for the live simulator shows the recording.
+
 Parameters: ``bag_path``, ``topics``, ``rate``, ``loop``, ``start_delay``,
-``wait_for_subscribers``, ``subscriber_timeout`` (and ``use_sim_time``).
+``wait_for_subscribers``, ``subscriber_timeout``, ``foxglove_port``,
+``foxglove_host`` (and ``use_sim_time``).
 """
 from __future__ import annotations
 
@@ -38,11 +44,12 @@ import time
 import numpy as np
 import rclpy
 import rclpy.exceptions
-from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, ParameterType
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
 from rclpy.duration import Duration
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.serialization import serialize_message
 from rclpy.time import Time
 
 __all__ = ['NODE_NAME', 'DEFAULT_TOPICS', 'PLAYER_QOS', 'BagPlayerNode', 'PlaybackError', 'main']
@@ -91,6 +98,14 @@ class BagPlayerNode(Node):
         self.declare_parameter('subscriber_timeout', 10.0, _descriptor(
             'subscriber_timeout', P.PARAMETER_DOUBLE,
             's to wait for subscribers before starting anyway (0: wait as long as it takes)', (0.0, 1e6)))
+        self.declare_parameter('foxglove_port', 0, ParameterDescriptor(
+            name='foxglove_port', type=P.PARAMETER_INTEGER, read_only=True,
+            description='> 0: also serve the replayed topics on a Foxglove WebSocket server at this '
+                        'port (ros2msg schemas, cdr), as the simulator does live',
+            integer_range=[IntegerRange(from_value=0, to_value=65535, step=1)]))
+        self.declare_parameter('foxglove_host', '127.0.0.1', _descriptor(
+            'foxglove_host', P.PARAMETER_STRING, 'address the Foxglove server listens on'))
+        self.live = None
         self.rate = float(self.get_parameter('rate').value)
         self.loop = bool(self.get_parameter('loop').value)
         self.published = 0
@@ -129,6 +144,18 @@ class BagPlayerNode(Node):
             except MessageDefinitionError as exc:
                 raise PlaybackError(f'{t}: type {info.type} is not installed, cannot publish it ({exc})') from None
             self.publishers_by_topic[t] = self.create_publisher(cls, t.lstrip('/'), PLAYER_QOS)
+        port = int(self.get_parameter('foxglove_port').value)
+        if port > 0:
+            from .foxglove_live import LiveServer, LiveServerError
+            try:
+                self.live = LiveServer(str(self.get_parameter('foxglove_host').value), port,
+                                       name=self.get_fully_qualified_name())
+            except LiveServerError as exc:
+                raise PlaybackError(str(exc)) from None
+            # Under the names the publishers really use (a namespace or remap moves them).
+            self._live_of = {t: self.live.channel(self.publishers_by_topic[t].topic_name,
+                                                  self.reader.topics[t].type) for t in present}
+            self.get_logger().info(f'Foxglove WebSocket server at {self.live.url}')
         counts = ', '.join(f'{t} ({self.reader.topics[t].count})' for t in present)
         self.get_logger().info(f'replaying {counts} from {bag} at rate {self.rate:g}'
                                + (', looped' if self.loop else ''))
@@ -211,6 +238,9 @@ class BagPlayerNode(Node):
                 if not self._sleep_until(due, stop):
                     return self.published
                 self.publishers_by_topic[topic].publish(msg)
+                if self.live is not None:
+                    # the recorded stamp as log time: the timeline of the recording itself
+                    self._live_of[topic].log(serialize_message(msg), offset_ns + lt)
                 self.published += 1
                 self._burst += 1
                 if self._burst >= _BURST:
@@ -232,6 +262,9 @@ class BagPlayerNode(Node):
 
     def close(self):
         self.reader.close()
+        if self.live is not None:
+            self.live.close()
+            self.live = None
 
 
 def main(argv=None) -> int:

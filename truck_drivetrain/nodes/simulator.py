@@ -574,6 +574,7 @@ class SimulatorNode(Node):
         self._live_joints = self.live.channel(self.pub_joints.topic_name, 'sensor_msgs/msg/JointState')
         self._live_accel = self.live.channel(self.pub_accel.topic_name, 'geometry_msgs/msg/AccelStamped')
         self._live_torque = self.live.channel(self.pub_torque.topic_name, 'std_msgs/msg/Float64')
+        self._live_diag = self.live.channel(self.pub_diag.topic_name, 'diagnostic_msgs/msg/DiagnosticArray')
         self._live_clock = (self.live.channel(self.pub_clock.topic_name, 'rosgraph_msgs/msg/Clock')
                             if self.pub_clock is not None else None)
         self.get_logger().info(f'Foxglove WebSocket server at ws://{host}:{self.live.port}')
@@ -686,21 +687,33 @@ class SimulatorNode(Node):
     # ------------------------------------------------------------------ publishing
     def _publish_observation(self, t_ns: int, x: np.ndarray, a: float) -> None:
         n = self.stepper.n
+        live = self.live
         if self.pub_clock is not None:
-            self.pub_clock.publish(self._pk_clock.stamp(t_ns).bytes())
+            clock = self._pk_clock.stamp(t_ns).bytes()
+            self.pub_clock.publish(clock)
+            if live is not None:
+                self._live_clock.log(clock, t_ns)
         js = self._pk_joints.stamp(t_ns)
         js.put_doubles(self._off_q, x[:n])
         js.put_doubles(self._off_qd, x[n:])
-        self.pub_joints.publish(js.bytes())
+        jb = js.bytes()
+        self.pub_joints.publish(jb)
         acc = self._pk_accel.stamp(t_ns)
         acc.put_double(self._off_a, a)
-        self.pub_accel.publish(acc.bytes())
+        ab = acc.bytes()
+        self.pub_accel.publish(ab)
+        if live is not None:   # the very bytes published, to the Foxglove clients
+            self._live_joints.log(jb, t_ns)
+            self._live_accel.log(ab, t_ns)
         self._published_stamp = t_ns
         self.messages_published += 2
 
     def _publish_applied(self, M_e: float) -> None:
         self._pk_torque.put_double(self._off_tq, M_e)
-        self.pub_torque.publish(self._pk_torque.bytes())
+        tb = self._pk_torque.bytes()
+        self.pub_torque.publish(tb)
+        if self.live is not None:
+            self._live_torque.log(tb, self.stepper.stamp_ns)
         self._last_torque = M_e
         self.messages_published += 1
 
@@ -1023,7 +1036,10 @@ class SimulatorNode(Node):
             return
         self._diag_next = now + DIAGNOSTICS_PERIOD_S
         self._log.flush()
-        self.pub_diag.publish(self.diagnostics_message())
+        msg = self.diagnostics_message()
+        self.pub_diag.publish(msg)
+        if self.live is not None:
+            self._live_diag.log(serialize_message(msg), self.stepper.stamp_ns)
 
     def diagnostics_message(self, final: bool = False) -> DiagnosticArray:
         """The /diagnostics message now (one DiagnosticStatus named after the node).
