@@ -1,6 +1,7 @@
 """Benchmark of issue 3: the simulator's real-time loop (lateness, missed steps, CPU).
 
     python bench/bench_realtime.py [--seconds 60] [--baseline-seconds 20] [--no-commands]
+    python bench/bench_realtime.py --foxglove [--seconds 30] [--rounds 2]
 
 Runs, one after the other, each in its own process over real DDS (localhost):
 
@@ -21,6 +22,13 @@ so the loop competes with subscription callbacks (``--no-commands`` to
 switch that off). Targets (issue 3): p99 lateness <= 0.2 ms, no missed
 steps, CPU <= 25 % at 100 Hz publish. The machine is shared: the load
 average is printed with the numbers.
+
+``--foxglove`` (issue 12) runs instead the 1 kHz case with the node's
+Foxglove server off and on (one WebSocket client in this process subscribed
+to every channel), interleaved ``--rounds`` times, and prints p99 lateness
+and CPU of each with their ratio (target: on <= 1.2x off), then the cost of
+one hand-over (LiveChannel.log) with no client, a reading client and a
+client that stopped reading.
 """
 from __future__ import annotations
 
@@ -157,15 +165,27 @@ class CommandStream:
         self.thread.join(2)
 
 
-def run_node(rate: float, seconds: float, commands: bool, rt_priority: int | None = None) -> dict:
-    """The simulator at ``rate`` Hz publish; ``rt_priority`` None: the node's default (FIFO 50)."""
+def run_node(rate: float, seconds: float, commands: bool, rt_priority: int | None = None,
+             foxglove: bool = False) -> dict:
+    """The simulator at ``rate`` Hz publish; ``rt_priority`` None: the node's default (FIFO 50).
+
+    ``foxglove``: with its Foxglove server on and one client (this process)
+    subscribed to every channel it serves.
+    """
+    from contextlib import nullcontext
+
     from diagnostic_msgs.msg import DiagnosticArray
     tmp = Path(tempfile.mkdtemp(prefix='bench_rt_'))
     env = {'TRUCK_DRIVETRAIN_RT_PRIORITY': str(rt_priority)} if rt_priority is not None else None
-    sim = SimulatorProcess(params={'publish_rate': rate, 'record_path': str(tmp / 'run.mcap')},
-                           env=env).start()
+    params = {'publish_rate': rate, 'record_path': str(tmp / 'run.mcap')}
+    if foxglove:
+        from foxglove_client import FoxgloveClient, free_port
+        params['foxglove_port'] = port = free_port()
+    sim = SimulatorProcess(params=params, env=env).start()
+    fox = None
     try:
-        with RosHarness('bench_rt_probe') as ros:
+        with RosHarness('bench_rt_probe') as ros, \
+                (FoxgloveClient(f'ws://127.0.0.1:{port}', keep=False) if foxglove else nullcontext()) as fox:
             def ours(m):
                 for s in m.status:
                     if s.name.endswith('simulator'):
@@ -190,7 +210,93 @@ def run_node(rate: float, seconds: float, commands: bool, rt_priority: int | Non
             'p99_ms': float(d['late_step_p99_total_ms']), 'max_ms': float(d['late_step_max_total_ms']),
             'overruns': int(d['step_overruns']), 'ticks': int(d['publish_ticks']),
             'commands_received': int(d['commands_received']), 'scheduling': d['loop_scheduling'],
-            'exit_code': rc}
+            'exit_code': rc, 'foxglove_received': fox.received if fox is not None else 0,
+            'foxglove_channels': len(fox.topics) if fox is not None else 0}
+
+
+def handover_cost(n: int = 20000) -> dict:
+    """Wall time of one LiveChannel.log call (an AccelStamped's CDR), in µs: p50, p99, max.
+
+    With a client subscribed that reads, and with one that has stopped
+    reading (its socket full): the loop's side must cost the same in both.
+    """
+    import asyncio
+
+    import numpy as np
+    import websockets
+    from geometry_msgs.msg import AccelStamped
+    from rclpy.serialization import serialize_message
+
+    from foxglove_client import FoxgloveClient
+    from truck_drivetrain.nodes.foxglove_live import LiveServer
+
+    data = serialize_message(AccelStamped())
+
+    def measure(ch):
+        out = np.empty(n)
+        for k in range(n):
+            t0 = time.perf_counter_ns()
+            ch.log(data, k)
+            out[k] = time.perf_counter_ns() - t0
+            if k % 10 == 0:
+                time.sleep(1e-4)   # about the pace of a 1 kHz loop with 3 topics, compressed
+        return {'p50_us': np.percentile(out, 50) / 1e3, 'p99_us': np.percentile(out, 99) / 1e3,
+                'max_us': out.max() / 1e3}
+
+    srv = LiveServer('127.0.0.1', 0)
+    ch = srv.channel('/vehicle/acceleration', 'geometry_msgs/msg/AccelStamped')
+    try:
+        res = {'none': measure(ch)}
+        with FoxgloveClient(srv.url, ['/vehicle/acceleration'], keep=False) as fox:
+            time.sleep(0.3)
+            res['reading'] = measure(ch)
+        res['reading']['received'] = fox.received
+
+        async def stalled():
+            # subscribes, then never reads again: the server's queue for it fills
+            ws = await websockets.connect(srv.url, subprotocols=['foxglove.sdk.v1'], max_size=None)
+            cid = None
+            while cid is None:
+                m = json.loads(await ws.recv())
+                if m['op'] == 'advertise':
+                    cid = m['channels'][0]['id']
+            await ws.send(json.dumps({'op': 'subscribe', 'subscriptions': [{'id': 1, 'channelId': cid}]}))
+            await asyncio.sleep(0.3)
+            res['stalled'] = await asyncio.get_running_loop().run_in_executor(None, measure, ch)
+            ws.transport.abort()
+        asyncio.run(stalled())
+    finally:
+        srv.close()
+    return res
+
+
+def foxglove_comparison(seconds: float, rounds: int, commands: bool) -> int:
+    """1 kHz real-time run, server off against on with one client subscribed, interleaved."""
+    runs = {False: [], True: []}
+    for _ in range(rounds):
+        for on in (False, True):
+            r = run_node(1000.0, seconds, commands, foxglove=on)
+            runs[on].append(r)
+            print(f'  1 kHz, Foxglove server {"on, 1 client on every channel" if on else "off"}, '
+                  f'{seconds:g} s: lateness p50 {r["p50_ms"]:.4f} ms, p99 {r["p99_ms"]:.4f} ms, '
+                  f'max {r["max_ms"]:.3f} ms; overruns {r["overruns"]} of {r["ticks"]}; CPU '
+                  f'{r["cpu_percent"]:.1f} %' + (f'; client received {r["foxglove_received"]} messages '
+                                                 f'on {r["foxglove_channels"]} channels' if on else ''),
+                  flush=True)
+    import statistics
+    med = lambda on, key: statistics.median(r[key] for r in runs[on])  # noqa: E731
+    p99_off, p99_on = med(False, 'p99_ms'), med(True, 'p99_ms')
+    cpu_off, cpu_on = med(False, 'cpu_percent'), med(True, 'cpu_percent')
+    r_p99, r_cpu = p99_on / max(p99_off, 1e-6), cpu_on / max(cpu_off, 1e-6)
+    print(f'foxglove, median of {rounds}: p99 lateness off {p99_off:.4f} ms, on {p99_on:.4f} ms '
+          f'({r_p99:.2f}x); CPU off {cpu_off:.1f} %, on {cpu_on:.1f} % ({r_cpu:.2f}x)')
+    h = handover_cost()
+    for case, v in h.items():
+        print(f'  LiveChannel.log hand-over, client {case}: p50 {v["p50_us"]:.2f} µs, p99 '
+              f'{v["p99_us"]:.2f} µs, max {v["max_us"]:.1f} µs per message')
+    print(f'target: no worse than 1.2x with the server on: p99 {r_p99:.2f}x {verdict(r_p99 <= 1.2)}, '
+          f'CPU {r_cpu:.2f}x {verdict(r_cpu <= 1.2)}')
+    return 0
 
 
 def run_timer_arrangement(rate: float, seconds: float, commands: bool) -> dict:
@@ -219,11 +325,20 @@ def main(argv=None) -> int:
     ap.add_argument('--seconds', type=float, default=60.0, help='per simulator run (issue: 60)')
     ap.add_argument('--baseline-seconds', type=float, default=20.0)
     ap.add_argument('--no-commands', action='store_true', help='no 1 kHz command stream')
+    ap.add_argument('--foxglove', action='store_true',
+                    help='only the Foxglove comparison: 1 kHz with the server off and on (one client '
+                         'subscribed to every channel), --seconds each, --rounds times interleaved')
+    ap.add_argument('--rounds', type=int, default=2, help='--foxglove: off/on pairs (median taken)')
     args = ap.parse_args(argv)
     commands = not args.no_commands
     load0 = os.getloadavg()
     print(f'machine: {os.cpu_count()} cores, load average {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f}'
           f' at start; command stream: {"1 kHz engine/torque" if commands else "none"}')
+    if args.foxglove:
+        code = foxglove_comparison(args.seconds, args.rounds, commands)
+        load1 = os.getloadavg()
+        print(f'load average at end {load1[0]:.2f} {load1[1]:.2f} {load1[2]:.2f}')
+        return code
 
     base = baseline_cpu(args.baseline_seconds)
     print(f'baseline: empty rclpy 100 Hz timer node: CPU {base:.2f} % of one core '

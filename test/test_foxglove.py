@@ -7,11 +7,6 @@ frames (opcode 1, subscription id u32, log time u64, payload) and their CDR
 payload with rclpy.serialization.deserialize_message. The values must be the
 ones the node published over DDS and recorded.
 """
-import asyncio
-import json
-import socket
-import struct
-import threading
 import time
 
 import pytest
@@ -21,103 +16,12 @@ from rclpy.qos import QoSProfile
 from rclpy.serialization import deserialize_message
 from std_msgs.msg import Float64
 
+from foxglove_client import FoxgloveClient, free_port
 from nodetools import NodeProcess, RosHarness, SimulatorProcess, stamp_ns
 from truck_drivetrain.msgdefs import full_definition
 from truck_drivetrain.recording import BagReader
 
-websockets = pytest.importorskip('websockets')
-
-SUBPROTOCOL = 'foxglove.sdk.v1'
-_DATA = struct.Struct('<BIQ')   # opcode, subscription id, log time (ns)
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(('127.0.0.1', 0))
-        return s.getsockname()[1]
-
-
-class FoxgloveClient:
-    """A minimal Foxglove WebSocket client in a background thread (its own asyncio loop).
-
-    ``channels`` holds the advertised channels by topic; ``messages[topic]`` the
-    (log time ns, payload bytes) received on each subscribed topic.
-    """
-
-    def __init__(self, url: str, topics, timeout: float = 20.0):
-        self.url, self.topics, self.timeout = url, list(topics), timeout
-        self.channels: dict[str, dict] = {}
-        self.server_info: dict = {}
-        self.messages: dict[str, list] = {t: [] for t in self.topics}
-        self.subscribed = threading.Event()
-        self.error: BaseException | None = None
-        self.closed_by_server = False
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-
-    def __enter__(self):
-        self._thread.start()
-        if not self.subscribed.wait(self.timeout):
-            raise TimeoutError(f'no subscription to {self.topics} at {self.url} within {self.timeout:g} s; '
-                               f'advertised: {list(self.channels)}; error: {self.error!r}')
-        return self
-
-    def __exit__(self, *exc):
-        self._stop.set()
-        self._thread.join(5)
-
-    def _run(self):
-        try:
-            asyncio.run(self._session())
-        except BaseException as exc:  # noqa: BLE001 - reported by the test
-            self.error = exc
-
-    async def _connect(self):
-        deadline = time.monotonic() + self.timeout
-        while True:   # the node may still be starting
-            try:
-                return await websockets.connect(self.url, subprotocols=[SUBPROTOCOL], max_size=None)
-            except OSError:
-                if time.monotonic() > deadline:
-                    raise
-                await asyncio.sleep(0.1)
-
-    async def _session(self):
-        ws = await self._connect()
-        try:
-            assert ws.subprotocol == SUBPROTOCOL
-            sub_of = {}
-            while not self._stop.is_set():
-                try:
-                    frame = await asyncio.wait_for(ws.recv(), 0.1)
-                except asyncio.TimeoutError:
-                    continue
-                except websockets.ConnectionClosed:
-                    self.closed_by_server = True   # the node exited: the end of the session
-                    return
-                if isinstance(frame, str):
-                    msg = json.loads(frame)
-                    if msg['op'] == 'serverInfo':
-                        self.server_info = msg
-                    elif msg['op'] == 'advertise':
-                        for ch in msg['channels']:
-                            self.channels[ch['topic']] = ch
-                        wanted = [t for t in self.topics if t in self.channels and t not in sub_of.values()]
-                        if wanted:
-                            subs = [{'id': len(sub_of) + i + 1, 'channelId': self.channels[t]['id']}
-                                    for i, t in enumerate(wanted)]
-                            for s, t in zip(subs, wanted):
-                                sub_of[s['id']] = t
-                            await ws.send(json.dumps({'op': 'subscribe', 'subscriptions': subs}))
-                        if all(t in sub_of.values() for t in self.topics):
-                            self.subscribed.set()
-                    continue
-                op, sub, log_time = _DATA.unpack_from(frame)
-                if op == 1 and sub in sub_of:
-                    self.messages[sub_of[sub]].append((log_time, bytes(frame[_DATA.size:])))
-        finally:
-            await ws.close()
-
+pytest.importorskip('websockets')
 
 def _decode_accel(payload: bytes) -> tuple[int, float]:
     msg = deserialize_message(payload, AccelStamped)

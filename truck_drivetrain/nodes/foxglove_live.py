@@ -7,17 +7,25 @@ WebSocket") and sees each served topic as a channel with message encoding
 (truck_drivetrain.msgdefs.full_definition) and the same CDR bytes the node
 publishes over DDS, so a layout made on a recording works live and back.
 
-Never slows the caller. :meth:`LiveChannel.log` hands the bytes to the SDK,
-whose server (Rust, its own threads) queues them per client and drops the
-oldest when a client falls behind (``message_backlog_size``); it never waits
-for a socket. Without a subscribed client the bytes are not even copied
-(``has_sinks``). bench/bench_realtime.py --foxglove measures the cost on the
-1 kHz real-time loop.
+Never slows the caller. :meth:`LiveChannel.log` only appends (channel, bytes,
+time) to a bounded deque, pure Python that neither blocks nor lets go of the
+GIL; a thread of the server's own (``foxglove-live``) takes the deque every
+``period`` (5 ms) and hands the bytes to the SDK, whose server (Rust, its own
+threads) queues them per client and drops the oldest when a client falls
+behind (``message_backlog_size``). Calling the SDK from the loop itself
+would release and re-take the GIL on every message, and re-taking it waits
+for whichever thread holds it (measured: up to milliseconds). When the
+deque is full (the thread starved) the oldest entries go and are counted in
+:attr:`LiveServer.dropped`. Without a subscribed client nothing is queued.
+bench/bench_realtime.py --foxglove measures the cost on the 1 kHz loop.
 
 Timestamps: the log time of each message is the simulation stamp it carries
 (as in the recording), so Foxglove's timeline shows simulation time.
 """
 from __future__ import annotations
+
+import threading
+from collections import deque
 
 from ..msgdefs import full_definition, normalize_type
 
@@ -31,18 +39,25 @@ class LiveServerError(OSError):
 class LiveChannel:
     """One topic served live; :meth:`log` is what a publishing loop calls."""
 
-    __slots__ = ('_ch', 'topic', 'type_name')
+    __slots__ = ('_ch', '_server', 'topic', 'type_name', 'wanted')
 
-    def __init__(self, channel, topic: str, type_name: str):
+    def __init__(self, channel, server: 'LiveServer', topic: str, type_name: str):
         self._ch = channel
+        self._server = server
         self.topic = topic
         self.type_name = type_name
+        self.wanted = False   # a client is subscribed (refreshed by the server's thread)
 
-    def log(self, data, log_time_ns: int) -> None:
-        """Serve ``data`` (serialised CDR bytes) stamped ``log_time_ns`` to subscribed clients."""
-        ch = self._ch
-        if ch.has_sinks():   # a client is subscribed: otherwise nothing to hand over
-            ch.log(data, log_time=log_time_ns)
+    def log(self, data: bytes, log_time_ns: int) -> None:
+        """Queue ``data`` (serialised CDR bytes) stamped ``log_time_ns`` for the subscribed clients.
+
+        Never blocks: a full queue drops its oldest entry.
+        """
+        if self.wanted:
+            q = self._server._queue
+            if len(q) == q.maxlen:
+                self._server.dropped += 1
+            q.append((self._ch, data, log_time_ns))
 
 
 class LiveServer:
@@ -57,15 +72,22 @@ class LiveServer:
     name : str
         Server name Foxglove shows.
     backlog : int
-        Messages queued per client before the oldest are dropped.
+        Messages queued (here, and per client in the SDK) before the oldest are dropped.
+    period : float
+        Seconds between two hand-overs to the SDK (the live view's added latency).
+    on_start : callable, optional
+        Called first in the hand-over thread (the simulator sets its priority there).
 
     Attributes
     ----------
     port : int
         The port it listens on.
+    dropped : int
+        Messages dropped because the hand-over thread fell behind.
     """
 
-    def __init__(self, host: str, port: int, name: str = 'truck_drivetrain', backlog: int = 4096):
+    def __init__(self, host: str, port: int, name: str = 'truck_drivetrain', backlog: int = 4096,
+                 period: float = 0.005, on_start=None):
         if not isinstance(port, int) or not 0 <= port <= 65535:
             raise LiveServerError(f'foxglove_port = {port!r}; expected an integer port in 1-65535')
         try:
@@ -84,6 +106,13 @@ class LiveServer:
                                   f'server could not start: {exc}') from None
         self.port = int(self.server.port)
         self.channels: dict[str, LiveChannel] = {}
+        self.dropped = 0
+        self.period = float(period)
+        self._queue: deque = deque(maxlen=backlog)
+        self._stop = threading.Event()
+        self._on_start = on_start
+        self._thread = threading.Thread(target=self._hand_over, name='foxglove-live', daemon=True)
+        self._thread.start()
 
     @property
     def url(self) -> str:
@@ -99,13 +128,35 @@ class LiveServer:
         schema = self._fg.Schema(name=type_name, encoding='ros2msg',
                                  data=full_definition(type_name).encode())
         ch = self._fg.Channel(topic, message_encoding='cdr', schema=schema, context=self.context)
-        self.channels[topic] = LiveChannel(ch, topic, type_name)
-        return self.channels[topic]
+        live = LiveChannel(ch, self, topic, type_name)
+        live.wanted = ch.has_sinks()
+        self.channels = {**self.channels, topic: live}   # replaced whole: the thread iterates it
+        return live
+
+    def _hand_over(self) -> None:
+        if self._on_start is not None:
+            self._on_start()
+        q = self._queue
+        while not self._stop.wait(self.period):
+            self._flush(q)
+            for ch in self.channels.values():
+                ch.wanted = ch._ch.has_sinks()
+        self._flush(q)
+
+    @staticmethod
+    def _flush(q: deque) -> None:
+        while q:
+            ch, data, t = q.popleft()
+            ch.log(data, log_time=t)
 
     def close(self) -> None:
-        """Stop the server (clients are disconnected)."""
+        """Hand over what is queued, stop the server (clients are disconnected)."""
         server, self.server = self.server, None
-        if server is not None:
-            for ch in self.channels.values():
-                ch._ch.close()
-            server.stop()
+        if server is None:
+            return
+        self._stop.set()
+        self._thread.join(2.0)
+        for ch in self.channels.values():
+            ch.wanted = False
+            ch._ch.close()
+        server.stop()

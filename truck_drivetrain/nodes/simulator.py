@@ -320,11 +320,11 @@ class SimulatorNode(Node):
         # GIL would stall the loop for milliseconds (priority inversion, measured).
         self._rt_priority = self._rt_priority_setting()
         self._make_interfaces()
+        self._start_live()   # before the recording: a port in use leaves no file behind
         self.record_path = _resolve_record_path(config.record_path)
         self.records = None
         if self.record_path is not None:
             self._open_recording()
-        self._start_live()
 
     def _teardown(self) -> None:
         """Destroy what :meth:`_build` made (after :meth:`close`): back to unconfigured."""
@@ -569,7 +569,10 @@ class SimulatorNode(Node):
             return
         from .foxglove_live import LiveServer
         host = str(self.get_parameter('foxglove_host').value)
-        self.live = LiveServer(host, port, name=self.get_fully_qualified_name())
+        prio = self._rt_priority
+        # Below the loop, commands, executor and writer (see _build): its work is a copy to the SDK.
+        self.live = LiveServer(host, port, name=self.get_fully_qualified_name(), on_start=(
+            (lambda: try_realtime_priority(prio - 4)) if prio > 4 else None))
         # The channels of the recording: same topic names, schemas and CDR bytes.
         self._live_joints = self.live.channel(self.pub_joints.topic_name, 'sensor_msgs/msg/JointState')
         self._live_accel = self.live.channel(self.pub_accel.topic_name, 'geometry_msgs/msg/AccelStamped')
