@@ -8,7 +8,7 @@ from __future__ import annotations
 import importlib
 import sys
 
-EXECUTABLES = ('simulator', 'analyser', 'bag_player', 'torque_profile',
+EXECUTABLES = ('simulator', 'simulator_managed', 'analyser', 'bag_player', 'torque_profile',
                'comfort_controller', 'comfort_monitor')
 
 

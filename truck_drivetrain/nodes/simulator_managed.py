@@ -35,13 +35,13 @@ import threading
 import time
 
 import rclpy
-from rclpy.executors import SingleThreadedExecutor
+from rclpy.executors import ExternalShutdownException, ShutdownException, SingleThreadedExecutor
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.signals import SignalHandlerOptions
 
 from ..integrators import UnstableStepError
 from ..params import ParameterError
-from .simulator import NODE_NAME, SimulatorNode, _help_text, _spin
+from .simulator import NODE_NAME, SimulatorNode, _help_text
 
 __all__ = ['ManagedSimulatorNode', 'main']
 
@@ -175,6 +175,13 @@ def main(argv=None) -> int:
         rclpy.try_shutdown()
         spinner.join(1.0)
     return node.exit_code
+
+
+def _spin(executor) -> None:
+    try:
+        executor.spin()
+    except (ExternalShutdownException, ShutdownException):
+        pass
 
 
 if __name__ == '__main__':
