@@ -105,3 +105,31 @@ def test_configure_with_bad_parameters_fails_and_stays_unconfigured(tmp_path):
         assert _change(ros, Transition.TRANSITION_UNCONFIGURED_SHUTDOWN)
         assert sim.wait_exit(15) == 0, sim.output
     assert 'configure failed' in sim.output and 'already exists' in sim.output
+
+
+def test_configure_again_after_cleanup_records_a_new_file(tmp_path):
+    runs = tmp_path / 'runs'
+    runs.mkdir()
+    params = {'clock_mode': 'fast', 'record_path': str(runs) + '/', 'duration': 0.5}
+    with NodeProcess('simulator_managed', params=params) as sim, RosHarness('lifecycle_again') as ros:
+        client = ros.node.create_client(GetState, f'{NODE}/get_state')
+        assert client.wait_for_service(timeout_sec=20), sim.output
+        ros.node.destroy_client(client)
+        for n in (1, 2):
+            assert _change(ros, Transition.TRANSITION_CONFIGURE), sim.output
+            assert len(list(runs.glob('*.mcap'))) == n
+            assert _change(ros, Transition.TRANSITION_ACTIVATE), sim.output
+            assert ros.wait_until(lambda: 'loop stopped at t = 0.500 s: duration 0.5 s reached'
+                                  in sim.output.split('configured:')[-1], 20), sim.output
+            assert _change(ros, Transition.TRANSITION_DEACTIVATE), sim.output
+            assert _change(ros, Transition.TRANSITION_CLEANUP), sim.output
+            time.sleep(1.1)   # the files are named to the second
+        assert _change(ros, Transition.TRANSITION_UNCONFIGURED_SHUTDOWN)
+        assert sim.wait_exit(15) == 0, sim.output
+    files = sorted(runs.glob('*.mcap'))
+    assert len(files) == 2
+    for f in files:
+        with BagReader(f) as bag:
+            assert not bag.truncated
+            a = bag.read_signal('/vehicle/acceleration')
+        assert len(a.t_ns) == 50 and a.t_ns[0] == 0   # each configure starts a run from t = 0

@@ -122,6 +122,12 @@ class ManagedSimulatorNode(SimulatorNode, LifecycleNode):
         self._discard()
         return TransitionCallbackReturn.SUCCESS
 
+    def _loop(self) -> None:
+        super()._loop()
+        # Ended by itself (duration, an error) or by cleanup/shutdown: the state stays
+        # where it is; cleanup closes the recording.
+        self.get_logger().info(f'loop stopped at t = {self.stepper.stamp_ns / 1e9:.3f} s: {self.stop_reason}')
+
     def _discard(self) -> None:
         """Stop the loop, close the recording, destroy what configure made (if anything)."""
         if self.stepper is None and not self._entities:
