@@ -41,6 +41,7 @@ from rclpy.signals import SignalHandlerOptions
 
 from ..integrators import UnstableStepError
 from ..params import ParameterError
+from ..realtime import normal_priority, try_realtime_priority
 from .simulator import NODE_NAME, SimulatorNode, _help_text
 
 __all__ = ['ManagedSimulatorNode', 'main']
@@ -77,6 +78,10 @@ class ManagedSimulatorNode(SimulatorNode, LifecycleNode):
             self._discard()
             return TransitionCallbackReturn.FAILURE
         self._loop_started = False
+        if self._rt_priority > 2:
+            # Transitions run in the executor's thread: in realtime mode it takes the
+            # priority the plain node gives its executor (below loop and commands).
+            try_realtime_priority(self._rt_priority - 2)
         cfg = self.config
         self.get_logger().info(
             f'configured: {cfg.model} model, {cfg.integrator} at {cfg.step * 1e3:g} ms, publishing at '
@@ -108,6 +113,7 @@ class ManagedSimulatorNode(SimulatorNode, LifecycleNode):
 
     def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
         self._discard()
+        normal_priority()   # nothing real-time left to serve
         self.get_logger().info('cleaned up: unconfigured')
         return TransitionCallbackReturn.SUCCESS
 
