@@ -76,3 +76,25 @@ def test_start_paused_takes_no_step_until_resumed(tmp_path):
     with BagReader(path) as bag:
         a = bag.read_signal('/vehicle/acceleration')
     assert a.t_ns[0] == 0 and np.all(np.diff(a.t_ns) == PERIOD_NS) and len(a.t_ns) == 100
+
+
+def test_start_paused_in_realtime_starts_the_clock_at_the_resume():
+    # Resumed after 2 s paused, the loop runs from t = 0 at the wall clock's pace:
+    # it does not owe (and catch up) the 2 s it waited.
+    with SimulatorProcess(params={'clock_mode': 'realtime', 'start_paused': True}) as sim, \
+            RosHarness('pause_probe_rt') as ros:
+        acc = ros.subscribe('/vehicle/acceleration', AccelStamped, keep=stamp_ns, qos=QoSProfile(depth=1000))
+        sim.wait_ready(ros)
+        ros.wait_for_publishers('/vehicle/acceleration')
+        time.sleep(2.0)
+        assert len(acc) == 0
+        resumed = time.monotonic_ns()
+        assert ros.call(SetBool, f'{sim.node_name}/pause', SetBool.Request(data=False)).success
+        assert acc.wait_for(150, timeout=10), sim.output
+        assert sim.stop() == 0, sim.output
+        stamps = np.array(acc.snapshot())
+        times = np.array(acc.times())
+    assert stamps[0] == 0 and np.all(np.diff(stamps) == PERIOD_NS)
+    # 1 s after the resume the loop stands near t = 1 s, not near 3 s
+    ahead = stamps[times - resumed <= 1_000_000_000]
+    assert ahead[-1] <= 1_300_000_000, ahead[-1]
