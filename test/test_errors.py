@@ -49,10 +49,12 @@ def test_the_built_in_bases_are_kept():
     """`except ValueError` (and LookupError) written before the common base still catches them."""
     from truck_drivetrain.msgdefs import MessageDefinitionError
     value_errors = [c for q, c in CLASSES.items() if c.__name__ not in (
-        'TruckDrivetrainError', 'BagError', 'MessageDefinitionError')]
+        'TruckDrivetrainError', 'BagError', 'MessageDefinitionError', 'LiveServerError')]
     for cls in value_errors:
         assert issubclass(cls, ValueError), cls
     assert issubclass(MessageDefinitionError, LookupError)
+    from truck_drivetrain.nodes.foxglove_live import LiveServerError
+    assert issubclass(LiveServerError, OSError)
 
 
 def test_run_checks_raise_the_package_error_with_their_message():

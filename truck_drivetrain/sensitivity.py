@@ -50,7 +50,7 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from .discretize import zoh
-from .model import System, get_variant
+from .model import System
 from .model.elements import njit as _njit, q11_dual_lanes
 from .params import PARAM_SPECS, SPEC_BY_NAME, ParameterError, Params, validate_value
 from .run import Run

@@ -41,7 +41,7 @@ from typing import Callable, Mapping, Sequence
 import numpy as np
 
 from .discretize import zoh
-from .model import System, get_variant
+from .model import System
 from .model.elements import njit as _njit, q11_lanes
 from .params import ParameterError, Params
 from .run import Run
@@ -728,7 +728,6 @@ def _simulate(values: Mapping[str, object], variant: str, scenario: Run, modal: 
     G, G0 = _torque_basis(scenario)
     ss = System(variant, v)
     n = ss.n
-    n2 = 2 * n
     iw = n + ss.wheel                            # the wheel speed q11' in the state vector
     vt = dict(v, M_emin=np.broadcast_to(v['M_emin'], (P,)), M_emax=np.broadcast_to(v['M_emax'], (P,)))
     tc = np.ascontiguousarray(np.broadcast_to(np.asarray(scenario.torque_coefficients(vt), float).reshape(

@@ -9,6 +9,7 @@ A new executable is one line here.
 
 EXECUTABLES = {
     'simulator': 'truck_drivetrain.nodes.simulator:main',
+    'simulator_managed': 'truck_drivetrain.nodes.simulator_managed:main',
     'analyser': 'truck_drivetrain.nodes.analyser:main',
     'bag_player': 'truck_drivetrain.nodes.bag_player:main',
     'torque_profile': 'truck_drivetrain.nodes.torque_profile:main',
