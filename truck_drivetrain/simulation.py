@@ -170,7 +170,7 @@ def record(run: Run, path, *, params: Params | None = None,
     from .recording import Recorder  # the writer pulls in rclpy's serialisation
 
     model, integ = _prepare(run, params, None)   # refuse before the file exists
-    meta = {'model': run.model, 'integrator': run.integrator, 'step': repr(run.step),
+    meta = {'model': model.variant, 'integrator': run.integrator, 'step': repr(run.step),
             'rate': repr(run.rate), 'source': 'truck-drivetrain simulate'}
     meta.update(metadata or {})
     bar = _Progress(run.duration) if progress is True else None
