@@ -51,6 +51,12 @@ def test_colcon_build_installs_the_simulator_and_the_ament_index_entry(tmp_path)
     assert (pkg / 'share' / 'ament_index' / 'resource_index' / 'packages' / 'truck_drivetrain').is_file()
     assert (pkg / 'share' / 'truck_drivetrain' / 'package.xml').is_file()
     assert (pkg / 'share' / 'truck_drivetrain' / 'config' / 'truck.yaml').is_file()
+    # what `ros2 launch truck_drivetrain NAME.launch.py` and the layouts' README commands open
+    share = pkg / 'share' / 'truck_drivetrain'
+    for name in ('simulator.launch.py', 'hil.launch.py'):
+        assert (share / 'launch' / name).read_bytes() == (SOURCE / 'launch' / name).read_bytes(), name
+    for name in ('foxglove_layout.json', 'plotjuggler_layout.xml'):
+        assert (share / 'config' / name).read_bytes() == (SOURCE / 'config' / name).read_bytes(), name
 
     # the installed copy runs, from the install space (what `ros2 run` starts)
     site = next((pkg / 'lib').glob('python3*/site-packages'))

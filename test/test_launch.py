@@ -303,7 +303,8 @@ def test_hil_launch_file_runs_for_real_where_launch_ros_imports(tmp_path):
                           text=True)
     if have.returncode != 0:
         pytest.skip('launch_ros does not import here (it is not on PyPI; a Jazzy install has it), so '
-                    'the launch files were checked from their syntax and against the running nodes only: '
+                    'the launch files were checked from their syntax and against the running '
+                    'nodes only: '
                     + (have.stderr.strip().splitlines() or ['no error text'])[-1])
     from test_colcon import colcon_command
     from truck_drivetrain.recording import read_signal
