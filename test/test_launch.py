@@ -332,3 +332,15 @@ def test_hil_launch_file_runs_for_real_where_launch_ros_imports(tmp_path):
         assert f'[{executable}-' in out and 'process has finished cleanly' in out
     np.testing.assert_array_equal(read_signal(bag, '/vehicle/acceleration').values,
                                   _offline(controller=True)['acceleration'])
+
+
+@pytest.mark.parametrize('value', ['', '123', 'true', 'run.mcap', '/tmp/a b/run.mcap', "it's", 'null',
+                                   1.0, 100.0, 1e-3, 5, True, False])
+def test_parameter_text_reads_back_as_the_same_value_and_type(value):
+    # rcl reads `-p name:=TEXT` as YAML; a string that looks like a number or a bool stays a string
+    import yaml
+    from truck_drivetrain.commands.hil import HilProcess, ros_arguments
+    (text,) = [a.split(':=', 1)[1] for a in ros_arguments(HilProcess('simulator', {'x': value}))
+               if a.startswith('x:=')]
+    back = yaml.safe_load(text)
+    assert back == value and type(back) is type(value), (value, text)

@@ -26,7 +26,8 @@ loop.
 Exit codes: 0 when every process exited 0 (the simulator after its
 ``--duration``, or all of them after Ctrl-C / SIGTERM, which is forwarded
 to each as SIGINT); 1 with a one-line reason if one failed or did not stop;
-2 for bad input.
+2 for bad input; 130 for a Ctrl-C that came while a node was still
+starting (before it handles signals).
 """
 from __future__ import annotations
 
@@ -130,9 +131,12 @@ def _value_text(value) -> str:
     if isinstance(value, int):
         return str(value)
     text = str(value)
+    import json
+
     import yaml
     # rcl reads the text as YAML: quote a string that YAML would read as something else
-    return text if text and yaml.safe_load(text) == text else "'" + text.replace("'", "''") + "'"
+    # (a JSON string is a YAML double-quoted scalar)
+    return text if text and yaml.safe_load(text) == text else json.dumps(text)
 
 
 def ros_arguments(p: HilProcess) -> list[str]:
@@ -241,11 +245,18 @@ def _supervise(procs: list[HilProcess], record: str) -> int:
         for s, h in old.items():
             signal.signal(s, h)
     codes = {p.executable: c.returncode for p, c in children}
+    print('hil: exit codes ' + ', '.join(f'{n} {rc}' for n, rc in codes.items()), flush=True)
+    # A Ctrl-C that comes while a node is still importing ends it before it handles signals:
+    # that is the user's stop, not a failure of the node.
+    early = [n for n, rc in codes.items() if rc == -signal.SIGINT]
+    if stop['signal'] is not None and failure is None and early:
+        print(f"truck-drivetrain hil: interrupted while {', '.join(early)} "
+              f"{'was' if len(early) == 1 else 'were'} still starting", file=sys.stderr)
+        return 130
     if failure is None:
         bad = [(n, rc) for n, rc in codes.items() if rc != 0]
         if bad:
             failure = ', '.join(f'{n} exited with code {rc}' for n, rc in bad)
-    print('hil: exit codes ' + ', '.join(f'{n} {rc}' for n, rc in codes.items()), flush=True)
     if failure is not None:
         print(f'truck-drivetrain hil: error: {failure}', file=sys.stderr)
         return 1
