@@ -23,23 +23,16 @@ from launch_ros.substitutions import FindPackageShare
 PACKAGE = 'truck_drivetrain'
 
 
-def _flag(name: str, text: str) -> bool:
-    if text.lower() in ('true', '1', 'yes', 'on'):
-        return True
-    if text.lower() in ('false', '0', 'no', 'off'):
-        return False
-    raise ValueError(f"launch argument {name}:={text!r}; expected true or false")
-
-
 def _nodes(context):
     # Plain values here (not substitutions): the controller's ratio and torque limit follow the
     # truck in the params file, and use_sim_time / pair_driver follow the clock mode.
-    from truck_drivetrain.commands.hil import DRIVER_TOPIC, MANOEUVRE, PUBLISH_RATE, controller_settings
+    from truck_drivetrain.commands.hil import (DRIVER_TOPIC, MANOEUVRE, PUBLISH_RATE,
+                                               controller_settings)
 
     model = LaunchConfiguration('model').perform(context)
     clock_mode = LaunchConfiguration('clock_mode').perform(context)
     params_file = LaunchConfiguration('params_file').perform(context)
-    controller = _flag('controller', LaunchConfiguration('controller').perform(context))
+    controller = LaunchConfiguration('controller').perform(context) == 'true'  # or 'false'
     duration = float(LaunchConfiguration('duration').perform(context))
     record_path = LaunchConfiguration('record_path').perform(context)
     truck = [params_file] if params_file else []

@@ -70,11 +70,12 @@ class HilProcess:
 def controller_settings(model: str = 'series', params_file: str | None = None) -> dict:
     """The comfort_controller parameters that follow the truck: ``ratio`` (-) and ``torque_max`` (N·m).
 
-    ``ratio`` is ω_flywheel/ω_wheel of the rigid driveline
-    (:func:`truck_drivetrain.controllers.speed_ratio`), ``torque_max`` the
-    truck's M_emax, both of the parameters in ``params_file`` (default:
-    Table 1), so a params file with other gears or another engine keeps
-    the controller right.
+    ``ratio`` is ω_flywheel/ω_wheel of the rigid driveline of ``model``
+    (:func:`truck_drivetrain.controllers.speed_ratio`: i1·i2·i3·i4 for
+    ``series``, its inverse for ``paper``), ``torque_max`` the truck's
+    M_emax, both of the parameters in ``params_file`` (a ROS 2 params YAML;
+    default: Table 1), so a params file with other gears or another engine
+    keeps the controller right.
     """
     from ..controllers import speed_ratio
     from ..model import DrivetrainModel
@@ -140,7 +141,7 @@ def _value_text(value) -> str:
 
 
 def ros_arguments(p: HilProcess) -> list[str]:
-    """``['--ros-args', ...]`` for one process of the set."""
+    """``['--ros-args', ...]`` for ``p``, one process of the set: its params file, parameters, remaps."""
     out = ['--ros-args']
     if p.params_file:
         out += ['--params-file', str(p.params_file)]
@@ -152,6 +153,7 @@ def ros_arguments(p: HilProcess) -> list[str]:
 
 
 def register(sub):
+    """Add the ``hil`` subcommand to ``sub`` (the CLI's subparsers)."""
     import argparse
     p = sub.add_parser('hil', help='start the HIL set: simulator, torque_profile, comfort_controller, '
                        'comfort_monitor (what launch/hil.launch.py starts)',
@@ -227,7 +229,7 @@ def _supervise(procs: list[HilProcess], record: str) -> int:
                 break
             time.sleep(0.1)
         reason = (f"{stop['signal']}" if stop['signal'] else
-                  'the simulator ended' if sim.poll() is not None else 'a failure')
+                  'the simulator ended' if sim.poll() is not None else failure)
         print(f'hil: stopping ({reason}): SIGINT to every process still running', flush=True)
     finally:
         for _, c in children:
