@@ -227,10 +227,18 @@ def _offline(controller: bool):
 
 def test_hil_command_runs_the_closed_loop_over_dds_and_records_it(tmp_path):
     from truck_drivetrain.recording import read_signal
+    from diagnostic_msgs.msg import DiagnosticArray
     bag = tmp_path / 'run.mcap'
-    proc = _hil(tmp_path, '--model', 'series', '--record', str(bag), '--duration', str(HIL_DURATION),
-                '--clock-mode', 'lockstep')
+    with RosHarness('hil_comfort') as ros:
+        comfort = ros.subscribe('/comfort', DiagnosticArray, 10)
+        proc = _hil(tmp_path, '--model', 'series', '--record', str(bag), '--duration',
+                    str(HIL_DURATION), '--clock-mode', 'lockstep')
     out = proc.stdout + proc.stderr
+    # comfort_monitor was listening before the loop started: it weighted every sample from t = 0
+    reports = [{kv.key: float(kv.value) for kv in m.status[0].values} | {'t': m.header.stamp.sec
+               + m.header.stamp.nanosec * 1e-9} for m in comfort.snapshot() if m.status[0].values]
+    assert reports, f'no comfort metrics on /comfort during the run\n{out[-3000:]}'
+    assert all(r['samples'] == round(r['t'] * 100) + 1 and r['gaps_filled'] == 0 for r in reports), reports
     assert proc.returncode == 0, out[-4000:]
     for p in hil_set():
         assert f'hil: started {p.executable} (pid ' in proc.stdout
@@ -268,8 +276,11 @@ def test_hil_command_fails_with_one_line_when_a_process_fails(tmp_path):
     assert proc.returncode == 1, proc.stdout + proc.stderr
     last = proc.stderr.strip().splitlines()[-1]
     assert last == 'truck-drivetrain hil: error: simulator exited with code 2', proc.stderr[-3000:]
-    # the others were stopped, and stopped cleanly
-    assert 'comfort_monitor 0, comfort_controller 0, torque_profile 0' in proc.stdout
+    # the others were stopped, and stopped cleanly (torque_profile is not started without a loop)
+    (codes,) = [line for line in proc.stdout.splitlines() if line.startswith('hil: exit codes ')]
+    codes = dict(item.split() for item in codes[len('hil: exit codes '):].split(', '))
+    assert codes.pop('simulator') == '2'
+    assert codes and set(codes.values()) == {'0'}, codes
 
 
 def test_hil_command_refuses_a_recording_that_exists(tmp_path):

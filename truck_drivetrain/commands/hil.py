@@ -21,7 +21,9 @@ publish period per command, the profile follows /clock and the controller
 pairs the n-th request with the n-th state, so a run is reproducible to the
 bit (the offline :func:`truck_drivetrain.controllers.simulate_loop` gives
 the same numbers); ``fast`` and ``realtime`` run without waiting for the
-loop.
+loop. torque_profile, which starts the loop, is started last, once
+comfort_monitor is subscribed to the acceleration, so the metrics cover
+the run from t = 0.
 
 Exit codes: 0 when every process exited 0 (the simulator after its
 ``--duration``, or all of them after Ctrl-C / SIGTERM, which is forwarded
@@ -51,6 +53,12 @@ DRIVER_TOPIC = 'driver/torque'
 MANOEUVRE = {'manoeuvre': 'tip_in_out', 't_on': 5.0, 't_off': 8.0}
 #: How long a process may take to exit after SIGINT before it is killed, s.
 STOP_TIMEOUT_S = 20.0
+#: Subscribers that must be matched before torque_profile, which starts the loop, is started:
+#: comfort_monitor on the acceleration, so that its metrics cover the run from t = 0 (in
+#: lockstep and fast the simulation runs ahead of a slow start-up). Waited for at most
+#: LISTENER_TIMEOUT_S of wall time.
+LISTENERS_BEFORE_DRIVER = {'/vehicle/acceleration': 1}
+LISTENER_TIMEOUT_S = 60.0
 
 
 @dataclass(frozen=True)
@@ -212,6 +220,8 @@ def _supervise(procs: list[HilProcess], record: str) -> int:
     failure = None
     try:
         for p in procs:
+            if p is procs[-1] and not _wait_for_listeners(LISTENERS_BEFORE_DRIVER, stop, children):
+                break
             argv = ['run', p.executable, *ros_arguments(p)]
             # Own session: a Ctrl-C in the terminal reaches this process only, which forwards
             # it once (a second SIGINT makes the simulator give up closing its recording).
@@ -221,13 +231,10 @@ def _supervise(procs: list[HilProcess], record: str) -> int:
             print(f'hil: started {p.executable} (pid {child.pid}): truck-drivetrain '
                   f'{shlex.join(argv)}', flush=True)
         sim = children[0][1]
-        while stop['signal'] is None and sim.poll() is None:
-            failed = [(p, c) for p, c in children[1:] if c.poll() not in (None, 0)]
-            if failed:
-                p, c = failed[0]
-                failure = f'{p.executable} exited with code {c.returncode} while the run went on'
-                break
+        while stop['signal'] is None and sim.poll() is None and failure is None:
+            failure = _early_failure(children[1:])
             time.sleep(0.1)
+        failure = failure or _early_failure(children)
         reason = (f"{stop['signal']}" if stop['signal'] else
                   'the simulator ended' if sim.poll() is not None else failure)
         print(f'hil: stopping ({reason}): SIGINT to every process still running', flush=True)
@@ -265,3 +272,42 @@ def _supervise(procs: list[HilProcess], record: str) -> int:
     if record:
         print(f'hil: recorded {record}')
     return 0
+
+
+def _early_failure(children) -> str | None:
+    """A one-line reason if one of ``children`` (HilProcess, Popen) already exited non-zero."""
+    for p, c in children:
+        if c.poll() not in (None, 0):
+            return f'{p.executable} exited with code {c.returncode}'
+    return None
+
+
+def _wait_for_listeners(topics: dict, stop: dict, children) -> bool:
+    """Wait until each of ``topics`` (name -> count) has that many subscribers; False to give up.
+
+    Gives up (False) on a stop request in ``stop`` or when one of
+    ``children`` has failed; after LISTENER_TIMEOUT_S s of wall time it says
+    so and goes on (True). The graph is read from a node of our own.
+    """
+    import rclpy
+    from rclpy.node import Node
+    from rclpy.signals import SignalHandlerOptions
+    context = rclpy.Context()
+    # our SIGINT handler stays in place (rclpy's would take it over)
+    rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.NO)
+    node = Node('truck_drivetrain_hil', context=context, start_parameter_services=False,
+                enable_rosout=False)
+    try:
+        deadline = time.monotonic() + LISTENER_TIMEOUT_S
+        while time.monotonic() < deadline:
+            if stop['signal'] is not None or _early_failure(children):
+                return False
+            if all(node.count_subscribers(t) >= n for t, n in topics.items()):
+                return True
+            time.sleep(0.1)
+        print(f"hil: {', '.join(topics)} not subscribed after {LISTENER_TIMEOUT_S:g} s; "
+              'starting the driver anyway', flush=True)
+        return True
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
