@@ -29,6 +29,7 @@ COMMANDS = {
     'sweep': 'sweep',
     'comfort': 'comfort',
     'run': 'run',
+    'hil': 'hil',
 }
 
 
