@@ -1,9 +1,11 @@
 """Recording cost and bulk decode speed, each against a baseline measured in the same run.
 
 1. Writer, one hour at 100 Hz (360,000 rows x 3 topics): Recorder.write_states in
-   blocks vs. the obvious way (rclpy message objects + serialize_message +
-   mcap's Writer.add_message). Target: recording well under 2-3 s for the hour,
-   i.e. it alone allows a real-time factor far above 1000.
+   blocks (the bulk path) vs. the same Recorder with bulk=False (mcap's
+   Writer.add_message for every message: the ratio that justifies the bulk path)
+   and vs. the obvious way (rclpy message objects + serialize_message +
+   Writer.add_message). Target: recording well under 2-3 s for the hour,
+   i.e. it alone allows a real-time factor far above 3000.
 2. Writer, one row per call (what a node at 1 kHz does): µs per call.
 3. Decode, one hour at 1 kHz (3.6 M rows per topic): BagReader.read_signal of
    /vehicle/acceleration and /drivetrain/joint_states:position[wheel] vs.
@@ -115,12 +117,18 @@ def main():
         n100 = int(round(hour_s * 100))
         d100 = states(n100, 10_000_000)
         t_bulk = write_bulk(tmp / 'w100.mcap', d100, block=4096)
+        rows_lib = max(1000, int(n100 * frac))
+        d_lib = tuple(x[:rows_lib] for x in d100)
+        t_lib = write_bulk(tmp / 'lib.mcap', d_lib, block=4096, bulk=False) * n100 / rows_lib
         rows_naive = max(1000, int(n100 * frac))
         t_naive = write_naive(tmp / 'naive.mcap', d100, rows_naive) * n100 / rows_naive
         size = os.path.getsize(tmp / 'w100.mcap') / 1e6
         print(f'writer, {n100} rows x 3 topics ({args.hours:g} h at 100 Hz), blocks of 4096 rows:')
         print(f'  Recorder.write_states          {t_bulk:8.3f} s  '
               f'({t_bulk / (3 * n100) * 1e9:.0f} ns/message, {size:.0f} MB)')
+        print(f'  Recorder(bulk=False)           {t_lib:8.3f} s  (mcap Writer.add_message per message, '
+              f'measured on {rows_lib} rows{", scaled" if rows_lib < n100 else ""}); '
+              f'ratio to the bulk path {t_lib / t_bulk:.1f}x')
         print(f'  baseline rclpy+mcap.Writer     {t_naive:8.3f} s  '
               f'(measured on {rows_naive} rows{", scaled" if rows_naive < n100 else ""})')
         print(f'  ratio {t_naive / t_bulk:.1f}x; recording alone allows RTF {hour_s / t_bulk:.0f}; '

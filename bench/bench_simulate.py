@@ -1,13 +1,16 @@
 """Benchmarks of issue 2: offline simulation speed, recording throughput, memory.
 
-    python bench/bench_simulate.py [--hours 1.0] [--skip-memory]
+    python bench/bench_simulate.py [--hours 1.0] [--library-fraction 0.1] [--skip-memory]
 
 1. The paper scenario with `exact` at 1 ms against scipy.integrate.solve_ivp
    (RK45, rtol 1e-8, atol 1e-10, the same model function), both measured
    against a fine reference: wall-time ratio at their accuracies (target >= 50x).
 2. One hour of simulated time at 1 ms recorded at 100 Hz: real-time factor
-   with recording (target >= 1000), and the same run without recording, so the
-   split between stepping and writing is visible.
+   with recording (target >= 3000), and the same run without recording, so the
+   split between stepping and writing is visible.  Then the same recording with
+   mcap's Writer.add_message for every message (Recorder(bulk=False)), on
+   --library-fraction of the hour: the ratio is what justifies the recorder's
+   one bulk path.
 3. Peak resident memory of 6 min and 60 min recorded runs (separate processes):
    flat, not growing with duration.
 """
@@ -71,7 +74,9 @@ def paper_vs_solve_ivp():
     return ratio
 
 
-def hour_run(hours: float):
+def hour_run(hours: float, library_fraction: float):
+    from truck_drivetrain.model import DrivetrainModel
+    from truck_drivetrain.recording import Recorder
     from truck_drivetrain.simulation import RunSpec, iter_simulation, record
 
     duration = 3600.0 * hours
@@ -84,15 +89,28 @@ def hour_run(hours: float):
         path = os.path.join(tmp, 'hour.mcap')
         summary = record(spec, path, progress=False)
         size = os.path.getsize(path)
-    rtf_rec, rtf_sim = summary['real_time_factor'], duration / t_sim
+        # the library alone: the same rows through Writer.add_message, message by message
+        lib_spec = RunSpec(duration=duration * library_fraction, rate=100.0, step=0.001)
+        model = DrivetrainModel(lib_spec.params, lib_spec.variant)
+        t0 = time.perf_counter()
+        with Recorder(os.path.join(tmp, 'library.mcap'), model.joints, bulk=False) as rec:
+            for b in iter_simulation(lib_spec, model=model):
+                rec.write_states(b.stamps_ns, b.states[:, :model.n], b.states[:, model.n:],
+                                 b.acceleration, b.torque)
+        t_lib = time.perf_counter() - t0
+    rtf_rec, rtf_sim, rtf_lib = summary['real_time_factor'], duration / t_sim, lib_spec.duration / t_lib
     print(f'2. {duration:.0f} s simulated at 1 ms, recorded at 100 Hz ({n} records x 3 topics)')
     print(f'   stepping only (baseline): {t_sim:6.2f} s wall, real-time factor {rtf_sim:,.0f}')
     print(f"   with recording          : {summary['wall_s']:6.2f} s wall, real-time factor {rtf_rec:,.0f} "
           f'({size / 1e6:.0f} MB file)')
     print(f'   recording share of wall : {100 * (1 - t_sim / summary["wall_s"]):.0f} %; ratio '
           f'with/without recording {summary["wall_s"] / t_sim:.2f}')
-    print(f'   target real-time factor >= 1000 -> {"MET" if rtf_rec >= 1000 else "NOT MET"}')
-    return rtf_rec
+    print(f'   mcap Writer.add_message per message (Recorder(bulk=False), {lib_spec.duration:.0f} s run): '
+          f'real-time factor {rtf_lib:,.0f}')
+    print(f'   ratio bulk path / library alone: {rtf_rec / rtf_lib:.1f}x in real-time factor; '
+          f'the library alone {"meets" if rtf_lib >= 3000 else "misses"} the target')
+    print(f'   target real-time factor >= 3000 -> {"MET" if rtf_rec >= 3000 else "NOT MET"}')
+    return rtf_rec, rtf_lib
 
 
 _CHILD = r'''
@@ -121,9 +139,12 @@ def memory():
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--hours', type=float, default=1.0)
+    ap.add_argument('--library-fraction', type=float, default=0.1,
+                    help='share of the hour recorded through Writer.add_message alone (default 0.1)')
     ap.add_argument('--skip-memory', action='store_true')
     args = ap.parse_args()
-    results = {'speedup_vs_solve_ivp': paper_vs_solve_ivp(), 'rtf_recorded': hour_run(args.hours)}
+    results = {'speedup_vs_solve_ivp': paper_vs_solve_ivp()}
+    results['rtf_recorded'], results['rtf_recorded_library_only'] = hour_run(args.hours, args.library_fraction)
     if not args.skip_memory:
         results['rss_growth_mb'] = memory()
     print(json.dumps(results))

@@ -282,47 +282,55 @@ def test_an_independent_rosbag2_reader_opens_the_file(tmp_path):
         assert np.array_equal([v for _, v in wheel], pos[:, 5])
 
 
-def test_framing_is_byte_identical_to_the_mcap_writer(tmp_path):
-    """Chunks, message indexes, summary and footer laid out as mcap.Writer lays them out."""
-    from mcap.writer import CompressionType, Writer
-    ours = tmp_path / 'ours.mcap'
-    stamps, pos, vel, acc, tq = _states(300)
-    with Recorder(ours, JOINTS, chunk_interval=None, chunk_size=1 << 30,
-                  metadata={'model': 'paper'}) as r:
-        r.write_states(stamps[:100], pos[:100], vel[:100], acc[:100], tq[:100])
-        r.write_command('engine/torque', 5, 150.0)
-        r.flush()
-        r.write_states(int(stamps[100]), pos[100], vel[100], float(acc[100]), float(tq[100]))
-        r.write_states(stamps[101:], pos[101:], vel[101:], acc[101:], tq[101:])
-    with open(ours, 'rb') as f:
-        reader = make_reader(f)
-        header = reader.get_header()
+def _all_records(path):
+    """Every record but chunks and indexes, by mcap's reader: what a bulk path must not change."""
+    with open(path, 'rb') as f:
+        reader = make_reader(f, validate_crcs=True)
         summary = reader.get_summary()
-    msgs = _raw_messages(ours)
-    ref = tmp_path / 'ref.mcap'
-    with open(ref, 'wb') as f:
-        w = Writer(f, chunk_size=1 << 30, compression=CompressionType.NONE)
-        w.start(profile='ros2', library=header.library)
-        w.add_metadata('truck_drivetrain', {'model': 'paper'})
-        ids, schemas = {}, set()
-        order = [summary.channels[cid] for cid in sorted(summary.channels)]
-        for c in order:
-            if c.schema_id not in schemas:
-                s = summary.schemas[c.schema_id]
-                assert w.register_schema(s.name, s.encoding, s.data) == s.id
-                schemas.add(s.id)
-            if c.topic != '/engine/torque':
-                ids[c.topic] = w.register_channel(c.topic, c.message_encoding, c.schema_id, c.metadata)
-        by_channel = {c.topic: c for c in order}
-        for k, (topic, log, pub, data) in enumerate(msgs):
-            if topic == '/engine/torque':
-                c = by_channel[topic]
-                ids[topic] = w.register_channel(c.topic, c.message_encoding, c.schema_id, c.metadata)
-            w.add_message(ids[topic], log, data, pub)
-            if topic == '/engine/torque':
-                w.flush()
-        w.finish()
-    assert ours.read_bytes() == ref.read_bytes()
+        messages = [(ch.topic, m.log_time, m.publish_time, m.sequence, bytes(m.data))
+                    for _, ch, m in reader.iter_messages(log_time_order=False)]
+        metadata = [(m.name, m.metadata) for m in reader.iter_metadata()]
+        header = reader.get_header()
+    return (header, summary.schemas, summary.channels, summary.statistics, metadata,
+            messages)
+
+
+def _same_calls(r, stamps, pos, vel, acc, tq):
+    """Blocks, single rows, commands, another message and a flush: what a node's queue does."""
+    r.write_states(stamps[:100], pos[:100], vel[:100], acc[:100], tq[:100])
+    r.write_command('engine/torque', 5, 150.0)
+    r.flush()
+    r.write_states(int(stamps[100]), pos[100], vel[100], float(acc[100]), float(tq[100]))
+    r.write_message('/vicon/pose', PoseStamped(), 7)
+    r.write_states(stamps[101:], pos[101:], vel[101:], acc[101:], tq[101:])
+    r.write_command('engine/torque', 9, float('nan'))
+
+
+@pytest.mark.parametrize('compression', ['none', 'zstd'])
+def test_the_bulk_path_writes_the_records_writer_add_message_writes(tmp_path, compression):
+    """Recorder's one bulk path (numpy rows into mcap.Writer's open chunk) against the library
+    alone (Writer.add_message per message): the same header, schemas, channels, statistics,
+    metadata and messages; with one chunk per flush, the same bytes."""
+    stamps, pos, vel, acc, tq = _states(3000)
+    files = {}
+    for chunk_size in (16 * 1024, 1 << 30):
+        for bulk in (True, False):
+            path = tmp_path / f'{bulk}_{chunk_size}.mcap'
+            with Recorder(path, JOINTS, chunk_interval=None, chunk_size=chunk_size,
+                          compression=compression, metadata={'model': 'paper'}, bulk=bulk) as r:
+                assert r.bulk == bulk   # the adapter found mcap.Writer's internals as expected
+                _same_calls(r, stamps, pos, vel, acc, tq)
+            files[bulk, chunk_size] = path
+        assert _all_records(files[True, chunk_size]) == _all_records(files[False, chunk_size])
+    with open(files[True, 16 * 1024], 'rb') as f:
+        summary = make_reader(f).get_summary()
+    assert len(summary.chunk_indexes) > 10 and summary.statistics.chunk_count == len(summary.chunk_indexes)
+    assert {ci.compression for ci in summary.chunk_indexes} == {'' if compression == 'none' else compression}
+    assert files[True, 1 << 30].read_bytes() == files[False, 1 << 30].read_bytes()
+    with BagReader(files[True, 16 * 1024]) as bag:   # and it reads back, every value
+        assert not bag.truncated and bag.loss == ''
+        assert np.array_equal(bag.read_signal('/drivetrain/joint_states:velocity[gear5]').values, vel[:, 2])
+        assert list(bag.read_signal('/engine/torque').t_ns) == [5, 9]
 
 
 def test_topics_are_namespaced_and_commands_recorded_as_received(tmp_path):

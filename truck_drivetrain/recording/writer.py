@@ -36,6 +36,7 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from .. import cdr, msgdefs
+from ..packets import Packet
 from .schemas import (RecordingError, absolute_name, channel_metadata, namespace_prefix, qos_profile,
                       qos_profiles_yaml, schema_record)
 
@@ -313,6 +314,12 @@ class Recorder:
         ids = [self._channel(self.topics[k], t[0])
                for k, t in zip(('joint_states', 'acceleration', 'torque_applied'), templates)]
         self._rows = _StateRows(templates, ids, len(self.joints))
+        from rclpy.serialization import serialize_message
+        self._packets = [Packet(type(m), serialize_message(m), stamp)
+                         for m, stamp in ((js, 'header.stamp'), (acc, 'header.stamp'), (Float64(), None))]
+        self._packet_offsets = (self._packets[0].offset('position', len(joints)),
+                                self._packets[0].offset('velocity', len(joints)),
+                                self._packets[1].offset('accel.linear.x'), self._packets[2].offset('data'))
         self._bulk = _BulkRows.attach(self._w) if bulk else None
         self.bulk = self._bulk is not None
         self._unflushed_since = None   # monotonic time of the first write after the last flush
@@ -382,12 +389,16 @@ class Recorder:
             Simulation time of each row, ns (>= 0). It becomes header.stamp,
             log_time and publish_time.
         positions, velocities : array_like, shape (N, len(joints))
-            Joint angles, rad, and speeds, rad/s (shape (len(joints),) for one row).
+            Joint angles, rad, and speeds, rad/s. With a scalar stamp: one row,
+            shape (len(joints),), written through ``Writer.add_message``.
         acceleration : array_like, shape (N,)
             Vehicle acceleration a = r_d·q11'', m/s².
         torque_applied : array_like, shape (N,)
             Engine torque applied in that step, N·m.
         """
+        if np.ndim(stamps_ns) == 0:
+            self._write_one(self._stamp(stamps_ns), positions, velocities, acceleration, torque_applied)
+            return
         stamps = self._stamps(stamps_ns)
         n, j = len(stamps), len(self.joints)
         arrays = {'positions': (positions, (n, j)), 'velocities': (velocities, (n, j)),
@@ -412,6 +423,31 @@ class Recorder:
                 self._add_rows_one_by_one(rows, stamps)
             for topic in self.topics.values():
                 self.messages_written[topic] += n
+            self._wrote()
+
+    def _write_one(self, stamp, positions, velocities, acceleration, torque_applied):
+        """One row (a scalar stamp) through ``Writer.add_message``: the packets of
+        :mod:`truck_drivetrain.packets` give its three messages without numpy's per-call cost."""
+        j = len(self.joints)
+        pos, vel = (np.asarray(x, dtype=np.float64).reshape(-1) for x in (positions, velocities))
+        acc, tq = (np.asarray(x, dtype=np.float64).reshape(-1) for x in (acceleration, torque_applied))
+        for name, arr, size in (('positions', pos, j), ('velocities', vel, j), ('acceleration', acc, 1),
+                                ('torque_applied', tq, 1)):
+            if arr.size != size:
+                raise RecordingError(f'{name} has {arr.size} values; expected {size} for one row'
+                                     + (f' ({", ".join(self.joints)})' if size == j else ''))
+        p_js, p_acc, p_tq = self._packets
+        o_pos, o_vel, o_acc, o_tq = self._packet_offsets
+        p_js.stamp(stamp).put_doubles(o_pos, pos)
+        p_js.put_doubles(o_vel, vel)
+        p_acc.stamp(stamp).put_double(o_acc, float(acc[0]))
+        p_tq.put_double(o_tq, float(tq[0]))
+        with self._lock:
+            self._check_open()
+            for (cid, _, _), p in zip(self._rows.messages, self._packets):
+                self._w.add_message(cid, stamp, p.bytes(), stamp)
+            for topic in self.topics.values():
+                self.messages_written[topic] += 1
             self._wrote()
 
     def _add_rows_one_by_one(self, rows, stamps):
