@@ -28,7 +28,7 @@ from numba import njit
 
 from .. import msgdefs
 from .schemas import BagError
-from .signals import Signal, decode_signal, parse_signal_spec
+from .signals import Signal, decode_signal, parse_signal_spec, take
 
 __all__ = ['BagReader', 'TopicInfo', 'read_signal']
 
@@ -65,7 +65,7 @@ def _scan_records(buf, start, end):
 
 def _u64(buf, at):
     """Little-endian uint64 at each offset of `at`, as int64."""
-    return buf[at[:, None] + np.arange(8)].view('<u8')[:, 0].astype(np.int64)
+    return take(buf, at, 8).view('<i8')[:, 0]
 
 
 @dataclass(frozen=True)
@@ -235,11 +235,16 @@ class BagReader:
             pass
         return not (footer and stop == self.size), stop
 
-    def _chunk_records(self, chunk) -> np.ndarray | str:
-        """The chunk's records, decompressed and CRC-checked by mcap; a string saying why not."""
+    def _chunk_records(self, chunk, check=True) -> np.ndarray | str:
+        """The chunk's records, decompressed and CRC-checked by mcap; a string saying why not.
+
+        `check` False: neither checked again nor copied (a chunk that passed when the file was opened).
+        """
         from mcap.stream_reader import get_chunk_data_stream
+        if not check and chunk.compression == '':
+            return np.frombuffer(chunk.data, dtype=np.uint8)
         try:
-            stream, n = get_chunk_data_stream(chunk, validate_crc=True)
+            stream, n = get_chunk_data_stream(chunk, validate_crc=check)
             data = stream.read(n)
         except Exception as exc:  # noqa: BLE001 - CRC, or a codec's own error type
             return 'fails its CRC check' if 'crc' in str(exc).lower() else \
@@ -334,9 +339,9 @@ class BagReader:
             if offs is None:
                 continue
             self._f.seek(c.offset + 9)
-            data = self._chunk_records(Chunk.read(ReadDataStream(self._f)))
-            lens = _u64(data, offs - 8) - 22
-            yield data, offs + 22, lens, _u64(data, offs + 6), _u64(data, offs + 14)
+            data = self._chunk_records(Chunk.read(ReadDataStream(self._f)), check=False)
+            offs = offs.astype(np.int64)
+            yield data, offs + 22, _u64(data, offs - 8) - 22, _u64(data, offs + 6), _u64(data, offs + 14)
         top = self._top.get(cid)
         if top:
             lens = np.array([len(m.data) for m in top], dtype=np.int64)

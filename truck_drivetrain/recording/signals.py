@@ -14,6 +14,7 @@ import re
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from .. import cdr
 from .schemas import BagError
@@ -222,27 +223,46 @@ def _bulk_plan(layout: cdr.Layout, first: bytes, tokens, has_header):
     positions = np.array(sorted({p for off, n in layout.structure for p in range(off, off + n)}),
                          dtype=np.int64)
     plan = {'offset': offset, 'dtype': leaf.dtype, 'length': len(layout.content),
-            'positions': positions, 'expected': np.frombuffer(first, dtype=np.uint8)[positions]}
+            'positions': positions, 'expected': np.frombuffer(first, dtype=np.uint8)[positions].copy()}
     if has_header:
         plan['sec'] = layout.leaves['header.stamp.sec'].offset
         plan['nsec'] = layout.leaves['header.stamp.nanosec'].offset
     return plan
 
 
+@njit(cache=True)
+def take(buf, at, nbytes):
+    """buf[at[i]:at[i] + nbytes] for every i, as an (n, nbytes) uint8 array (view it as a dtype)."""
+    out = np.empty((at.size, nbytes), np.uint8)
+    for i in range(at.size):
+        for k in range(nbytes):
+            out[i, k] = buf[at[i] + k]
+    return out
+
+
 def _gather(buf, starts, offset, dtype) -> np.ndarray:
     """The value of `dtype` at starts[i] + offset of every message."""
     dtype = np.dtype(dtype)
-    idx = (starts + offset)[:, None] + np.arange(dtype.itemsize)
-    return buf[idx].view(dtype)[:, 0]
+    return take(buf, starts + offset, dtype.itemsize).view(dtype)[:, 0]
+
+
+@njit(cache=True)
+def _same_bytes(buf, starts, lens, length, positions, expected):
+    ok = np.empty(starts.size, np.bool_)
+    for i in range(starts.size):
+        good = lens[i] == length
+        if good:
+            for k in range(positions.size):
+                if buf[starts[i] + positions[k]] != expected[k]:
+                    good = False
+                    break
+        ok[i] = good
+    return ok
 
 
 def _same_layout(buf, starts, lens, plan) -> np.ndarray:
     """For each message: the template's length and its bytes wherever a length or string sits."""
-    ok = lens == plan['length']
-    if ok.any() and len(plan['positions']):
-        sel = np.flatnonzero(ok)
-        ok[sel] = (buf[starts[sel][:, None] + plan['positions']] == plan['expected']).all(axis=1)
-    return ok
+    return _same_bytes(buf, starts, lens, plan['length'], plan['positions'], plan['expected'])
 
 
 def decode_signal(name, type_name, fld, segments, cls, decode) -> Signal:
