@@ -31,7 +31,7 @@ setup(
         'scipy>=1.10',
         'matplotlib>=3.6',
         'PyYAML>=6',
-        'mcap>=1.1',
+        'mcap>=1.6',            # Writer.flush (a chunk closed about once a second)
         'mcap-ros2-support>=0.5',
         'numba>=0.59',
         'dask[distributed]>=2024.1',

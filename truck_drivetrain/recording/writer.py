@@ -438,12 +438,12 @@ class Recorder:
                                      + (f' ({", ".join(self.joints)})' if size == j else ''))
         p_js, p_acc, p_tq = self._packets
         o_pos, o_vel, o_acc, o_tq = self._packet_offsets
-        p_js.stamp(stamp).put_doubles(o_pos, pos)
-        p_js.put_doubles(o_vel, vel)
-        p_acc.stamp(stamp).put_double(o_acc, float(acc[0]))
-        p_tq.put_double(o_tq, float(tq[0]))
-        with self._lock:
+        with self._lock:   # the packets are shared buffers
             self._check_open()
+            p_js.stamp(stamp).put_doubles(o_pos, pos)
+            p_js.put_doubles(o_vel, vel)
+            p_acc.stamp(stamp).put_double(o_acc, float(acc[0]))
+            p_tq.put_double(o_tq, float(tq[0]))
             for (cid, _, _), p in zip(self._rows.messages, self._packets):
                 self._w.add_message(cid, stamp, p.bytes(), stamp)
             for topic in self.topics.values():
