@@ -33,7 +33,7 @@ from .signals import Signal, decode_signal, parse_signal_spec, take
 __all__ = ['BagReader', 'TopicInfo', 'read_signal']
 
 _MAGIC = b'\x89MCAP0\r\n'
-_OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 2, 3, 4, 5, 6
+_OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 3, 4, 5, 6
 _NS = 1_000_000_000
 
 
@@ -391,6 +391,13 @@ class BagReader:
         """
         name, cid = self._topic(topic)
         decode = self._decoder(name)
+        if not (self.truncated or self._damaged or self._top):
+            # an intact file: mcap's indexed reader merges the chunks in log-time order
+            from mcap.reader import make_reader
+            self._f.seek(0)
+            for _, _, m in make_reader(self._f).iter_messages(topics=[name], log_time_order=True):
+                yield m.log_time, m.publish_time, decode(m.data)
+            return
         rows = [(lt, pt, buf, s, n) for buf, starts, lens, log, pub in self._segments(cid)
                 for s, n, lt, pt in zip(starts.tolist(), lens.tolist(), log.tolist(), pub.tolist())]
         rows.sort(key=lambda r: r[0])   # chunks may overlap in time (commands arrive late): stable
@@ -433,7 +440,7 @@ class BagReader:
             raise BagError(f'topic {name} has no messages in {self.path.name}'
                            + (' (truncated file: its messages were in the lost part)'
                               if self.truncated else ''))
-        return decode_signal(name, info.type, fld, list(self._segments(cid)), self._class(name),
+        return decode_signal(name, info.type, fld, self._segments(cid), self._class(name),
                              self._decoder(name))
 
     def close(self):

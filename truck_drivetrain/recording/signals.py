@@ -9,6 +9,7 @@ own schema).  This is about 20x faster than decoding message objects.
 """
 from __future__ import annotations
 
+import itertools
 import math
 import re
 from dataclasses import dataclass
@@ -274,15 +275,18 @@ def decode_signal(name, type_name, fld, segments, cls, decode) -> Signal:
         Topic and ``pkg/msg/Type``.
     fld : str or None
         Field path (``position[wheel]``).
-    segments : list of (buffer, starts, lengths, log times, publish times)
+    segments : iterable of (buffer, starts, lengths, log times, publish times)
         The messages: data at ``buffer[starts[i]:starts[i] + lengths[i]]`` (uint8
-        numpy buffers, int64 arrays), e.g. one segment per chunk.
+        numpy buffers, int64 arrays), e.g. one segment per chunk; at least one.
     cls : type or None
         The rclpy class where the type is installed (enables the bulk path).
     decode : callable
         bytes -> message object (rclpy or mcap_ros2).
     """
-    first_buf, first_start, first_len = segments[0][0], int(segments[0][1][0]), int(segments[0][2][0])
+    segments = iter(segments)
+    head = next(segments)
+    segments = itertools.chain([head], segments)   # read one chunk at a time: bounded memory
+    first_buf, first_start, first_len = head[0], int(head[1][0]), int(head[2][0])
     first = bytes(first_buf[first_start:first_start + first_len])
     layout = None
     if cls is not None:
