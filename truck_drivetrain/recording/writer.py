@@ -9,7 +9,8 @@ rosbag2 adds (profile ``ros2``, schemas and channel metadata from
 One bulk path stays beside the library, because the library alone cannot
 record an offline hour at a real-time factor of 3,000 (``Writer.add_message``
 costs about 5 µs a message: 1.08 million messages for an hour at 100 Hz;
-bench/bench_simulate.py prints the measured ratio).  :class:`_BulkRows` puts
+bench/bench_simulate.py measured a real-time factor of 671 with it alone,
+5,167 with the bulk path, 7.7x).  :class:`_BulkRows` puts
 a block of N state rows, their message records built by numpy, into the
 writer's open chunk at once, with the same statistics and message-index
 entries ``add_message`` would have made; the library still closes,
@@ -148,8 +149,11 @@ class _BulkRows:
 
     @classmethod
     def attach(cls, writer):
-        from mcap._chunk_builder import ChunkBuilder
         from mcap.records import Statistics
+        try:
+            from mcap._chunk_builder import ChunkBuilder
+        except ImportError:
+            return None
         chunk = getattr(writer, '_Writer__chunk_builder', None)
         stats = getattr(writer, '_Writer__statistics', None)
         if not (isinstance(chunk, ChunkBuilder) and isinstance(stats, Statistics)
