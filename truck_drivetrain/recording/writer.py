@@ -102,8 +102,9 @@ class _StateRows:
         raw = rows.view(np.uint8).reshape(n, -1)
         raw[:] = self.template
         sec = stamps // _NS
+        t = stamps.astype(np.uint64)[:, None]
         for k in range(3):
-            rows[f'time{k}'] = stamps.astype(np.uint64)[:, None]
+            rows[f'time{k}'] = t
         for k in (0, 1):
             rows[f'sec{k}'] = sec
             rows[f'nsec{k}'] = stamps - sec * _NS
@@ -197,7 +198,7 @@ class _BulkRows:
         st.message_start_time = tmin if st.message_count == 0 else min(st.message_start_time, tmin)
         st.message_end_time = max(st.message_end_time, tmax)
         st.message_count += n * len(messages)
-        ch.record_writer.write(rows.tobytes())
+        ch.record_writer.write(rows)   # a C-contiguous block: its buffer, without a copy
 
 
 class Recorder:
