@@ -130,7 +130,7 @@ RUN_PARAMETERS = {
 
 # Start gating and live view (shared/INTERFACE.md, "Additions"): name -> (default,
 # description with unit, integer range or None). Read-only; kept apart from
-# RUN_PARAMETERS, which describe the simulated run itself (and go into RunConfig).
+# RUN_PARAMETERS, which describe the simulated run itself (and go into the Run of the NodeConfig).
 START_PARAMETERS = {
     'start_paused': (False, "the loop waits for ~/pause (false) before its first step "
                      "(simulator_managed: before its first step after activate)", None),
