@@ -1,19 +1,15 @@
 """Build script: an ament_python package that also installs with plain pip."""
+import runpy
 from glob import glob
+from pathlib import Path
 
 from setuptools import find_packages, setup
 
 PACKAGE = 'truck_drivetrain'
 
-# ROS 2 executables (`ros2 run truck_drivetrain NAME`, or `truck-drivetrain run NAME`).
-NODES = {
-    'simulator': 'truck_drivetrain.nodes.simulator:main',
-    'analyser': 'truck_drivetrain.nodes.analyser:main',
-    'bag_player': 'truck_drivetrain.nodes.bag_player:main',
-    'torque_profile': 'truck_drivetrain.nodes.torque_profile:main',
-    'comfort_controller': 'truck_drivetrain.nodes.comfort_controller:main',
-    'comfort_monitor': 'truck_drivetrain.nodes.comfort_monitor:main',
-}
+# ROS 2 executables (`ros2 run truck_drivetrain NAME`, or `truck-drivetrain run NAME`): one
+# list, shared with the `run` command; read as a file, since numpy and rclpy may not be there yet.
+NODES = runpy.run_path(str(Path(__file__).resolve().parent / PACKAGE / 'nodes' / 'registry.py'))['EXECUTABLES']
 
 setup(
     name=PACKAGE,
@@ -22,7 +18,9 @@ setup(
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + PACKAGE]),
         ('share/' + PACKAGE, ['package.xml']),
-        ('share/' + PACKAGE + '/config', glob('config/*.yaml')),
+        ('share/' + PACKAGE + '/config',
+         glob('config/*.yaml') + glob('config/*.json') + glob('config/*.xml')),
+        ('share/' + PACKAGE + '/launch', glob('launch/*.launch.py')),
     ],
     python_requires='>=3.10',
     install_requires=[
@@ -31,18 +29,19 @@ setup(
         'scipy>=1.10',
         'matplotlib>=3.6',
         'PyYAML>=6',
-        'mcap>=1.1',
+        'mcap>=1.6',            # Writer.flush (a chunk closed about once a second)
         'mcap-ros2-support>=0.5',
         'numba>=0.59',
         'dask[distributed]>=2024.1',
         'pyarrow>=12',          # sweep results as Parquet
         'threadpoolctl>=3',     # one BLAS thread for many small matrices in sweeps
+        'foxglove-sdk>=0.30',   # the nodes' live Foxglove WebSocket server (foxglove_port)
         # ROS 2 Jazzy from PyPI wheels; on a colcon/apt install these are already present.
         'ros-jazzy-rclpy',
         'ros-jazzy-common-interfaces',
         'ros-jazzy-rmw-fastrtps-cpp',
     ],
-    extras_require={'test': ['pytest>=7', 'colcon-common-extensions', 'psutil']},  # psutil: bench/
+    extras_require={'test': ['pytest>=7', 'colcon-common-extensions', 'psutil', 'websockets']},  # psutil: bench/
     zip_safe=True,
     maintainer='truck_drivetrain developers',
     maintainer_email='dev@truck-drivetrain.invalid',

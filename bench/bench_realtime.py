@@ -1,6 +1,7 @@
 """Benchmark of issue 11: the simulator's real-time loop at 1 kHz (lateness, missed deadlines, CPU).
 
     python bench/bench_realtime.py [--seconds 60] [--short 20] [--only NAME ...] [--old-tree /work/main]
+    python bench/bench_realtime.py --foxglove [--seconds 30] [--rounds 2]
 
 Each run is the simulator in its own process over real DDS (localhost),
 1 ms step, recording to MCAP, a 1 kHz engine/torque stream from this
@@ -35,6 +36,13 @@ The comparison runs take ``--short`` s each. Targets (issue 11, 10-minute runs):
 1 kHz p99 <= 0.2 ms, max <= 2 ms, missed <= 1 in 100,000; 100 Hz no missed
 deadline and CPU <= 25 % of a core; the loaded run within the same bounds.
 The machine is shared: the load average is printed beside every figure.
+
+``--foxglove`` (issue 12) runs instead the 1 kHz case with the node's
+Foxglove server off and on (one WebSocket client in this process subscribed
+to every channel), interleaved ``--rounds`` times, and prints p99 lateness
+and CPU of each with their ratio (target: on <= 1.2x off), then the cost of
+one hand-over (LiveChannel.log) with no client, a reading client and a
+client that stopped reading.
 """
 from __future__ import annotations
 
@@ -238,8 +246,14 @@ def floor_loop(seconds: float, priority: int) -> dict:
 
 
 def run_node(rate: float, seconds: float, env=None, params_every=None, subscribers=False,
-             tree: str | None = None) -> dict:
-    """The simulator at ``rate`` Hz publish with a 1 kHz command stream, recording, for ``seconds``."""
+             tree: str | None = None, foxglove: bool = False) -> dict:
+    """The simulator at ``rate`` Hz publish with a 1 kHz command stream, recording, for ``seconds``.
+
+    ``foxglove``: with its Foxglove server on and one client (this process)
+    subscribed to every channel it serves.
+    """
+    from contextlib import nullcontext
+
     from diagnostic_msgs.msg import DiagnosticArray
     tmp = Path(tempfile.mkdtemp(prefix='bench_rt_'))
     env = dict(env or {})
@@ -247,13 +261,18 @@ def run_node(rate: float, seconds: float, env=None, params_every=None, subscribe
     if tree:
         env['PYTHONPATH'] = tree
         cwd = str(tmp)    # so that `python -m` does not find this tree's package first
-    sim = SimulatorProcess(params={'publish_rate': rate, 'record_path': str(tmp / 'run.mcap')},
-                           env=env, cwd=cwd).start()
+    params = {'publish_rate': rate, 'record_path': str(tmp / 'run.mcap')}
+    if foxglove:
+        from foxglove_client import FoxgloveClient, free_port
+        params['foxglove_port'] = port = free_port()
+    sim = SimulatorProcess(params=params, env=env, cwd=cwd).start()
+    fox = None
     subs = None
     sub_out = ''
     changer = None
     try:
-        with RosHarness('bench_rt_probe') as ros:
+        with RosHarness('bench_rt_probe') as ros, \
+                (FoxgloveClient(f'ws://127.0.0.1:{port}', keep=False) if foxglove else nullcontext()) as fox:
             def ours(m):
                 for s in m.status:
                     if s.name.endswith('simulator'):
@@ -302,7 +321,9 @@ def run_node(rate: float, seconds: float, env=None, params_every=None, subscribe
            'commands_received': int(d['commands_received']),
            'scheduling': d.get('loop_scheduling', '?'),
            'stall': d.get('longest_stall_coincided_with', 'n/a'),
-           'load': (load0 + load1) / 2, 'exit_code': rc}
+           'load': (load0 + load1) / 2, 'exit_code': rc,
+           'foxglove_received': fox.received if fox is not None else 0,
+           'foxglove_channels': len(fox.topics) if fox is not None else 0}
     if changer:
         out['param_changes'] = f'{changer.accepted} of {changer.sent} parameter changes accepted'
     if subs is not None:
@@ -327,6 +348,91 @@ def verdict(ok: bool) -> str:
     return 'MET' if ok else 'NOT MET'
 
 
+def handover_cost(n: int = 20000) -> dict:
+    """Wall time of one LiveChannel.log call (an AccelStamped's CDR), in µs: p50, p99, max.
+
+    With a client subscribed that reads, and with one that has stopped
+    reading (its socket full): the loop's side must cost the same in both.
+    """
+    import asyncio
+
+    import numpy as np
+    import websockets
+    from geometry_msgs.msg import AccelStamped
+    from rclpy.serialization import serialize_message
+
+    from foxglove_client import FoxgloveClient
+    from truck_drivetrain.nodes.foxglove_live import LiveServer
+
+    data = serialize_message(AccelStamped())
+
+    def measure(ch):
+        out = np.empty(n)
+        for k in range(n):
+            t0 = time.perf_counter_ns()
+            ch.log(data, k)
+            out[k] = time.perf_counter_ns() - t0
+            if k % 10 == 0:
+                time.sleep(1e-4)   # about the pace of a 1 kHz loop with 3 topics, compressed
+        return {'p50_us': np.percentile(out, 50) / 1e3, 'p99_us': np.percentile(out, 99) / 1e3,
+                'max_us': out.max() / 1e3}
+
+    srv = LiveServer('127.0.0.1', 0)
+    ch = srv.channel('/vehicle/acceleration', 'geometry_msgs/msg/AccelStamped')
+    try:
+        res = {'none': measure(ch)}
+        with FoxgloveClient(srv.url, ['/vehicle/acceleration'], keep=False) as fox:
+            time.sleep(0.3)
+            res['reading'] = measure(ch)
+        res['reading']['received'] = fox.received
+
+        async def stalled():
+            # subscribes, then never reads again: the server's queue for it fills
+            ws = await websockets.connect(srv.url, subprotocols=['foxglove.sdk.v1'], max_size=None)
+            cid = None
+            while cid is None:
+                m = json.loads(await ws.recv())
+                if m['op'] == 'advertise':
+                    cid = m['channels'][0]['id']
+            await ws.send(json.dumps({'op': 'subscribe', 'subscriptions': [{'id': 1, 'channelId': cid}]}))
+            await asyncio.sleep(0.3)
+            res['stalled'] = await asyncio.get_running_loop().run_in_executor(None, measure, ch)
+            ws.transport.abort()
+        asyncio.run(stalled())
+    finally:
+        srv.close()
+    return res
+
+
+def foxglove_comparison(seconds: float, rounds: int) -> int:
+    """1 kHz real-time run, server off against on with one client subscribed, interleaved."""
+    runs = {False: [], True: []}
+    for _ in range(rounds):
+        for on in (False, True):
+            r = run_node(1000.0, seconds, foxglove=on)
+            runs[on].append(r)
+            print(f'  1 kHz, Foxglove server {"on, 1 client on every channel" if on else "off"}, '
+                  f'{seconds:g} s: lateness p50 {r["p50_ms"]:.4f} ms, p99 {r["p99_ms"]:.4f} ms, '
+                  f'max {r["max_ms"]:.3f} ms; missed {r["missed"]} of {r["ticks"]}; CPU '
+                  f'{r["cpu_percent"]:.1f} %' + (f'; client received {r["foxglove_received"]} messages '
+                                                 f'on {r["foxglove_channels"]} channels' if on else ''),
+                  flush=True)
+    import statistics
+    med = lambda on, key: statistics.median(r[key] for r in runs[on])  # noqa: E731
+    p99_off, p99_on = med(False, 'p99_ms'), med(True, 'p99_ms')
+    cpu_off, cpu_on = med(False, 'cpu_percent'), med(True, 'cpu_percent')
+    r_p99, r_cpu = p99_on / max(p99_off, 1e-6), cpu_on / max(cpu_off, 1e-6)
+    print(f'foxglove, median of {rounds}: p99 lateness off {p99_off:.4f} ms, on {p99_on:.4f} ms '
+          f'({r_p99:.2f}x); CPU off {cpu_off:.1f} %, on {cpu_on:.1f} % ({r_cpu:.2f}x)')
+    h = handover_cost()
+    for case, v in h.items():
+        print(f'  LiveChannel.log hand-over, client {case}: p50 {v["p50_us"]:.2f} µs, p99 '
+              f'{v["p99_us"]:.2f} µs, max {v["max_us"]:.1f} µs per message')
+    print(f'target: no worse than 1.2x with the server on: p99 {r_p99:.2f}x {verdict(r_p99 <= 1.2)}, '
+          f'CPU {r_cpu:.2f}x {verdict(r_cpu <= 1.2)}')
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--seconds', type=float, default=60.0, help='per main run (issue: 600)')
@@ -336,7 +442,15 @@ def main(argv=None) -> int:
                     choices=['process', 'process-100hz', 'process-load', 'process-normal',
                              'process-pinned', 'process-prio80', 'process-ddsnormal', 'thread', 'old'])
     ap.add_argument('--old-tree', default=None, help='a source tree whose simulator to compare with')
+    ap.add_argument('--foxglove', action='store_true',
+                    help='only the Foxglove comparison: 1 kHz with the server off and on (one client '
+                         'subscribed to every channel), --seconds each, --rounds times interleaved')
+    ap.add_argument('--rounds', type=int, default=2, help='--foxglove: off/on pairs (median taken)')
     args = ap.parse_args(argv)
+    if args.foxglove:
+        code = foxglove_comparison(args.seconds, args.rounds)
+        print(f'{load()} at end')
+        return code
     print(f'machine: {os.cpu_count()} cores, {load()} at start')
     base = baseline_cpu(args.baseline_seconds)
     print(f'baseline: empty rclpy 1 kHz timer node: CPU {base:.2f} % of one core '

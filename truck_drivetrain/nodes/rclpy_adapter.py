@@ -34,6 +34,7 @@ from importlib import metadata
 from typing import Iterable
 
 __all__ = ['TESTED_RCLPY_MAJOR', 'rclpy_version', 'internals_available', 'public_only', 'take_raw',
+           'received_ns', 'message_key',
            'RawWaitSet', 'qos_to_dict', 'qos_from_dict', 'PUBLIC_ONLY_ENV']
 
 #: rclpy major versions whose internals this module was tested against (7 = Jazzy).
@@ -92,23 +93,36 @@ def _check() -> tuple[bool, str]:
     return True, f'rclpy {version} take_message/WaitSet (the calls its executors use)'
 
 
-def take_raw(sub, msg_type) -> tuple[bytes, int] | None:
-    """One serialised message waiting on ``sub`` and its reception time, or None (never blocks).
+def take_raw(sub, msg_type) -> tuple[bytes, int, tuple] | None:
+    """One serialised message waiting on ``sub``, its reception time and identity, or None.
 
-    ``sub`` is an rclpy Subscription created with ``raw=True``; the time is
-    the middleware's ``received_timestamp`` (ns on the system clock, 0 where
-    the middleware does not say). Only when :func:`internals_available`.
+    Never blocks. ``sub`` is an rclpy Subscription created with ``raw=True``;
+    the time is the middleware's ``received_timestamp`` (ns on the system
+    clock, 0 where the middleware does not say); the identity is
+    :func:`message_key` of its info. Only when :func:`internals_available`.
     """
     with sub.handle:
         taken = sub.handle.take_message(msg_type, True)
     if taken is None:
         return None
     data, info = taken
+    return data, received_ns(info), message_key(info)
+
+
+def received_ns(info) -> int:
+    """``received_timestamp`` of a message info (rclpy's MessageInfo dict), 0 if unknown."""
     try:
-        received = int(info['received_timestamp'])
+        return int(info['received_timestamp'])
     except (TypeError, KeyError, ValueError):
-        received = 0
-    return data, received
+        return 0
+
+
+def message_key(info) -> tuple:
+    """(source_timestamp, publication_sequence_number): the same message seen by two readers."""
+    try:
+        return (info.get('source_timestamp'), info.get('publication_sequence_number'))
+    except AttributeError:
+        return (None, None)
 
 
 class RawWaitSet:

@@ -239,16 +239,10 @@ class _Intake:
         self.queue: deque = deque()   # executor path: (index, bytes, received wall ns)
 
     def on_raw(self, index: int, data: bytes, info=None) -> None:
-        received = 0
-        if info is not None:
-            try:
-                received = int(info['received_timestamp'])
-            except (TypeError, KeyError, ValueError):
-                received = 0
-        self.queue.append((index, data, received))
+        self.queue.append((index, data, rclpy_adapter.received_ns(info), rclpy_adapter.message_key(info)))
 
     def drain(self):
-        """(index, bytes, received wall ns) of every command waiting now."""
+        """(index, bytes, received wall ns, identity) of every command waiting now."""
         if self.take_path:
             for i, sub in enumerate(self.subs):
                 while True:
@@ -260,6 +254,11 @@ class _Intake:
         while q:
             yield q.popleft()
 
+
+
+def _Float64():
+    from std_msgs.msg import Float64
+    return Float64
 
 
 def _preemptions() -> int:
@@ -318,6 +317,8 @@ class RtLoop:
         self._gc_started = 0
         self._gc_events: deque = deque()
         self._held: deque = deque()
+        self._seen: set | None = set()   # identities of the first seconds' commands
+        self._dedupe_until = time.monotonic() + 5.0
         self._work_ns = 0
         self._switches = _preemptions()
         self._fds = [conn.fileno()]   # commands that arrived after the deadline of the tick at hand
@@ -433,8 +434,19 @@ class RtLoop:
         while not self._stop and conn.poll():
             self._handle(conn.recv())
 
-    def _take_commands(self) -> None:
-        for index, data, received_wall in self.intake.drain():
+    def _take_commands(self, items=None) -> None:
+        """Commands waiting on the loop's subscriptions (or ``items`` the node took before it ran)."""
+        dedupe = self._seen is not None
+        if dedupe and time.monotonic() > self._dedupe_until:
+            self._seen = None
+            dedupe = False
+        for index, data, received_wall, key in (self.intake.drain() if items is None else items):
+            if dedupe and key[0] is not None:
+                # In the first seconds the node's own subscriptions (gone once the loop
+                # runs) and the loop's may both have had a message: take it once.
+                if (index, key) in self._seen:
+                    continue
+                self._seen.add((index, key))
             value = _float64(data)
             now = time.monotonic_ns()
             # Stamp: the simulation time at which the middleware received it (never
@@ -518,6 +530,8 @@ class RtLoop:
             if self.n_ticks is None or st.k < self.n_ticks:
                 self._tick()
             self.conn.send(('stepped', rid, st.stamp_ns))
+        elif kind == 'commands':
+            self._take_commands(req[1])
         elif kind == 'stop':
             self._stop = True
             self.stop_reason = self.stop_reason or req[1]
@@ -747,6 +761,10 @@ class RtLoopHost:
         self._reader = None
         self._intake_ref: list = []
         self._early: list | None = []
+        self._forward = None          # the node's command subscriptions, until the loop's have matched
+        self._forward_until = math.inf
+        self._early_cmds: list = []
+        self.on_states = None         # on_states(stamps, q, qd, acc, tq): each block of rows
         self.rows = 0
         self.records = None
         nbytes = Ring.nbytes(capacity, width)
@@ -803,6 +821,8 @@ class RtLoopHost:
         self.on_finished = on_finished or (lambda reason, code: None)
         self.emit = logger or (lambda level, text: None)
         if self._proc is not None:
+            parts = thread_parts or {}
+            self._forward, self._destroy_sub = parts.get('forward'), parts.get('destroy')
             self.send_spec()
         else:
             with self._send_lock:
@@ -821,6 +841,7 @@ class RtLoopHost:
                 raise RuntimeError(f'the real-time loop did not start: {self.stop_reason}')
             if time.monotonic() > deadline:
                 raise RuntimeError(f'the real-time loop did not start within {timeout:g} s')
+        self._forward_until = time.monotonic() + 2.0
 
     def send_spec(self) -> None:
         with self._send_lock:
@@ -837,9 +858,29 @@ class RtLoopHost:
             conn.send(('finished', f'error: {type(exc).__name__}: {exc}', 1, 0, 0))
 
     def on_raw_command(self, index: int, data: bytes, info=None) -> None:
-        """Thread arrangement with the public API only: the node's executor hands commands in."""
-        if self._intake_ref:
+        """Public API only: the node's executor hands in a command from its own subscriptions."""
+        if self._intake_ref:      # thread: the loop's intake takes it
             self._intake_ref[0].on_raw(index, data, info)
+        elif self._forward is not None:   # process: handed over with the others (_forward_commands)
+            self._early_cmds.append((index, data, rclpy_adapter.received_ns(info),
+                                     rclpy_adapter.message_key(info)))
+
+    def _forward_commands(self) -> None:
+        """Hand over what reached the node's own command subscriptions; drop them after 2 s."""
+        items, self._early_cmds = self._early_cmds, []
+        if rclpy_adapter.internals_available()[0]:
+            for i, sub in enumerate(self._forward):
+                while True:
+                    got = rclpy_adapter.take_raw(sub, _Float64())
+                    if got is None:
+                        break
+                    items.append((i, *got))
+        if items:
+            self.send('commands', items)
+        if time.monotonic() > self._forward_until:
+            for sub in self._forward:
+                self._destroy_sub(sub)
+            self._forward = None
 
     def send(self, *req) -> None:
         """A request to the loop (applied between two ticks)."""
@@ -897,6 +938,8 @@ class RtLoopHost:
                 if conn.poll(0.02):
                     while conn.poll():
                         self._reply(conn.recv())
+                if self._forward is not None and self._ready.is_set():
+                    self._forward_commands()
                 self._drain()
                 if self._proc is not None and self._proc.poll() is not None and not self.finished.is_set():
                     self._finish(f'error: the real-time loop process exited with {self._proc.returncode}', 1)
@@ -951,10 +994,13 @@ class RtLoopHost:
                 while j < count and kinds[j] == STATE:
                     j += 1
                 self._lateness(ints[i:j])
+                n = n2 // 2
                 if rec is not None:
-                    n = n2 // 2
                     rec.put_state_block(ints[i:j, 1], floats[i:j, :n], floats[i:j, n:n2], floats[i:j, n2],
                                         floats[i:j, n2 + 1])
+                if self.on_states is not None:
+                    self.on_states(ints[i:j, 1], floats[i:j, :n], floats[i:j, n:n2], floats[i:j, n2],
+                                   floats[i:j, n2 + 1])
                 self.rows += j - i
                 i = j
                 continue
