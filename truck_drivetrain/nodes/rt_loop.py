@@ -1086,6 +1086,16 @@ class RtLoopHost:
             'loop_ring_backlog': str(self.ring.backlog + int(st.get('ring_pending', 0))),
         }, win_over
 
+    def discard(self) -> None:
+        """Let go of the loop (its process ends: it sees the socket close)."""
+        self.close()
+        if self._proc is not None and self._proc.poll() is None:
+            try:
+                self._proc.wait(2.0)
+            except subprocess.TimeoutExpired:
+                self._proc.kill()
+                self._proc.wait(2.0)
+
     def gate_view(self) -> 'RemoteGate':
         return RemoteGate(self.status)
 

@@ -330,6 +330,9 @@ class SimulatorNode(Node):
             else:
                 self.destroy_service(entity)
         self._entities = []
+        if getattr(self, '_rt', None) is not None:   # a loop never started (configure, cleanup) ends now
+            self._rt.discard()
+            self._rt = None
         self.stepper = None
         self.records = None
 
