@@ -256,6 +256,13 @@ class _Intake:
 
 
 
+def _publisher_count(sub) -> int:
+    try:
+        return sub.get_publisher_count()
+    except Exception:  # noqa: BLE001 - destroyed, or a middleware error: unknown
+        return -1
+
+
 def _Float64():
     from std_msgs.msg import Float64
     return Float64
@@ -497,7 +504,8 @@ class RtLoop:
             'counters': vars(c), 'torque': g.torque, 'timed_out': g.timed_out,
             'last_command_ns': g._last_ns, 'paused': self.paused, 'wall_time_at_t0': self.wall_at_t0,
             'scheduling': self.scheduling, 'overruns': self.sched.overruns,
-            'ring_pending': self.ring.pending}))
+            'ring_pending': self.ring.pending,
+            'sub_publishers': [_publisher_count(sub) for sub in self.intake.subs]}))
 
     def _handle(self, req) -> None:
         kind = req[0]
@@ -877,7 +885,13 @@ class RtLoopHost:
                     items.append((i, *got))
         if items:
             self.send('commands', items)
-        if time.monotonic() > self._forward_until:
+        now = time.monotonic()
+        theirs = self.status.get('sub_publishers')
+        matched = (theirs is not None and len(theirs) == len(self._forward)
+                   and all(t >= _publisher_count(s) for t, s in zip(theirs, self._forward)))
+        # Done once the loop's subscriptions see every sender this node's see (0.3 s at least,
+        # so that a status taken before the handover does not end it), or after 2 s.
+        if now > self._forward_until or (matched and now > self._forward_until - 1.7):
             for sub in self._forward:
                 self._destroy_sub(sub)
             self._forward = None

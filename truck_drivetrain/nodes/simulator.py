@@ -73,7 +73,7 @@ from ..integrators import UnstableStepError
 from ..packets import Packet, joint_state_packet
 from ..params import PARAM_SPECS, SPEC_BY_NAME, ParameterError, Params, validate_value
 from ..ratelimit import RateLimitedLog
-from ..realtime import DEFAULT_RT_PRIORITY, DEFAULT_SPIN_NS, set_timer_slack, try_realtime_priority
+from ..realtime import DEFAULT_RT_PRIORITY, DEFAULT_SPIN_NS, set_timer_slack
 from ..record_queue import RecordQueue
 from ..stepper import NodeConfig, Stepper
 from . import rclpy_adapter
