@@ -352,10 +352,17 @@ class DrivetrainModel:
     # -- equilibrium -------------------------------------------------------
     @property
     def speed_ratio(self) -> float:
-        """ω_engine/ω_wheel when the driveline turns as one body (its kinematics), dimensionless."""
+        """ω_engine/ω_wheel when the driveline turns as one body, dimensionless.
+
+        The variant's own (i1·i2·i3·i4 for ``series``, its inverse for
+        ``paper``), else from its kinematics.
+        """
+        given = self.system.layout.speed_ratio
+        if given is not None:
+            return float(given)
         kin = self.system.kinematics
         if kin is None:
-            raise ModelError(f"variant '{self.variant}' gives no kinematics, so no engine-to-wheel speed ratio")
+            raise ModelError(f"variant '{self.variant}' gives neither a speed ratio nor its kinematics")
         return float(kin[0, self.flywheel] / kin[0, self.wheel])
 
     @cached_property

@@ -52,15 +52,19 @@ class Layout:
         The driving resistance on the wheel coordinate.
     kinematics : sequence or None
         The driveline turning as one body (the gear-train kinematics), rad
-        per rad of the engine joint. For a variant that rolls it is the
-        rigid-body mode (the null vector of K); for one tied to ground it
-        only defines the engine-to-wheel speed ratio.
+        per rad of the engine joint: the rigid-body mode (the null vector of
+        K) of a variant that rolls; None for one tied to ground.
+    speed_ratio : number or None
+        ω_engine/ω_wheel with the driveline turning as one body, the i of a
+        comfort controller's twist rate ω_engine − i·ω_wheel; None: from the
+        kinematics.
     """
 
     inertias: Sequence[Any]
     elements: Sequence[SpringDamper]
     resistance: Resistance
     kinematics: Sequence[Any] | None = None
+    speed_ratio: Any = None
 
 
 @dataclass(frozen=True)
@@ -154,10 +158,10 @@ def _paper(v: Mapping[str, Any]) -> Layout:
                                       ('gear7', 'c78', 'k78', i3, v['r8']), ('gear9', 'c910', 'k910', i4, v['r10'])):
         factor = 4.0 * i ** 2 * r ** 2
         elements.append(spring(f'teeth_{joint}', {joint: 1.0}, factor * v[c_key], factor * v[k_key]))
-    # eq 3 makes every stage a speed-up (q_{i+1} = -i_k q_i): as one body the wheel turns
-    # i1·i2·i3·i4 times faster than the engine, same sense
-    kinematics = [1.0, 1.0, -i1, i1 * i2, -(i1 * i2 * i3), i1 * i2 * i3 * i4]
-    return Layout(inertias, elements, Resistance.from_values(v, 'as_printed'), kinematics)
+    # eq 3 makes every stage a speed-up (q_{i+1} = -i_k q_i): as one body the wheel would
+    # turn i1·i2·i3·i4 times faster than the engine, same sense (four reversals)
+    return Layout(inertias, elements, Resistance.from_values(v, 'as_printed'), None,
+                  speed_ratio=1.0 / (i1 * i2 * i3 * i4))
 
 
 def _series(v: Mapping[str, Any]) -> Layout:
@@ -188,7 +192,8 @@ def _series(v: Mapping[str, Any]) -> Layout:
     phi9 = -phi7 / i3
     phi11 = -phi9 / i4
     rigid = [1.0, 1.0, phi5, phi5, phi7, phi7, phi9, phi9, phi11, phi11]
-    return Layout(inertias, elements, Resistance.from_values(v, 'opposing'), rigid)
+    return Layout(inertias, elements, Resistance.from_values(v, 'opposing'), rigid,
+                  speed_ratio=i1 * i2 * i3 * i4)
 
 
 PAPER_JOINTS = ('flywheel', 'gear3', 'gear5', 'gear7', 'gear9', 'wheel')
