@@ -1,0 +1,498 @@
+"""The drivetrain as an FMI 2.0 co-simulation FMU (``truck-drivetrain fmu``), built with pythonfmu.
+
+:class:`TruckDrivetrain` is the FMU's slave: the importing tool (Simulink,
+Dymola, OpenModelica, a dSPACE host, fmpy, ...) loads the FMU's binary, the
+binary starts (or joins) a Python interpreter, and that interpreter imports
+this module. So the importing side needs a Python 3.10+ runtime with
+truck_drivetrain installed (docs/fmu.md); nothing of the model is copied into
+the FMU, it runs the installed package.
+
+Each ``doStep`` advances the same stepper ``truck-drivetrain simulate`` uses:
+:class:`~truck_drivetrain.integrators.Integrator` (its compiled loop,
+:meth:`Integrator.run`) on a :class:`~truck_drivetrain.model.DrivetrainModel`,
+the engine torque held over the communication step. A communication step
+must be a whole number of internal steps; anything else is refused. The
+run starts in the equilibrium ``simulate`` starts from, at the torque input
+present when initialisation ends.
+
+:func:`build_fmu` writes the FMU: pythonfmu's builder, then the model
+description completed with what pythonfmu does not write (units, ranges,
+the outputs' dependencies, the initial unknowns).
+
+Units: SI (rad, rad/s, N·m, m/s², s).
+"""
+from __future__ import annotations
+
+import json
+import math
+import re
+import tempfile
+import zipfile
+from pathlib import Path
+from typing import Any, Mapping
+from xml.etree import ElementTree as ET
+
+import numpy as np
+from pythonfmu import Boolean, DefaultExperiment, Fmi2Causality, Fmi2Slave, Fmi2Variability, Integer, Real, String
+from pythonfmu.enums import Fmi2Initial, Fmi2Status
+
+from . import __version__
+from .integrators import METHODS, Integrator
+from .model import VARIANTS, DrivetrainModel
+from .params import PARAM_SPECS, ParameterError, Params
+
+__all__ = ['TruckDrivetrain', 'FmuError', 'build_fmu', 'fmi_unit', 'hold_namespace', 'MODEL_IDENTIFIER',
+           'INPUTS', 'OUTPUTS', 'RUN_PARAMETERS', 'CONFIG_FILE']
+
+#: The FMU's model identifier (binary name) and model name.
+MODEL_IDENTIFIER = 'TruckDrivetrain'
+#: The build-time settings, a JSON file in the FMU's resources/.
+CONFIG_FILE = 'truck_drivetrain_fmu.json'
+#: Communication step of the FMU's default experiment, s: the simulator's 100 Hz publish rate.
+DEFAULT_COMMUNICATION_STEP = 0.01
+#: The paper's record, 4096 points at 0.01 s: the default experiment's stop time, s.
+DEFAULT_STOP_TIME = 40.96
+
+#: name -> (unit, description, min, max) of the inputs.
+INPUTS = {
+    'M_e': ('N·m', 'engine torque M_e applied to the flywheel, held over each communication step '
+                   '(used unless use_throttle is true)', None, None),
+    'throttle': ('-', 'throttle 0..1, M_e = M_emin + throttle·(M_emax - M_emin); used only when '
+                      'use_throttle is true; values outside [0, 1] are clamped', 0.0, 1.0),
+}
+#: name -> (unit, description) of the outputs.
+OUTPUTS = {
+    'a': ('m/s²', 'vehicle longitudinal acceleration a = r_d·q11\'\' (eq 20)'),
+    'wheel_angle': ('rad', 'drive wheel angle q11'),
+    'wheel_speed': ('rad/s', "drive wheel speed q11'"),
+    'engine_speed': ('rad/s', "engine (flywheel) speed q1'"),
+    'M_e_applied': ('N·m', 'the engine torque applied over the last step (M_e, or the throttle mapped '
+                           'onto [M_emin, M_emax])'),
+}
+#: name -> (unit, description) of the run settings (fixed parameters).
+RUN_PARAMETERS = {
+    'model': ('', f"model variant: {' or '.join(VARIANTS)} (docs/model.md)"),
+    'integrator': ('', f"integrator: {', '.join(METHODS)}"),
+    'step': ('s', 'internal fixed step h; every communication step must be a whole number of them'),
+    'use_throttle': ('', 'true: the throttle input drives the engine, false: the M_e input does'),
+    'initial_speed': ('m/s', "vehicle speed at t = 0 ('series' only; 0 starts at rest)"),
+}
+
+
+class FmuError(ValueError):
+    """A setting or call the FMU refuses; the message names the thing, the value, what is allowed."""
+
+
+# -- units -------------------------------------------------------------------------------------
+# SI base-unit exponents (kg, m, s, rad) of the unit symbols the parameter table uses.
+_BASE = {'N': {'kg': 1, 'm': 1, 's': -2}, 'kg': {'kg': 1}, 'm': {'m': 1}, 's': {'s': 1},
+         'rad': {'rad': 1}}
+
+
+def fmi_unit(unit: str) -> tuple[str | None, dict[str, int] | None]:
+    """The FMI unit name and SI base-unit exponents of a unit as params.py writes it.
+
+    ``unit`` e.g. 'N·m·s/rad (as printed)'. Returns ``(name, exponents)``:
+    ``name`` in the ASCII notation Modelica tools read ('N.m.s/rad',
+    'kg.m2', 'm/s2'), None for a dimensionless '-'; ``exponents`` maps 'kg',
+    'm', 's', 'rad' to integers, or is None for a symbol outside that table.
+    """
+    unit = re.sub(r'\s*\(.*\)\s*$', '', unit.strip())
+    if unit in ('', '-'):
+        return None, None
+    name = unit.replace('·', '.').replace('²', '2').replace('³', '3')
+    exps: dict[str, int] = {}
+    for sign, part in zip((1, -1), (name.split('/', 1) + [''])[:2]):
+        for factor in filter(None, part.split('.')):
+            m = re.fullmatch(r'([A-Za-z]+)(\d*)', factor)
+            if not m or m.group(1) not in _BASE:
+                return name, None
+            power = sign * int(m.group(2) or 1)
+            for base, e in _BASE[m.group(1)].items():
+                exps[base] = exps.get(base, 0) + e * power
+    return name, {k: v for k, v in exps.items() if v}
+
+
+def _param_range(kind: str) -> tuple[float | None, float | None]:
+    # Inclusive FMI bounds where params.py's rule is inclusive; strict ones (> 0) are checked at run time.
+    if kind in ('damping', 'nonneg'):
+        return 0.0, None
+    if kind == 'fraction':
+        return None, 1.0
+    return None, None
+
+
+def _model_param_specs():
+    """The PARAM_SPECS an FMI scalar can carry (numbers and flags; lists have no FMI 2.0 scalar)."""
+    return [s for s in PARAM_SPECS if isinstance(s.default, (bool, int, float))]
+
+
+# -- the slave ---------------------------------------------------------------------------------
+class TruckDrivetrain(Fmi2Slave):
+    """The truck drivetrain as an FMI 2.0 co-simulation slave (pythonfmu).
+
+    Inputs ``M_e`` (N·m) and ``throttle`` (0..1; ``use_throttle`` picks one);
+    outputs ``a`` (m/s²), ``wheel_angle`` (rad), ``wheel_speed`` and
+    ``engine_speed`` (rad/s), ``M_e_applied`` (N·m); every model parameter of
+    :data:`~truck_drivetrain.params.PARAM_SPECS` a tunable parameter; ``model``,
+    ``integrator``, ``step``, ``use_throttle``, ``initial_speed`` fixed ones.
+    Defaults come from the JSON file :data:`CONFIG_FILE` in the FMU's
+    resources (written by :func:`build_fmu`), else from Table 1.
+
+    Parameters
+    ----------
+    **kwargs
+        What pythonfmu passes: ``instance_name``, ``resources`` (the FMU's
+        resources folder), ``visible``.
+    """
+
+    author = 'truck_drivetrain developers'
+    description = ('Truck drivetrain torsional vibrations (truck_drivetrain): engine torque or '
+                   'throttle in, vehicle acceleration, wheel angle and speeds out. Needs a Python '
+                   'runtime with truck_drivetrain installed (docs/fmu.md).')
+    version = __version__
+
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        self.modelName = MODEL_IDENTIFIER
+        config = _read_config(kwargs.get('resources'))
+        base = Params.from_mapping(config.get('params', {}), source=f'FMU resources {CONFIG_FILE}')
+        self._values: dict[str, Any] = {
+            'model': str(config.get('model', 'paper')),
+            'integrator': str(config.get('integrator', 'exact')),
+            'step': float(config.get('step', 0.001)),
+            'use_throttle': bool(config.get('use_throttle', False)),
+            'initial_speed': float(config.get('initial_speed', 0.0)),
+        }
+        for spec in _model_param_specs():
+            self._values[spec.name] = getattr(base, spec.name)
+        self._inputs = {'M_e': float(base.M_emin), 'throttle': 0.0}
+        self._outputs = {name: 0.0 for name in OUTPUTS}
+        self._initialized = False
+        self._dirty = True           # a model parameter changed since the model was built
+        self._model: DrivetrainModel | None = None
+        self._integrator: Integrator | None = None
+        self._x: np.ndarray | None = None
+        self._k = 0                  # internal steps since the start time
+        self._t0 = 0.0
+        self._clamped_warned = False
+        h = self._values['step']
+        comm = h * max(1, round(DEFAULT_COMMUNICATION_STEP / h))
+        self.default_experiment = DefaultExperiment(start_time=0.0, stop_time=DEFAULT_STOP_TIME,
+                                                    step_size=comm)
+        self._register()
+
+    # -- variables ---------------------------------------------------------------------------
+    def _register(self):
+        for name, (_, desc, _, _) in INPUTS.items():
+            self.register_variable(Real(name, causality=Fmi2Causality.input,
+                                        variability=Fmi2Variability.continuous, description=desc,
+                                        getter=lambda n=name: self._inputs[n],
+                                        setter=lambda v, n=name: self._set_input(n, v)))
+        for name, (_, desc) in OUTPUTS.items():
+            self.register_variable(Real(name, causality=Fmi2Causality.output,
+                                        variability=Fmi2Variability.continuous,
+                                        initial=Fmi2Initial.calculated, description=desc,
+                                        getter=lambda n=name: self._outputs[n]))
+        for name, (_, desc) in RUN_PARAMETERS.items():
+            kind = {'model': String, 'integrator': String, 'use_throttle': Boolean}.get(name, Real)
+            self.register_variable(kind(name, causality=Fmi2Causality.parameter,
+                                        variability=Fmi2Variability.fixed, description=desc,
+                                        getter=lambda n=name: self._values[n],
+                                        setter=lambda v, n=name: self._set_fixed(n, v)))
+        for spec in _model_param_specs():
+            kind = Boolean if isinstance(spec.default, bool) else (
+                Integer if isinstance(spec.default, int) else Real)
+            unit = f' [{spec.unit}]' if spec.unit not in ('', '-') else ''
+            self.register_variable(kind(spec.name, causality=Fmi2Causality.parameter,
+                                        variability=Fmi2Variability.tunable,
+                                        description=spec.description + unit,
+                                        getter=lambda n=spec.name: self._values[n],
+                                        setter=lambda v, n=spec.name: self._set_tunable(n, v)))
+
+    def _set_input(self, name: str, value: float):
+        self._inputs[name] = float(value)
+
+    def _set_fixed(self, name: str, value):
+        if self._initialized:
+            raise FmuError(f"fixed parameter '{name}' = {value!r} refused: it cannot change after "
+                           'initialisation (build or instantiate the FMU anew)')
+        self._values[name] = value
+        self._dirty = True
+
+    def _set_tunable(self, name: str, value):
+        self._values[name] = value
+        self._dirty = True
+
+    # -- the model ---------------------------------------------------------------------------
+    def _params(self) -> Params:
+        return Params.from_mapping({s.name: self._values[s.name] for s in _model_param_specs()},
+                                   source='FMU parameters')
+
+    def _build(self):
+        """(Re)build model and integrator from the current parameters; raise FmuError if refused."""
+        v = self._values
+        if v['model'] not in VARIANTS:
+            raise FmuError(f"parameter model = {v['model']!r}; expected one of {', '.join(VARIANTS)}")
+        if v['integrator'] not in METHODS:
+            raise FmuError(f"parameter integrator = {v['integrator']!r}; expected one of "
+                           f"{', '.join(METHODS)}")
+        h = v['step']
+        if not (math.isfinite(h) and h > 0):
+            raise FmuError(f'parameter step = {h!r} s; expected a positive number of seconds')
+        try:
+            params = self._params()
+            model = DrivetrainModel(params, v['model'])
+            integ = Integrator(model, v['integrator'], h)   # refuses an unstable explicit step
+        except ValueError as exc:        # ParameterError, UnstableStepError
+            raise FmuError(str(exc)) from None
+        if not np.all(np.isfinite(model.A)):
+            raise FmuError('the parameters give a model with non-finite coefficients')
+        self._model, self._integrator, self._dirty = model, integ, False
+
+    def _torque(self) -> float:
+        """The engine torque the inputs ask for, N·m."""
+        if self._values['use_throttle']:
+            u = self._inputs['throttle']
+            if not math.isfinite(u):
+                raise FmuError(f'input throttle = {u!r}; expected a number in [0, 1]')
+            if not 0.0 <= u <= 1.0:
+                if not self._clamped_warned:
+                    self.log(f'input throttle = {u!r} clamped to [0, 1]', Fmi2Status.warning)
+                    self._clamped_warned = True
+                u = min(1.0, max(0.0, u))
+            p = self._model.params
+            return p.M_emin + u * (p.M_emax - p.M_emin)
+        m_e = self._inputs['M_e']
+        if not math.isfinite(m_e):
+            raise FmuError(f'input M_e = {m_e!r} N·m; expected a finite torque')
+        return m_e
+
+    def _update_outputs(self, m_e: float):
+        model, x = self._model, self._x
+        self._outputs['a'] = float(model.acceleration(x, m_e))
+        self._outputs['wheel_angle'] = float(x[model.wheel])
+        self._outputs['wheel_speed'] = float(x[model.n + model.wheel])
+        self._outputs['engine_speed'] = float(x[model.n + model.flywheel])
+        self._outputs['M_e_applied'] = float(m_e)
+
+    # -- FMI calls ---------------------------------------------------------------------------
+    def setup_experiment(self, start_time: float, stop_time=None, tolerance=None):
+        """Note the start time t0 (s); the FMU's time is t0 + k·step."""
+        self._t0 = float(start_time or 0.0)
+
+    def exit_initialization_mode(self):
+        """Build the model and start in the equilibrium of the torque input present now."""
+        self._build()
+        m_e = self._torque()
+        try:
+            self._x = self._model.equilibrium(m_e, self._values['initial_speed'])
+        except ValueError as exc:
+            raise FmuError(str(exc)) from None
+        self._k = 0
+        self._initialized = True
+        self._update_outputs(m_e)
+
+    def do_step(self, current_time: float, step_size: float) -> bool:
+        """Advance ``step_size`` s from ``current_time`` (s) with the inputs held.
+
+        ``step_size`` must be a whole number of internal steps and
+        ``current_time`` the FMU's own time (no rollback); else FmuError.
+        """
+        if not self._initialized:
+            raise FmuError('doStep before initialisation ended')
+        h = self._values['step']
+        t_now = self._t0 + self._k * h
+        tol = 1e-6 * h + 8 * np.finfo(float).eps * abs(t_now)
+        if abs(current_time - t_now) > tol:
+            raise FmuError(f'doStep at t = {current_time!r} s, but the FMU is at t = {t_now!r} s; '
+                           'it cannot roll back or skip')
+        n = round(step_size / h)
+        if n < 1 or abs(step_size - n * h) > tol:
+            raise FmuError(
+                f'communication step = {step_size!r} s is not a whole number of internal steps of '
+                f'{h:g} s ({step_size / h:.6g} steps); expected a multiple of {h:g} s such as '
+                f'{h * max(1, round(step_size / h)):g} s, or rebuild the FMU with a --step that divides it')
+        if self._dirty:
+            self._build()   # a tunable parameter changed: the state carries over
+        m_e = self._torque()
+        integ = self._integrator
+        # The compiled loop of `simulate`: one record of n steps with the torque held.
+        for _ in integ.run(self._x, np.full(n, m_e), n, block_records=1):
+            pass
+        x = integ.final_state
+        if not np.all(np.isfinite(x)):
+            raise FmuError(f'the state became non-finite at t = {t_now + n * h:.6g} s '
+                           f'(M_e = {m_e!r} N·m); the FMU stops rather than return it')
+        self._x = x
+        self._k += n
+        self._update_outputs(m_e)
+        return True
+
+
+# pythonfmu 0.7.0's binary, looking for the slave class at every instantiation, runs this
+# script once more in its module's namespace and then releases that namespace (a borrowed
+# reference) once too often; the dict is freed while its module lives, and the next garbage
+# collection crashes the process. Each run of the script holds the namespace once here, which
+# balances that release: the first import leaves one reference to spare, every later
+# instantiation adds one and takes one.
+_HELD_NAMESPACES: list = []
+
+
+def hold_namespace(namespace: dict) -> None:
+    """Keep one more reference to the FMU script's module namespace ``namespace`` (see above)."""
+    _HELD_NAMESPACES.append(namespace)
+
+
+def _read_config(resources) -> dict:
+    if not resources:
+        return {}
+    path = Path(resources) / CONFIG_FILE
+    if not path.is_file():
+        return {}
+    return json.loads(path.read_text())
+
+
+# -- building ------------------------------------------------------------------------------------
+_SLAVE_SCRIPT = '''"""The truck_drivetrain FMU's entry point: the slave runs the truck_drivetrain installed here.
+
+Built by truck_drivetrain {version}. The Python that runs this FMU needs
+truck_drivetrain (and so numpy, scipy, numba) importable; see docs/fmu.md.
+"""
+try:
+    from truck_drivetrain.fmu import TruckDrivetrain, hold_namespace  # pythonfmu finds the class here
+except ImportError as exc:
+    raise ImportError(
+        "the TruckDrivetrain FMU runs the Python package truck_drivetrain, which the Python "
+        "running this FMU cannot import ({{}}); install it there (pip install truck_drivetrain, "
+        "built from {version}) or point the importing tool at a Python that has it".format(exc)) from exc
+hold_namespace(globals())
+'''
+
+
+def build_fmu(out, params: Params | None = None, variant: str = 'paper', method: str = 'exact',
+              step: float = 0.001, use_throttle: bool = False, initial_speed: float = 0.0) -> Path:
+    """Write the FMI 2.0 co-simulation FMU to ``out`` (a path ending in .fmu); return its path.
+
+    ``params`` (default Table 1) become the tunable parameters' start values,
+    ``variant``, ``method`` (integrator) and ``step`` (s) the fixed ones,
+    with ``use_throttle`` (the throttle input drives the engine) and
+    ``initial_speed`` (m/s, 'series' only). The settings are checked first,
+    as the FMU will check them: an unknown variant or integrator, or an
+    unstable explicit step, raises FmuError.
+    """
+    from pythonfmu import FmuBuilder
+
+    out = Path(out)
+    if out.suffix != '.fmu':
+        raise FmuError(f'FMU file name {str(out)!r}; expected a name ending in .fmu, like TRUCK.fmu')
+    if out.is_dir():
+        raise FmuError(f'{out} is a directory; expected a file name like TRUCK.fmu')
+    params = params if params is not None else Params()
+    config = {'model': variant, 'integrator': method, 'step': float(step),
+              'use_throttle': bool(use_throttle), 'initial_speed': float(initial_speed),
+              'params': {s.name: getattr(params, s.name) for s in _model_param_specs()},
+              'truck_drivetrain_version': __version__}
+    with tempfile.TemporaryDirectory(prefix='truck_fmu_') as tmp:
+        tmp = Path(tmp)
+        # The same checks the FMU makes at initialisation, before anything is written.
+        probe = TruckDrivetrain(instance_name='build-check', resources=str(_write_config(tmp, config)))
+        probe._build()
+        try:
+            probe._model.equilibrium(probe._inputs['M_e'], initial_speed)
+        except ValueError as exc:
+            raise FmuError(str(exc)) from None
+        script = tmp / 'src' / 'truck_drivetrain_fmu_slave.py'
+        script.parent.mkdir()
+        script.write_text(_SLAVE_SCRIPT.format(version=__version__))
+        out.parent.mkdir(parents=True, exist_ok=True)
+        built = FmuBuilder.build_FMU(script, dest=out, project_files=[tmp / CONFIG_FILE])
+    _complete_model_description(Path(built))
+    return Path(built)
+
+
+def _write_config(folder: Path, config: Mapping) -> Path:
+    (folder / CONFIG_FILE).write_text(json.dumps(config, indent=1, allow_nan=True))
+    return folder
+
+
+def _variable_attributes() -> dict[str, dict]:
+    """name -> {unit, min, max} for every variable that has a unit or a range."""
+    attrs: dict[str, dict] = {}
+    for name, (unit, _, lo, hi) in INPUTS.items():
+        attrs[name] = {'unit': unit, 'min': lo, 'max': hi}
+    for name, (unit, _) in {**OUTPUTS, **RUN_PARAMETERS}.items():
+        attrs[name] = {'unit': unit}
+    for spec in _model_param_specs():
+        lo, hi = _param_range(spec.kind)
+        attrs[spec.name] = {'unit': spec.unit, 'min': lo, 'max': hi}
+    return attrs
+
+
+def _fmt(x: float) -> str:
+    if math.isinf(x):
+        return 'INF' if x > 0 else '-INF'
+    return f'{x:.17g}'
+
+
+def _complete_model_description(fmu: Path) -> None:
+    """Add units, ranges, INF, output dependencies and initial unknowns to the FMU's modelDescription.xml.
+
+    pythonfmu writes none of them; FMI 2.0 wants the unit names declared in
+    UnitDefinitions, xs:double spells infinity INF, and an output listed
+    without dependencies counts as depending on every input (a false direct
+    feedthrough that makes Simulink see an algebraic loop around a
+    controller). The outputs depend on the state only: a = r_d·q11'' has no
+    direct term in M_e (the torque acts on the flywheel).
+    """
+    with zipfile.ZipFile(fmu) as z:
+        entries = {i.filename: z.read(i.filename) for i in z.infolist()}
+    root = ET.fromstring(entries['modelDescription.xml'])
+    attrs = _variable_attributes()
+    units: dict[str, dict | None] = {}
+    variables = root.find('ModelVariables')
+    outputs, index = [], {}
+    for k, sv in enumerate(variables.findall('ScalarVariable'), start=1):
+        name = sv.get('name')
+        index[name] = k
+        if sv.get('causality') == 'output':
+            outputs.append(k)
+        typ = sv[0]
+        if typ.get('start', '').lower() in ('inf', '-inf'):
+            typ.set('start', 'INF' if typ.get('start').lower() == 'inf' else '-INF')
+        if typ.tag != 'Real':
+            continue
+        a = attrs.get(name, {})
+        unit_name, exps = fmi_unit(a.get('unit', ''))
+        if unit_name:
+            typ.set('unit', unit_name)
+            units.setdefault(unit_name, exps)
+        for key in ('min', 'max'):
+            if a.get(key) is not None:
+                typ.set(key, _fmt(a[key]))
+    if units:
+        ud = ET.Element('UnitDefinitions')
+        for unit_name, exps in sorted(units.items()):
+            u = ET.SubElement(ud, 'Unit', name=unit_name)
+            if exps is not None:
+                ET.SubElement(u, 'BaseUnit', {k: str(v) for k, v in exps.items()})
+        # Schema order: CoSimulation, UnitDefinitions, TypeDefinitions, LogCategories, ...
+        pos = list(root).index(root.find('CoSimulation')) + 1
+        root.insert(pos, ud)
+    structure = root.find('ModelStructure')
+    for child in list(structure):
+        structure.remove(child)
+    if outputs:
+        node = ET.SubElement(structure, 'Outputs')
+        for k in outputs:
+            ET.SubElement(node, 'Unknown', index=str(k), dependencies='')
+        init = ET.SubElement(structure, 'InitialUnknowns')
+        for k in outputs:  # at initialisation they depend on the parameters and the inputs
+            ET.SubElement(init, 'Unknown', index=str(k))
+    ET.indent(root)
+    entries['modelDescription.xml'] = ET.tostring(root, encoding='UTF-8', xml_declaration=True)
+    tmp = fmu.with_suffix('.fmu.part')
+    with zipfile.ZipFile(tmp, 'w', zipfile.ZIP_DEFLATED) as z:
+        for name, data in entries.items():
+            z.writestr(name, data)
+    tmp.replace(fmu)
