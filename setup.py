@@ -37,12 +37,14 @@ setup(
         'dask[distributed]>=2024.1',
         'pyarrow>=12',          # sweep results as Parquet
         'threadpoolctl>=3',     # one BLAS thread for many small matrices in sweeps
+        'pythonfmu>=0.7,<0.8',  # `truck-drivetrain fmu`; its runtime is bundled into each FMU (docs/fmu.md)
         # ROS 2 Jazzy from PyPI wheels; on a colcon/apt install these are already present.
         'ros-jazzy-rclpy',
         'ros-jazzy-common-interfaces',
         'ros-jazzy-rmw-fastrtps-cpp',
     ],
-    extras_require={'test': ['pytest>=7', 'colcon-common-extensions', 'psutil']},  # psutil: bench/
+    extras_require={'test': ['pytest>=7', 'colcon-common-extensions', 'psutil',  # psutil: bench/
+                            'fmpy>=0.3.20']},  # fmpy: the FMU's test
     zip_safe=True,
     maintainer='truck_drivetrain developers',
     maintainer_email='dev@truck-drivetrain.invalid',

@@ -27,6 +27,7 @@ COMMANDS = {
     'sweep': 'sweep',
     'comfort': 'comfort',
     'run': 'run',
+    'fmu': 'fmu',
 }
 
 

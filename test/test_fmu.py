@@ -1,0 +1,279 @@
+"""The FMU (`truck-drivetrain fmu`): built into tmp_path, run by fmpy, held to `simulate`.
+
+Each FMU run happens in a child Python of its own (as an importing tool's
+session loads an FMU, and so that a crash in the FMU's binary cannot take
+this test process with it); the child writes its results to an .npz that
+the tests below read.
+"""
+import json
+import subprocess
+import sys
+import textwrap
+import zipfile
+from xml.etree import ElementTree as ET
+
+import numpy as np
+import pytest
+
+fmpy = pytest.importorskip('fmpy', reason='fmpy (extras "test") runs the FMU')
+pytest.importorskip('pythonfmu', reason='pythonfmu builds the FMU')
+
+from truck_drivetrain.cli import main  # noqa: E402
+from truck_drivetrain.fmu import build_fmu, fmi_unit  # noqa: E402
+from truck_drivetrain.params import PARAM_SPECS, Params  # noqa: E402
+from truck_drivetrain.profiles import paper_pulse  # noqa: E402
+from truck_drivetrain.simulation import simulate  # noqa: E402
+
+TIP_IN_AT = 1.0       # s: the series tip-in, 150 -> 825 N·m
+TIP_IN_DURATION = 6.0  # s
+C_S_CHANGED = 20000.0  # N·m/rad, a stiffer clutch through start_values
+
+# The FMU runs of the tests, in a child process. Inputs are fmpy signals
+# (M_e steps at the paper's instants); each job stores its outputs or its error.
+RUNNER = textwrap.dedent('''
+    import json, sys, traceback
+    import numpy as np
+    import fmpy
+    from fmpy import read_model_description, extract
+    from fmpy.fmi2 import FMU2Slave
+
+    jobs = json.loads(open(sys.argv[1]).read())
+    out = {}
+    OUT = ['a', 'wheel_angle', 'wheel_speed', 'engine_speed', 'M_e_applied']
+
+    def signal(times, values, name):
+        return np.array(list(zip(times, values)), dtype=[('time', float), (name, float)])
+
+    for job in jobs:
+        name, logs = job['name'], []
+        try:
+            if job.get('exact_loop'):
+                # a master that sets M_e to the profile's values exactly (no interpolation)
+                md = read_model_description(job['fmu'])
+                vr = {v.name: v.valueReference for v in md.modelVariables}
+                fmu = FMU2Slave(guid=md.guid, unzipDirectory=extract(job['fmu']),
+                                modelIdentifier=md.coSimulation.modelIdentifier, instanceName='exact')
+                fmu.instantiate()
+                fmu.setupExperiment(startTime=0.0)
+                fmu.enterInitializationMode()
+                torque = job['torque']
+                fmu.setReal([vr['M_e']], [torque[0]])
+                fmu.exitInitializationMode()
+                refs = [vr[n] for n in OUT]
+                rows = [fmu.getReal(refs)]
+                h = job['interval']
+                for k in range(1, len(torque)):
+                    fmu.setReal([vr['M_e']], [torque[k - 1]])
+                    fmu.doStep(currentCommunicationPoint=(k - 1) * h, communicationStepSize=h)
+                    rows.append(fmu.getReal(refs))
+                fmu.terminate()
+                fmu.freeInstance()
+                for key, column in zip(OUT, np.array(rows).T):
+                    out[f'{name}:{key}'] = column
+            else:
+                sig = job.get('input')
+                inp = signal(*sig) if sig else None
+                res = fmpy.simulate_fmu(job['fmu'], stop_time=job['stop'], output_interval=job['interval'],
+                                        input=inp, output=OUT, start_values=job.get('start_values', {}),
+                                        debug_logging=True, logger=lambda *a: logs.append(a[4]))
+                for key in OUT + ['time']:
+                    out[f'{name}:{key}'] = res[key]
+        except Exception as exc:
+            out[name + ':error'] = np.array(f'{type(exc).__name__}: {exc}')
+        msgs = [m.decode('utf-8', 'replace') if isinstance(m, bytes) else str(m) for m in logs]
+        out[name + ':log'] = np.array('\\n'.join(msgs))
+    np.savez(sys.argv[2], **out)
+''')
+
+
+@pytest.fixture(scope='module')
+def fmus(tmp_path_factory):
+    folder = tmp_path_factory.mktemp('fmu')
+    paper = build_fmu(folder / 'TRUCK.fmu')
+    series = build_fmu(folder / 'TRUCK_series.fmu', variant='series')
+    return {'paper': paper, 'series': series, 'folder': folder}
+
+
+@pytest.fixture(scope='module')
+def runs(fmus):
+    """Every FMU run, in one child Python; returns (job name, key) -> array or str."""
+    p = Params()
+    pulse = ([0.0, 5.0, 5.0, 8.0, 8.0, 40.96], [p.M_emin, p.M_emin, p.M_emax, p.M_emax, p.M_emin, p.M_emin])
+    tip_in = ([0.0, TIP_IN_AT, TIP_IN_AT, TIP_IN_DURATION], [p.M_emin, p.M_emin, p.M_emax, p.M_emax])
+    throttle = ([0.0, 5.0, 5.0, 8.0, 8.0, 40.96], [0.0, 0.0, 1.0, 1.0, 0.0, 0.0])
+    ref_torque = simulate(duration=40.96).torque
+    paper, series = str(fmus['paper']), str(fmus['series'])
+    jobs = [
+        {'name': 'paper', 'fmu': paper, 'stop': 40.96, 'interval': 0.01, 'input': [*pulse, 'M_e']},
+        {'name': 'series', 'fmu': series, 'stop': TIP_IN_DURATION, 'interval': 0.01,
+         'input': [*tip_in, 'M_e']},
+        {'name': 'c_s', 'fmu': paper, 'stop': 40.96, 'interval': 0.01, 'input': [*pulse, 'M_e'],
+         'start_values': {'c_s': C_S_CHANGED}},
+        {'name': 'throttle', 'fmu': paper, 'stop': 40.96, 'interval': 0.01,
+         'input': [*throttle, 'throttle'], 'start_values': {'use_throttle': True}},
+        {'name': 'coarse', 'fmu': paper, 'stop': 40.0, 'interval': 0.05, 'input': [*pulse, 'M_e']},
+        {'name': 'exact', 'fmu': paper, 'exact_loop': True, 'interval': 0.01,
+         'torque': ref_torque.tolist()},
+        {'name': 'bad_model', 'fmu': paper, 'stop': 0.1, 'interval': 0.01,
+         'start_values': {'model': 'bogus'}},
+        {'name': 'bad_step', 'fmu': paper, 'stop': 0.1, 'interval': 0.0015},
+        {'name': 'unstable', 'fmu': series, 'stop': 0.1, 'interval': 0.01,
+         'start_values': {'integrator': 'rk4', 'step': 0.002}},
+        {'name': 'bad_param', 'fmu': paper, 'stop': 0.1, 'interval': 0.01,
+         'start_values': {'c_s': -1.0}},
+    ]
+    folder = fmus['folder']
+    (folder / 'runner.py').write_text(RUNNER)
+    results = {}
+    for job in jobs:
+        # One FMU instance per process, as an importing tool's session has: pythonfmu 0.7.0's
+        # binary has corrupted the heap after ~10 instantiations in one process (docs/fmu.md).
+        (folder / 'job.json').write_text(json.dumps([job]))
+        proc = subprocess.run([sys.executable, str(folder / 'runner.py'), str(folder / 'job.json'),
+                               str(folder / 'out.npz')], capture_output=True, text=True, timeout=300)
+        assert proc.returncode == 0, f"fmpy child for {job['name']} failed ({proc.returncode}):\n" \
+                                     f'{proc.stderr[-3000:]}'
+        with np.load(folder / 'out.npz') as z:
+            results.update({tuple(k.split(':', 1)): (z[k].item() if z[k].dtype.kind == 'U' else z[k])
+                            for k in z.files})
+    return results
+
+
+def _no_error(runs, job):
+    assert (job, 'error') not in runs, f"{job}: {runs[(job, 'error')]}\n{runs[(job, 'log')]}"
+
+
+def _assert_matches(fmu_a, ref_a, what):
+    n = len(ref_a)
+    peak = np.max(np.abs(ref_a))
+    worst = np.max(np.abs(fmu_a[:n] - ref_a))
+    assert worst <= 1e-9 * peak, f'{what}: FMU differs from simulate by {worst:.3g} (peak {peak:.3g})'
+
+
+def test_paper_scenario_through_fmpy_matches_simulate_sample_for_sample(runs):
+    _no_error(runs, 'paper')
+    ref = simulate(duration=40.96)
+    t = runs[('paper', 'time')]
+    assert len(t) == 4097 and t[0] == 0.0 and np.isclose(t[-1], 40.96)
+    _assert_matches(runs[('paper', 'a')], ref.acceleration, 'a')
+    _assert_matches(runs[('paper', 'wheel_angle')], ref.wheel_angle, 'wheel_angle')
+    m = ref.model
+    _assert_matches(runs[('paper', 'wheel_speed')], ref.velocities[:, m.wheel], 'wheel_speed')
+    _assert_matches(runs[('paper', 'engine_speed')], ref.velocities[:, m.flywheel], 'engine_speed')
+
+
+def test_series_tip_in_through_fmpy_matches_simulate(runs):
+    _no_error(runs, 'series')
+    p = Params()
+    ref = simulate(variant='series', duration=TIP_IN_DURATION,
+                   profile=paper_pulse(p.M_emin, p.M_emax, t_on=TIP_IN_AT, t_off=1e6))
+    _assert_matches(runs[('series', 'a')], ref.acceleration, 'series a')
+    _assert_matches(runs[('series', 'wheel_speed')], ref.velocities[:, ref.model.wheel], 'series wheel_speed')
+    # the truck rolls: the wheel turns on after the tip-in
+    assert runs[('series', 'wheel_angle')][-1] > 1.0
+
+
+def test_a_parameter_set_through_start_values_changes_the_run_as_simulate_says(runs):
+    _no_error(runs, 'c_s')
+    changed = simulate(params=Params().replace(c_s=C_S_CHANGED), duration=40.96)
+    default = simulate(duration=40.96)
+    _assert_matches(runs[('c_s', 'a')], changed.acceleration, 'c_s changed')
+    peak = np.max(np.abs(default.acceleration))
+    assert np.max(np.abs(runs[('c_s', 'a')][:4096] - default.acceleration)) > 1e-2 * peak
+
+
+def test_throttle_input_with_use_throttle_drives_the_engine_like_M_e(runs):
+    _no_error(runs, 'throttle')
+    ref = simulate(duration=40.96)
+    _assert_matches(runs[('throttle', 'a')], ref.acceleration, 'throttle')
+    assert set(np.unique(runs[('throttle', 'M_e_applied')])) == {150.0, 825.0}
+
+
+def test_communication_step_of_several_internal_steps_samples_the_same_run(runs):
+    _no_error(runs, 'coarse')
+    ref = simulate(duration=40.0, rate=20.0)
+    _assert_matches(runs[('coarse', 'a')], ref.acceleration, '50 ms communication step')
+
+
+def test_a_master_that_sets_M_e_exactly_gets_simulates_states_to_the_last_bit(runs):
+    # fmpy's interpolated inputs carry ~1e-13 N·m of rounding; with exact inputs the FMU runs
+    # simulate's compiled loop on the same numbers: the same states, bit for bit. Only a, one
+    # dot product per sample here and one matrix product in simulate, may round differently.
+    _no_error(runs, 'exact')
+    ref = simulate(duration=40.96)
+    m = ref.model
+    assert np.array_equal(runs[('exact', 'wheel_angle')], ref.wheel_angle)
+    assert np.array_equal(runs[('exact', 'wheel_speed')], ref.velocities[:, m.wheel])
+    assert np.array_equal(runs[('exact', 'engine_speed')], ref.velocities[:, m.flywheel])
+    a = runs[('exact', 'a')]
+    assert np.max(np.abs(a - ref.acceleration)) <= 1e-11 * np.max(np.abs(ref.acceleration))
+
+
+@pytest.mark.parametrize('job, expected', [
+    ('bad_model', "parameter model = 'bogus'; expected one of paper, series"),
+    ('bad_step', 'communication step = 0.0015 s is not a whole number of internal steps of 0.001 s'),
+    ('unstable', "integrator 'rk4' with step 0.002 s is unstable for the 'series' model"),
+    ('bad_param', "parameter 'c_s' = -1.0; a stiffness must be > 0"),
+])
+def test_bad_input_is_refused_with_a_message(runs, job, expected):
+    assert (job, 'error') in runs, f'{job} was not refused'
+    assert 'failed with status' in runs[(job, 'error')]
+    assert expected in runs[(job, 'log')], runs[(job, 'log')]
+
+
+def test_model_description_passes_fmpys_checks_and_declares_every_parameter(fmus):
+    from fmpy import read_model_description
+    from fmpy.validation import validate_fmu
+
+    assert validate_fmu(str(fmus['paper'])) == []
+    md = read_model_description(str(fmus['paper']), validate=True)
+    assert md.fmiVersion == '2.0' and md.coSimulation is not None and md.modelExchange is None
+    by_name = {v.name: v for v in md.modelVariables}
+    for spec in PARAM_SPECS:
+        v = by_name[spec.name]
+        assert (v.causality, v.variability) == ('parameter', 'tunable'), spec.name
+        assert v.unit == fmi_unit(spec.unit)[0], spec.name
+        assert spec.description in v.description
+        assert float(v.start) == getattr(Params(), spec.name)
+    assert by_name['c_d'].start in ('INF', 'inf')
+    for name in ('model', 'integrator', 'step', 'use_throttle'):
+        assert (by_name[name].causality, by_name[name].variability) == ('parameter', 'fixed')
+    assert {v.name for v in md.modelVariables if v.causality == 'input'} == {'M_e', 'throttle'}
+    outputs = {u.variable.name: u.variable for u in md.outputs}
+    assert {'a', 'wheel_angle', 'wheel_speed', 'engine_speed'} <= set(outputs)
+    assert (outputs['a'].unit, outputs['wheel_speed'].unit) == ('m/s2', 'rad/s')
+    # no direct feedthrough: a depends on the state only (Simulink sees no algebraic loop)
+    assert all(u.dependencies == [] for u in md.outputs)
+    assert md.defaultExperiment.stepSize == '0.01'
+
+
+def test_the_config_and_variant_become_the_start_values(tmp_path):
+    yaml_path = tmp_path / 'truck.yaml'
+    yaml_path.write_text('/**:\n  ros__parameters:\n' + ''.join(
+        f'    {s.name}: {".inf" if s.name == "c_d" else (2.0 * s.default if s.name == "m" else s.default)}\n'
+        for s in PARAM_SPECS))
+    assert main(['fmu', '--config', str(yaml_path), '--model', 'series', '--step', '0.0005',
+                 '--out', str(tmp_path / 'T.fmu')]) == 0
+    with zipfile.ZipFile(tmp_path / 'T.fmu') as z:
+        root = ET.fromstring(z.read('modelDescription.xml'))
+        assert any(n.startswith('binaries/linux64/') for n in z.namelist())
+    start = {sv.get('name'): sv[0].get('start') for sv in root.iter('ScalarVariable')}
+    assert float(start['m']) == 2.0 * Params().m
+    assert (start['model'], float(start['step'])) == ('series', 0.0005)
+
+
+@pytest.mark.parametrize('argv, message', [
+    (['--step', '0'], '--step = 0; expected a positive number'),
+    (['--integrator', 'rk4', '--step', '0.01'], "integrator 'rk4' with step 0.01 s is unstable"),
+    (['--model', 'paper', '--initial-speed', '1'], "the 'paper' model is tied to ground"),
+])
+def test_cli_refuses_bad_settings_before_writing(tmp_path, capsys, argv, message):
+    out = tmp_path / 'T.fmu'
+    assert main(['fmu', *argv, '--out', str(out)]) == 2
+    assert message in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_cli_refuses_a_name_without_fmu_suffix(tmp_path, capsys):
+    assert main(['fmu', '--out', str(tmp_path / 'T.zip')]) == 2
+    assert "expected a name ending in .fmu" in capsys.readouterr().err
