@@ -127,7 +127,8 @@ def runs(fmus):
     results = {}
     for job in jobs:
         # One FMU instance per process, as an importing tool's session has: pythonfmu 0.7.0's
-        # binary has corrupted the heap after ~10 instantiations in one process (docs/fmu.md).
+        # binary has corrupted the heap of a process that instantiated FMUs on after refused
+        # ones (docs/fmu.md, Limits).
         (folder / 'job.json').write_text(json.dumps([job]))
         proc = subprocess.run([sys.executable, str(folder / 'runner.py'), str(folder / 'job.json'),
                                str(folder / 'out.npz')], capture_output=True, text=True, timeout=300)
