@@ -20,6 +20,8 @@ pytest.importorskip('pythonfmu', reason='pythonfmu builds the FMU')
 
 from truck_drivetrain.cli import main  # noqa: E402
 from truck_drivetrain.fmu import build_fmu, fmi_unit  # noqa: E402
+from truck_drivetrain.integrators import Integrator  # noqa: E402
+from truck_drivetrain.model import DrivetrainModel  # noqa: E402
 from truck_drivetrain.params import PARAM_SPECS, Params  # noqa: E402
 from truck_drivetrain.profiles import paper_pulse  # noqa: E402
 from truck_drivetrain.simulation import simulate  # noqa: E402
@@ -27,6 +29,7 @@ from truck_drivetrain.simulation import simulate  # noqa: E402
 TIP_IN_AT = 1.0       # s: the series tip-in, 150 -> 825 N·m
 TIP_IN_DURATION = 6.0  # s
 C_S_CHANGED = 20000.0  # N·m/rad, a stiffer clutch through start_values
+RETUNE_AT = 650        # record (6.5 s, during the pulse) from which the retuned c_s acts
 
 # The FMU runs of the tests, in a child process. Inputs are fmpy signals
 # (M_e steps at the paper's instants); each job stores its outputs or its error.
@@ -62,7 +65,10 @@ RUNNER = textwrap.dedent('''
                 refs = [vr[n] for n in OUT]
                 rows = [fmu.getReal(refs)]
                 h = job['interval']
+                retune = job.get('retune')  # [k, name, value]: set a tunable parameter before step k
                 for k in range(1, len(torque)):
+                    if retune and k - 1 == retune[0]:
+                        fmu.setReal([vr[retune[1]]], [retune[2]])
                     fmu.setReal([vr['M_e']], [torque[k - 1]])
                     fmu.doStep(currentCommunicationPoint=(k - 1) * h, communicationStepSize=h)
                     rows.append(fmu.getReal(refs))
@@ -83,6 +89,7 @@ RUNNER = textwrap.dedent('''
         msgs = [m.decode('utf-8', 'replace') if isinstance(m, bytes) else str(m) for m in logs]
         out[name + ':log'] = np.array('\\n'.join(msgs))
     np.savez(sys.argv[2], **out)
+    print('SAVED', flush=True)
 ''')
 
 
@@ -114,6 +121,8 @@ def runs(fmus):
         {'name': 'coarse', 'fmu': paper, 'stop': 40.0, 'interval': 0.05, 'input': [*pulse, 'M_e']},
         {'name': 'exact', 'fmu': paper, 'exact_loop': True, 'interval': 0.01,
          'torque': ref_torque.tolist()},
+        {'name': 'retune', 'fmu': paper, 'exact_loop': True, 'interval': 0.01,
+         'torque': ref_torque.tolist(), 'retune': [RETUNE_AT, 'c_s', C_S_CHANGED]},
         {'name': 'bad_model', 'fmu': paper, 'stop': 0.1, 'interval': 0.01,
          'start_values': {'model': 'bogus'}},
         {'name': 'bad_step', 'fmu': paper, 'stop': 0.1, 'interval': 0.0015},
@@ -126,14 +135,13 @@ def runs(fmus):
     (folder / 'runner.py').write_text(RUNNER)
     results = {}
     for job in jobs:
-        # One FMU instance per process, as an importing tool's session has: pythonfmu 0.7.0's
-        # binary has corrupted the heap of a process that instantiated FMUs on after refused
-        # ones (docs/fmu.md, Limits).
+        # One FMU instance per process, as an importing tool's session has (and a crash in
+        # the FMU's binary then names its job); the test below runs many in one process.
         (folder / 'job.json').write_text(json.dumps([job]))
         proc = subprocess.run([sys.executable, str(folder / 'runner.py'), str(folder / 'job.json'),
                                str(folder / 'out.npz')], capture_output=True, text=True, timeout=300)
         assert proc.returncode == 0, f"fmpy child for {job['name']} failed ({proc.returncode}):\n" \
-                                     f'{proc.stderr[-3000:]}'
+                                     f'{proc.stdout[-500:]}\n{proc.stderr[-3000:]}'
         with np.load(folder / 'out.npz') as z:
             results.update({tuple(k.split(':', 1)): (z[k].item() if z[k].dtype.kind == 'U' else z[k])
                             for k in z.files})
@@ -210,6 +218,31 @@ def test_a_master_that_sets_M_e_exactly_gets_simulates_states_to_the_last_bit(ru
     assert np.max(np.abs(a - ref.acceleration)) <= 1e-11 * np.max(np.abs(ref.acceleration))
 
 
+def test_a_tunable_parameter_set_between_steps_acts_from_the_next_step_on(runs):
+    # The reference: the same Integrator on the default model up to RETUNE_AT, then on the
+    # retuned one from the state reached (what a parameter change does in the simulator node).
+    _no_error(runs, 'retune')
+    ref = simulate(duration=40.96)
+    spr = 10                                    # 1 ms steps per 10 ms record
+    torque_steps = np.repeat(ref.torque, spr)
+    before = DrivetrainModel(Params())
+    after = DrivetrainModel(Params().replace(c_s=C_S_CHANGED))
+    integ = Integrator(before, 'exact', 0.001)
+    states1, _ = next(integ.run(before.equilibrium(ref.torque[0]), torque_steps[:RETUNE_AT * spr], spr,
+                                block_records=RETUNE_AT))
+    integ2 = Integrator(after, 'exact', 0.001)
+    states2, _ = next(integ2.run(integ.final_state, torque_steps[RETUNE_AT * spr:], spr,
+                                 block_records=len(ref.torque) - RETUNE_AT))
+    wheel = np.concatenate([states1, states2])[:, before.wheel]
+    assert np.array_equal(runs[('retune', 'wheel_angle')], wheel)
+    a = np.concatenate([before.acceleration(states1, ref.torque[:RETUNE_AT]),
+                        after.acceleration(states2, ref.torque[RETUNE_AT:])])
+    # the FMU computed a at RETUNE_AT before the change, with the old model
+    a[RETUNE_AT] = before.acceleration(states2[0], ref.torque[RETUNE_AT])
+    _assert_matches(runs[('retune', 'a')], a, 'retuned c_s')
+    assert np.max(np.abs(runs[('retune', 'a')] - ref.acceleration)) > 1e-2 * np.max(np.abs(ref.acceleration))
+
+
 @pytest.mark.parametrize('job, expected', [
     ('bad_model', "parameter model = 'bogus'; expected one of paper, series"),
     ('bad_step', 'communication step = 0.0015 s is not a whole number of internal steps of 0.001 s'),
@@ -220,6 +253,30 @@ def test_bad_input_is_refused_with_a_message(runs, job, expected):
     assert (job, 'error') in runs, f'{job} was not refused'
     assert 'failed with status' in runs[(job, 'error')]
     assert expected in runs[(job, 'log')], runs[(job, 'log')]
+
+
+def test_one_process_runs_many_instances_refused_ones_among_them(fmus, tmp_path):
+    # pythonfmu 0.7.0's binary over-releases the FMU script's namespace at every
+    # instantiation; truck_drivetrain.fmu.hold_namespace balances it. With hold_namespace
+    # emptied, this test failed 3 of 3 runs (the child crashed).
+    paper, series = str(fmus['paper']), str(fmus['series'])
+    short = {'stop': 1.0, 'interval': 0.01}
+    jobs = ([{'name': f'p{k}', 'fmu': paper, **short} for k in range(3)]
+            + [{'name': 'm', 'fmu': paper, **short, 'start_values': {'model': 'bogus'}},
+               {'name': 's', 'fmu': paper, 'stop': 0.1, 'interval': 0.0015},
+               {'name': 'u', 'fmu': series, **short, 'start_values': {'integrator': 'rk4', 'step': 0.002}},
+               {'name': 'c', 'fmu': paper, **short, 'start_values': {'c_s': -1.0}}]
+            + [{'name': f'q{k}', 'fmu': series, **short} for k in range(2)]
+            + [{'name': 'last', 'fmu': paper, **short}])
+    (tmp_path / 'runner.py').write_text(RUNNER)
+    (tmp_path / 'jobs.json').write_text(json.dumps(jobs))
+    proc = subprocess.run([sys.executable, str(tmp_path / 'runner.py'), str(tmp_path / 'jobs.json'),
+                           str(tmp_path / 'out.npz')], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, f'{proc.returncode}: {proc.stderr[-2000:]}'
+    with np.load(tmp_path / 'out.npz') as z:
+        errors = sorted(k.split(':')[0] for k in z.files if k.endswith(':error'))
+        assert errors == ['c', 'm', 's', 'u']
+        np.testing.assert_array_equal(z['last:wheel_angle'], z['p0:wheel_angle'])
 
 
 def test_model_description_passes_fmpys_checks_and_declares_every_parameter(fmus):

@@ -330,18 +330,23 @@ class TruckDrivetrain(Fmi2Slave):
         return True
 
 
-# pythonfmu 0.7.0's binary, looking for the slave class at every instantiation, runs this
+# pythonfmu 0.7.0's binary, looking for the slave class at every instantiation, runs the FMU's
 # script once more in its module's namespace and then releases that namespace (a borrowed
-# reference) once too often; the dict is freed while its module lives, and the next garbage
-# collection crashes the process. Each run of the script holds the namespace once here, which
-# balances that release: the first import leaves one reference to spare, every later
-# instantiation adds one and takes one.
-_HELD_NAMESPACES: list = []
+# reference) once too often. Left alone, the dict is freed while its module still uses it, and
+# the process crashes at the next garbage collection or at exit (heap corruption). Each run of
+# the script therefore adds one reference that nothing ever releases (the C API's Py_IncRef):
+# the first import leaves one to spare, every later instantiation adds one and takes one, and
+# the namespace lives until the process ends. A Python-owned reference (a list) would not do:
+# it is given back at interpreter exit, where the missing one then frees the dict early.
+_HELD_NAMESPACES = 0
 
 
 def hold_namespace(namespace: dict) -> None:
-    """Keep one more reference to the FMU script's module namespace ``namespace`` (see above)."""
-    _HELD_NAMESPACES.append(namespace)
+    """Add one never-released reference to the FMU script's module namespace ``namespace``."""
+    global _HELD_NAMESPACES
+    import ctypes
+    ctypes.pythonapi.Py_IncRef(ctypes.py_object(namespace))
+    _HELD_NAMESPACES += 1
 
 
 def _read_config(resources) -> dict:
