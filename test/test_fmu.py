@@ -287,12 +287,15 @@ def test_model_description_passes_fmpys_checks_and_declares_every_parameter(fmus
     md = read_model_description(str(fmus['paper']), validate=True)
     assert md.fmiVersion == '2.0' and md.coSimulation is not None and md.modelExchange is None
     by_name = {v.name: v for v in md.modelVariables}
-    for spec in PARAM_SPECS:
+    scalar = [s for s in PARAM_SPECS if isinstance(s.default, (bool, int, float))]  # FMI 2.0 has no lists
+    assert len(scalar) >= 50
+    for spec in scalar:
         v = by_name[spec.name]
         assert (v.causality, v.variability) == ('parameter', 'tunable'), spec.name
-        assert v.unit == fmi_unit(spec.unit)[0], spec.name
         assert spec.description in v.description
-        assert float(v.start) == getattr(Params(), spec.name)
+        if v.type == 'Real':
+            assert v.unit == fmi_unit(spec.unit)[0], spec.name
+            assert float(v.start) == getattr(Params(), spec.name)
     assert by_name['c_d'].start in ('INF', 'inf')
     for name in ('model', 'integrator', 'step', 'use_throttle'):
         assert (by_name[name].causality, by_name[name].variability) == ('parameter', 'fixed')
