@@ -36,12 +36,14 @@ setup(
         'pyarrow>=12',          # sweep results as Parquet
         'threadpoolctl>=3',     # one BLAS thread for many small matrices in sweeps
         'foxglove-sdk>=0.30',   # the nodes' live Foxglove WebSocket server (foxglove_port)
+        'pythonfmu>=0.7,<0.8',  # `truck-drivetrain fmu`; its runtime is bundled into each FMU (docs/fmu.md)
         # ROS 2 Jazzy from PyPI wheels; on a colcon/apt install these are already present.
         'ros-jazzy-rclpy',
         'ros-jazzy-common-interfaces',
         'ros-jazzy-rmw-fastrtps-cpp',
     ],
-    extras_require={'test': ['pytest>=7', 'colcon-common-extensions', 'psutil', 'websockets']},  # psutil: bench/
+    extras_require={'test': ['pytest>=7', 'colcon-common-extensions', 'psutil',  # psutil: bench/
+                            'websockets', 'fmpy>=0.3.20']},  # websockets: the Foxglove test; fmpy: the FMU's
     zip_safe=True,
     maintainer='truck_drivetrain developers',
     maintainer_email='dev@truck-drivetrain.invalid',
