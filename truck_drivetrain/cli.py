@@ -30,6 +30,7 @@ COMMANDS = {
     'comfort': 'comfort',
     'run': 'run',
     'hil': 'hil',
+    'fmu': 'fmu',
 }
 
 
