@@ -126,8 +126,10 @@ def test_each_arrangement_takes_commands_publishes_and_records_them(tmp_path, na
             assert d['loop_arrangement'] == name.split('-')[0]
             public = 'public-api' in name
             assert ('executor (public API)' in d['loop_scheduling']) == public, d['loop_scheduling']
-            stamps = acc.snapshot()
-            assert np.all(np.diff(stamps[-200:]) == 1_000_000)
+            stamps = np.array(acc.snapshot())
+            # (a reliable probe may still lose to the writer's depth-10 history when the
+            # thread arrangement falls behind; the recording below has every tick)
+            assert np.all(np.diff(stamps) > 0) and np.all(stamps % 1_000_000 == 0)
         assert sim.stop() == 0, sim.output[-3000:]
     finally:
         sim.stop()

@@ -34,7 +34,7 @@ from importlib import metadata
 from typing import Iterable
 
 __all__ = ['TESTED_RCLPY_MAJOR', 'rclpy_version', 'internals_available', 'public_only', 'take_raw',
-           'received_ns', 'message_key',
+           'received_ns', 'message_key', 'overridden_qos',
            'RawWaitSet', 'qos_to_dict', 'qos_from_dict', 'PUBLIC_ONLY_ENV']
 
 #: rclpy major versions whose internals this module was tested against (7 = Jazzy).
@@ -152,6 +152,51 @@ class RawWaitSet:
             for h in reversed(handles):
                 h.__exit__(None, None, None)
         return [s for s in self._subs if s.handle.pointer in ready]
+
+
+def overridden_qos(node, topic_name: str, qos, options, entity: str = 'subscription'):
+    """``qos`` with the standard ``qos_overrides.<topic>.<entity>.<policy>`` parameters applied.
+
+    What ``create_subscription(..., qos_overriding_options=options)`` does to
+    the profile (the same parameter names, read-only, declared on ``node``
+    with the profile's values as defaults), with the public parameter API,
+    for an entity another process creates (nodes/rt_loop.py). ``topic_name``
+    is the resolved name; ``entity`` 'subscription' or 'publisher'. Returns
+    the profile (changed in place).
+    """
+    from rcl_interfaces.msg import ParameterDescriptor
+    from rclpy import qos as q
+    from rclpy.duration import Duration
+    enums = {'history': q.HistoryPolicy, 'reliability': q.ReliabilityPolicy,
+             'durability': q.DurabilityPolicy, 'liveliness': q.LivelinessPolicy}
+    suffix = '' if options.entity_id is None else f'_{options.entity_id}'
+    for policy in options.policy_kinds:
+        pname = policy.name.lower()
+        if entity == 'subscription' and pname == 'lifespan':
+            continue
+        current = getattr(qos, pname)
+        if pname in enums:
+            default = current.name.lower()
+        elif isinstance(current, Duration):
+            default = current.nanoseconds
+        else:
+            default = current
+        name = f'qos_overrides.{topic_name}.{entity}{suffix}.{pname}'
+        desc = ParameterDescriptor(
+            description=f'{pname} for {entity} `{topic_name}` with id `{options.entity_id}`',
+            read_only=True)
+        value = (node.get_parameter(name) if node.has_parameter(name)
+                 else node.declare_parameter(name, default, desc)).value
+        if pname in enums:
+            try:
+                value = enums[pname][str(value).upper()]
+            except KeyError:
+                raise ValueError(f"{name} = '{value}'; expected one of "
+                                 f"{', '.join(m.lower() for m in enums[pname].__members__)}") from None
+        elif isinstance(current, Duration):
+            value = Duration(nanoseconds=int(value))
+        setattr(qos, pname, value)
+    return qos
 
 
 _QOS_ENUMS = ('history', 'reliability', 'durability', 'liveliness')

@@ -263,11 +263,6 @@ def _publisher_count(sub) -> int:
         return -1
 
 
-def _Float64():
-    from std_msgs.msg import Float64
-    return Float64
-
-
 def _preemptions() -> int:
     """Involuntary context switches of the calling thread so far (0 where unknown)."""
     try:
@@ -324,8 +319,6 @@ class RtLoop:
         self._gc_started = 0
         self._gc_events: deque = deque()
         self._held: deque = deque()
-        self._seen: set | None = set()   # identities of the first seconds' commands
-        self._dedupe_until = time.monotonic() + 5.0
         self._work_ns = 0
         self._switches = _preemptions()
         self._fds = [conn.fileno()]   # commands that arrived after the deadline of the tick at hand
@@ -443,17 +436,7 @@ class RtLoop:
 
     def _take_commands(self, items=None) -> None:
         """Commands waiting on the loop's subscriptions (or ``items`` the node took before it ran)."""
-        dedupe = self._seen is not None
-        if dedupe and time.monotonic() > self._dedupe_until:
-            self._seen = None
-            dedupe = False
-        for index, data, received_wall, key in (self.intake.drain() if items is None else items):
-            if dedupe and key[0] is not None:
-                # In the first seconds the node's own subscriptions (gone once the loop
-                # runs) and the loop's may both have had a message: take it once.
-                if (index, key) in self._seen:
-                    continue
-                self._seen.add((index, key))
+        for index, data, received_wall, _key in (self.intake.drain() if items is None else items):
             value = _float64(data)
             now = time.monotonic_ns()
             # Stamp: the simulation time at which the middleware received it (never
@@ -769,9 +752,6 @@ class RtLoopHost:
         self._reader = None
         self._intake_ref: list = []
         self._early: list | None = []
-        self._forward = None          # the node's command subscriptions, until the loop's have matched
-        self._forward_until = math.inf
-        self._early_cmds: list = []
         self.on_states = None         # on_states(stamps, q, qd, acc, tq): each block of rows
         self.rows = 0
         self.records = None
@@ -829,8 +809,6 @@ class RtLoopHost:
         self.on_finished = on_finished or (lambda reason, code: None)
         self.emit = logger or (lambda level, text: None)
         if self._proc is not None:
-            parts = thread_parts or {}
-            self._forward, self._destroy_sub = parts.get('forward'), parts.get('destroy')
             self.send_spec()
         else:
             with self._send_lock:
@@ -849,7 +827,6 @@ class RtLoopHost:
                 raise RuntimeError(f'the real-time loop did not start: {self.stop_reason}')
             if time.monotonic() > deadline:
                 raise RuntimeError(f'the real-time loop did not start within {timeout:g} s')
-        self._forward_until = time.monotonic() + 2.0
 
     def send_spec(self) -> None:
         with self._send_lock:
@@ -869,32 +846,6 @@ class RtLoopHost:
         """Public API only: the node's executor hands in a command from its own subscriptions."""
         if self._intake_ref:      # thread: the loop's intake takes it
             self._intake_ref[0].on_raw(index, data, info)
-        elif self._forward is not None:   # process: handed over with the others (_forward_commands)
-            self._early_cmds.append((index, data, rclpy_adapter.received_ns(info),
-                                     rclpy_adapter.message_key(info)))
-
-    def _forward_commands(self) -> None:
-        """Hand over what reached the node's own command subscriptions; drop them after 2 s."""
-        items, self._early_cmds = self._early_cmds, []
-        if rclpy_adapter.internals_available()[0]:
-            for i, sub in enumerate(self._forward):
-                while True:
-                    got = rclpy_adapter.take_raw(sub, _Float64())
-                    if got is None:
-                        break
-                    items.append((i, *got))
-        if items:
-            self.send('commands', items)
-        now = time.monotonic()
-        theirs = self.status.get('sub_publishers')
-        matched = (theirs is not None and len(theirs) == len(self._forward)
-                   and all(t >= _publisher_count(s) for t, s in zip(theirs, self._forward)))
-        # Done once the loop's subscriptions see every sender this node's see (0.3 s at least,
-        # so that a status taken before the handover does not end it), or after 2 s.
-        if now > self._forward_until or (matched and now > self._forward_until - 1.7):
-            for sub in self._forward:
-                self._destroy_sub(sub)
-            self._forward = None
 
     def send(self, *req) -> None:
         """A request to the loop (applied between two ticks)."""
@@ -952,8 +903,6 @@ class RtLoopHost:
                 if conn.poll(0.02):
                     while conn.poll():
                         self._reply(conn.recv())
-                if self._forward is not None and self._ready.is_set():
-                    self._forward_commands()
                 self._drain()
                 if self._proc is not None and self._proc.poll() is not None and not self.finished.is_set():
                     self._finish(f'error: the real-time loop process exited with {self._proc.returncode}', 1)

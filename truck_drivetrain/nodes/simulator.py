@@ -520,7 +520,16 @@ class SimulatorNode(Node):
         # message per wake-up. raw=True: the double is read from the CDR bytes.
         self._listener_group = _OwnThread() if not rclpy_adapter.public_only() else None
         self._subs = {}
+        self._cmd_topics = {}
         for topic in (TORQUE, THROTTLE):
+            if self.mode == 'realtime' and loop_arrangement() == 'process':
+                # The loop's process subscribes (nodes/rt_loop.py); this node only resolves
+                # the name and the QoS, overrides included, for it. A subscription here
+                # too would be matched by senders and take commands nobody applies.
+                name = self.resolve_topic_name(topic)
+                self._cmd_topics[topic] = (name, rclpy_adapter.overridden_qos(
+                    self, name, cmd_qos(), QOS_OVERRIDES, 'subscription'))
+                continue
             self._subs[topic] = self.create_subscription(
                 Float64, topic, lambda data, info, topic=topic: self._on_raw_command(topic, data, info),
                 cmd_qos(), raw=True, callback_group=self._listener_group,
@@ -786,10 +795,17 @@ class SimulatorNode(Node):
         st, gate = self.stepper, self.gate
         state_pubs = {'joint_states': self.pub_joints, 'acceleration': self.pub_accel,
                       'torque_applied': self.pub_torque}
-        cmd_subs = {'torque_cmd': self._subs[TORQUE], 'throttle_cmd': self._subs[THROTTLE]}
         # The names and QoS as this node resolved them (namespace, remaps, QoS overrides).
         topics = {key: (e.topic_name, rclpy_adapter.qos_to_dict(e.qos_profile))
-                  for key, e in {**state_pubs, **cmd_subs}.items()}
+                  for key, e in state_pubs.items()}
+        if arrangement == 'process':
+            for key, topic in (('torque_cmd', TORQUE), ('throttle_cmd', THROTTLE)):
+                name, qos = self._cmd_topics[topic]
+                topics[key] = (name, rclpy_adapter.qos_to_dict(qos))
+        else:
+            cmd_subs = {'torque_cmd': self._subs[TORQUE], 'throttle_cmd': self._subs[THROTTLE]}
+            topics.update({key: (e.topic_name, rclpy_adapter.qos_to_dict(e.qos_profile))
+                           for key, e in cmd_subs.items()})
         spec = {
             'params': self._live_params, 'config': self.config, 'joints': st.joints,
             'gate': {'M_emin': gate.M_emin, 'M_emax': gate.M_emax, 'torque_limits': gate.torque_limits,
@@ -806,9 +822,6 @@ class SimulatorNode(Node):
             for pub in state_pubs.values():
                 self.destroy_publisher(pub)
             self.pub_joints = self.pub_accel = self.pub_torque = None
-            # The command subscriptions stay until the loop's own have matched the
-            # senders: what reaches them meanwhile is handed over (rt_loop dedupes).
-            parts = {'forward': list(cmd_subs.values()), 'destroy': self.destroy_subscription}
         else:
             parts = {'node': self, 'subs': list(cmd_subs.values()), 'pubs': state_pubs}
         if self.records is not None:
