@@ -53,3 +53,17 @@
     k2: 0.0                 # N·m·s/rad; propeller shaft damping (not in the paper; 0)
     k3: 0.0                 # N·m·s/rad; final drive shaft damping (not in the paper; 0)
     k_u: 0.0                # N·m·s/rad; half-shaft/tyre damping per branch (not in the paper; 0)
+    # -- the HIL plant (shared/MODEL.md "The HIL plant"; model 'series' only; every one off by default) --
+    backlash: 0.0           # rad; total free play 2α of the driveline, at the half shafts (0 = none)
+    engine_lag: 0.0         # s; engine torque first-order time constant τ_e (0 = none)
+    engine_delay: 0.0       # s; engine torque transport delay T_d, a whole number of steps (0 = none)
+    engine_speed_rpm: []    # rpm; engine map: flywheel speeds, strictly increasing ([] = no map)
+    engine_full_load_nm: [] # N·m; engine map: full-load torque at each speed
+    engine_drag_nm: []      # N·m; engine map: drag (closed-throttle) torque at each speed, <= full load
+    wheel_speed_teeth: 0    # teeth/rev; toothed-wheel sensor on the wheel (0 = the true speed)
+    engine_speed_teeth: 0   # teeth/rev; toothed-wheel sensor on the flywheel (0 = the true speed)
+    sensor_noise_rad_s: 0.0 # rad/s; std of white noise on each measured speed
+    accel_noise: 0.0        # m/s²; std of white noise on the measured acceleration
+    seed: 0                 # -; seed of the sensor noise generator
+    sensor_delay: 0.0       # s; sensor delay, a whole number of publish periods
+    sensors: false          # -; publish and record sensors/speeds and sensors/acceleration

@@ -4,7 +4,7 @@ import math
 import pytest
 import yaml
 
-from truck_drivetrain.params import PARAM_SPECS, ParameterError, Params, load_params
+from truck_drivetrain.params import ALL_SPECS, PARAM_SPECS, ParameterError, Params, load_params
 
 CONFIG = 'config/truck.yaml'
 
@@ -29,13 +29,13 @@ def test_c_u_follows_eq_9_and_table_2():
 def test_config_file_is_ros2_params_form_and_matches_defaults():
     doc = yaml.safe_load(open(CONFIG))
     assert list(doc) == ['/**'] and 'ros__parameters' in doc['/**']
-    assert set(doc['/**']['ros__parameters']) == {s.name for s in PARAM_SPECS}
+    assert set(doc['/**']['ros__parameters']) == {s.name for s in ALL_SPECS}
     assert load_params(CONFIG) == Params()
 
 
 def test_every_parameter_states_its_unit_in_the_config_file():
     lines = [ln for ln in open(CONFIG) if ln.startswith('    ') and ':' in ln]
-    assert len(lines) == len(PARAM_SPECS)
+    assert len(lines) == len(ALL_SPECS)
     for ln in lines:
         assert '#' in ln and ln.split('#', 1)[1].strip(), ln
 

@@ -16,11 +16,13 @@ from typing import Any, Mapping
 
 import yaml
 
-__all__ = ['Params', 'ParamSpec', 'PARAM_SPECS', 'RUN_KEYS', 'ParameterError',
-           'load_params', 'validate_value']
+from .errors import TruckDrivetrainError
+
+__all__ = ['Params', 'ParamSpec', 'PARAM_SPECS', 'PLANT_SPECS', 'ALL_SPECS', 'RUN_KEYS', 'ParameterError',
+           'load_params', 'validate_value', 'check_engine_map', 'whole_multiple']
 
 
-class ParameterError(ValueError):
+class ParameterError(TruckDrivetrainError, ValueError):
     """A parameter value or file that cannot be used; the message says why."""
 
 
@@ -32,11 +34,13 @@ class ParamSpec:
     'mass' and 'positive' must be > 0; 'damping' and 'nonneg' must be >= 0;
     'angle' and 'any' must be finite; 'fraction' must lie in (0, 1].
     ``runtime`` marks stiffness and damping values the node may change
-    while running.
+    while running. The HIL plant's parameters (:data:`PLANT_SPECS`) add
+    'list' (a list of finite numbers), 'count' (an int >= 0), 'int' and
+    'bool'.
     """
 
     name: str
-    default: float
+    default: Any
     unit: str
     description: str
     kind: str
@@ -98,9 +102,35 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
     _S('k3', 0.0, 'N·m·s/rad', 'final drive shaft damping (not in the paper; 0)', 'damping', True),
     _S('k_u', 0.0, 'N·m·s/rad', 'half-shaft/tyre damping per branch (not in the paper; 0)', 'damping', True),
 )
+
+#: The HIL plant (shared/MODEL.md "The HIL plant"; `series` only): every one off by default.
+PLANT_SPECS: tuple[ParamSpec, ...] = (
+    _S('backlash', 0.0, 'rad', 'total free play 2α of the driveline, at the half shafts (0 = none)',
+       'nonneg', True),
+    _S('engine_lag', 0.0, 's', 'engine torque first-order time constant τ_e (0 = none)', 'nonneg', True),
+    _S('engine_delay', 0.0, 's', 'engine torque transport delay T_d, a whole number of steps (0 = none)',
+       'nonneg'),
+    _S('engine_speed_rpm', (), 'rpm', 'engine map: flywheel speeds, strictly increasing ([] = no map)',
+       'list', True),
+    _S('engine_full_load_nm', (), 'N·m', 'engine map: full-load torque at each speed', 'list', True),
+    _S('engine_drag_nm', (), 'N·m', 'engine map: drag (closed-throttle) torque at each speed, <= full load',
+       'list', True),
+    _S('wheel_speed_teeth', 0, 'teeth/rev', 'toothed-wheel sensor on the wheel (0 = the true speed)', 'count'),
+    _S('engine_speed_teeth', 0, 'teeth/rev', 'toothed-wheel sensor on the flywheel (0 = the true speed)',
+       'count'),
+    _S('sensor_noise_rad_s', 0.0, 'rad/s', 'std of white noise on each measured speed', 'nonneg'),
+    _S('accel_noise', 0.0, 'm/s²', 'std of white noise on the measured acceleration', 'nonneg'),
+    _S('seed', 0, '-', 'seed of the sensor noise generator', 'int'),
+    _S('sensor_delay', 0.0, 's', 'sensor delay, a whole number of publish periods', 'nonneg'),
+    _S('sensors', False, '-', 'publish and record sensors/speeds and sensors/acceleration', 'bool'),
+)
 del _S
 
-SPEC_BY_NAME: dict[str, ParamSpec] = {s.name: s for s in PARAM_SPECS}
+#: Every parameter of Params: the truck's (PARAM_SPECS) and the plant's (PLANT_SPECS).
+ALL_SPECS: tuple[ParamSpec, ...] = PARAM_SPECS + PLANT_SPECS
+SPEC_BY_NAME: dict[str, ParamSpec] = {s.name: s for s in ALL_SPECS}
+#: Names of the plant parameters (optional in a params file: an older file stays valid).
+PLANT_KEYS = frozenset(s.name for s in PLANT_SPECS)
 
 #: Keys of a params file that configure a run, not the truck; Params ignores them.
 RUN_KEYS = frozenset({
@@ -122,6 +152,8 @@ def validate_value(name: str, value: Any) -> float:
     if spec is None:
         raise ParameterError(
             f"unknown parameter '{name}'; known parameters: {', '.join(SPEC_BY_NAME)}")
+    if spec.kind in ('list', 'count', 'int', 'bool'):
+        return _validate_plant(spec, value)
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ParameterError(
             f"parameter '{name}' = {value!r} is not a number; expected a number in {spec.unit}")
@@ -144,6 +176,69 @@ def validate_value(name: str, value: Any) -> float:
     if spec.kind == 'angle' and not abs(v) < math.pi / 2:
         raise ParameterError(f"parameter '{name}' = {v!r}; a road angle must lie in (-pi/2, pi/2) rad")
     return v
+
+
+def _validate_plant(spec: ParamSpec, value: Any):
+    name = spec.name
+    if spec.kind == 'bool':
+        if not isinstance(value, bool):
+            raise ParameterError(f"parameter '{name}' = {value!r}; expected true or false")
+        return value
+    if spec.kind in ('count', 'int'):
+        if isinstance(value, float) and value.is_integer():
+            value = int(value)
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ParameterError(f"parameter '{name}' = {value!r}; expected a whole number "
+                                 f"({'>= 0, ' if spec.kind == 'count' else ''}{spec.unit})")
+        if spec.kind == 'count' and value < 0:
+            raise ParameterError(f"parameter '{name}' = {value!r}; expected a whole number >= 0 "
+                                 f'({spec.unit}; 0 = off)')
+        return int(value)
+    if isinstance(value, (str, bytes)) or not hasattr(value, '__iter__'):
+        raise ParameterError(f"parameter '{name}' = {value!r}; expected a list of numbers ({spec.unit})")
+    out = []
+    for v in value:
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise ParameterError(f"parameter '{name}' = {list(value)!r}: {v!r} is not a finite number; "
+                                 f'expected a list of finite numbers ({spec.unit})')
+        out.append(float(v))
+    return tuple(out)
+
+
+def check_engine_map(rpm, full, drag) -> None:
+    """Refuse an engine map that cannot be interpolated (ParameterError naming the list and value).
+
+    ``rpm``, ``full``, ``drag``: the three lists (rpm, N·m, N·m); all empty
+    means no map. Equal lengths, rpm strictly increasing, drag <= full load.
+    """
+    lens = {'engine_speed_rpm': len(rpm), 'engine_full_load_nm': len(full), 'engine_drag_nm': len(drag)}
+    if len(set(lens.values())) > 1:
+        raise ParameterError('engine map lists of unequal length ('
+                             + ', '.join(f'{k}: {n}' for k, n in lens.items())
+                             + '); expected three lists of one length (or all empty: no map)')
+    for a, b in zip(rpm, rpm[1:]):
+        if not b > a:
+            raise ParameterError(f'engine_speed_rpm = {list(rpm)!r}: {b:g} after {a:g}; '
+                                 'expected strictly increasing speeds')
+    for n, f, d in zip(rpm, full, drag):
+        if d > f:
+            raise ParameterError(f'engine_drag_nm = {d:g} N·m at {n:g} rpm is above engine_full_load_nm = '
+                                 f'{f:g} N·m; expected drag <= full load')
+
+
+def whole_multiple(name: str, value: float, period: float, what: str) -> int:
+    """``value``/``period`` as an int, or ParameterError naming the nearest allowed values.
+
+    ``name`` is the parameter (s), ``period`` the unit it must be a whole
+    number of (s), ``what`` that unit's name ('steps of 1 ms').
+    """
+    ratio = value / period
+    n = round(ratio)
+    if abs(ratio - n) > 1e-9 * max(1.0, ratio):
+        lo, hi = math.floor(ratio) * period, math.ceil(ratio) * period
+        raise ParameterError(f'{name} = {value:g} s is not a whole number of {what}; '
+                             f'the nearest allowed values are {lo:g} s and {hi:g} s')
+    return int(n)
 
 
 @dataclass(frozen=True)
@@ -204,6 +299,20 @@ class Params:
     k2: float = 0.0
     k3: float = 0.0
     k_u: float = 0.0
+    # -- the HIL plant (PLANT_SPECS; `series` only, all off by default) --
+    backlash: float = 0.0
+    engine_lag: float = 0.0
+    engine_delay: float = 0.0
+    engine_speed_rpm: tuple = ()
+    engine_full_load_nm: tuple = ()
+    engine_drag_nm: tuple = ()
+    wheel_speed_teeth: int = 0
+    engine_speed_teeth: int = 0
+    sensor_noise_rad_s: float = 0.0
+    accel_noise: float = 0.0
+    seed: int = 0
+    sensor_delay: float = 0.0
+    sensors: bool = False
 
     def __post_init__(self):
         for fld in dataclasses.fields(self):
@@ -211,6 +320,17 @@ class Params:
         if self.M_emin > self.M_emax:
             raise ParameterError(
                 f'M_emin = {self.M_emin} is above M_emax = {self.M_emax}; expected M_emin <= M_emax')
+        check_engine_map(self.engine_speed_rpm, self.engine_full_load_nm, self.engine_drag_nm)
+
+    @property
+    def plant_changes(self) -> dict[str, Any]:
+        """The plant parameters that differ from their defaults (empty: the plain linear model)."""
+        return {s.name: getattr(self, s.name) for s in PLANT_SPECS if getattr(self, s.name) != s.default}
+
+    @property
+    def has_engine_map(self) -> bool:
+        """Whether an engine full-load/drag map is given."""
+        return len(self.engine_speed_rpm) > 0
 
     @property
     def c_u(self) -> float:
@@ -229,8 +349,8 @@ class Params:
         """i1·i2·i3·i4, the engine-to-wheel ratio (121.5 with the defaults)."""
         return self.i1 * self.i2 * self.i3 * self.i4
 
-    def as_dict(self) -> dict[str, float]:
-        """All parameters as a plain dict (name -> SI value)."""
+    def as_dict(self) -> dict[str, Any]:
+        """All parameters as a plain dict (name -> SI value; the map lists as tuples)."""
         return dataclasses.asdict(self)
 
     def replace(self, **changes: float) -> 'Params':
@@ -260,7 +380,7 @@ class Params:
             except ParameterError as exc:
                 raise ParameterError(f'{source}: {exc}') from None
         if require_all:
-            missing = [s.name for s in PARAM_SPECS if s.name not in model_values]
+            missing = [s.name for s in PARAM_SPECS if s.name not in model_values]  # plant keys optional
             if missing:
                 raise ParameterError(f"{source}: missing parameter(s) {', '.join(missing)}")
         try:

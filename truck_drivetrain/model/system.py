@@ -37,7 +37,8 @@ __all__ = ['System', 'DrivetrainModel', 'Mode', 'modes_of']
 
 
 def _batch(values: Mapping[str, Any]) -> tuple[int, type]:
-    sizes = {np.shape(v)[0] for v in values.values() if np.ndim(v)}
+    # the engine map's lists (tuples) are not batch columns
+    sizes = {np.shape(v)[0] for v in values.values() if np.ndim(v) and not isinstance(v, (tuple, list))}
     if len(sizes) > 1:
         raise ModelError(f'parameter columns of different lengths {sorted(sizes)}; expected one length')
     cplx = any(isinstance(x, (complex, np.complexfloating)) or
