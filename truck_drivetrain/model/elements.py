@@ -3,7 +3,7 @@
 A variant (:mod:`~truck_drivetrain.model.variants`) is a list of inertial
 coordinates and elements acting on them; the assembled system
 (:mod:`~truck_drivetrain.model.system`) adds each element's contribution to
-the matrices, whatever the variant. Two kinds exist:
+the matrices, whatever the variant. These kinds exist:
 
 :class:`SpringDamper`
     A linear spring and a linear damper on one combination of coordinates,
@@ -18,6 +18,21 @@ the matrices, whatever the variant. Two kinds exist:
     ``as_printed`` (eq 11 as the paper prints it: constant rolling
     resistance, drag KA·v²) and ``opposing`` (rolling resistance
     f·m·g·cos α·tanh(v/v_ε) and drag KA·v·|v|, both against the motion).
+
+:class:`DeadZone`
+    A spring-damper with free play (backlash) 2α on its combination δ: the
+    dead-zone model of shared/MODEL.md "The HIL plant", torque
+    −k·D(δ) − b·δ'·[|δ| > α] with D(δ) = δ − α·sign δ outside the play and
+    0 inside. Piecewise linear: its contribution to K and C is the one of
+    the closed contact state (so modes and FRFs are those of the play
+    closed) and a runner that steps it must switch contact states, or
+    refuse it (:attr:`System.nonlinear` lists it).
+:class:`EngineDynamics`
+    The actuator between the requested and the delivered engine torque:
+    transport delay T_d, first-order lag τ_e and an optional full-load/drag
+    map over flywheel speed (:func:`engine_map_limits` is its compiled
+    evaluation). Not a matrix element: runners that honour it add the lag
+    as one more state of the linear part.
 
 Every value may be a Python number, a complex number (a complex-step
 derivative passes through) or an array of shape (P,) (a batch of P
@@ -52,8 +67,8 @@ except ImportError:  # pragma: no cover - exercised only where numba is missing
         return fn
     HAVE_NUMBA = False
 
-__all__ = ['ModelError', 'SpringDamper', 'Resistance', 'RESISTANCE_KINDS', 'spring', 'q11', 'q11_lanes',
-           'q11_dual_lanes']
+__all__ = ['ModelError', 'SpringDamper', 'DeadZone', 'EngineDynamics', 'Resistance', 'RESISTANCE_KINDS',
+           'spring', 'q11', 'q11_lanes', 'q11_dual_lanes', 'engine_map_limits', 'contact_region']
 
 
 class ModelError(TruckDrivetrainError, ValueError):
@@ -95,6 +110,133 @@ def spring(name: str, coeffs: Mapping[str, Any], stiffness, damping=0.0, output:
     (N·m·s/rad or N·s/m); ``output``: its torque −k·δ is a shaft-torque output.
     """
     return SpringDamper(name, tuple(coeffs.items()), stiffness, damping, output)
+
+
+@dataclass(frozen=True)
+class DeadZone(SpringDamper):
+    """A :class:`SpringDamper` with free play: no torque while |δ| <= α (backlash).
+
+    Attributes (besides SpringDamper's)
+    ----------
+    play : number
+        The total free play 2α, rad (> 0).
+
+    Its torque on the side of the positive coefficients, drive torque
+    positive as the output rows, is −k·D(δ) − b·δ'·[|δ| > α]; in the closed
+    state s = sign δ it is the linear spring-damper shifted by the constant
+    s·α, which enters the linear part as a third input (:meth:`offset`).
+    """
+
+    play: Any = 0.0
+
+    def __post_init__(self):
+        if not (np.ndim(self.play) == 0 and float(np.real(self.play)) > 0):
+            raise ModelError(f"dead zone '{self.name}': play = {self.play!r} rad; expected one number > 0 "
+                             '(a spring-damper without play is a SpringDamper)')
+
+    @property
+    def alpha(self) -> float:
+        """Half the play, α, rad."""
+        return 0.5 * float(self.play)
+
+    def deflection(self, delta):
+        """D(δ): δ − α·sign δ outside the play, 0 inside (rad; any shape)."""
+        delta = np.asarray(delta, dtype=float)
+        a = self.alpha
+        return np.where(delta > a, delta - a, np.where(delta < -a, delta + a, 0.0))
+
+    def torque(self, delta, delta_dot):
+        """The element torque k·D(δ) + b·δ'·[|δ| > α], N·m (the sign of a spring's restoring load)."""
+        delta = np.asarray(delta, dtype=float)
+        closed = np.abs(delta) > self.alpha
+        return self.stiffness * self.deflection(delta) + self.damping * np.asarray(delta_dot) * closed
+
+
+@njit
+def contact_region(delta, alpha):
+    """+1 closed on the positive side (δ > α), −1 on the negative side (δ < −α), 0 in the play."""
+    if delta > alpha:
+        return 1
+    if delta < -alpha:
+        return -1
+    return 0
+
+
+@dataclass(frozen=True)
+class EngineDynamics:
+    """The engine between the torque requested and the torque delivered (shared/MODEL.md).
+
+    τ_e·M_e' = M_req(t − T_d) − M_e; with a map, a torque request is
+    clamped to [M_drag(n), M_full(n)] and a throttle u gives
+    M_drag(n) + u·(M_full(n) − M_drag(n)), n the flywheel speed in rpm,
+    linearly interpolated and held beyond the ends.
+
+    Attributes
+    ----------
+    lag : float
+        τ_e, s (0: none, M_e = M_req).
+    delay : float
+        T_d, s (0: none); a runner refuses one that is not a whole number of its steps.
+    speed_rpm, full_load_nm, drag_nm : tuple of float
+        The map (all empty: none).
+    """
+
+    lag: float = 0.0
+    delay: float = 0.0
+    speed_rpm: tuple = ()
+    full_load_nm: tuple = ()
+    drag_nm: tuple = ()
+
+    @classmethod
+    def from_values(cls, v: Mapping[str, Any]) -> 'EngineDynamics':
+        """From engine_lag, engine_delay and the map lists of ``v`` (absent: off)."""
+        return cls(float(v.get('engine_lag', 0.0)), float(v.get('engine_delay', 0.0)),
+                   tuple(v.get('engine_speed_rpm', ())), tuple(v.get('engine_full_load_nm', ())),
+                   tuple(v.get('engine_drag_nm', ())))
+
+    @property
+    def has_map(self) -> bool:
+        return len(self.speed_rpm) > 0
+
+    @property
+    def active(self) -> bool:
+        """Whether it differs from the ideal actuator (M_e = M_req, no map)."""
+        return self.lag > 0 or self.delay > 0 or self.has_map
+
+    def map_table(self) -> np.ndarray:
+        """(3, N) [rad/s, N·m, N·m] for :func:`engine_map_limits` (N = 0: no map)."""
+        rpm = np.asarray(self.speed_rpm, float)
+        return np.ascontiguousarray(np.stack([rpm * (2 * np.pi / 60), np.asarray(self.full_load_nm, float),
+                                              np.asarray(self.drag_nm, float)]).reshape(3, len(rpm)))
+
+    def limits(self, speed):
+        """(M_drag, M_full) at flywheel speed ``speed`` (rad/s; any shape), N·m, held beyond the ends."""
+        t = self.map_table()
+        return np.interp(speed, t[0], t[2]), np.interp(speed, t[0], t[1])
+
+
+@njit
+def engine_map_limits(table, speed):
+    """(M_drag, M_full), N·m, at flywheel speed ``speed`` (rad/s) from a (3, N) map table (compiled).
+
+    Linear between the table's speeds, held beyond its ends (as numpy.interp).
+    """
+    w = table[0]
+    N = w.shape[0]
+    if speed <= w[0]:
+        return table[2, 0], table[1, 0]
+    if speed >= w[N - 1]:
+        return table[2, N - 1], table[1, N - 1]
+    lo, hi = 0, N - 1
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if w[mid] <= speed:
+            lo = mid
+        else:
+            hi = mid
+    f = (speed - w[lo]) / (w[hi] - w[lo])
+    return (table[2, lo] + f * (table[2, hi] - table[2, lo]),
+            table[1, lo] + f * (table[1, hi] - table[1, lo]))
 
 
 #: Resistance forms and the code the compiled kernels dispatch on.

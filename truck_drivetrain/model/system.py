@@ -30,7 +30,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from ..params import Params
-from .elements import ModelError
+from .elements import DeadZone, ModelError
 from .variants import Variant, get
 
 __all__ = ['System', 'DrivetrainModel', 'Mode', 'modes_of']
@@ -150,6 +150,29 @@ class System:
         if var.rolls and self.kinematics is None:
             raise ModelError(f"variant '{var.name}' rolls but its layout gives no kinematics (rigid-body mode)")
         self.rigid_mode = self.kinematics if var.rolls else None
+        # The HIL plant: elements a purely linear runner cannot step (shared/MODEL.md "The HIL plant")
+        self.engine_dynamics = layout.engine
+        self.dead_zones = []    # (element, its coefficient vector a (n,)) of each DeadZone
+        for el in layout.elements:
+            if isinstance(el, DeadZone):
+                a = np.zeros(n)
+                for joint, coef in el.coeffs:
+                    a[ix[joint]] = float(np.real(coef))
+                self.dead_zones.append((el, a))
+        nonlinear = [f"backlash {el.play:g} rad at '{el.name}'" for el, _ in self.dead_zones]
+        eng = layout.engine
+        nonlinear += [f'{name} {val:g} s' for name, val in (('engine_lag', eng.lag), ('engine_delay', eng.delay))
+                      if val > 0]
+        if eng.has_map:
+            nonlinear.append('an engine map')
+        #: What the linear runners cannot take (empty: the model is A, B and the resistance alone).
+        self.nonlinear = tuple(nonlinear)
+
+    def require_linear(self, runner: str, hint: str = '') -> None:
+        """Refuse, naming them, the plant elements ``runner`` does not step (ModelError, one line)."""
+        if self.nonlinear:
+            raise ModelError(f"{runner} takes the linear model only, not {' and '.join(self.nonlinear)}"
+                             + (f'; {hint}' if hint else ''))
 
     def __len__(self) -> int:
         return self.P
@@ -299,6 +322,63 @@ class DrivetrainModel:
         self.A, self.B, self.C_a, self.D_a = s.A[0], s.B[0], s.C_a[0], s.D_a[0]
         self.rc = s.rc[0]
         self.resistance_element = s.resistance
+        self.dead_zone = s.dead_zones[0] if s.dead_zones else None   #: (DeadZone, a (n,)) or None
+        self.engine_dynamics = s.engine_dynamics
+        self.nonlinear = s.nonlinear
+
+    # -- the dead zone ---------------------------------------------------------
+    def twist(self, x) -> np.ndarray:
+        """The dead zone's δ = aᵀq (θ = q11 − q10 for the half shafts), rad; 0 without one."""
+        x = np.asarray(x)
+        if self.dead_zone is None:
+            return np.zeros(x.shape[:-1])
+        return x[..., :self.n] @ self.dead_zone[1]
+
+    def play_open(self, x) -> np.ndarray:
+        """Whether the play is open (|δ| <= α), per state; always False without backlash."""
+        if self.dead_zone is None:
+            return np.zeros(np.asarray(x).shape[:-1], bool)
+        return np.abs(self.twist(x)) <= self.dead_zone[0].alpha
+
+    def _dead_zone_load(self, x) -> np.ndarray:
+        # generalised force of the dead zone minus that of its closed linear spring-damper (in K, C)
+        el, a = self.dead_zone
+        x = np.asarray(x)
+        d = x[..., :self.n] @ a
+        dd = x[..., self.n:] @ a
+        extra = el.stiffness * (d - el.deflection(d)) + el.damping * dd * (np.abs(d) <= el.alpha)
+        return np.asarray(extra)[..., None] * a
+
+    def plant_matrices(self):
+        """The linear part of the HIL plant for the exact steps of each contact state.
+
+        z = [q, q', M_e (with engine_lag > 0)], u = [M_in, Q11, s·α], with
+        M_in the requested torque (with a lag) or the delivered one (without),
+        s = ±1 the closed side (0 in the play). Returns (A_closed, A_open, B):
+        (nz, nz), (nz, nz), (nz, 3). Without backlash A_open is A_closed.
+        """
+        n, n2 = self.n, 2 * self.n
+        lag = self.engine_dynamics.lag
+        nz = n2 + (1 if lag > 0 else 0)
+        Ac = np.zeros((nz, nz))
+        Ac[:n2, :n2] = self.A
+        B = np.zeros((nz, 3))
+        B[:n2, 1] = self.B[:, 1]
+        if lag > 0:
+            Ac[:n2, n2] = self.B[:, 0]
+            Ac[n2, n2] = -1.0 / lag
+            B[n2, 0] = 1.0 / lag
+        else:
+            B[:n2, 0] = self.B[:, 0]
+        Ao = Ac.copy()
+        if self.dead_zone is not None:
+            el, a = self.dead_zone
+            minv = 1.0 / np.diagonal(self.M)
+            aa = np.outer(minv * a, a)
+            Ao[n:n2, :n] += el.stiffness * aa
+            Ao[n:n2, n:n2] += el.damping * aa
+            B[n:n2, 2] = el.stiffness * minv * a
+        return Ac, Ao, B
 
     # -- the nonlinear term -------------------------------------------------
     def speed(self, x) -> np.ndarray:
@@ -326,7 +406,10 @@ class DrivetrainModel:
         x = np.asarray(x)
         M_e = np.asarray(M_e, dtype=float)
         Q = self.resistance(x)
-        return x @ self.C_a + self.D_a[0] * M_e + self.D_a[1] * Q
+        a = x @ self.C_a + self.D_a[0] * M_e + self.D_a[1] * Q
+        if self.dead_zone is not None:  # the play: the closed spring's load taken back out
+            a = a + self.params.r_d * self._dead_zone_load(x)[..., self.wheel] / self.M[self.wheel, self.wheel]
+        return a
 
     @property
     def shafts(self) -> tuple[str, ...]:
@@ -341,14 +424,24 @@ class DrivetrainModel:
     def shaft_torques(self, x) -> dict[str, np.ndarray]:
         """Torque in each shaft element (both half shafts together), N·m."""
         t = np.asarray(x)[..., :self.n] @ self.shaft_matrix.T
-        return {name: t[..., k] for k, name in enumerate(self.shafts)}
+        out = {name: t[..., k] for k, name in enumerate(self.shafts)}
+        if self.dead_zone is not None:  # −k·D(δ): no torque in the play
+            el = self.dead_zone[0]
+            if el.name in out:
+                out[el.name] = -el.stiffness * el.deflection(self.twist(x))
+        return out
 
     def energy(self, x) -> np.ndarray:
         """Kinetic + potential energy ½q'ᵀMq' + ½qᵀKq, J."""
         x = np.asarray(x)
-        q, qd = x[..., :self.n], x[..., self.n:]
-        return 0.5 * np.einsum('...i,ij,...j->...', qd, self.M, qd) + \
+        q, qd = x[..., :self.n], x[..., self.n:2 * self.n]
+        e = 0.5 * np.einsum('...i,ij,...j->...', qd, self.M, qd) + \
             0.5 * np.einsum('...i,ij,...j->...', q, self.K, q)
+        if self.dead_zone is not None:  # ½k·D(δ)² in place of ½k·δ²
+            el = self.dead_zone[0]
+            d = self.twist(x[..., :2 * self.n])
+            e = e - 0.5 * el.stiffness * (d * d - el.deflection(d) ** 2)
+        return e
 
     # -- equilibrium -------------------------------------------------------
     @property

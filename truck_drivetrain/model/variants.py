@@ -33,7 +33,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
-from .elements import ModelError, Resistance, SpringDamper, spring
+from .elements import DeadZone, EngineDynamics, ModelError, Resistance, SpringDamper, spring
 
 __all__ = ['Layout', 'Variant', 'PAPER', 'SERIES', 'VARIANTS', 'get', 'register', 'c_u', 'c_sd']
 
@@ -61,6 +61,8 @@ class Layout:
     elements: Sequence[SpringDamper]
     resistance: Resistance
     kinematics: Sequence[Any] | None = None
+    #: The actuator between requested and delivered engine torque (default: ideal).
+    engine: EngineDynamics = field(default_factory=EngineDynamics)
 
 
 @dataclass(frozen=True)
@@ -136,7 +138,24 @@ def _wheel_inertia(v):
     return 4.0 * v['I_t'] + v['m'] * v['r_d'] ** 2 / v['eta_u']
 
 
+#: The HIL plant's parameters and their 'off' values (shared/MODEL.md: `series` only).
+PLANT_OFF = {'backlash': 0.0, 'engine_lag': 0.0, 'engine_delay': 0.0, 'engine_speed_rpm': (),
+             'engine_full_load_nm': (), 'engine_drag_nm': (), 'wheel_speed_teeth': 0,
+             'engine_speed_teeth': 0, 'sensor_noise_rad_s': 0.0, 'accel_noise': 0.0, 'sensor_delay': 0.0,
+             'sensors': False}
+
+
+def _refuse_plant(v: Mapping[str, Any], model: str) -> None:
+    for name, off in PLANT_OFF.items():
+        value = v.get(name, off)
+        on = len(value) > 0 if isinstance(value, (tuple, list)) else bool(np.any(np.asarray(value) != off))
+        if on:
+            raise ModelError(f"{name} = {value!r}: the '{model}' model has no HIL plant (it is tied to "
+                             f"ground); use model 'series' or {name} = {off!r}")
+
+
 def _paper(v: Mapping[str, Any]) -> Layout:
+    _refuse_plant(v, 'paper')
     i1, i2, i3, i4 = v['i1'], v['i2'], v['i3'], v['i4']
     inertias = [v['I_z'], v['I3'] + i1 ** 2 * v['I4'], v['I5'] + i2 ** 2 * v['I6'],
                 v['I7'] + i3 ** 2 * v['I8'], v['I9'] + 2.0 * i4 ** 2 * v['I10'], _wheel_inertia(v)]
@@ -171,7 +190,7 @@ def _series(v: Mapping[str, Any]) -> Layout:
         spring('shaft1', {'gear4': -1.0, 'gear5': 1.0}, v['c1'], v['k1'], output=True),
         spring('shaft2', {'gear6': -1.0, 'gear7': 1.0}, v['c2'], v['k2'], output=True),
         spring('shaft3', {'gear8': -1.0, 'gear9': 1.0}, v['c3'], v['k3'], output=True),
-        spring('half_shafts', {'gear10': -1.0, 'wheel': 1.0}, 2.0 * c_u(v), 2.0 * v['k_u'], output=True),
+        _half_shafts(v),
     ]
     # Meshes on the tooth deflection δ = r_i q_i + r_{i+1} q_{i+1}: the driven gear's radius is
     # given, the pinion's is r_{i+1}/i_k (reduction gears); damping from zeta_mesh on the pair's m_eq.
@@ -188,7 +207,20 @@ def _series(v: Mapping[str, Any]) -> Layout:
     phi9 = -phi7 / i3
     phi11 = -phi9 / i4
     rigid = [1.0, 1.0, phi5, phi5, phi7, phi7, phi9, phi9, phi11, phi11]
-    return Layout(inertias, elements, Resistance.from_values(v, 'opposing'), rigid)
+    return Layout(inertias, elements, Resistance.from_values(v, 'opposing'), rigid,
+                  EngineDynamics.from_values(v))
+
+
+def _half_shafts(v: Mapping[str, Any]) -> SpringDamper:
+    # θ = q11 − q10; with backlash the dead-zone element of shared/MODEL.md "The HIL plant"
+    coeffs = {'gear10': -1.0, 'wheel': 1.0}
+    play = v.get('backlash', 0.0)
+    if np.ndim(play):
+        raise ModelError('backlash cannot be a batch column of the System (each contact state is '
+                         'its own linear system); run the sets one by one')
+    if play > 0:
+        return DeadZone('half_shafts', tuple(coeffs.items()), 2.0 * c_u(v), 2.0 * v['k_u'], True, play)
+    return spring('half_shafts', coeffs, 2.0 * c_u(v), 2.0 * v['k_u'], output=True)
 
 
 PAPER_JOINTS = ('flywheel', 'gear3', 'gear5', 'gear7', 'gear9', 'wheel')

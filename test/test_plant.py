@@ -1,0 +1,202 @@
+"""The HIL plant (shared/MODEL.md "The HIL plant"): backlash, engine lag, delay and map.
+
+The backlash is checked against an independent construction written here:
+scipy's solve_ivp (DOP853) on the dead-zone equations of motion, restarted
+at every contact event, with the resistance evaluated continuously.
+"""
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+from truck_drivetrain.integrators import Integrator
+from truck_drivetrain.model import DrivetrainModel, ModelError
+from truck_drivetrain.params import ParameterError, Params
+from truck_drivetrain.plant import Plant
+
+STEP = 0.001
+
+
+def reference(m: DrivetrainModel, z0, segments, rate=100.0):
+    """a (m/s²) at the record instants of piecewise-constant M_e segments [(t0, t1, M_e)], by solve_ivp."""
+    n, p = m.n, m.params
+    el, a = m.dead_zone
+    M = np.diag(m.M)
+    K0 = m.K - el.stiffness * np.outer(a, a)
+    C0 = m.C - el.damping * np.outer(a, a)
+    alpha = el.alpha
+
+    def rhs(t, x, Me):
+        q, qd = x[:n], x[n:]
+        th, thd = a @ q, a @ qd
+        closed = abs(th) > alpha
+        T = el.stiffness * (th - alpha * np.sign(th)) + el.damping * thd if closed else 0.0
+        f = -K0 @ q - C0 @ qd - a * T
+        f[0] += Me
+        f[m.wheel] += float(m.resistance_element.torque(p.r_d * qd[m.wheel]))
+        return np.r_[qd, f / M]
+
+    # the contact events are located (and counted); the error control handles the kink at each
+    events = [lambda t, x, Me: a @ x[:n] - alpha, lambda t, x, Me: a @ x[:n] + alpha]
+    x = np.array(z0[:2 * n], float)
+    acc, contacts = [], 0
+    for ta, tb, Me in segments:
+        s = solve_ivp(rhs, (ta, tb), x, args=(Me,), method='DOP853', rtol=1e-11, atol=1e-13,
+                      events=events, dense_output=True)
+        acc += [p.r_d * rhs(tt, s.sol(tt), Me)[n + m.wheel]
+                for tt in np.arange(round(ta * rate), round(tb * rate)) / rate]
+        contacts += sum(len(te) for te in s.t_events)
+        x = s.y[:, -1]
+    return np.array(acc), contacts
+
+
+def commands(segments, step=STEP):
+    return np.concatenate([np.full(round((tb - ta) / step), Me) for ta, tb, Me in segments])
+
+
+@pytest.mark.parametrize('v0', [1.0, 0.0])
+def test_backlash_against_solve_ivp_through_tip_out_and_tip_in(v0):
+    # drive side closed at 150 N·m, a tip-out to engine braking crosses to the coast side, a tip-in back
+    m = DrivetrainModel(Params(backlash=0.01), 'series')
+    plant = Plant(m, STEP)
+    segs = [(0.0, 1.0, 150.0), (1.0, 3.0, -200.0), (3.0, 5.0, 825.0)]
+    z0 = plant.equilibrium(150.0, v0)
+    ref, contacts = reference(m, z0, segs)
+    plant.reset(z0, 150.0)
+    b = plant.run(commands(segs), 10)
+    err = b.acceleration - ref
+    peak = np.max(np.abs(ref))
+    rms = np.sqrt(np.mean(err ** 2)) / peak
+    print(f'v0 = {v0}: RMS error {rms:.2e} of the peak {peak:.3f} m/s², {plant.contact_changes} contact '
+          f'changes (reference {contacts})')
+    assert contacts >= 2 and plant.contact_changes >= 2
+    theta = plant.twist(b.states)
+    assert theta.max() > plant.alpha and theta.min() < -plant.alpha   # the play crossed both ways
+    assert rms < 1e-3
+    if v0 == 0.0:
+        return  # at rest the rolling resistance's tanh(v/v_eps), held per step, dominates the error
+    # without locating the contact inside the step (levels=0) the same run is visibly worse
+    coarse = Plant(m, STEP, levels=0)
+    coarse.reset(z0, 150.0)
+    rms0 = np.sqrt(np.mean((coarse.run(commands(segs), 10).acceleration - ref) ** 2)) / peak
+    print(f'  not located: {rms0:.2e}')
+    assert rms < rms0 / 10
+
+
+def test_start_closed_on_the_side_the_torque_pushes():
+    for v0 in (0.0, 1.0):
+        for M0, side in ((150.0, -1), (-200.0, 1)):
+            m = DrivetrainModel(Params(backlash=0.02), 'series')
+            plant = Plant(m, STEP)
+            z0 = plant.equilibrium(M0, v0)
+            theta = plant.twist(z0)
+            assert np.sign(theta) == side and abs(theta) > plant.alpha
+            # held under M0 it runs as the linear model from its equilibrium (no clunk at the start)
+            plant.reset(z0, M0)
+            b = plant.run(np.full(500, M0), 10)
+            assert plant.contact_changes == 0
+            lin = DrivetrainModel(Params(), 'series')
+            x0 = lin.equilibrium(M0, v0)
+            states, tq = next(Integrator(lin, 'exact', STEP).run(x0, np.full(500, M0), 10, block_records=50))
+            np.testing.assert_allclose(b.acceleration, lin.acceleration(states, tq), rtol=0, atol=1e-9)
+
+
+def test_no_torque_passes_inside_the_play():
+    m = DrivetrainModel(Params(backlash=0.05), 'series')
+    plant = Plant(m, STEP)
+    z0 = plant.equilibrium(150.0, 1.0)
+    plant.reset(z0, 150.0)
+    b = plant.run(commands([(0, 0.5, 150.0), (0.5, 2.0, -200.0)]), 1)
+    inside = plant.play_open(b.states)
+    assert inside.sum() > 10
+    assert np.all(m.shaft_torques(b.states)['half_shafts'][inside] == 0.0)
+    # the wheel then feels only the resistance: a = r_d·Q11/J11
+    w = m.wheel
+    free = m.params.r_d * m.resistance(b.states[inside]) / m.M[w, w]
+    np.testing.assert_allclose(b.acceleration[inside], free, rtol=1e-9, atol=1e-12)
+
+
+def test_energy_is_kept_across_many_contacts_without_damping_or_resistance():
+    p = Params(backlash=0.01, zeta_mesh=0.0, f=0.0, KA=0.0)
+    m = DrivetrainModel(p, 'series')
+    plant = Plant(m, STEP)
+    z0 = plant.equilibrium(800.0, 0.0)   # wound up by 800 N·m, then the engine lets go
+    plant.reset(z0, 0.0)
+    b = plant.run(np.zeros(20000), 10)
+    E = m.energy(b.states)
+    change = (E[-1] - E[0]) / E[0]
+    drift = np.max(np.abs(E - E[0])) / E[0]
+    print(f'{plant.contact_changes} contact changes over 20 s: energy change {change:.2e}, '
+          f'largest drift {drift:.2e} of {E[0]:.1f} J')
+    assert plant.contact_changes > 20
+    assert drift < 1e-6
+
+
+def test_without_backlash_the_plant_is_the_exact_integrator_bit_for_bit():
+    m = DrivetrainModel(Params(), 'series')
+    plant = Plant(m, STEP)
+    x0 = m.equilibrium(150.0, 1.0)
+    plant.reset(plant.equilibrium(150.0, 1.0), 150.0)
+    cmd = commands([(0, 1.0, 150.0), (1.0, 2.0, 825.0)])
+    b = plant.run(cmd, 10)
+    states, _ = next(Integrator(m, 'exact', STEP).run(x0, cmd, 10, block_records=200))
+    assert np.array_equal(b.states, states)
+
+
+@pytest.mark.parametrize('lag,delay', [(0.1, 0.0), (0.1, 0.02), (0.05, 0.005), (0.0, 0.02)])
+def test_engine_torque_step_response_is_the_analytic_one(lag, delay):
+    m = DrivetrainModel(Params(engine_lag=lag, engine_delay=delay), 'series')
+    plant = Plant(m, STEP)
+    M1, M2, t0 = 150.0, 825.0, 0.5
+    plant.reset(plant.equilibrium(M1, 1.0), M1)
+    b = plant.run(commands([(0, t0, M1), (t0, 2.0, M2)]), 1)
+    t = np.arange(len(b.torque_applied)) * STEP
+    tau = t - t0 - delay
+    if lag > 0:
+        expect = np.where(tau > 0, M1 + (M2 - M1) * (1 - np.exp(-np.maximum(tau, 0) / lag)), M1)
+    else:
+        expect = np.where(tau >= -1e-12, M2, M1)
+    assert np.max(np.abs(b.torque_applied - expect)) < 1e-9
+
+
+def test_engine_delay_must_be_a_whole_number_of_steps():
+    m = DrivetrainModel(Params(engine_delay=0.0155), 'series')
+    with pytest.raises(ParameterError, match=r'engine_delay = 0.0155 s is not a whole number of 1 ms steps; '
+                                             r'the nearest allowed values are 0.015 s and 0.016 s'):
+        Plant(m, STEP)
+
+
+MAP = dict(engine_speed_rpm=[600.0, 1200.0, 1800.0, 2100.0], engine_full_load_nm=[1000.0, 2400.0, 2400.0, 1500.0],
+           engine_drag_nm=[-100.0, -150.0, -200.0, -250.0])
+
+
+@pytest.mark.parametrize('v0', [0.5, 1.0])   # 1160 rpm (inside the map), 2320 rpm (beyond its end)
+def test_engine_map_throttle_and_clamp(v0):
+    m = DrivetrainModel(Params(**MAP), 'series')
+    plant = Plant(m, STEP)
+    plant.reset(plant.equilibrium(0.0, v0), 1.0, throttle0=True)
+    b = plant.run(np.ones(500), 1, throttle=True)
+    rpm = b.states[:, m.n] * 60 / (2 * np.pi)
+    full = np.interp(rpm, MAP['engine_speed_rpm'], MAP['engine_full_load_nm'])
+    np.testing.assert_allclose(b.torque_applied, full, rtol=1e-12)
+    if v0 == 1.0:
+        assert rpm.min() > 2100 and np.all(b.torque_applied == 1500.0)   # held at the governor's end
+    # a torque request is clamped to [drag, full]
+    plant.reset(plant.equilibrium(0.0, v0), -5000.0)
+    b = plant.run(np.full(100, -5000.0), 1)
+    rpm = b.states[:, m.n] * 60 / (2 * np.pi)
+    np.testing.assert_allclose(b.torque_applied, np.interp(rpm, MAP['engine_speed_rpm'], MAP['engine_drag_nm']),
+                               rtol=1e-12)
+
+
+def test_paper_refuses_the_plant():
+    with pytest.raises(ModelError, match=r"backlash = 0.01: the 'paper' model has no HIL plant"):
+        DrivetrainModel(Params(backlash=0.01), 'paper')
+    with pytest.raises(ModelError, match=r"engine_lag = 0.1: the 'paper' model"):
+        DrivetrainModel(Params(engine_lag=0.1), 'paper')
+
+
+def test_modes_are_those_of_the_play_closed():
+    closed = DrivetrainModel(Params(), 'series').modes()
+    with_play = DrivetrainModel(Params(backlash=0.01), 'series')
+    assert [md.frequency_hz for md in with_play.modes()] == [md.frequency_hz for md in closed]
+    assert with_play.nonlinear == ("backlash 0.01 rad at 'half_shafts'",)
