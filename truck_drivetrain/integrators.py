@@ -163,6 +163,11 @@ def _run_rk(A, B, rc, a_tab, b_tab, h, x, torque, steps_per_record, out):
     return x
 
 
+def _refuse_plant(model: DrivetrainModel, who: str) -> None:
+    # the HIL plant's backlash and engine dynamics are stepped by truck_drivetrain.plant.Plant
+    model.system.require_linear(who, 'the HIL plant is stepped by truck_drivetrain.plant.Plant')
+
+
 class Integrator:
     """One fixed step of ``method`` for ``model``; the engine torque is held over a step.
 
@@ -188,6 +193,7 @@ class Integrator:
             raise ValueError(f"unknown integrator '{method}'; expected one of {', '.join(METHODS)}")
         if not (isinstance(step, (int, float)) and math.isfinite(step) and step > 0):
             raise ValueError(f'integrator step = {step!r}; expected a positive number of seconds')
+        _refuse_plant(model, 'Integrator')
         self.model, self.method, self.h = model, method, float(step)
         h_max = largest_stable_step(model, method)
         if self.h > h_max:
@@ -268,6 +274,7 @@ def simulate_adaptive(model: DrivetrainModel, x0, torque_at, t_records, *, rtol:
     states : ndarray (len(t_records), 2n)
     stats : dict with 'steps', 'rejected', 'h_min', 'h_max'
     """
+    _refuse_plant(model, 'adaptive stepping')
     t_records = np.asarray(t_records, float)
     integ = Integrator.__new__(Integrator)
     integ.model, integ.method, integ.h = model, 'kutta-merson', h0

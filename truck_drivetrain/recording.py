@@ -837,6 +837,62 @@ class Recorder:
             self.messages_written[full] += 1
             self._maybe_flush()
 
+    def write_rows(self, topic: str, template_msg, stamps_ns, values: Mapping[str, Any]) -> None:
+        """Record N messages of one fixed-size type in bulk (the HIL plant's topics).
+
+        ``template_msg`` (an rclpy message; its sequences fix the size) is
+        copied N times with, per row, header.stamp (if the type has one), log
+        and publish time from ``stamps_ns`` (N,) and each leaf of ``values``
+        (field path -> array (N,) or (N, k) of float64, e.g. 'position',
+        'accel.linear.x') set.
+        """
+        stamps = self._stamps(stamps_ns)
+        n = len(stamps)
+        full = self._resolve_topic(topic)
+        key = (full, tuple(values))
+        cached = getattr(self, '_bulk', {}).get(key)
+        if cached is None:
+            t = _template(template_msg)
+            with self._f.lock:
+                cid = self._channel(full, t.type_name)
+            head = _MSG_HEAD.pack(_OP_MESSAGE, 22 + len(t.data), cid, 0, 0, 0)
+            lv = t.layout.leaves
+            names, formats, offsets = ['time'], [('<u8', (2,))], [15]   # log_time, publish_time
+            if 'header.stamp.sec' in lv:
+                names += ['sec', 'nsec']
+                formats += ['<i4', '<u4']
+                offsets += [_MSG_HEAD_LEN + lv['header.stamp.sec'].offset,
+                            _MSG_HEAD_LEN + lv['header.stamp.nanosec'].offset]
+            for name, v in values.items():
+                if name not in lv:
+                    raise RecordingError(f"{t.type_name} has no field '{name}'")
+                shape = np.shape(v)[1:]
+                names.append(name)
+                formats.append(('<f8', shape) if shape else '<f8')
+                offsets.append(_MSG_HEAD_LEN + lv[name].offset)
+            dtype = np.dtype({'names': names, 'formats': formats, 'offsets': offsets,
+                              'itemsize': len(head) + len(t.data)})
+            cached = (cid, dtype, np.frombuffer(head + t.data, np.uint8))
+            if not hasattr(self, '_bulk'):
+                self._bulk = {}
+            self._bulk[key] = cached
+        cid, dtype, template = cached
+        rows = np.empty(n, dtype=dtype)
+        raw = rows.view(np.uint8).reshape(n, -1)
+        raw[:] = template
+        t = stamps.astype(np.uint64)
+        rows['time'] = t[:, None]
+        if 'sec' in dtype.names:
+            rows['sec'] = stamps // _NS
+            rows['nsec'] = stamps % _NS
+        for name, v in values.items():
+            rows[name] = np.asarray(v, np.float64)
+        with self._f.lock:
+            self._check_open()
+            self._f.add_rows(raw, [(cid, 0)], t)
+            self.messages_written[full] += n
+            self._maybe_flush()
+
     def write_message(self, topic: str, msg, stamp_ns: int, *, qos: dict | None = None) -> None:
         """Record any rclpy message (e.g. a comfort or diagnostics topic).
 

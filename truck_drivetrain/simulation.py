@@ -21,6 +21,7 @@ import numpy as np
 from .integrators import METHODS, Integrator, simulate_adaptive
 from .model import VARIANTS, DrivetrainModel
 from .params import Params
+from .plant import Plant, uses_plant
 from .profiles import Profile, paper_pulse
 
 __all__ = ['RunSpec', 'SimulationResult', 'Block', 'steps_per_record', 'simulate',
@@ -84,7 +85,19 @@ class RunSpec:
                              "to ground and cannot roll; use --model series or 0")
         if self.initial_speed != 0.0 and self.start_at_rest:
             raise ValueError('an initial speed and start-at-rest contradict each other; give one')
-        if self.method != 'exact' and not self.adaptive:
+        if self.params.plant_changes:
+            # the HIL plant: the model refuses it for 'paper', the plant a delay that is not a
+            # whole number of steps or another integrator, the sensors a delay off the record period
+            model = DrivetrainModel(self.params, self.variant)
+            if uses_plant(model):
+                if self.adaptive:
+                    raise ValueError(f"adaptive stepping with the HIL plant ({' and '.join(model.nonlinear)}); "
+                                     "the plant runs 'exact' at a fixed step")
+                Plant(model, self.step, self.method)
+            if self.params.sensors:
+                from .sensors import Sensors
+                Sensors(self.params, self.rate)
+        if self.method != 'exact' and not self.adaptive and not self.params.plant_changes:
             # refuse an unstable explicit step before anything is run or written
             Integrator(DrivetrainModel(self.params, self.variant), self.method, self.step)
 
@@ -108,6 +121,10 @@ class Block:
     states: np.ndarray
     torque: np.ndarray
     acceleration: np.ndarray
+    #: The HIL plant only (else None): the torque requested (N·m, the commands as received;
+    #: ``torque`` is then the torque delivered) and contact changes in each record period.
+    commands: np.ndarray | None = None
+    contact_changes: np.ndarray | None = None
 
 
 @dataclass
@@ -163,8 +180,11 @@ def iter_simulation(spec: RunSpec, block_records: int = 10000,
             sl = slice(r0, r0 + block_records)
             yield _make_block(model, r0, states[sl], torque[sl], spec.rate)
         return
-    integ = Integrator(model, spec.method, spec.step)
     spr = steps_per_record(spec.step, spec.rate)
+    if uses_plant(model):
+        yield from _iter_plant(spec, model, profile, spr, n_rec, block_records)
+        return
+    integ = Integrator(model, spec.method, spec.step)
     x = x0
     for r0 in range(0, n_rec, block_records):
         count = min(block_records, n_rec - r0)
@@ -174,6 +194,23 @@ def iter_simulation(spec: RunSpec, block_records: int = 10000,
         states, torque = next(integ.run(x, torque_steps, spr, block_records=count))
         x = integ.final_state
         yield _make_block(model, r0, states, torque, spec.rate)
+
+
+def _iter_plant(spec: RunSpec, model: DrivetrainModel, profile, spr: int, n_rec: int, block_records: int):
+    # the HIL plant (truck_drivetrain.plant): backlash, engine delay, lag and map
+    plant = Plant(model, spec.step, spec.method)
+    m0 = spec.initial_torque if spec.initial_torque is not None else float(profile(0.0))
+    z0 = np.zeros(plant.nz) if spec.start_at_rest else plant.equilibrium(m0, spec.initial_speed)
+    plant.reset(z0, m0)
+    for r0 in range(0, n_rec, block_records):
+        count = min(block_records, n_rec - r0)
+        k0 = r0 * spr
+        t_steps = (k0 + np.arange(count * spr)) * spec.step
+        cmd = profile(t_steps + spec.step * 1e-6)
+        b = plant.run(cmd, spr)
+        r = np.arange(r0, r0 + count)
+        yield Block(r / spec.rate, np.round(r * (1e9 / spec.rate)).astype(np.int64), b.states[:, :2 * model.n],
+                    b.torque_applied, b.acceleration, cmd[::spr].copy(), b.contact_changes)
 
 
 def simulate(spec: RunSpec | None = None, **kwargs) -> SimulationResult:
@@ -190,8 +227,10 @@ def simulate(spec: RunSpec | None = None, **kwargs) -> SimulationResult:
     spec = spec or RunSpec(**kwargs)
     model = DrivetrainModel(spec.params, spec.variant)
     blocks = list(iter_simulation(spec, model=model))
-    cat = {k: np.concatenate([getattr(b, k) for b in blocks])
-           for k in ('t', 'stamps_ns', 'states', 'torque', 'acceleration')}
+    keys = ['t', 'stamps_ns', 'states', 'torque', 'acceleration']
+    if blocks and blocks[0].commands is not None:
+        keys += ['commands', 'contact_changes']
+    cat = {k: np.concatenate([getattr(b, k) for b in blocks]) for k in keys}
     return SimulationResult(**cat, model=model, spec=spec)
 
 
@@ -219,6 +258,68 @@ class _Progress:
             self.stream.write('\n')
 
 
+class PlantTopics:
+    """The HIL plant's recorded topics beside the state topics (written only when the plant is on).
+
+    - ``engine/torque``: the torque requested at each record instant, as the
+      commands were received (``engine/torque_applied`` is the delivered one),
+      when the engine has dynamics;
+    - ``drivetrain/backlash`` (sensor_msgs/JointState), with backlash: joint
+      ``half_shafts`` (position θ = q_wheel − q_gear10 in rad, velocity θ' in
+      rad/s, effort the half-shaft torque −2c_u·D(θ) in N·m, drive positive)
+      and joint ``play_open`` (position 1.0 while |θ| <= α, else 0.0);
+    - ``sensors/speeds`` (JointState, joints ``wheel`` and ``flywheel``) and
+      ``sensors/acceleration`` (AccelStamped), with ``sensors`` true,
+      stamped with the measurement time (truck_drivetrain.sensors).
+    """
+
+    def __init__(self, model: DrivetrainModel, params: Params, rate: float):
+        from .sensors import Sensors
+        self.model = model
+        self.sensors = Sensors(params, rate) if params.sensors else None
+        self.engine = model.engine_dynamics.active
+
+    def write(self, rec, b: Block) -> None:
+        from geometry_msgs.msg import AccelStamped
+        from sensor_msgs.msg import JointState
+        from std_msgs.msg import Float64
+        m = self.model
+        if self.engine and b.commands is not None:
+            rec.write_rows('engine/torque', Float64(), b.stamps_ns, {'data': b.commands})
+        if m.dead_zone is not None:
+            el, a = m.dead_zone
+            theta = b.states[:, :m.n] @ a
+            zero = np.zeros_like(theta)
+            opened = (np.abs(theta) <= el.alpha).astype(float)
+            js = JointState(name=['half_shafts', 'play_open'], position=[0.0, 0.0], velocity=[0.0, 0.0],
+                            effort=[0.0, 0.0])
+            js.header.frame_id = 'base_link'
+            rec.write_rows('drivetrain/backlash', js, b.stamps_ns, {
+                'position': np.stack([theta, opened], axis=1),
+                'velocity': np.stack([b.states[:, m.n:2 * m.n] @ a, zero], axis=1),
+                'effort': np.stack([m.shaft_torques(b.states)[el.name], zero], axis=1)})
+        if self.sensors is not None:
+            w, f = m.wheel, m.flywheel
+            meas = self.sensors.measure(b.stamps_ns, b.states[:, w], b.states[:, f], b.states[:, m.n + w],
+                                        b.states[:, m.n + f], b.acceleration)
+            if len(meas):
+                write_sensors(rec, meas)
+
+
+def write_sensors(rec, meas) -> None:
+    """Record :class:`~truck_drivetrain.sensors.Measurements` on sensors/speeds and sensors/acceleration."""
+    from geometry_msgs.msg import AccelStamped
+    from sensor_msgs.msg import JointState
+    js = JointState(name=['wheel', 'flywheel'], position=[0.0, 0.0], velocity=[0.0, 0.0])
+    js.header.frame_id = 'base_link'
+    rec.write_rows('sensors/speeds', js, meas.stamps_ns, {
+        'position': np.stack([meas.wheel_angle, meas.engine_angle], axis=1),
+        'velocity': np.stack([meas.wheel_speed, meas.engine_speed], axis=1)})
+    acc = AccelStamped()
+    acc.header.frame_id = 'base_link'
+    rec.write_rows('sensors/acceleration', acc, meas.stamps_ns, {'accel.linear.x': meas.acceleration})
+
+
 def record(spec: RunSpec, path, *, progress: bool | Callable[[float], None] = True,
            metadata: dict[str, str] | None = None) -> dict:
     """Run ``spec`` and write the MCAP recording the simulator node would write to ``path``.
@@ -236,10 +337,13 @@ def record(spec: RunSpec, path, *, progress: bool | Callable[[float], None] = Tr
     bar = _Progress(spec.duration) if progress is True else None
     t0 = time.perf_counter()
     n = 0
+    extra = PlantTopics(model, spec.params, spec.rate) if spec.params.plant_changes else None
     with Recorder(path, model.joints, metadata=meta) as rec:
         for b in iter_simulation(spec, model=model):
             rec.write_states(b.stamps_ns, b.states[:, :model.n], b.states[:, model.n:],
                              b.acceleration, b.torque)
+            if extra is not None:
+                extra.write(rec, b)
             n += len(b.t)
             if bar:
                 bar.update(n / spec.rate)
