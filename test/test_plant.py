@@ -200,3 +200,63 @@ def test_modes_are_those_of_the_play_closed():
     with_play = DrivetrainModel(Params(backlash=0.01), 'series')
     assert [md.frequency_hz for md in with_play.modes()] == [md.frequency_hz for md in closed]
     assert with_play.nonlinear == ("backlash 0.01 rad at 'half_shafts'",)
+
+
+# -- the runners -------------------------------------------------------------------------------
+
+PLANT = dict(backlash=0.01, engine_lag=0.1, engine_delay=0.02)
+
+
+def test_the_node_stepper_and_simulate_agree_bit_for_bit():
+    from truck_drivetrain.profiles import paper_pulse
+    from truck_drivetrain.simulation import RunSpec, simulate
+    from truck_drivetrain.stepper import RunConfig, Stepper
+    p = Params(**PLANT)
+    st = Stepper(p, RunConfig(model='series', initial_speed=1.0, initial_torque=150.0))
+    prof = paper_pulse(150.0, 825.0)
+    X, A, T = [], [], []
+    for k in range(1000):
+        M = float(prof(k / 100 + 1e-9))
+        A.append(st.acceleration(M))
+        T.append(st.torque_applied(M))
+        X.append(st.x.copy())
+        st.advance(M)
+    r = simulate(RunSpec(params=p, variant='series', duration=10, initial_speed=1.0))
+    assert np.array_equal(np.array(X), r.states)
+    assert np.array_equal(np.array(A), r.acceleration)
+    assert np.array_equal(np.array(T), r.torque)      # the delivered torque
+    assert not np.array_equal(r.torque, r.commands)  # ... which is not the command
+
+
+def test_refusals_where_the_run_is_assembled():
+    from truck_drivetrain.simulation import RunSpec
+    from truck_drivetrain.stepper import RunConfig, Stepper
+    with pytest.raises(ParameterError, match=r'engine_delay = 0.0205 s is not a whole number of 1 ms steps'):
+        Stepper(Params(engine_delay=0.0205), RunConfig(model='series'))
+    with pytest.raises(ParameterError, match=r"backlash = 0.01: the 'paper' model has no HIL plant"):
+        Stepper(Params(backlash=0.01), RunConfig(model='paper'))
+    with pytest.raises(ValueError, match=r"integrator = 'rk4' with the HIL plant \(backlash 0.01 rad"):
+        RunSpec(params=Params(backlash=0.01), variant='series', method='rk4')
+    with pytest.raises(ParameterError, match=r'sensor_delay = 0.015 s is not a whole number of publish '
+                                             r'periods of 10 ms; the nearest allowed values are 0.01 s and 0.02 s'):
+        RunSpec(params=Params(sensors=True, sensor_delay=0.015), variant='series')
+    with pytest.raises(ModelError, match=r'Integrator takes the linear model only, not backlash 0.01 rad'):
+        Integrator(DrivetrainModel(Params(backlash=0.01), 'series'))
+
+
+def test_run_time_changes_of_the_plant_are_validated_and_carry_the_state():
+    from truck_drivetrain.stepper import RunConfig, Stepper
+    st = Stepper(Params(), RunConfig(model='series', initial_speed=1.0))
+    for _ in range(10):
+        st.advance(500.0)
+    x = st.x.copy()
+    st.apply(st.candidate({'backlash': 0.01, 'engine_lag': 0.1}))
+    assert np.array_equal(st.x, x) and st.plant is not None and st.plant.z[-1] == 500.0
+    st.advance(500.0)
+    with pytest.raises(ParameterError, match=r"'backlash' = -0.1; must be >= 0"):
+        st.candidate({'backlash': -0.1})
+    with pytest.raises(ParameterError, match=r'engine map lists of unequal length'):
+        st.candidate({'engine_speed_rpm': [1000.0, 2000.0]})
+    st.apply(st.candidate({'backlash': 0.0, 'engine_lag': 0.0}))
+    assert st.plant is None
+    st.advance(500.0)

@@ -272,6 +272,21 @@ class Plant:
         self.contact_changes += int(out_ev.sum())
         return PlantBlock(out_z, out_me, out_a, out_ev)
 
+    def delivered(self, command: float, throttle: bool = False) -> float:
+        """The torque (N·m) the next step delivers to the flywheel if ``command`` is given now.
+
+        The lag's state with ``engine_lag``; else the command leaving the delay
+        line (``command`` itself without a delay), through the map at the
+        current flywheel speed.
+        """
+        if self.lag:
+            return float(self.z[self.n2])
+        if self.delay_steps:
+            c, t = self.buf_cmd[self.head[0]], self.buf_thr[self.head[0]] > 0.5
+        else:
+            c, t = float(command), throttle
+        return float(_deliver(c, t, self.table, self.has_map, self.M_lo, self.M_hi, self.z[self.n]))
+
     def twist(self, z) -> np.ndarray:
         """θ = q11 − q10 of states z (…, nz), rad (0 without backlash)."""
         z = np.asarray(z)

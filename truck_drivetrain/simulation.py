@@ -209,8 +209,11 @@ def _iter_plant(spec: RunSpec, model: DrivetrainModel, profile, spr: int, n_rec:
         cmd = profile(t_steps + spec.step * 1e-6)
         b = plant.run(cmd, spr)
         r = np.arange(r0, r0 + count)
-        yield Block(r / spec.rate, np.round(r * (1e9 / spec.rate)).astype(np.int64), b.states[:, :2 * model.n],
-                    b.torque_applied, b.acceleration, cmd[::spr].copy(), b.contact_changes)
+        x = b.states[:, :2 * model.n]
+        # a from the model (as the node's Stepper computes it; the kernel's agrees to rounding)
+        yield Block(r / spec.rate, np.round(r * (1e9 / spec.rate)).astype(np.int64), x,
+                    b.torque_applied, model.acceleration(x, b.torque_applied), cmd[::spr].copy(),
+                    b.contact_changes)
 
 
 def simulate(spec: RunSpec | None = None, **kwargs) -> SimulationResult:

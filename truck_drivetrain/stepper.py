@@ -29,6 +29,7 @@ import numpy as np
 from .integrators import METHODS, Integrator, UnstableStepError
 from .model import VARIANTS, DrivetrainModel
 from .params import SPEC_BY_NAME, ParameterError, Params
+from .plant import Plant, uses_plant
 from .realtime import stamp_ns
 
 __all__ = ['CLOCK_MODES', 'RunConfig', 'Candidate', 'Stepper', 'steps_per_publish']
@@ -121,13 +122,14 @@ class Candidate:
 
     params: Params
     model: DrivetrainModel
-    integrator: Integrator
+    integrator: Integrator | Plant
     changes: Mapping[str, float] = field(default_factory=dict)  #: what differs from before
 
 
-def _build(params: Params, variant: str, method: str, step: float) -> tuple[DrivetrainModel, Integrator]:
+def _build(params: Params, variant: str, method: str, step: float) -> tuple[DrivetrainModel, Integrator | Plant]:
     model = DrivetrainModel(params, variant)
-    integ = Integrator(model, method, step)   # raises UnstableStepError
+    # the HIL plant (backlash, engine dynamics) is stepped by the Plant, the linear model by the Integrator
+    integ = Plant(model, step, method) if uses_plant(model) else Integrator(model, method, step)
     if not np.all(np.isfinite(model.A)):
         raise ParameterError('the parameters give a model with non-finite coefficients')
     return model, integ
@@ -156,17 +158,39 @@ class Stepper:
         self.rate = float(config.publish_rate)
         self.spr = config.steps_per_publish
         self.params = params
-        self.model, self.integrator = _build(params, config.model, config.integrator, config.step)
+        try:
+            self.model, self.integrator = _build(params, config.model, config.integrator, config.step)
+        except ValueError as exc:   # the model's or the plant's refusal, as a parameter error
+            if isinstance(exc, (ParameterError, UnstableStepError)):
+                raise
+            raise ParameterError(str(exc)) from None
         self.initial_torque = (params.M_emin if config.initial_torque is None
                                else float(config.initial_torque))
         self._torque_buf = np.empty(self.spr)
         self.k = 0
+        self._last_request = self.initial_torque
+        self.sensors = None
+        if params.sensors:
+            from .sensors import Sensors
+            self.sensors = Sensors(params, self.rate)   # refuses a sensor_delay off the publish period
         self.x = self.initial_state()
         self._warm_up()
+
+    @property
+    def plant(self) -> Plant | None:
+        """The HIL plant stepping the model, or None for the linear model."""
+        return self.integrator if isinstance(self.integrator, Plant) else None
 
     def _warm_up(self) -> None:
         # The first call of a compiled loop loads it from numba's cache (~0.2 s):
         # pay that here, not in the first real-time tick.
+        if self.plant is not None:
+            import copy
+            probe = copy.copy(self.plant)
+            probe.reset(self.plant.z, self.initial_torque)
+            probe.run(np.full(self.spr, self.initial_torque), self.spr)
+            self.model.acceleration(self.x, self.initial_torque)
+            return
         for _ in self.integrator.run(self.x, np.full(self.spr, self.initial_torque), self.spr):
             pass
         self.model.acceleration(self.x, self.initial_torque)
@@ -191,6 +215,12 @@ class Stepper:
 
     def initial_state(self) -> np.ndarray:
         """x at t = 0: the equilibrium under ``initial_torque`` (or zeros with start_at_rest)."""
+        plant = self.plant
+        if plant is not None:
+            z = (np.zeros(plant.nz) if self.config.start_at_rest
+                 else plant.equilibrium(self.initial_torque, self.config.initial_speed))
+            plant.reset(z, self.initial_torque)
+            return z[:2 * self.model.n].copy()
         if self.config.start_at_rest:
             return np.zeros(2 * self.model.n)
         return self.model.equilibrium(self.initial_torque, self.config.initial_speed)
@@ -206,13 +236,27 @@ class Stepper:
         """a_k = r_d·q11''(x_k) under M_e (N·m), m/s² (eq 20)."""
         return float(self.model.acceleration(self.x, M_e))
 
+    def torque_applied(self, M_e: float) -> float:
+        """The torque delivered to the flywheel from tick k when M_e (N·m) is requested, N·m.
+
+        M_e itself for the ideal engine; with the HIL plant, the lag's state or
+        the delayed, mapped request.
+        """
+        plant = self.plant
+        return float(M_e) if plant is None else plant.delivered(M_e)
+
     def advance(self, M_e: float) -> np.ndarray:
         """Hold M_e (N·m) over one publish period: x_k -> x_{k+1}, k += 1; returns x_{k+1}."""
         self._torque_buf[:] = M_e
+        self._last_request = float(M_e)
         integ = self.integrator
-        for _ in integ.run(self.x, self._torque_buf, self.spr, block_records=1):
-            pass
-        x = integ.final_state
+        if self.plant is not None:
+            integ.run(self._torque_buf, self.spr)
+            x = integ.z[:2 * self.model.n].copy()
+        else:
+            for _ in integ.run(self.x, self._torque_buf, self.spr, block_records=1):
+                pass
+            x = integ.final_state
         if not np.all(np.isfinite(x)):
             raise FloatingPointError(
                 f'the state became non-finite at t = {self.stamp_of(self.k + 1) / 1e9:.6g} s '
@@ -247,4 +291,16 @@ class Stepper:
         """Swap in a validated model between ticks; the state carries over (same coordinates)."""
         if cand.model.n != self.model.n:  # pragma: no cover - the variant is read-only
             raise ValueError('a parameter change cannot change the number of coordinates')
+        old = self.plant
+        new = cand.integrator if isinstance(cand.integrator, Plant) else None
+        if new is not None:
+            # the state carries over; the lag's torque state starts at what was delivered last
+            n2 = 2 * self.model.n
+            z = np.zeros(new.nz)
+            z[:n2] = self.x
+            if new.lag:
+                z[n2] = old.delivered(self._last_request) if old is not None else self._last_request
+            new.reset(z, self._last_request)
+            if old is not None and len(old.buf_cmd) == len(new.buf_cmd):
+                new.buf_cmd[:], new.buf_thr[:], new.head[:] = old.buf_cmd, old.buf_thr, old.head
         self.params, self.model, self.integrator = cand.params, cand.model, cand.integrator
