@@ -73,12 +73,13 @@ from std_srvs.srv import SetBool, Trigger
 from ..command_input import THROTTLE, TORQUE, CommandGate, validate_torque_limits
 from ..integrators import UnstableStepError
 from ..packets import Packet, joint_state_packet
-from ..params import PARAM_SPECS, SPEC_BY_NAME, ParameterError, Params, validate_value
+from ..params import PARAM_SPECS, PLANT_KEYS, SPEC_BY_NAME, ParameterError, Params, validate_value
 from ..ratelimit import RateLimitedLog
 from ..realtime import (DEFAULT_RT_PRIORITY, DEFAULT_SPIN_NS, DeadlineSchedule, normal_priority,
                         set_timer_slack, sleep_until, try_realtime_priority)
 from ..record_queue import RecordQueue
 from ..stepper import RunConfig, Stepper
+from ._plant_io import PlantOutputs, declare_plant_parameters, plant_values
 
 __all__ = ['NODE_NAME', 'SimulatorNode', 'main', 'RUN_PARAMETERS']
 
@@ -275,10 +276,11 @@ class SimulatorNode(Node):
             elif name == 'torque_limits' and p.type_ == Parameter.Type.INTEGER_ARRAY:
                 overrides[name] = Parameter(name, Parameter.Type.DOUBLE_ARRAY, [float(v) for v in p.value])
         for name, p in overrides.items():
-            if name in SPEC_BY_NAME:
+            if name in SPEC_BY_NAME and name not in PLANT_KEYS:
                 validate_value(name, p.value)   # our reason, before rclpy's range check
         for spec in PARAM_SPECS:
             self._declare(spec.name, float(spec.default), _model_descriptor(spec))
+        declare_plant_parameters(self, overrides)   # the HIL plant's (lists, integers, bools too)
         M_emin = self.get_parameter('M_emin').value
         M_emax = self.get_parameter('M_emax').value
         for name, (default, *rest) in RUN_PARAMETERS.items():
@@ -314,6 +316,7 @@ class SimulatorNode(Node):
 
     def _read_parameters(self) -> tuple[Params, RunConfig]:
         values = {s.name: self.get_parameter(s.name).value for s in PARAM_SPECS}
+        values.update(plant_values(self))
         params = Params.from_mapping(values, source='parameters')
         g = lambda n: self.get_parameter(n).value  # noqa: E731
         config = RunConfig(model=g('model'), integrator=g('integrator'), step=g('step'),
@@ -398,6 +401,7 @@ class SimulatorNode(Node):
         self.pub_joints = pub(JointState, 'drivetrain/joint_states', qos)
         self.pub_accel = pub(AccelStamped, 'vehicle/acceleration', qos)
         self.pub_torque = pub(Float64, 'engine/torque_applied', qos)
+        self._plant_out = PlantOutputs(self, self.stepper, qos, FRAME_ID, pub)  # backlash, sensors/*
         # /clock: depth 1 (only the latest time matters). Reliable, so that reliable
         # subscribers match too; rclpy's TimeSource and rclcpp's ClockQoS subscribe
         # best effort, which costs a reliable writer nothing extra (measured).
@@ -584,6 +588,8 @@ class SimulatorNode(Node):
         self.pub_accel.publish(acc.bytes())
         self._published_stamp = t_ns
         self.messages_published += 2
+        if self._plant_out.active:
+            self._plant_out.publish(t_ns, x, a, self.records)
 
     def _publish_applied(self, M_e: float) -> None:
         self._pk_torque.put_double(self._off_tq, M_e)
@@ -662,9 +668,10 @@ class SimulatorNode(Node):
         M_e = self._command_at(t)
         a = st.acceleration(M_e)
         self._publish_observation(t, st.x, a)
-        self._publish_applied(M_e)
+        M_d = st.torque_applied(M_e)   # delivered (the HIL plant's engine); M_e for the ideal one
+        self._publish_applied(M_d)
         if self.records is not None:
-            self.records.put_state(t, st.x, a, M_e)
+            self.records.put_state(t, st.x, a, M_d)
         st.advance(M_e)
 
     def _handle(self, kind, payload, done) -> bool:
@@ -835,9 +842,10 @@ class SimulatorNode(Node):
         t = st.stamp_ns
         M_e = self._command_at(t)
         a = st.acceleration(M_e)
-        self._publish_applied(M_e)
+        M_d = st.torque_applied(M_e)   # delivered (the HIL plant's engine); M_e for the ideal one
+        self._publish_applied(M_d)
         if self.records is not None:
-            self.records.put_state(t, st.x, a, M_e)
+            self.records.put_state(t, st.x, a, M_d)
         st.advance(M_e)
 
     # ------------------------------------------------------------------ diagnostics

@@ -1,0 +1,104 @@
+"""The HIL plant in the simulator node: lockstep over DDS, recorded, validated at start and at run time."""
+import numpy as np
+from geometry_msgs.msg import AccelStamped
+from mcap_ros2.reader import read_ros2_messages
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from std_msgs.msg import Float64
+
+from nodetools import RosHarness, SimulatorProcess, stamp_ns
+from truck_drivetrain.sensors import edge_count_speed
+
+LATEST_STATE = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
+PLANT = {'model': 'series', 'initial_speed': 1.0, 'backlash': 0.01, 'engine_lag': 0.1, 'engine_delay': 0.02,
+         'wheel_speed_teeth': 60, 'sensors': True, 'sensor_noise_rad_s': 0.05, 'accel_noise': 0.01, 'seed': 7}
+
+
+def run_closed_loop(path, duration=4.0):
+    """Lockstep with a controller that sees only sensors/acceleration and answers each tick."""
+    sim = SimulatorProcess(params={**PLANT, 'clock_mode': 'lockstep', 'duration': duration,
+                                   'initial_torque': 150.0, 'record_path': str(path)}).start()
+    try:
+        with RosHarness('plant_controller') as ctl:
+            torque = ctl.publisher('/engine/torque', Float64, 10)
+
+            def react(msg):
+                t = stamp_ns(msg)
+                demand = -200.0 if 1e9 <= t < 2.5e9 else 600.0
+                torque.publish(Float64(data=demand - 2.0e3 * msg.accel.linear.x))
+            # the sensor is as old as the state (no sensor_delay): one message per tick
+            seen = ctl.subscribe('/sensors/acceleration', AccelStamped, LATEST_STATE, keep=stamp_ns)
+            seen.callbacks.append(react)
+            rc = sim.wait_exit(timeout=180)
+            assert rc == 0, sim.output
+            stamps = seen.snapshot()
+    finally:
+        sim.stop()
+    return stamps
+
+
+def messages(path):
+    out = {}
+    for m in read_ros2_messages(str(path)):
+        out.setdefault(m.channel.topic, []).append((m.log_time_ns, m.ros_msg))
+    return out
+
+
+def test_lockstep_with_the_plant_and_noisy_sensors_is_bit_identical_and_recorded(tmp_path):
+    stamps = [run_closed_loop(tmp_path / f'run{k}.mcap') for k in (1, 2)][0]
+    assert stamps == [k * 10_000_000 for k in range(400)]
+    raw = [open(tmp_path / f'run{k}.mcap', 'rb').read() for k in (1, 2)]
+    msgs = [messages(tmp_path / f'run{k}.mcap') for k in (1, 2)]
+    for topic in ('/drivetrain/joint_states', '/sensors/speeds', '/sensors/acceleration', '/drivetrain/backlash',
+                  '/engine/torque', '/engine/torque_applied'):
+        assert topic in msgs[0]
+        assert [(t, repr(m)) for t, m in msgs[0][topic]] == [(t, repr(m)) for t, m in msgs[1][topic]], topic
+    js = msgs[0]['/drivetrain/joint_states']
+    q_wheel = np.array([m.position[-1] for _, m in js])
+    speeds = msgs[0]['/sensors/speeds']
+    assert [t for t, _ in speeds] == [t for t, _ in js]   # stamped with the measurement time
+    # the wheel speed is the edge count on the recorded true angles, plus the seeded noise
+    measured = np.array([m.velocity[0] for _, m in speeds])
+    counted = edge_count_speed(q_wheel[1:], q_wheel[:-1], 60, 0.01)
+    noise = measured[1:] - counted
+    assert 0.02 < np.std(noise) < 0.08
+    # the play opened and closed again: the clunks the controller has to handle
+    bl = msgs[0]['/drivetrain/backlash']
+    opened = np.array([m.position[1] for _, m in bl])
+    assert opened.max() == 1.0 and opened[-1] == 0.0
+    # the delivered torque lags the commands
+    cmd = np.array([m.data for _, m in msgs[0]['/engine/torque']])
+    applied = np.array([m.data for _, m in msgs[0]['/engine/torque_applied']])
+    assert not np.allclose(applied[1:len(cmd)], cmd[:len(applied) - 1])
+    assert len(raw[0]) > 0
+
+
+def test_bad_plant_parameters_are_refused_at_start_and_at_run_time():
+    sim = SimulatorProcess(params={'model': 'series', 'engine_delay': 0.0105}).start()
+    try:
+        assert sim.wait_exit(timeout=60) == 2
+    finally:
+        sim.stop()
+    assert 'engine_delay = 0.0105 s is not a whole number of 1 ms steps; the nearest allowed values are ' \
+           '0.01 s and 0.011 s' in sim.output, sim.output
+    sim = SimulatorProcess(params={'model': 'paper', 'backlash': 0.01}).start()
+    try:
+        assert sim.wait_exit(timeout=60) == 2
+    finally:
+        sim.stop()
+    assert "backlash = 0.01: the 'paper' model has no HIL plant" in sim.output, sim.output
+    sim = SimulatorProcess(params={'model': 'series', 'clock_mode': 'fast', 'initial_speed': 1.0}).start()
+    try:
+        with RosHarness('plant_params') as ros:
+            sim.wait_ready(ros)
+            res = ros.set_parameters(sim.node_name, {'backlash': -0.01})
+            assert not res[0].successful and "'backlash' = -0.01; must be >= 0 (rad)" in res[0].reason
+            res = ros.set_parameters(sim.node_name, {'engine_speed_rpm': [1000.0, 900.0],
+                                                     'engine_full_load_nm': [1000.0, 1000.0],
+                                                     'engine_drag_nm': [0.0, 0.0]})
+            assert not all(r.successful for r in res)
+            res = ros.set_parameters(sim.node_name, {'backlash': 0.01})
+            assert res[0].successful, res[0].reason
+            assert ros.wait_for_publishers('/drivetrain/backlash', timeout=10) is not False
+    finally:
+        sim.stop()
