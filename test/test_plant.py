@@ -260,3 +260,24 @@ def test_run_time_changes_of_the_plant_are_validated_and_carry_the_state():
     st.apply(st.candidate({'backlash': 0.0, 'engine_lag': 0.0}))
     assert st.plant is None
     st.advance(500.0)
+
+
+def test_sweep_takes_the_plant_one_set_at_a_time_and_sensitivity_refuses_it():
+    from truck_drivetrain import sweep
+    from truck_drivetrain.profiles import step
+    from truck_drivetrain.sensitivity import Scenario, sensitivity
+    from truck_drivetrain.simulation import RunSpec, simulate
+    # a tip-out to engine braking: the play opens, and the sweep's a is the plant's
+    scenario = Scenario(step(1.0, 150.0, -200.0), duration=3.0)
+    cols = {'backlash': np.array([0.0, 0.01]), 'engine_lag': np.array([0.05, 0.05])}
+    res = sweep.simulate_batch({**Params().as_dict(), **cols}, 'series', scenario)
+    for k, bl in enumerate((0.0, 0.01)):
+        r = simulate(RunSpec(params=Params(backlash=bl, engine_lag=0.05), variant='series', duration=3.0,
+                             profile=scenario.profile))
+        np.testing.assert_allclose(res['a'][k], r.acceleration, rtol=0, atol=1e-12)
+    with pytest.raises(ParameterError, match=r"backlash = 0.01: the 'paper' model has no HIL plant"):
+        sweep.run_sweep({'backlash': np.array([0.01])}, variant='paper', scenario=Scenario(duration=1.0))
+    with pytest.raises(ParameterError, match=r'sensitivity takes the linear model only, not the HIL plant '
+                                             r'\(backlash = 0.01\)'):
+        sensitivity('c_s', [14300.0], params=Params(backlash=0.01), variant='series',
+                    scenario=Scenario(duration=1.0))

@@ -19,7 +19,7 @@ import yaml
 from .errors import TruckDrivetrainError
 
 __all__ = ['Params', 'ParamSpec', 'PARAM_SPECS', 'PLANT_SPECS', 'ALL_SPECS', 'RUN_KEYS', 'ParameterError',
-           'load_params', 'validate_value', 'check_engine_map', 'whole_multiple']
+           'load_params', 'validate_value', 'check_engine_map', 'whole_multiple', 'split_plant', 'PLANT_KEYS']
 
 
 class ParameterError(TruckDrivetrainError, ValueError):
@@ -224,6 +224,34 @@ def check_engine_map(rpm, full, drag) -> None:
         if d > f:
             raise ParameterError(f'engine_drag_nm = {d:g} N·m at {n:g} rpm is above engine_full_load_nm = '
                                  f'{f:g} N·m; expected drag <= full load')
+
+
+def split_plant(values: Mapping[str, Any]) -> tuple[dict, dict]:
+    """(the values without the plant's keys, the plant parameters that are on) of a value mapping.
+
+    A plant value is on when it differs from its default (for an array
+    column: anywhere); ``seed`` alone turns nothing on.
+    """
+    linear, on = {}, {}
+    for k, v in values.items():
+        spec = SPEC_BY_NAME.get(k)
+        if spec is None or k not in PLANT_KEYS:
+            linear[k] = v
+            continue
+        if k == 'seed':
+            continue
+        if spec.kind == 'list':
+            if len(v):
+                on[k] = v
+        elif bool(np_any_differs(v, spec.default)):
+            on[k] = v
+    return linear, on
+
+
+def np_any_differs(v, default) -> bool:
+    """Whether a value or array column differs anywhere from ``default``."""
+    import numpy as np
+    return bool(np.any(np.asarray(v) != default))
 
 
 def whole_multiple(name: str, value: float, period: float, what: str) -> int:

@@ -52,7 +52,7 @@ import numpy as np
 from .discretize import zoh
 from .model import System, get_variant
 from .model.elements import njit as _njit, q11_dual_lanes
-from .params import PARAM_SPECS, SPEC_BY_NAME, ParameterError, Params, validate_value
+from .params import PARAM_SPECS, PLANT_KEYS, SPEC_BY_NAME, ParameterError, Params, split_plant, validate_value
 from .profiles import Profile, from_csv, paper_pulse
 
 __all__ = ['Scenario', 'SensitivityResult', 'Table2Row', 'TABLE2', 'TABLE2_COLUMNS', 'COMPLEX_STEP',
@@ -396,7 +396,15 @@ def _lane_arrays(lanes, variant, scenario: Scenario, G0: np.ndarray) -> tuple:
     of every matrix, coefficient and the equilibrium is the complex system's imaginary part.
     """
     h = scenario.step
-    keys = list(lanes[0][0])
+    for values, name in lanes:
+        _, plant = split_plant(values)
+        if plant:
+            raise ParameterError(
+                'sensitivity takes the linear model only, not the HIL plant (' + ', '.join(
+                    f'{k} = {v!r}' for k, v in plant.items()) + '): across contact changes of the backlash '
+                'the derivatives would need the dead zone\'s jump conditions, which are not implemented; '
+                'set the plant parameters to 0')
+    keys = [k for k in lanes[0][0] if k not in PLANT_KEYS]
     for values, name in lanes:
         if name is not None and name not in values:
             raise ParameterError(f"parameter '{name}' is not in the parameter set; "

@@ -41,11 +41,30 @@ from typing import Callable, Mapping, Sequence
 import numpy as np
 
 from .discretize import zoh
-from .model import System, get_variant
+from .model import DrivetrainModel, System, get_variant
 from .model.elements import njit as _njit, q11_lanes
-from .params import ParameterError, Params
-from .sensitivity import (Scenario, check_value, known_parameters, parameter_unit, simulate_sensitivity,
+from .params import ParameterError, Params, split_plant, validate_value
+from .sensitivity import (Scenario, check_value as _check_linear, known_parameters as _known_linear,
+                          parameter_unit, simulate_sensitivity,
                           single_threaded_blas)
+
+#: The HIL plant's parameters a sweep takes as columns (each set then runs through
+#: truck_drivetrain.plant.Plant, one by one: the modal and batched dense loops are linear).
+SWEEPABLE_PLANT = ('backlash', 'engine_lag', 'wheel_speed_teeth', 'engine_speed_teeth')
+
+
+def known_parameters() -> tuple[str, ...]:
+    """The sweepable parameters: the linear model's (sensitivity.known_parameters) and SWEEPABLE_PLANT."""
+    return _known_linear() + SWEEPABLE_PLANT
+
+
+def check_value(name: str, value) -> float:
+    """One swept value checked as Params checks it."""
+    if name in SWEEPABLE_PLANT:
+        return float(validate_value(name, int(value) if name.endswith('_teeth') and float(value).is_integer()
+                                    else value))
+    return _check_linear(name, value)
+
 
 __all__ = ['OUTPUT_COLUMNS', 'OUTPUT_UNITS', 'MODAL_LANES', 'parse_grid', 'parse_range', 'design',
            'modal_form', 'modal_batch', 'simulate_batch',
@@ -713,7 +732,10 @@ def _simulate(values: Mapping[str, object], variant: str, scenario: Scenario, mo
     # The batch: matrices, eigen-decomposition and modal maps stacked, then the loops.
     # 'records' (R, W) is records-major, as the loops write it: the modal lanes in whole
     # chunks (padding included), then the dense ones; variant i is column column[i].
-    v, P = _as_batch(values)
+    linear, plant = split_plant(values)
+    if plant:
+        return _simulate_plant(values, linear, variant, scenario)
+    v, P = _as_batch(linear)
     R, h, spr = scenario.n_records, scenario.step, scenario.steps_per_record
     G, G0 = _torque_basis(scenario)
     ss = System(variant, v)
@@ -774,6 +796,52 @@ def _simulate(values: Mapping[str, object], variant: str, scenario: Scenario, mo
                        G, _lanes_last(tc[d]), spr, out)
             rec[:, Wm + start:Wm + start + d.size] = out
     return {'records': rec, 'column': column, 'modal': in_modal, 'lam': lam, 'V': V, 'M': ss.M}
+
+
+def _check_plant(columns: Mapping[str, np.ndarray], base: Mapping[str, object], variant: str) -> None:
+    # a variant that refuses the plant (paper) says so before any batch runs
+    if not split_plant({**base, **columns})[1]:
+        return
+    probe = dict(base)
+    for k, c in columns.items():
+        probe[k] = (int(np.max(c)) if k.endswith('_teeth') else float(np.max(c))) if k in SWEEPABLE_PLANT \
+            else float(c[0])
+    try:
+        DrivetrainModel(Params.from_mapping(probe), variant)
+    except ValueError as exc:
+        raise ParameterError(str(exc)) from None
+
+
+def _simulate_plant(values: Mapping[str, object], linear: Mapping[str, object], variant: str,
+                    scenario: Scenario) -> dict[str, np.ndarray]:
+    # The HIL plant, set by set: each contact state's exact steps (truck_drivetrain.plant); the
+    # modes reported are those of the linear part with the play closed.
+    from .plant import Plant
+    from .profiles import paper_pulse
+    v, _ = _as_batch(linear)
+    P = max([np.shape(c)[0] for c in values.values() if isinstance(c, np.ndarray) and c.ndim] or [1])
+    R, h, spr = scenario.n_records, scenario.step, scenario.steps_per_record
+    rec = np.empty((R, P))
+    for p in range(P):
+        one = {k: (col[p] if isinstance(col, np.ndarray) and col.ndim else col) for k, col in values.items()}
+        for k in ('wheel_speed_teeth', 'engine_speed_teeth', 'seed'):
+            if k in one:
+                one[k] = int(one[k])
+        params = Params.from_mapping(one)
+        model = DrivetrainModel(params, variant)
+        plant = Plant(model, h)
+        profile = scenario.profile or paper_pulse(params.M_emin, params.M_emax)
+        m0 = float(profile(0.0))
+        plant.reset(plant.equilibrium(m0, 0.0), m0)
+        t_steps = np.arange(R * spr) * h
+        b = plant.run(profile(t_steps + h * 1e-6), spr)
+        rec[:, p] = model.acceleration(b.states[:, :2 * model.n], b.torque_applied)
+    ss = System(variant, v)
+    lam, V = np.linalg.eig(ss.A)
+    M = ss.M
+    if len(lam) != P:   # only plant parameters swept: one linear part for every set
+        lam, V, M = (np.repeat(a, P, axis=0) for a in (lam, V, M))
+    return {'records': rec, 'column': np.arange(P), 'modal': np.zeros(P, bool), 'lam': lam, 'V': V, 'M': M}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -1043,7 +1111,7 @@ def run_sweep(columns: Mapping[str, np.ndarray], *, params: Params | None = None
     if not isinstance(batch_size, int) or batch_size < 1:
         raise ParameterError(f'batch size = {batch_size!r}; expected a whole number >= 1')
     for p in sensitivity:
-        if p not in known_parameters():
+        if p not in _known_linear():
             raise ParameterError(f"sensitivity to unknown parameter '{p}'; known parameters: "
                                  f"{', '.join(known_parameters())}")
     if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
@@ -1054,6 +1122,7 @@ def run_sweep(columns: Mapping[str, np.ndarray], *, params: Params | None = None
     params = params or Params()
     base = params.as_dict()
     columns = check_columns(columns, base)     # bad input is refused before any batch starts
+    _check_plant(columns, base, variant)
     batches = _batches(columns, batch_size)
     P = sum(len(next(iter(b.values()))) for b in batches)
     bar = progress if isinstance(progress, TextProgress) else TextProgress(P, enabled=bool(progress))
