@@ -281,3 +281,86 @@ def test_sweep_takes_the_plant_one_set_at_a_time_and_sensitivity_refuses_it():
                                              r'\(backlash = 0.01\)'):
         sensitivity('c_s', [14300.0], params=Params(backlash=0.01), variant='series',
                     scenario=Scenario(duration=1.0))
+
+
+def _config(tmp_path, **values):
+    import yaml
+    doc = yaml.safe_load(open('config/truck.yaml'))
+    doc['/**']['ros__parameters'].update(values)
+    path = tmp_path / 'plant.yaml'
+    path.write_text(yaml.safe_dump(doc))
+    return str(path)
+
+
+def _cli(*args):
+    import subprocess
+    import sys
+    return subprocess.run([sys.executable, '-m', 'truck_drivetrain', *args], capture_output=True, text=True,
+                          timeout=600)
+
+
+def test_modes_says_it_reports_the_play_closed(tmp_path):
+    r = _cli('modes', '--model', 'series', '--config', _config(tmp_path, backlash=0.01))
+    assert r.returncode == 0, r.stderr
+    assert "contact state: play closed (backlash 0.01 rad at 'half_shafts'" in r.stdout
+
+
+def test_analyse_warns_when_the_play_opened(tmp_path):
+    csv = tmp_path / 'tip.csv'
+    csv.write_text('time_s,torque_nm\n0,150\n2,150\n2,-200\n5,-200\n5,825\n12,825\n')
+    cfg = _config(tmp_path, backlash=0.01)
+    bag = tmp_path / 'tip.mcap'
+    r = _cli('simulate', '--model', 'series', '--config', cfg, '--profile', str(csv), '--duration', '12',
+             '--initial-speed', '1', '--out', str(bag))
+    assert r.returncode == 0, r.stderr
+    r = _cli('analyse', str(bag), '--segment', '256', '--no-plots', '--out', str(tmp_path / 'an'))
+    assert r.returncode == 0, r.stderr
+    assert 'the backlash play opened during the analysed window' in r.stderr
+    assert 'the model FRF is the play-closed one' in r.stderr
+
+
+def test_sensors_edge_count_noise_and_blocks():
+    from truck_drivetrain.sensors import Sensors, edge_count_speed
+    from truck_drivetrain.simulation import RunSpec, simulate
+    p = Params(wheel_speed_teeth=60, engine_speed_teeth=8, sensors=True)
+    r = simulate(RunSpec(params=p, variant='series', duration=10.0, initial_speed=1.0))
+    m = r.model
+    s = Sensors(p, 100.0)
+    w, f = m.wheel, m.flywheel
+    meas = s.measure(r.stamps_ns, r.states[:, w], r.states[:, f], r.states[:, m.n + w], r.states[:, m.n + f],
+                     r.acceleration)
+    q = r.states[:, w]
+    expect = (np.floor(q[1:] * 60 / (2 * np.pi)) - np.floor(q[:-1] * 60 / (2 * np.pi))) * (2 * np.pi / (60 * 0.01))
+    assert np.array_equal(meas.wheel_speed[1:], expect)                      # exactly the edge count
+    assert np.array_equal(meas.wheel_speed[1:], edge_count_speed(q[1:], q[:-1], 60, 0.01))
+    assert len(np.unique(np.round(meas.wheel_speed[1:] / (2 * np.pi / 0.6)))) > 1   # quantised, not constant
+    # noise: the std within 5 % over 10,000 samples, and the same whatever the blocks
+    pn = Params(sensors=True, sensor_noise_rad_s=0.2, accel_noise=0.05, seed=3)
+    N = 10000
+    zero = np.zeros(N)
+    one = Sensors(pn, 100.0).measure(np.arange(N) * 10_000_000, zero, zero, zero, zero, zero)
+    assert abs(np.std(one.wheel_speed) / 0.2 - 1) < 0.05 and abs(np.std(one.engine_speed) / 0.2 - 1) < 0.05
+    assert abs(np.std(one.acceleration) / 0.05 - 1) < 0.05
+    blocks = Sensors(pn, 100.0)
+    parts = [blocks.measure(np.arange(a, b) * 10_000_000, zero[a:b], zero[a:b], zero[a:b], zero[a:b], zero[a:b])
+             for a, b in ((0, 1), (1, 777), (777, N))]
+    assert np.array_equal(np.concatenate([x.wheel_speed for x in parts]), one.wheel_speed)
+    # delay: the measurement published now is the one taken 3 periods ago, stamped then
+    d = Sensors(Params(sensors=True, sensor_delay=0.03), 100.0)
+    out = d.measure(np.arange(10) * 10_000_000, zero[:10], zero[:10], np.arange(10.0), zero[:10], zero[:10])
+    assert list(out.stamps_ns) == [k * 10_000_000 for k in range(7)] and list(out.wheel_speed) == list(range(7))
+
+
+def test_simulate_records_the_sensors_and_the_backlash(tmp_path):
+    from mcap_ros2.reader import read_ros2_messages
+    from truck_drivetrain.simulation import RunSpec, record
+    p = Params(backlash=0.01, wheel_speed_teeth=60, sensors=True, sensor_delay=0.02)
+    record(RunSpec(params=p, variant='series', duration=2.0, initial_speed=1.0), tmp_path / 'r.mcap', progress=False)
+    got = {}
+    for msg in read_ros2_messages(str(tmp_path / 'r.mcap')):
+        got.setdefault(msg.channel.topic, []).append(msg)
+    assert len(got['/sensors/speeds']) == 198 and len(got['/sensors/acceleration']) == 198
+    first = got['/sensors/speeds'][0]
+    assert first.log_time_ns == 0 and first.ros_msg.header.stamp.sec == 0   # stamped when measured
+    bl = got['/drivetrain/backlash'][0].ros_msg
+    assert bl.name == ['half_shafts', 'play_open'] and bl.position[0] < -0.005 and bl.position[1] == 0.0

@@ -485,6 +485,36 @@ def _clean_json(o):
     return o
 
 
+#: The HIL plant's backlash topic and its play-open flag (truck_drivetrain.simulation.PlantTopics).
+PLAY_OPEN = '/drivetrain/backlash:position[play_open]'
+
+
+def _play_signal(reader):
+    # the play-open flag of a recording with backlash, or None
+    from .recording import BagError
+    try:
+        return reader.read_signal(PLAY_OPEN)
+    except (BagError, KeyError, ValueError):
+        return None
+
+
+def _contact_report(report: dict, play, sig_x, sig_y) -> None:
+    # H1 of a driveline with backlash is the FRF of one contact state only while the play stays closed
+    t0 = max(float(sig_x.t[0]), float(sig_y.t[0]))
+    t1 = min(float(sig_x.t[-1]), float(sig_y.t[-1]))
+    t = np.asarray(play.t, float)
+    opened = np.asarray(play.values, float) > 0.5
+    inside = (t >= t0) & (t <= t1)
+    frac = float(np.mean(opened[inside])) if inside.any() else 0.0
+    first = float(t[inside & opened][0]) if (inside & opened).any() else None
+    report['contact'] = {'model_contact_state': 'play closed', 'play_open_fraction': frac,
+                         'first_open_s': first}
+    if first is not None:
+        report['warnings'].append(
+            f'the backlash play opened during the analysed window ({100 * frac:.1f} % of the time, first at '
+            f't = {first:.3f} s): H1 mixes contact states, while the model FRF is the play-closed one')
+
+
 def run_report(bag, out_dir, input_spec: str = DEFAULT_INPUT, output_spec: str = DEFAULT_OUTPUT,
                segment: int = 1024, overlap: float = 0.5, window='hann', *,
                detrend: str = 'constant', paper_settings: bool = False, rate: float | None = None,
@@ -549,6 +579,7 @@ def run_report(bag, out_dir, input_spec: str = DEFAULT_INPUT, output_spec: str =
     with BagReader(bag) as reader:
         sig_x = reader.read_signal(input_spec)
         sig_y = reader.read_signal(output_spec)
+        play = _play_signal(reader)
         truncated, loss = bool(reader.truncated), reader.loss or ''
         path = reader.path
     meta = _bag_metadata(path) if not truncated else {}
@@ -568,6 +599,8 @@ def run_report(bag, out_dir, input_spec: str = DEFAULT_INPUT, output_spec: str =
             f"input times are its {report['input']['time_base']}, output times its "
             f"{report['output']['time_base']}, and they start {abs(sig_x.t[0] - sig_y.t[0]):.3g} s apart: "
             'check that they share a clock')
+    if play is not None:
+        _contact_report(report, play, sig_x, sig_y)
     report['truncated'] = truncated
     report['loss'] = loss
     if report['loss']:

@@ -7,6 +7,15 @@ from ..model import DrivetrainModel
 from .common import add_model_options, params_from_args
 
 
+def contact_state(model: DrivetrainModel) -> str:
+    """What state the modes of ``model`` are of, with backlash ('' without)."""
+    if model.dead_zone is None:
+        return ''
+    el = model.dead_zone[0]
+    return (f"contact state: play closed (backlash {el.play:g} rad at '{el.name}'; inside the play "
+            'the half shafts carry no torque and these modes do not apply)')
+
+
 def register(sub):
     p = sub.add_parser('modes', help="the linearised model's modes, lowest first",
                        description="Natural frequencies (Hz), damping ratios and mode shapes of the "
@@ -21,10 +30,16 @@ def register(sub):
 def run(args) -> int:
     model = DrivetrainModel(params_from_args(args), args.model)
     modes = model.modes()
+    # with backlash the modes are those of one contact state: the play closed (inside it the half
+    # shafts carry nothing and the driveline splits in two); an engine lag adds its real pole
+    state = contact_state(model)
     if args.json:
-        print(json.dumps([m.as_dict(model.joints) for m in modes], indent=2))
+        out = [dict(m.as_dict(model.joints), **({'contact_state': state} if state else {})) for m in modes]
+        print(json.dumps(out, indent=2))
         return 0
     print(f"modes of the '{args.model}' model ({len(model.joints)} inertias: {', '.join(model.joints)})")
+    if state:
+        print(f'  {state}')
     print(f"{'frequency Hz':>13} {'damping ratio':>14}  {'kind':<12} largest amplitudes")
     for m in modes:
         order = sorted(range(len(m.shape)), key=lambda k: -abs(m.shape[k]))[:3]
