@@ -378,8 +378,16 @@ class Params:
         return self.i1 * self.i2 * self.i3 * self.i4
 
     def as_dict(self) -> dict[str, Any]:
-        """All parameters as a plain dict (name -> SI value; the map lists as tuples)."""
-        return dataclasses.asdict(self)
+        """The parameters as a plain dict (name -> SI value).
+
+        The truck's every one; the HIL plant's (PLANT_SPECS) only where they
+        differ from their defaults (the map lists as tuples), so that a
+        runner of the linear model sees the same numbers-only dict as before
+        the plant existed, and one that cannot take the plant sees it.
+        """
+        out = {s.name: getattr(self, s.name) for s in PARAM_SPECS}
+        out.update(self.plant_changes)
+        return out
 
     def replace(self, **changes: float) -> 'Params':
         """A copy with some values changed, validated like a load."""
