@@ -116,24 +116,32 @@ def _run_plant(Ad, Bd, arow, brow, rc, alpha, ia, ib, has_dz, lag, n2, table, ha
                     acc += arow[cs, j] * z[j]
                 out_a[r] = acc
                 out_me[r] = z[n2] if lag else m_in
-            units = 0
-            while units < N:
-                lev = 0
-                while units % (N >> lev) != 0:
-                    lev += 1
-                while True:
-                    cs = 0 if reg != 0 else 1
-                    _mv(Ad[cs, lev], Bd[cs, lev], z, m_in, q, reg * alpha, y)
-                    new = contact_region(_twist(y, ia, ib), alpha) if has_dz else 1
-                    if new == reg or lev == L:
-                        break
-                    lev += 1
+            # the whole step in the current contact state; only a contact change is redone
+            cs = 0 if reg != 0 else 1
+            _mv(Ad[cs, 0], Bd[cs, 0], z, m_in, q, reg * alpha, y)
+            new = contact_region(_twist(y, ia, ib), alpha) if has_dz else 1
+            if new == reg:
                 for i in range(nz):
                     z[i] = y[i]
-                units += N >> lev
-                if new != reg:
-                    events += 1
-                    reg = new
+            else:
+                units = 0
+                while units < N:
+                    lev = 0
+                    while units % (N >> lev) != 0:
+                        lev += 1
+                    while True:
+                        cs = 0 if reg != 0 else 1
+                        _mv(Ad[cs, lev], Bd[cs, lev], z, m_in, q, reg * alpha, y)
+                        new = contact_region(_twist(y, ia, ib), alpha) if has_dz else 1
+                        if new == reg or lev == L:
+                            break
+                        lev += 1
+                    for i in range(nz):
+                        z[i] = y[i]
+                    units += N >> lev
+                    if new != reg:
+                        events += 1
+                        reg = new
             k += 1
         out_ev[r] = events
     return z

@@ -22,7 +22,6 @@ Units: rad, rad/s, m/s², s; stamps in ns.
 from __future__ import annotations
 
 import math
-from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -54,6 +53,9 @@ class Measurements:
         return len(self.stamps_ns)
 
 
+_FIELDS = ('stamps_ns', 'wheel_speed', 'engine_speed', 'wheel_angle', 'engine_angle', 'acceleration')
+
+
 class Sensors:
     """The sensors of ``params`` sampled at ``rate`` (Hz); feed it the true state tick by tick or in blocks.
 
@@ -70,7 +72,7 @@ class Sensors:
                                     f'publish periods of {self.T * 1e3:g} ms')
         self.rng = np.random.default_rng(int(params.seed))
         self._prev = None     # (q_wheel, q_fly) of the last period
-        self._queue: deque = deque()
+        self._queue: Measurements | None = None
 
     def _counted(self, q, teeth):
         if teeth == 0:
@@ -109,13 +111,12 @@ class Sensors:
                          self._counted(q_fly, self.teeth_f), acc)
         if not self.delay:
             return m
-        # the delay line: publish the measurement taken d periods ago
-        rows = list(zip(m.stamps_ns, m.wheel_speed, m.engine_speed, m.wheel_angle, m.engine_angle,
-                        m.acceleration))
-        out = []
-        for row in rows:
-            self._queue.append(row)
-            if len(self._queue) > self.delay:
-                out.append(self._queue.popleft())
-        cols = list(zip(*out)) if out else [[]] * 6
-        return Measurements(np.asarray(cols[0], np.int64), *(np.asarray(c, float) for c in cols[1:]))
+        # the delay line: publish the measurements taken d periods ago (the last d wait)
+        if self._queue is None:
+            joined = m
+        else:
+            joined = Measurements(*(np.concatenate([getattr(self._queue, f), getattr(m, f)])
+                                    for f in _FIELDS))
+        keep = max(len(joined) - self.delay, 0)
+        self._queue = Measurements(*(getattr(joined, f)[keep:] for f in _FIELDS))
+        return Measurements(*(getattr(joined, f)[:keep] for f in _FIELDS))
