@@ -364,3 +364,20 @@ def test_simulate_records_the_sensors_and_the_backlash(tmp_path):
     assert first.log_time_ns == 0 and first.ros_msg.header.stamp.sec == 0   # stamped when measured
     bl = got['/drivetrain/backlash'][0].ros_msg
     assert bl.name == ['half_shafts', 'play_open'] and bl.position[0] < -0.005 and bl.position[1] == 0.0
+
+
+def test_the_node_gate_passes_a_throttle_to_the_engine_map():
+    from truck_drivetrain.command_input import THROTTLE, TORQUE, CommandGate
+    from truck_drivetrain.stepper import RunConfig, Stepper
+    p = Params(**MAP)
+    st = Stepper(p, RunConfig(model='series', initial_speed=0.5, initial_torque=0.0))
+    gate = CommandGate(p.M_emin, p.M_emax, (0.0, p.M_emax), 0.0, 0.0)
+    gate.offer(THROTTLE, 1.0, 0)
+    M_e, _ = gate.current(0)
+    assert gate.throttle == 1.0 and M_e == p.M_emax     # the gate's own mapping, as before
+    rpm = st.x[st.n] * 60 / (2 * np.pi)
+    full = np.interp(rpm, MAP['engine_speed_rpm'], MAP['engine_full_load_nm'])
+    assert st.torque_applied(M_e, gate.throttle) == pytest.approx(full, rel=1e-12)
+    st.advance(M_e, gate.throttle)
+    gate.offer(TORQUE, 300.0, 10_000_000)
+    assert gate.throttle is None and st.torque_applied(300.0, gate.throttle) == 300.0

@@ -88,6 +88,7 @@ class CommandGate:
         self.counters = CommandCounters()
         self.initial = self.M_emin if initial is None else float(initial)
         self._torque = self.initial
+        self._throttle = None
         self._last_ns: int | None = None      # sim time of the latest valid command
         self._ref_ns = 0                      # the timeout counts from here (start, reset, command)
         self._timed_out = False
@@ -118,6 +119,7 @@ class CommandGate:
             if initial is not None:
                 self.initial = float(initial)
             self._torque = self.initial
+            self._throttle = None
             self._last_ns = None
             self._ref_ns = int(now_ns)
             self._timed_out = False
@@ -154,6 +156,8 @@ class CommandGate:
                 part = f'torque {torque:g} N·m outside torque_limits [{lo:g}, {hi:g}]; clamped to {limited:g}'
                 reason = f'{reason}; {part}' if reason else f'{topic} = {v:g}: {part}'
             self._torque = limited
+            # the throttle in force, for an engine map that reads it itself (the HIL plant)
+            self._throttle = th if topic == THROTTLE else None
             self._last_ns = self._ref_ns = int(now_ns)
             self._timed_out = False
             if reason:
@@ -176,9 +180,15 @@ class CommandGate:
                     and now_ns - self._ref_ns > self.command_timeout * 1e9):
                 self._timed_out = True
                 self._torque = self.M_emin
+                self._throttle = None
                 self.counters.timeouts += 1
                 just = True
             return self._torque, just
+
+    @property
+    def throttle(self) -> float | None:
+        """The throttle (0..1) in force when the latest command was a throttle, else None."""
+        return getattr(self, '_throttle', None)
 
     @property
     def torque(self) -> float:

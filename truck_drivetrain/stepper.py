@@ -236,22 +236,35 @@ class Stepper:
         """a_k = r_d·q11''(x_k) under M_e (N·m), m/s² (eq 20)."""
         return float(self.model.acceleration(self.x, M_e))
 
-    def torque_applied(self, M_e: float) -> float:
+    def torque_applied(self, M_e: float, throttle: float | None = None) -> float:
         """The torque delivered to the flywheel from tick k when M_e (N·m) is requested, N·m.
 
         M_e itself for the ideal engine; with the HIL plant, the lag's state or
-        the delayed, mapped request.
+        the delayed, mapped request. ``throttle`` (0..1): the throttle command
+        behind M_e, which an engine map reads itself (M_drag + u·(M_full − M_drag)).
         """
         plant = self.plant
-        return float(M_e) if plant is None else plant.delivered(M_e)
+        if plant is None:
+            return float(M_e)
+        if throttle is not None and plant.has_map:
+            return plant.delivered(throttle, True)
+        return plant.delivered(M_e)
 
-    def advance(self, M_e: float) -> np.ndarray:
-        """Hold M_e (N·m) over one publish period: x_k -> x_{k+1}, k += 1; returns x_{k+1}."""
+    def advance(self, M_e: float, throttle: float | None = None) -> np.ndarray:
+        """Hold M_e (N·m) over one publish period: x_k -> x_{k+1}, k += 1; returns x_{k+1}.
+
+        ``throttle`` (0..1, optional): the throttle command behind M_e; the HIL
+        plant's engine map takes it instead of M_e (without a map it is ignored:
+        M_e already is M_emin + u·(M_emax − M_emin)).
+        """
         self._torque_buf[:] = M_e
         self._last_request = float(M_e)
         integ = self.integrator
         if self.plant is not None:
-            integ.run(self._torque_buf, self.spr)
+            if throttle is not None and integ.has_map:
+                integ.run(np.full(self.spr, float(throttle)), self.spr, throttle=True)
+            else:
+                integ.run(self._torque_buf, self.spr)
             x = integ.z[:2 * self.model.n].copy()
         else:
             for _ in integ.run(self.x, self._torque_buf, self.spr, block_records=1):

@@ -668,11 +668,12 @@ class SimulatorNode(Node):
         M_e = self._command_at(t)
         a = st.acceleration(M_e)
         self._publish_observation(t, st.x, a)
-        M_d = st.torque_applied(M_e)   # delivered (the HIL plant's engine); M_e for the ideal one
+        u = self.gate.throttle         # read by an engine map (the HIL plant)
+        M_d = st.torque_applied(M_e, u)   # delivered (the HIL plant's engine); M_e for the ideal one
         self._publish_applied(M_d)
         if self.records is not None:
             self.records.put_state(t, st.x, a, M_d)
-        st.advance(M_e)
+        st.advance(M_e, u)
 
     def _handle(self, kind, payload, done) -> bool:
         """Apply one request between ticks; True if it asks for a tick (lockstep/paused step)."""
@@ -842,11 +843,12 @@ class SimulatorNode(Node):
         t = st.stamp_ns
         M_e = self._command_at(t)
         a = st.acceleration(M_e)
-        M_d = st.torque_applied(M_e)   # delivered (the HIL plant's engine); M_e for the ideal one
+        u = self.gate.throttle         # read by an engine map (the HIL plant)
+        M_d = st.torque_applied(M_e, u)   # delivered (the HIL plant's engine); M_e for the ideal one
         self._publish_applied(M_d)
         if self.records is not None:
             self.records.put_state(t, st.x, a, M_d)
-        st.advance(M_e)
+        st.advance(M_e, u)
 
     # ------------------------------------------------------------------ diagnostics
     def _diagnostics(self) -> None:
