@@ -277,10 +277,11 @@ def test_sweep_takes_the_plant_one_set_at_a_time_and_sensitivity_refuses_it():
         np.testing.assert_allclose(res['a'][k], r.acceleration, rtol=0, atol=1e-12)
     with pytest.raises(ParameterError, match=r"backlash = 0.01: the 'paper' model has no HIL plant"):
         sweep.run_sweep({'backlash': np.array([0.01])}, variant='paper', scenario=Scenario(duration=1.0))
-    with pytest.raises(ParameterError, match=r'sensitivity takes the linear model only, not the HIL plant '
-                                             r'\(backlash = 0.01\)'):
-        sensitivity('c_s', [14300.0], params=Params(backlash=0.01), variant='series',
-                    scenario=Scenario(duration=1.0))
+    # across contact changes the sensitivity is refused, naming them
+    with pytest.raises(ParameterError, match=r'sensitivity across contact changes of the backlash is not '
+                                             r'implemented .*: the play opens or closes 3 time\(s\) along this '
+                                             r'run, first at t = 1.209 s'):
+        sensitivity('c_s', [14300.0], params=Params(backlash=0.01), variant='series', scenario=scenario)
 
 
 def _config(tmp_path, **values):
@@ -381,3 +382,43 @@ def test_the_node_gate_passes_a_throttle_to_the_engine_map():
     st.advance(M_e, gate.throttle)
     gate.offer(TORQUE, 300.0, 10_000_000)
     assert gate.throttle is None and st.torque_applied(300.0, gate.throttle) == 300.0
+
+
+@pytest.mark.parametrize('plant,name', [({'engine_lag': 0.1, 'engine_delay': 0.02}, 'engine_lag'),
+                                        ({'engine_lag': 0.1, 'engine_delay': 0.02}, 'c_s'),
+                                        ({'backlash': 0.01, 'engine_lag': 0.05}, 'k_u')])
+def test_sensitivity_through_the_plant_agrees_with_finite_differences(plant, name):
+    from truck_drivetrain.sensitivity import Scenario, sensitivity
+    from truck_drivetrain.sweep import simulate_batch
+    sc = Scenario(duration=12.0)     # the paper pulse: the play stays closed
+    params = Params(**plant, k_u=100.0)
+    value = getattr(params, name)
+    r = sensitivity(name, [value], params=params, variant='series', scenario=sc)
+    vals = params.as_dict()
+    d = 1e-5 * value   # central differences converge to S as d falls (1e-2: 0.8, 1e-4: 1.4e-4, 1e-5: 4e-5 of max|S|)
+    ap, am = (simulate_batch({**vals, name: np.array([value + e])}, 'series', sc)['a'][0] for e in (d, -d))
+    fd = (ap - am) / (2 * d)
+    S = r.sensitivity[0]
+    assert np.max(np.abs(S)) > 0
+    assert np.max(np.abs(S - fd)) < 1e-3 * np.max(np.abs(S)), np.max(np.abs(S - fd)) / np.max(np.abs(S))
+
+
+def test_sensitivity_with_the_plant_off_is_the_linear_one():
+    from truck_drivetrain.plant import plant_sensitivity
+    from truck_drivetrain.sensitivity import Scenario, sensitivity
+    sc = Scenario(duration=10.0)
+    lin = sensitivity('c_s', [14300.0], variant='series', scenario=sc).sensitivity[0]
+    _, S = plant_sensitivity(Params().as_dict(), 'c_s', 'series', sc)
+    assert np.max(np.abs(S - lin)) < 1e-8 * np.max(np.abs(lin))
+
+
+def test_the_play_closed_throughout_makes_a_independent_of_the_backlash():
+    # closed all along, the play only shifts the gearbox side's angles: ∂a/∂backlash = 0, as a
+    # finite difference over a 10 % change of the play shows
+    from truck_drivetrain.sensitivity import Scenario, sensitivity
+    from truck_drivetrain.sweep import simulate_batch
+    sc = Scenario(duration=12.0)
+    params = Params(backlash=0.01)
+    S = sensitivity('backlash', [0.01], params=params, variant='series', scenario=sc).sensitivity[0]
+    a = simulate_batch({**params.as_dict(), 'backlash': np.array([0.009, 0.011])}, 'series', sc)['a']
+    assert np.max(np.abs(S)) < 1e-8 and np.max(np.abs(a[1] - a[0])) / 0.002 < 1e-6

@@ -303,3 +303,116 @@ class Plant:
     def play_open(self, z) -> np.ndarray:
         """|θ| <= α: the play is open (no torque through the half shafts)."""
         return np.abs(self.twist(z)) <= self.alpha if self.has_dz else np.zeros(np.asarray(z).shape[:-1], bool)
+
+
+# -- sensitivity through the plant ------------------------------------------------------------
+
+#: The complex step of the plant's sensitivities (as truck_drivetrain.sensitivity's).
+COMPLEX_STEP = 1e-30
+
+
+class ContactChangeError(ParameterError):
+    """A sensitivity asked across contact changes of the backlash (not implemented); says where."""
+
+
+def _q11_complex(rc, v):
+    # Q11 at wheel speed v (rad/s), complex-safe: |v| continued as v·sign(Re v) (cf. elements._abs)
+    speed = rc[3] * v
+    absv = speed * (1.0 if np.real(speed) >= 0 else -1.0)
+    if np.real(rc[6]) > 0.5:
+        force = rc[0] * np.tanh(speed / rc[5]) + rc[1] + rc[2] * speed * absv
+    else:
+        force = rc[0] + rc[1] + rc[2] * speed * speed
+    return -(rc[3] / rc[4]) * force
+
+
+def plant_sensitivity(values, name: str, variant: str, scenario, initial_speed: float = 0.0):
+    """a(t) (m/s²) and S(t) = ∂a/∂p of parameter ``name`` along ``scenario``, through the HIL plant.
+
+    ``values``: one parameter set (Params.as_dict() form, ``name`` at its
+    value). The complex step runs the plant's exact steps with every matrix,
+    the equilibrium, the lag and the contact offset carrying the derivative:
+    correct through the engine lag and delay, and with backlash as long as
+    the contact state does not change. A contact change (the play opening or
+    closing) would need the dead zone's jump conditions: refused with
+    :class:`ContactChangeError`, naming how many and the first. An engine map
+    (a clamp) is refused too.
+
+    Returns (a, S), each (R,) at the scenario's record instants.
+    """
+    from .model import System
+    from .model.system import plant_matrices
+    from .profiles import paper_pulse  # noqa: F401  (the scenario's pulse shapes)
+    vals = dict(values)
+    if len(vals.get('engine_speed_rpm', ())):
+        raise ParameterError('sensitivity through an engine map is not implemented (the map is a clamp); '
+                             'give the engine map lists as []')
+    cv = dict(vals)   # only the parameter stepped is complex (c_d = inf stays the real rigid shaft)
+    if name == 'c_u' and 'c_u' not in cv:
+        cv['c_u'] = 1.0 / (1.0 / vals['c_o'] + 1.0 / vals['c_t'])
+    if name not in cv:
+        cv[name] = 0.0
+    cv[name] = cv[name] + 1j * COMPLEX_STEP
+    s = System(variant, cv)
+    h, spr, R = scenario.step, scenario.steps_per_record, scenario.n_records
+    n, n2 = s.n, 2 * s.n
+    lag = cv.get('engine_lag', 0.0)
+    dz = s.dead_zones[0] if s.dead_zones else None
+    Ac, Ao, Bp = plant_matrices(s.A[0], s.B[0], s.M[0], lag, dz)
+    nz = Ac.shape[0]
+    delay = whole_multiple('engine_delay', float(np.real(cv.get('engine_delay', 0.0))), h, f'{h * 1e3:g} ms steps')
+    G, G0 = scenario.torque_basis()
+    tc = scenario.torque_coefficients(cv)
+    cmd = np.asarray(tc, complex) @ G
+    M0 = complex(np.asarray(tc, complex) @ G0)
+    if delay:
+        cmd = np.concatenate([np.full(delay, M0), cmd[:-delay]])
+    x0 = s.equilibrium(M0, initial_speed)[0]
+    z = np.zeros(nz, complex)
+    z[:n2] = x0
+    alpha = 0.0
+    reg = 1
+    ia = ib = 0
+    if dz is not None:
+        el, a = dz
+        alpha = 0.5 * cv['backlash']
+        ia, ib = int(np.flatnonzero(a == 1.0)[0]), int(np.flatnonzero(a == -1.0)[0])
+        theta = z[ia] - z[ib]
+        side = -1.0 if np.real(theta) < 0 or (np.real(theta) == 0 and np.real(M0) >= 0) else 1.0
+        phi = s.rigid_mode[0]
+        mask = np.ones(n, bool)
+        mask[ia] = False
+        z[:n][mask] += (-side * alpha / phi[ib]) * phi[mask]
+        reg = int(side)
+    if np.real(lag) > 0:
+        z[n2] = M0
+    A_state = Ac if reg != 0 else Ao
+    Ad, Bd = zoh(A_state, Bp, h)
+    rc = s.rc[0]
+    r_d = cv['r_d']
+    w = n + s.wheel
+    arow, brow = r_d * A_state[w], r_d * Bp[w]
+    out = np.empty(R, complex)
+    offset = reg * alpha
+    changes, first = 0, None
+    k = 0
+    for r in range(R):
+        for j in range(spr):
+            q = _q11_complex(rc, z[w])
+            if j == 0:
+                out[r] = arow @ z + brow @ np.array([cmd[k], q, offset])
+            z = Ad @ z + Bd @ np.array([cmd[k], q, offset])
+            k += 1
+            if dz is not None:
+                th = np.real(z[ia] - z[ib])
+                now = 1 if th > np.real(alpha) else (-1 if th < -np.real(alpha) else 0)
+                if now != reg:
+                    changes += 1
+                    first = k * h if first is None else first
+                    reg = now
+    if changes:
+        raise ContactChangeError(
+            f'sensitivity across contact changes of the backlash is not implemented (it needs the dead zone\'s '
+            f'jump conditions): the play opens or closes {changes} time(s) along this run, first at '
+            f't = {first:.3f} s; choose a run that keeps the play closed, or backlash = 0')
+    return np.real(out), np.imag(out) / COMPLEX_STEP

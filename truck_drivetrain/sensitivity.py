@@ -101,6 +101,7 @@ _SENS_UNITS = {
     'rad': 'm/(s²·rad)',
     'N/m': 'm²/(N·s²)',
     'm/s': '1/s',
+    's': 'm/s³',
 }
 
 
@@ -468,6 +469,14 @@ def simulate_sensitivity(lanes: Sequence[tuple[Mapping[str, float], str | None]]
     get_variant(variant)
     scenario = scenario or Scenario()
     lanes = list(lanes)
+    if any(split_plant(values)[1] for values, _ in lanes):
+        # the HIL plant: lane by lane through its exact steps (truck_drivetrain.plant), correct
+        # through the engine lag and delay; a contact change of the backlash is refused there
+        from .plant import plant_sensitivity
+        out = [plant_sensitivity(values, name or 'M_emin', variant, scenario) for values, name in lanes]
+        a = np.array([o[0] for o in out])
+        S = np.array([o[1] if name is not None else np.zeros_like(o[1]) for o, (_, name) in zip(out, lanes)])
+        return a, S
     if not lanes:
         raise ParameterError('no parameter sets to run; expected at least one')
     G, G0 = scenario.torque_basis()

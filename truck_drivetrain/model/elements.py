@@ -137,7 +137,7 @@ class DeadZone(SpringDamper):
     @property
     def alpha(self) -> float:
         """Half the play, α, rad."""
-        return 0.5 * float(self.play)
+        return 0.5 * float(np.real(self.play))
 
     def deflection(self, delta):
         """D(δ): δ − α·sign δ outside the play, 0 inside (rad; any shape)."""
@@ -190,7 +190,8 @@ class EngineDynamics:
     @classmethod
     def from_values(cls, v: Mapping[str, Any]) -> 'EngineDynamics':
         """From engine_lag, engine_delay and the map lists of ``v`` (absent: off)."""
-        return cls(float(v.get('engine_lag', 0.0)), float(v.get('engine_delay', 0.0)),
+        # real parts: a complex-step derivative perturbs the lag's value, not whether there is one
+        return cls(float(np.real(v.get('engine_lag', 0.0))), float(np.real(v.get('engine_delay', 0.0))),
                    tuple(v.get('engine_speed_rpm', ())), tuple(v.get('engine_full_load_nm', ())),
                    tuple(v.get('engine_drag_nm', ())))
 

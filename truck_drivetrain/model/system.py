@@ -33,7 +33,7 @@ from ..params import Params
 from .elements import DeadZone, ModelError
 from .variants import Variant, get
 
-__all__ = ['System', 'DrivetrainModel', 'Mode', 'modes_of']
+__all__ = ['System', 'DrivetrainModel', 'Mode', 'modes_of', 'plant_matrices']
 
 
 def _batch(values: Mapping[str, Any]) -> tuple[int, type]:
@@ -284,6 +284,40 @@ def modes_of(A: np.ndarray, n: int, rigid_mode: np.ndarray | None = None) -> lis
     return modes
 
 
+def plant_matrices(A, B, M, lag, dead_zone):
+    """(A_closed, A_open, B_plant) of the HIL plant from one set's A (2n, 2n), B (2n, 2), M (n, n).
+
+    ``lag``: τ_e, s (0: none; a complex value passes through); ``dead_zone``:
+    (DeadZone, a (n,)) or None. Complex-safe (a complex-step derivative).
+    """
+    n2 = A.shape[0]
+    n = n2 // 2
+    has_lag = np.real(lag) > 0
+    nz = n2 + (1 if has_lag else 0)
+    dt = np.result_type(A, B, M, np.asarray(lag), *(() if dead_zone is None else
+                                                     (np.asarray(dead_zone[0].stiffness),
+                                                      np.asarray(dead_zone[0].damping))))
+    Ac = np.zeros((nz, nz), dt)
+    Ac[:n2, :n2] = A
+    Bp = np.zeros((nz, 3), dt)
+    Bp[:n2, 1] = B[:, 1]
+    if has_lag:
+        Ac[:n2, n2] = B[:, 0]
+        Ac[n2, n2] = -1.0 / lag
+        Bp[n2, 0] = 1.0 / lag
+    else:
+        Bp[:n2, 0] = B[:, 0]
+    Ao = Ac.copy()
+    if dead_zone is not None:
+        el, a = dead_zone
+        minv = 1.0 / np.diagonal(M)
+        aa = np.outer(minv * a, a)
+        Ao[n:n2, :n] += el.stiffness * aa
+        Ao[n:n2, n:n2] += el.damping * aa
+        Bp[n:n2, 2] = el.stiffness * minv * a
+    return Ac, Ao, Bp
+
+
 class DrivetrainModel:
     """One parameter set of a variant: ``x' = A x + B u``, ``u = [M_e, Q11(x)]``.
 
@@ -356,29 +390,9 @@ class DrivetrainModel:
         M_in the requested torque (with a lag) or the delivered one (without),
         s = ±1 the closed side (0 in the play). Returns (A_closed, A_open, B):
         (nz, nz), (nz, nz), (nz, 3). Without backlash A_open is A_closed.
+        See :func:`plant_matrices`.
         """
-        n, n2 = self.n, 2 * self.n
-        lag = self.engine_dynamics.lag
-        nz = n2 + (1 if lag > 0 else 0)
-        Ac = np.zeros((nz, nz))
-        Ac[:n2, :n2] = self.A
-        B = np.zeros((nz, 3))
-        B[:n2, 1] = self.B[:, 1]
-        if lag > 0:
-            Ac[:n2, n2] = self.B[:, 0]
-            Ac[n2, n2] = -1.0 / lag
-            B[n2, 0] = 1.0 / lag
-        else:
-            B[:n2, 0] = self.B[:, 0]
-        Ao = Ac.copy()
-        if self.dead_zone is not None:
-            el, a = self.dead_zone
-            minv = 1.0 / np.diagonal(self.M)
-            aa = np.outer(minv * a, a)
-            Ao[n:n2, :n] += el.stiffness * aa
-            Ao[n:n2, n:n2] += el.damping * aa
-            B[n:n2, 2] = el.stiffness * minv * a
-        return Ac, Ao, B
+        return plant_matrices(self.A, self.B, self.M, self.engine_dynamics.lag, self.dead_zone)
 
     # -- the nonlinear term -------------------------------------------------
     def speed(self, x) -> np.ndarray:

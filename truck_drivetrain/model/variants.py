@@ -218,7 +218,7 @@ def _half_shafts(v: Mapping[str, Any]) -> SpringDamper:
     if np.ndim(play):
         raise ModelError('backlash cannot be a batch column of the System (each contact state is '
                          'its own linear system); run the sets one by one')
-    if play > 0:
+    if np.real(play) > 0:
         return DeadZone('half_shafts', tuple(coeffs.items()), 2.0 * c_u(v), 2.0 * v['k_u'], True, play)
     return spring('half_shafts', coeffs, 2.0 * c_u(v), 2.0 * v['k_u'], output=True)
 
