@@ -18,6 +18,13 @@ Uses the ROS_DOMAIN_ID of the environment (set one of your own if others
 share the network). ``--offline`` does the same two runs without ROS
 (:func:`truck_drivetrain.controllers.simulate_loop`, the same numbers to
 the bit) for a machine without DDS.
+
+``--plant`` runs both on the HIL plant of issue 10 (docs/plant.md): backlash
+0.01 rad, engine_lag 0.1 s, engine_delay 0.02 s and a 60-tooth wheel-speed
+sensor, and the controller then sees only what an ECU has: its input
+``drivetrain/joint_states`` is remapped to ``sensors/speeds`` (joints
+``wheel`` and ``flywheel``, toothed-wheel speeds). The figure gains θ, the
+half-shaft twist, against the play.
 """
 from __future__ import annotations
 
@@ -39,6 +46,8 @@ from truck_drivetrain.model import DrivetrainModel
 DURATION = 14.0          # s of simulated time
 WINDOW = (4.0, 14.0)     # s: the evaluation window, tip-in to settled
 RATE = 100.0             # Hz: simulator publish rate = controller rate
+#: The HIL plant of issue 10's closed-loop target (docs/plant.md).
+PLANT = {'backlash': 0.01, 'engine_lag': 0.1, 'engine_delay': 0.02, 'wheel_speed_teeth': 60, 'sensors': True}
 
 
 def _node(name, params, remaps=None, log=None):
@@ -51,7 +60,7 @@ def _node(name, params, remaps=None, log=None):
     return subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT)
 
 
-def run_dds(bag: Path, controller: dict | None, logdir: Path) -> None:
+def run_dds(bag: Path, controller: dict | None, logdir: Path, plant: bool = False) -> None:
     """One lockstep experiment over DDS, recorded to ``bag``."""
     if bag.exists():
         bag.unlink()
@@ -63,9 +72,11 @@ def run_dds(bag: Path, controller: dict | None, logdir: Path) -> None:
             logs.append(log)
             procs.append(_node(name, params, remaps, log))
         start('simulator', {'model': 'series', 'clock_mode': 'lockstep', 'publish_rate': RATE,
-                            'duration': DURATION, 'record_path': str(bag)})
+                            'duration': DURATION, 'record_path': str(bag), **(PLANT if plant else {})})
         if controller is not None:
-            start('comfort_controller', {**controller, 'pair_driver': True})
+            # with the plant the controller reads the sensors, not the true state
+            start('comfort_controller', {**controller, 'pair_driver': True},
+                  {'drivetrain/joint_states': 'sensors/speeds'} if plant else None)
         start('torque_profile', {'manoeuvre': 'tip_in_out', 't_on': 5.0, 't_off': 8.0,
                                  'rate': RATE, 'use_sim_time': True},
               {'engine/torque': 'driver/torque'} if controller is not None else None)
@@ -90,7 +101,12 @@ def from_bag(bag: Path) -> dict:
     w11 = read_signal(bag, '/drivetrain/joint_states:velocity[wheel]')
     tq = read_signal(bag, '/engine/torque_applied')
     r_d = DrivetrainModel(variant='series').params.r_d
-    return {'t': a.t, 'acceleration': a.values, 'speed': r_d * w11.values, 'torque': tq.values}
+    out = {'t': a.t, 'acceleration': a.values, 'speed': r_d * w11.values, 'torque': tq.values}
+    try:
+        out['theta'] = read_signal(bag, '/drivetrain/backlash:position[half_shafts]').values
+    except Exception:   # no backlash in this run
+        pass
+    return out
 
 
 def evaluate(run: dict) -> dict:
@@ -129,19 +145,26 @@ def figure(ol: dict, cl: dict, path: Path) -> None:
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt
     driver = build('tip_in_out')
-    fig, ax = plt.subplots(4, 1, figsize=(9, 10), sharex=True)
+    rows = 5 if 'theta' in ol else 4
+    fig, ax = plt.subplots(rows, 1, figsize=(9, 2.5 * rows), sharex=True)
     for run, label, style in ((ol, 'open loop', '-'), (cl, 'comfort_controller', '-')):
         t = run['t']
         ax[0].plot(t, run['torque'], style, label=f'M_e applied, {label}')
         ax[1].plot(t, run['acceleration'], style, label=label)
         ax[2].plot(t, comfort.ComfortMeter(RATE).update(run['acceleration']), style, label=label)
         ax[3].plot(t, run['speed'] - run['speed'][0], style, label=label)
+        if rows == 5:
+            ax[4].plot(t, 1e3 * run['theta'], style, label=label)
+    if rows == 5:
+        half = 1e3 * PLANT['backlash'] / 2
+        ax[4].axhspan(-half, half, color='tab:red', alpha=0.15, label='the play')
+        ax[4].set_ylabel('half-shaft twist θ, mrad')
     ax[0].plot(ol['t'], driver(ol['t'] + 1e-9), 'k:', lw=1, label='driver request')
     ax[0].set_ylabel('engine torque, N·m')
     ax[1].set_ylabel('vehicle acceleration, m/s²')
     ax[2].set_ylabel('Wd-weighted\nacceleration, m/s²')
     ax[3].set_ylabel('speed gain, m/s')
-    ax[3].set_xlabel('time, s')
+    ax[-1].set_xlabel('time, s')
     for a in ax:
         a.grid(True, alpha=0.3)
         a.legend(loc='upper right', fontsize=8)
@@ -158,8 +181,13 @@ def main(argv=None) -> int:
     ap.add_argument('--k-d', type=float, default=100.0, help='damping gain, N·m·s/rad')
     ap.add_argument('--rate-limit', type=float, default=1000.0, help='request rate limit, N·m/s')
     ap.add_argument('--offline', action='store_true', help='no ROS: simulate_loop, same numbers')
+    ap.add_argument('--plant', action='store_true',
+                    help='the HIL plant (play 0.01 rad, lag 0.1 s, delay 0.02 s, 60-tooth wheel sensor); '
+                         'the controller reads sensors/speeds')
     args = ap.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
+    if args.offline and args.plant:
+        ap.error('--plant runs over DDS only (see examples/hil_plant_study.py for the offline study)')
     if args.offline:
         model = DrivetrainModel(variant='series')
         runs = [simulate_loop(model, law, build('tip_in_out'), DURATION, rate=RATE)
@@ -170,7 +198,7 @@ def main(argv=None) -> int:
         ctl = {'k_d': args.k_d, 'rate_limit': args.rate_limit}
         bags = [args.out / 'open_loop.mcap', args.out / 'closed_loop.mcap']
         for bag, c in zip(bags, (None, ctl)):
-            run_dds(bag, c, args.out)
+            run_dds(bag, c, args.out, plant=args.plant)
             print(f'recorded {bag}')
         runs = [from_bag(b) for b in bags]
         label = f'over DDS, lockstep ({time.monotonic() - t0:.0f} s wall)'

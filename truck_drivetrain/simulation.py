@@ -336,6 +336,10 @@ def record(spec: RunSpec, path, *, progress: bool | Callable[[float], None] = Tr
     model = DrivetrainModel(spec.params, spec.variant)
     meta = {'model': spec.variant, 'integrator': spec.method, 'step': repr(spec.step),
             'rate': repr(spec.rate), 'source': 'truck-drivetrain simulate'}
+    if spec.params.plant_changes:   # the HIL plant's settings (absent with the defaults)
+        import json
+        meta['plant'] = json.dumps({k: list(v) if isinstance(v, tuple) else v
+                                    for k, v in spec.params.plant_changes.items()})
     meta.update(metadata or {})
     bar = _Progress(spec.duration) if progress is True else None
     t0 = time.perf_counter()
