@@ -6,7 +6,8 @@ import re
 import pytest
 
 MODULES = ['params', 'model', 'model.elements', 'model.variants', 'model.system', 'discretize', 'integrators', 'profiles', 'simulation', 'recording', 'spectra',
-           'analysis', 'plots', 'sensitivity', 'sweep', 'comfort', 'manoeuvres', 'controllers']
+           'analysis', 'plots', 'sensitivity', 'sweep', 'comfort', 'manoeuvres', 'controllers',
+           'plant', 'sensors']
 
 
 @pytest.mark.parametrize('module', MODULES)

@@ -32,7 +32,12 @@ __all__ = ['Sensors', 'Measurements', 'edge_count_speed']
 
 
 def edge_count_speed(q_now, q_before, teeth: int, period: float):
-    """The toothed-wheel speed over one period (rad/s) from the true angles (rad) at its ends."""
+    """The toothed-wheel speed over one period (rad/s) from the true angles at its ends.
+
+    ``q_now`` and ``q_before``: the angles (rad; arrays broadcast) at the end
+    and the start of the period; ``teeth``: N per revolution; ``period``: T, s.
+    (⌊N·q_now/2π⌋ − ⌊N·q_before/2π⌋)·2π/(N·T).
+    """
     scale = teeth / (2 * math.pi)
     edges = np.floor(np.asarray(q_now) * scale) - np.floor(np.asarray(q_before) * scale)
     return edges * (2 * math.pi / (teeth * period))
