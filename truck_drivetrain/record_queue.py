@@ -28,7 +28,7 @@ import numpy as np
 
 __all__ = ['RecordQueue']
 
-_STATE, _COMMAND, _MESSAGE = 0, 1, 2
+_STATE, _COMMAND, _MESSAGE, _RAW = 0, 1, 2, 3
 
 
 class RecordQueue:
@@ -73,6 +73,10 @@ class RecordQueue:
     def put_message(self, topic: str, msg, stamp_ns: int) -> None:
         """Queue any other message (e.g. a parameter event) for ``Recorder.write_message``."""
         self._put((_MESSAGE, topic, msg, int(stamp_ns)))
+
+    def put_serialized(self, topic: str, type_name: str, stamp_ns: int, data: bytes) -> None:
+        """Queue a message already serialised (CDR, as published) for ``Recorder.write_serialized``."""
+        self._put((_RAW, topic, type_name, int(stamp_ns), data))
 
     def _put(self, item) -> None:
         with self._cond:
@@ -187,6 +191,11 @@ class RecordQueue:
                 _, topic, stamp, value = items[i]
                 rec.write_command(topic, stamp, value)
                 self.commands_written += 1
+                self.messages_written += 1
+                i += 1
+            elif kind == _RAW:
+                _, topic, type_name, stamp, data = items[i]
+                rec.write_serialized(topic, type_name, stamp, data)
                 self.messages_written += 1
                 i += 1
             else:

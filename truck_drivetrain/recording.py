@@ -893,6 +893,21 @@ class Recorder:
             self.messages_written[full] += n
             self._maybe_flush()
 
+    def write_serialized(self, topic: str, type_name: str, stamp_ns: int, data: bytes) -> None:
+        """Record one message already serialised as a publisher sends it (CDR; e.g. a Packet's bytes).
+
+        ``type_name`` is its ROS type ('sensor_msgs/msg/JointState'); log_time
+        = publish_time = ``stamp_ns``.
+        """
+        stamp = self._stamp(stamp_ns)
+        full = self._resolve_topic(topic)
+        with self._f.lock:
+            self._check_open()
+            cid = self._channel(full, type_name)
+            self._f.add_message(cid, stamp, stamp, bytes(data))
+            self.messages_written[full] += 1
+            self._maybe_flush()
+
     def write_message(self, topic: str, msg, stamp_ns: int, *, qos: dict | None = None) -> None:
         """Record any rclpy message (e.g. a comfort or diagnostics topic).
 

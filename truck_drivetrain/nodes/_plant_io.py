@@ -90,11 +90,32 @@ def plant_change(p: Parameter):
 
 
 class PlantOutputs:
-    """Publishes (and records) drivetrain/backlash and sensors/* each tick; see the module docstring."""
+    """Publishes (and records) drivetrain/backlash and sensors/* each tick; see the module docstring.
+
+    The messages are pre-serialised Packets (truck_drivetrain.packets): per
+    tick only the numbers are written, and the recording takes the same bytes.
+    """
 
     def __init__(self, node, stepper, qos, frame_id: str, make_publisher):
+        from rclpy.serialization import serialize_message
+
+        from ..packets import Packet
         self.node, self.stepper, self.frame_id = node, stepper, frame_id
         self._make = lambda t, name: make_publisher(t, name, qos)
+
+        def packet(cls, msg):
+            if hasattr(msg, 'header'):
+                msg.header.frame_id = frame_id
+            return Packet(cls, serialize_message(msg), 'header.stamp')
+        two = [0.0, 0.0]
+        self._pk_bl = packet(JointState, JointState(name=['half_shafts', 'play_open'], position=two,
+                                                    velocity=two, effort=two))
+        self._off_bl = (self._pk_bl.offset('position', 2), self._pk_bl.offset('velocity', 2),
+                        self._pk_bl.offset('effort', 2))
+        self._pk_sp = packet(JointState, JointState(name=['wheel', 'flywheel'], position=two, velocity=two))
+        self._off_sp = (self._pk_sp.offset('position', 2), self._pk_sp.offset('velocity', 2))
+        self._pk_acc = packet(AccelStamped, AccelStamped())
+        self._off_acc = self._pk_acc.offset('accel.linear.x')
         self.pub_backlash = None
         self.pub_speeds = self.pub_accel = None
         if stepper.sensors is not None:
@@ -104,11 +125,6 @@ class PlantOutputs:
     @property
     def active(self) -> bool:
         return self.stepper.sensors is not None or self.stepper.model.dead_zone is not None
-
-    def _stamp(self, msg, t_ns: int):
-        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(int(t_ns), 1_000_000_000)
-        msg.header.frame_id = self.frame_id
-        return msg
 
     def publish(self, t_ns: int, x: np.ndarray, a: float, records) -> None:
         """Tick k's plant topics: state x_k and a_k at t_k = ``t_ns``; ``records`` a RecordQueue or None."""
@@ -120,28 +136,30 @@ class PlantOutputs:
             if self.pub_backlash is None:
                 self.pub_backlash = self._make(JointState, 'drivetrain/backlash')
             theta = float(x[:n] @ av)
-            msg = self._stamp(JointState(name=['half_shafts', 'play_open'],
-                                         position=[theta, 1.0 if abs(theta) <= el.alpha else 0.0],
-                                         velocity=[float(x[n:] @ av), 0.0],
-                                         effort=[float(m.shaft_torques(x)[el.name]), 0.0]), t_ns)
-            self.pub_backlash.publish(msg)
+            pk, (op, ov, oe) = self._pk_bl.stamp(t_ns), self._off_bl
+            pk.put_doubles(op, (theta, 1.0 if abs(theta) <= el.alpha else 0.0))
+            pk.put_doubles(ov, (float(x[n:] @ av), 0.0))
+            pk.put_doubles(oe, (-float(el.stiffness) * float(el.deflection(theta)), 0.0))
+            data = pk.bytes()
+            self.pub_backlash.publish(data)
             if records is not None:
-                records.put_message('drivetrain/backlash', msg, t_ns)
+                records.put_serialized('drivetrain/backlash', 'sensor_msgs/msg/JointState', t_ns, data)
         if st.sensors is not None:
             w, f = m.wheel, m.flywheel
             meas = st.sensors.measure([t_ns], [x[w]], [x[f]], [x[n + w]], [x[n + f]], [a])
             for i in range(len(meas)):
                 ts = int(meas.stamps_ns[i])
-                js = self._stamp(JointState(name=['wheel', 'flywheel'],
-                                            position=[float(meas.wheel_angle[i]), float(meas.engine_angle[i])],
-                                            velocity=[float(meas.wheel_speed[i]), float(meas.engine_speed[i])]), ts)
-                acc = self._stamp(AccelStamped(), ts)
-                acc.accel.linear.x = float(meas.acceleration[i])
-                self.pub_speeds.publish(js)
-                self.pub_accel.publish(acc)
+                sp, (op, ov) = self._pk_sp.stamp(ts), self._off_sp
+                sp.put_doubles(op, (meas.wheel_angle[i], meas.engine_angle[i]))
+                sp.put_doubles(ov, (meas.wheel_speed[i], meas.engine_speed[i]))
+                acc = self._pk_acc.stamp(ts)
+                acc.put_double(self._off_acc, float(meas.acceleration[i]))
+                d_sp, d_acc = sp.bytes(), acc.bytes()
+                self.pub_speeds.publish(d_sp)
+                self.pub_accel.publish(d_acc)
                 if records is not None:
-                    records.put_message('sensors/speeds', js, ts)
-                    records.put_message('sensors/acceleration', acc, ts)
+                    records.put_serialized('sensors/speeds', 'sensor_msgs/msg/JointState', ts, d_sp)
+                    records.put_serialized('sensors/acceleration', 'geometry_msgs/msg/AccelStamped', ts, d_acc)
 
 
 def refuse(exc: Exception) -> ParameterError:
