@@ -26,8 +26,9 @@ from pathlib import Path
 import numpy as np
 
 from truck_drivetrain.params import Params
-from truck_drivetrain.profiles import from_knots
-from truck_drivetrain.simulation import RunSpec, iter_simulation, record
+from truck_drivetrain.manoeuvres import from_knots
+from truck_drivetrain.run import Run
+from truck_drivetrain.simulation import iter_simulation, record
 
 TARGET = 1000.0
 PLANT = dict(backlash=0.01, engine_lag=0.1, engine_delay=0.02,
@@ -59,15 +60,15 @@ def main(argv=None) -> int:
     runs = {'linear series': Params(), 'series + HIL plant': Params(**PLANT)}
     # warm the compiled loops and the writer (numba cache loads) outside the timing
     for p in runs.values():
-        for _ in iter_simulation(RunSpec(params=p, variant='series', duration=1.0, initial_speed=5.0,
-                                         profile=profile)):
+        for _ in iter_simulation(Run(model='series', duration=1.0, initial_speed=5.0, manoeuvre=profile),
+                                 params=p):
             pass
     out = {}
     with tempfile.TemporaryDirectory() as tmp:
         for name, p in runs.items():
-            spec = RunSpec(params=p, variant='series', duration=duration, initial_speed=5.0, profile=profile)
+            run = Run(model='series', duration=duration, initial_speed=5.0, manoeuvre=profile)
             t0 = time.perf_counter()
-            s = record(spec, Path(tmp) / 'run.mcap', progress=False)
+            s = record(run, Path(tmp) / 'run.mcap', params=p, progress=False)
             wall = time.perf_counter() - t0
             size = (Path(tmp) / 'run.mcap').stat().st_size
             out[name] = duration / wall
@@ -75,8 +76,8 @@ def main(argv=None) -> int:
                   f'real time ({s["records"]:,} records, {size / 1e6:.0f} MB)')
     # the contacts located (a run without recording)
     changes = sum(int(b.contact_changes.sum()) for b in iter_simulation(
-        RunSpec(params=Params(**PLANT), variant='series', duration=min(duration, 600.0), initial_speed=5.0,
-                profile=profile)))
+        Run(model='series', duration=min(duration, 600.0), initial_speed=5.0, manoeuvre=profile),
+        params=Params(**PLANT)))
     ratio = out['series + HIL plant'] / out['linear series']
     print(f'plant / linear real-time factor: {ratio:.2f}; {changes} contact changes in the first '
           f'{min(duration, 600.0):g} s')

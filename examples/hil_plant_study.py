@@ -31,7 +31,8 @@ import numpy as np
 from truck_drivetrain import comfort
 from truck_drivetrain.controllers import ComfortControlLaw, speed_ratio
 from truck_drivetrain.params import Params
-from truck_drivetrain.stepper import RunConfig, Stepper
+from truck_drivetrain.run import Run
+from truck_drivetrain.stepper import Stepper
 
 PLANT = dict(backlash=0.01, engine_lag=0.1, engine_delay=0.02, wheel_speed_teeth=60, sensors=True)
 RATE, DURATION, WINDOW = 100.0, 14.0, (1.0, 14.0)
@@ -42,7 +43,7 @@ def driver(t: float) -> float:
 
 
 def run(law: ComfortControlLaw | None, true_speeds: bool = False) -> dict:
-    st = Stepper(Params(**PLANT), RunConfig(model='series', initial_speed=1.0, initial_torque=150.0))
+    st = Stepper(Params(**PLANT), Run(model='series', initial_speed=1.0, initial_torque=150.0, duration=0.0))
     m = st.model
     n, w, f = m.n, m.wheel, m.flywheel
     N = int(DURATION * RATE)

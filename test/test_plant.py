@@ -208,11 +208,12 @@ PLANT = dict(backlash=0.01, engine_lag=0.1, engine_delay=0.02)
 
 
 def test_the_node_stepper_and_simulate_agree_bit_for_bit():
-    from truck_drivetrain.profiles import paper_pulse
-    from truck_drivetrain.simulation import RunSpec, simulate
-    from truck_drivetrain.stepper import RunConfig, Stepper
+    from truck_drivetrain.manoeuvres import paper as paper_pulse
+    from truck_drivetrain.run import Run
+    from truck_drivetrain.simulation import simulate
+    from truck_drivetrain.stepper import Stepper
     p = Params(**PLANT)
-    st = Stepper(p, RunConfig(model='series', initial_speed=1.0, initial_torque=150.0))
+    st = Stepper(p, Run(model='series', initial_speed=1.0, initial_torque=150.0, duration=0.0))
     prof = paper_pulse(150.0, 825.0)
     X, A, T = [], [], []
     for k in range(1000):
@@ -221,7 +222,7 @@ def test_the_node_stepper_and_simulate_agree_bit_for_bit():
         T.append(st.torque_applied(M))
         X.append(st.x.copy())
         st.advance(M)
-    r = simulate(RunSpec(params=p, variant='series', duration=10, initial_speed=1.0))
+    r = simulate(Run(model='series', duration=10.0, initial_speed=1.0), params=p)
     assert np.array_equal(np.array(X), r.states)
     assert np.array_equal(np.array(A), r.acceleration)
     assert np.array_equal(np.array(T), r.torque)      # the delivered torque
@@ -229,24 +230,26 @@ def test_the_node_stepper_and_simulate_agree_bit_for_bit():
 
 
 def test_refusals_where_the_run_is_assembled():
-    from truck_drivetrain.simulation import RunSpec
-    from truck_drivetrain.stepper import RunConfig, Stepper
+    from truck_drivetrain.run import Run
+    from truck_drivetrain.simulation import simulate
+    from truck_drivetrain.stepper import Stepper
     with pytest.raises(ParameterError, match=r'engine_delay = 0.0205 s is not a whole number of 1 ms steps'):
-        Stepper(Params(engine_delay=0.0205), RunConfig(model='series'))
+        Stepper(Params(engine_delay=0.0205), Run(model='series', duration=0.0))
     with pytest.raises(ParameterError, match=r"backlash = 0.01: the 'paper' model has no HIL plant"):
-        Stepper(Params(backlash=0.01), RunConfig(model='paper'))
+        Stepper(Params(backlash=0.01), Run(model='paper', duration=0.0))
     with pytest.raises(ValueError, match=r"integrator = 'rk4' with the HIL plant \(backlash 0.01 rad"):
-        RunSpec(params=Params(backlash=0.01), variant='series', method='rk4')
+        simulate(Run(model='series', integrator='rk4', duration=1.0), params=Params(backlash=0.01))
     with pytest.raises(ParameterError, match=r'sensor_delay = 0.015 s is not a whole number of publish '
                                              r'periods of 10 ms; the nearest allowed values are 0.01 s and 0.02 s'):
-        RunSpec(params=Params(sensors=True, sensor_delay=0.015), variant='series')
+        simulate(Run(model='series', duration=1.0), params=Params(sensors=True, sensor_delay=0.015))
     with pytest.raises(ModelError, match=r'Integrator takes the linear model only, not backlash 0.01 rad'):
         Integrator(DrivetrainModel(Params(backlash=0.01), 'series'))
 
 
 def test_run_time_changes_of_the_plant_are_validated_and_carry_the_state():
-    from truck_drivetrain.stepper import RunConfig, Stepper
-    st = Stepper(Params(), RunConfig(model='series', initial_speed=1.0))
+    from truck_drivetrain.run import Run
+    from truck_drivetrain.stepper import Stepper
+    st = Stepper(Params(), Run(model='series', initial_speed=1.0, duration=0.0))
     for _ in range(10):
         st.advance(500.0)
     x = st.x.copy()
@@ -264,24 +267,24 @@ def test_run_time_changes_of_the_plant_are_validated_and_carry_the_state():
 
 def test_sweep_takes_the_plant_one_set_at_a_time_and_sensitivity_refuses_it():
     from truck_drivetrain import sweep
-    from truck_drivetrain.profiles import step
-    from truck_drivetrain.sensitivity import Scenario, sensitivity
-    from truck_drivetrain.simulation import RunSpec, simulate
+    from truck_drivetrain.manoeuvres import step
+    from truck_drivetrain.run import Run
+    from truck_drivetrain.sensitivity import sensitivity
+    from truck_drivetrain.simulation import simulate
     # a tip-out to engine braking: the play opens, and the sweep's a is the plant's
-    scenario = Scenario(step(1.0, 150.0, -200.0), duration=3.0)
+    scenario = Run(model='series', manoeuvre=step(1.0, 150.0, -200.0), duration=3.0)
     cols = {'backlash': np.array([0.0, 0.01]), 'engine_lag': np.array([0.05, 0.05])}
-    res = sweep.simulate_batch({**Params().as_dict(), **cols}, 'series', scenario)
+    res = sweep.simulate_batch({**Params().as_dict(), **cols}, scenario)
     for k, bl in enumerate((0.0, 0.01)):
-        r = simulate(RunSpec(params=Params(backlash=bl, engine_lag=0.05), variant='series', duration=3.0,
-                             profile=scenario.profile))
+        r = simulate(scenario, params=Params(backlash=bl, engine_lag=0.05))
         np.testing.assert_allclose(res['a'][k], r.acceleration, rtol=0, atol=1e-12)
     with pytest.raises(ParameterError, match=r"backlash = 0.01: the 'paper' model has no HIL plant"):
-        sweep.run_sweep({'backlash': np.array([0.01])}, variant='paper', scenario=Scenario(duration=1.0))
+        sweep.run_sweep({'backlash': np.array([0.01])}, run=Run(duration=1.0))
     # across contact changes the sensitivity is refused, naming them
     with pytest.raises(ParameterError, match=r'sensitivity across contact changes of the backlash is not '
                                              r'implemented .*: the play opens or closes 3 time\(s\) along this '
                                              r'run, first at t = 1.209 s'):
-        sensitivity('c_s', [14300.0], params=Params(backlash=0.01), variant='series', scenario=scenario)
+        sensitivity('c_s', [14300.0], params=Params(backlash=0.01), run=scenario)
 
 
 def _config(tmp_path, **values):
@@ -322,9 +325,10 @@ def test_analyse_warns_when_the_play_opened(tmp_path):
 
 def test_sensors_edge_count_noise_and_blocks():
     from truck_drivetrain.sensors import Sensors, edge_count_speed
-    from truck_drivetrain.simulation import RunSpec, simulate
+    from truck_drivetrain.run import Run
+    from truck_drivetrain.simulation import simulate
     p = Params(wheel_speed_teeth=60, engine_speed_teeth=8, sensors=True)
-    r = simulate(RunSpec(params=p, variant='series', duration=10.0, initial_speed=1.0))
+    r = simulate(Run(model='series', duration=10.0, initial_speed=1.0), params=p)
     m = r.model
     s = Sensors(p, 100.0)
     w, f = m.wheel, m.flywheel
@@ -354,9 +358,10 @@ def test_sensors_edge_count_noise_and_blocks():
 
 def test_simulate_records_the_sensors_and_the_backlash(tmp_path):
     from mcap_ros2.reader import read_ros2_messages
-    from truck_drivetrain.simulation import RunSpec, record
+    from truck_drivetrain.run import Run
+    from truck_drivetrain.simulation import record
     p = Params(backlash=0.01, wheel_speed_teeth=60, sensors=True, sensor_delay=0.02)
-    record(RunSpec(params=p, variant='series', duration=2.0, initial_speed=1.0), tmp_path / 'r.mcap', progress=False)
+    record(Run(model='series', duration=2.0, initial_speed=1.0), tmp_path / 'r.mcap', params=p, progress=False)
     got = {}
     for msg in read_ros2_messages(str(tmp_path / 'r.mcap')):
         got.setdefault(msg.channel.topic, []).append(msg)
@@ -369,9 +374,10 @@ def test_simulate_records_the_sensors_and_the_backlash(tmp_path):
 
 def test_the_node_gate_passes_a_throttle_to_the_engine_map():
     from truck_drivetrain.command_input import THROTTLE, TORQUE, CommandGate
-    from truck_drivetrain.stepper import RunConfig, Stepper
+    from truck_drivetrain.run import Run
+    from truck_drivetrain.stepper import Stepper
     p = Params(**MAP)
-    st = Stepper(p, RunConfig(model='series', initial_speed=0.5, initial_torque=0.0))
+    st = Stepper(p, Run(model='series', initial_speed=0.5, initial_torque=0.0, duration=0.0))
     gate = CommandGate(p.M_emin, p.M_emax, (0.0, p.M_emax), 0.0, 0.0)
     gate.offer(THROTTLE, 1.0, 0)
     M_e, _ = gate.current(0)
@@ -388,15 +394,16 @@ def test_the_node_gate_passes_a_throttle_to_the_engine_map():
                                         ({'engine_lag': 0.1, 'engine_delay': 0.02}, 'c_s'),
                                         ({'backlash': 0.01, 'engine_lag': 0.05}, 'k_u')])
 def test_sensitivity_through_the_plant_agrees_with_finite_differences(plant, name):
-    from truck_drivetrain.sensitivity import Scenario, sensitivity
+    from truck_drivetrain.run import Run
+    from truck_drivetrain.sensitivity import sensitivity
     from truck_drivetrain.sweep import simulate_batch
-    sc = Scenario(duration=12.0)     # the paper pulse: the play stays closed
+    sc = Run(model='series', duration=12.0)     # the paper pulse: the play stays closed
     params = Params(**plant, k_u=100.0)
     value = getattr(params, name)
-    r = sensitivity(name, [value], params=params, variant='series', scenario=sc)
+    r = sensitivity(name, [value], params=params, run=sc)
     vals = params.as_dict()
     d = 1e-5 * value   # central differences converge to S as d falls (1e-2: 0.8, 1e-4: 1.4e-4, 1e-5: 4e-5 of max|S|)
-    ap, am = (simulate_batch({**vals, name: np.array([value + e])}, 'series', sc)['a'][0] for e in (d, -d))
+    ap, am = (simulate_batch({**vals, name: np.array([value + e])}, sc)['a'][0] for e in (d, -d))
     fd = (ap - am) / (2 * d)
     S = r.sensitivity[0]
     assert np.max(np.abs(S)) > 0
@@ -405,9 +412,10 @@ def test_sensitivity_through_the_plant_agrees_with_finite_differences(plant, nam
 
 def test_sensitivity_with_the_plant_off_is_the_linear_one():
     from truck_drivetrain.plant import plant_sensitivity
-    from truck_drivetrain.sensitivity import Scenario, sensitivity
-    sc = Scenario(duration=10.0)
-    lin = sensitivity('c_s', [14300.0], variant='series', scenario=sc).sensitivity[0]
+    from truck_drivetrain.run import Run
+    from truck_drivetrain.sensitivity import sensitivity
+    sc = Run(model='series', duration=10.0)
+    lin = sensitivity('c_s', [14300.0], run=sc).sensitivity[0]
     _, S = plant_sensitivity(Params().as_dict(), 'c_s', 'series', sc)
     assert np.max(np.abs(S - lin)) < 1e-8 * np.max(np.abs(lin))
 
@@ -415,10 +423,11 @@ def test_sensitivity_with_the_plant_off_is_the_linear_one():
 def test_the_play_closed_throughout_makes_a_independent_of_the_backlash():
     # closed all along, the play only shifts the gearbox side's angles: ∂a/∂backlash = 0, as a
     # finite difference over a 10 % change of the play shows
-    from truck_drivetrain.sensitivity import Scenario, sensitivity
+    from truck_drivetrain.run import Run
+    from truck_drivetrain.sensitivity import sensitivity
     from truck_drivetrain.sweep import simulate_batch
-    sc = Scenario(duration=12.0)
+    sc = Run(model='series', duration=12.0)
     params = Params(backlash=0.01)
-    S = sensitivity('backlash', [0.01], params=params, variant='series', scenario=sc).sensitivity[0]
-    a = simulate_batch({**params.as_dict(), 'backlash': np.array([0.009, 0.011])}, 'series', sc)['a']
+    S = sensitivity('backlash', [0.01], params=params, run=sc).sensitivity[0]
+    a = simulate_batch({**params.as_dict(), 'backlash': np.array([0.009, 0.011])}, sc)['a']
     assert np.max(np.abs(S)) < 1e-8 and np.max(np.abs(a[1] - a[0])) / 0.002 < 1e-6

@@ -25,10 +25,10 @@ from typing import Iterator
 
 import numpy as np
 
+from .discretize import zoh
 from .errors import TruckDrivetrainError
 from .model import DrivetrainModel
-
-from .discretize import zoh
+from .params import ParameterError
 from .model.elements import HAVE_NUMBA, njit as _njit, q11 as _q11
 
 __all__ = ['METHODS', 'Integrator', 'UnstableStepError', 'largest_stable_step',
@@ -78,7 +78,7 @@ def largest_stable_step(model: DrivetrainModel, method: str) -> float:
     ``inf`` for ``exact``. Stability: |R(hλ)| <= 1 for every pole λ of A.
     """
     if method not in METHODS:
-        raise ValueError(f"unknown integrator '{method}'; expected one of {METHODS}")
+        raise ParameterError(f"unknown integrator '{method}'; expected one of {METHODS}")
     if method == 'exact':
         return math.inf
     lam = model.poles()
@@ -126,6 +126,8 @@ def _run_exact(Ad, Bd, rc, x, torque, steps_per_record, out):
 
 @_njit
 def _deriv(A, B, rc, x, me, out):
+    # The same sums as _run_exact's step, which keeps them inline: a shared helper, even
+    # inlined by numba, made the exact loop 1.6x slower (bench: thread time per step).
     n2 = x.shape[0]
     q = _q11(x, rc)
     for i in range(n2):
@@ -190,9 +192,9 @@ class Integrator:
 
     def __init__(self, model: DrivetrainModel, method: str = 'exact', step: float = 0.001):
         if method not in METHODS:
-            raise ValueError(f"unknown integrator '{method}'; expected one of {', '.join(METHODS)}")
+            raise ParameterError(f"unknown integrator '{method}'; expected one of {', '.join(METHODS)}")
         if not (isinstance(step, (int, float)) and math.isfinite(step) and step > 0):
-            raise ValueError(f'integrator step = {step!r}; expected a positive number of seconds')
+            raise ParameterError(f'integrator step = {step!r}; expected a positive number of seconds')
         _refuse_plant(model, 'Integrator')
         self.model, self.method, self.h = model, method, float(step)
         h_max = largest_stable_step(model, method)

@@ -342,7 +342,6 @@ def plant_sensitivity(values, name: str, variant: str, scenario, initial_speed: 
     """
     from .model import System
     from .model.system import plant_matrices
-    from .profiles import paper_pulse  # noqa: F401  (the scenario's pulse shapes)
     vals = dict(values)
     if len(vals.get('engine_speed_rpm', ())):
         raise ParameterError('sensitivity through an engine map is not implemented (the map is a clamp); '

@@ -41,10 +41,11 @@ from typing import Callable, Mapping, Sequence
 import numpy as np
 
 from .discretize import zoh
-from .model import DrivetrainModel, System, get_variant
+from .model import DrivetrainModel, System
 from .model.elements import njit as _njit, q11_lanes
 from .params import ParameterError, Params, split_plant, validate_value
-from .sensitivity import (Scenario, check_value as _check_linear, known_parameters as _known_linear,
+from .run import Run
+from .sensitivity import (check_value as _check_linear, known_parameters as _known_linear,
                           parameter_unit, simulate_sensitivity,
                           single_threaded_blas)
 
@@ -671,18 +672,19 @@ def _chunked(stack: np.ndarray, n_chunks: int) -> np.ndarray:
 # One batch of variants
 # ----------------------------------------------------------------------------------------------
 
-def simulate_batch(value_sets: Sequence[Mapping[str, float]] | Mapping[str, object], variant: str = 'paper',
-                   scenario: Scenario | None = None, modal: bool = True) -> dict[str, np.ndarray]:
-    """Run P parameter sets along the scenario, batched; SI.
+def simulate_batch(value_sets: Sequence[Mapping[str, float]] | Mapping[str, object], run: Run | None = None,
+                   modal: bool = True) -> dict[str, np.ndarray]:
+    """Run P parameter sets along ``run``, batched; SI.
 
     Parameters
     ----------
     value_sets : sequence of mappings, or mapping
         P full parameter dicts (see :func:`~truck_drivetrain.sensitivity.variant_values`),
         or one mapping of every parameter to a number or an array (P,) (as for
-        :func:`stacked_second_order_matrices`; values already validated).
-    variant : {'paper', 'series'}
-    scenario : Scenario, default the paper's
+        :class:`~truck_drivetrain.model.System`; values already validated).
+    run : Run, default the paper's (``Run()``)
+        Model variant (``run.model``), manoeuvre, duration, step and rate;
+        exact zero-order hold from the equilibrium (anything else is refused).
     modal : bool
         Run the modal form wherever it is well-conditioned (default). False:
         the dense map for every variant (the reference the modal form is
@@ -696,8 +698,8 @@ def simulate_batch(value_sets: Sequence[Mapping[str, float]] | Mapping[str, obje
         ``lam`` (P, 2n), ``V`` (P, 2n, 2n): eigenvalues (1/s) and eigenvectors of A;
         ``M`` (P, n, n) mass matrices, kg·m².
     """
-    get_variant(variant)
-    scenario = scenario or Scenario()
+    scenario = _run_for(run)
+    variant = scenario.model
     if isinstance(value_sets, Mapping):
         values = dict(value_sets)
     else:
@@ -712,22 +714,30 @@ def simulate_batch(value_sets: Sequence[Mapping[str, float]] | Mapping[str, obje
     return res
 
 
-def _torque_basis(scenario: Scenario):
-    # Scenario.torque_basis, kept for the paper pulse (sampling 40,960 steps costs ~3 ms a batch)
-    if scenario.profile is not None:
+def _run_for(run: Run | None) -> Run:
+    # the default run, and a refusal of what the batched loops do not compute (never ignored)
+    run = Run() if run is None else run
+    if not isinstance(run, Run):
+        raise ParameterError(f'run = {run!r}; expected a truck_drivetrain.run.Run')
+    return run.exact_from_equilibrium('a sweep')
+
+
+def _torque_basis(scenario: Run):
+    # Run.torque_basis, kept for the paper pulse (sampling 40,960 steps costs ~3 ms a batch)
+    if scenario.manoeuvre is not None:
         return scenario.torque_basis()
     return _paper_torque_basis(scenario.duration, scenario.step, scenario.rate)
 
 
 @functools.lru_cache(maxsize=4)
 def _paper_torque_basis(duration: float, step: float, rate: float):
-    G, G0 = Scenario(None, duration, step, rate).torque_basis()
+    G, G0 = Run(duration=duration, step=step, rate=rate).torque_basis()
     G.setflags(write=False)
     G0.setflags(write=False)
     return G, G0
 
 
-def _simulate(values: Mapping[str, object], variant: str, scenario: Scenario, modal: bool = True
+def _simulate(values: Mapping[str, object], variant: str, scenario: Run, modal: bool = True
               ) -> dict[str, np.ndarray]:
     # The batch: matrices, eigen-decomposition and modal maps stacked, then the loops.
     # 'records' (R, W) is records-major, as the loops write it: the modal lanes in whole
@@ -740,7 +750,6 @@ def _simulate(values: Mapping[str, object], variant: str, scenario: Scenario, mo
     G, G0 = _torque_basis(scenario)
     ss = System(variant, v)
     n = ss.n
-    n2 = 2 * n
     iw = n + ss.wheel                            # the wheel speed q11' in the state vector
     vt = dict(v, M_emin=np.broadcast_to(v['M_emin'], (P,)), M_emax=np.broadcast_to(v['M_emax'], (P,)))
     tc = np.ascontiguousarray(np.broadcast_to(np.asarray(scenario.torque_coefficients(vt), float).reshape(
@@ -813,11 +822,10 @@ def _check_plant(columns: Mapping[str, np.ndarray], base: Mapping[str, object], 
 
 
 def _simulate_plant(values: Mapping[str, object], linear: Mapping[str, object], variant: str,
-                    scenario: Scenario) -> dict[str, np.ndarray]:
+                    scenario: Run) -> dict[str, np.ndarray]:
     # The HIL plant, set by set: each contact state's exact steps (truck_drivetrain.plant); the
     # modes reported are those of the linear part with the play closed.
     from .plant import Plant
-    from .profiles import paper_pulse
     v, _ = _as_batch(linear)
     P = max([np.shape(c)[0] for c in values.values() if isinstance(c, np.ndarray) and c.ndim] or [1])
     R, h, spr = scenario.n_records, scenario.step, scenario.steps_per_record
@@ -830,7 +838,7 @@ def _simulate_plant(values: Mapping[str, object], linear: Mapping[str, object], 
         params = Params.from_mapping(one)
         model = DrivetrainModel(params, variant)
         plant = Plant(model, h)
-        profile = scenario.profile or paper_pulse(params.M_emin, params.M_emax)
+        profile = scenario.torque_input(params)
         m0 = float(profile(0.0))
         plant.reset(plant.equilibrium(m0, 0.0), m0)
         t_steps = np.arange(R * spr) * h
@@ -967,8 +975,7 @@ def check_columns(columns: Mapping[str, np.ndarray], base: Mapping[str, float]) 
 
 
 def run_batch(columns: Mapping[str, np.ndarray], base: Mapping[str, float] | None = None,
-              variant: str = 'paper', scenario: Scenario | None = None,
-              sensitivity: Sequence[str] = ()) -> dict[str, np.ndarray]:
+              run: Run | None = None, sensitivity: Sequence[str] = ()) -> dict[str, np.ndarray]:
     """Simulate and summarise one batch of variants (the unit of work of a Dask task).
 
     Parameters
@@ -977,8 +984,8 @@ def run_batch(columns: Mapping[str, np.ndarray], base: Mapping[str, float] | Non
         The swept parameters of each variant (SI).
     base : mapping, optional
         Every other parameter (default Table 1); ``Params.as_dict()`` form.
-    variant : {'paper', 'series'}
-    scenario : Scenario, default the paper's
+    run : Run, default the paper's (``Run()``)
+        Model variant, manoeuvre, duration, step and rate.
     sensitivity : sequence of str
         Parameters p for which to add ``max_abs_S_<p>`` (max_t |∂a/∂p|, in
         :func:`~truck_drivetrain.sensitivity.sensitivity_unit` of p) and
@@ -989,8 +996,8 @@ def run_batch(columns: Mapping[str, np.ndarray], base: Mapping[str, float] | Non
     dict name -> array (P,): the columns of :data:`OUTPUT_COLUMNS` and the
     sensitivity columns.
     """
-    get_variant(variant)
-    scenario = scenario or Scenario()
+    scenario = _run_for(run)
+    variant = scenario.model
     base_values = (Params.from_mapping(base) if base is not None else Params()).as_dict()
     cols = check_columns(columns, base_values)
     if not cols or not len(next(iter(cols.values()))):
@@ -1013,7 +1020,7 @@ def run_batch(columns: Mapping[str, np.ndarray], base: Mapping[str, float] | Non
         sets = [{**base_values, **{k: float(c[i]) for k, c in cols.items()}} for i in range(P)]
         for p in sensitivity:
             lanes = [(_with_parameter(s, p), p) for s in sets]
-            a_s, S = simulate_sensitivity(lanes, variant, scenario)
+            a_s, S = simulate_sensitivity(lanes, scenario)
             raw = np.max(np.abs(S), axis=1)
             pv = np.array([s[p] for s, _ in lanes])
             amax = np.max(np.abs(a_s), axis=1)
@@ -1077,8 +1084,8 @@ def local_cluster(n_workers: int):
                         silence_logs=logging.WARNING)
 
 
-def run_sweep(columns: Mapping[str, np.ndarray], *, params: Params | None = None, variant: str = 'paper',
-              scenario: Scenario | None = None, sensitivity: Sequence[str] = (), batch_size: int = 256,
+def run_sweep(columns: Mapping[str, np.ndarray], *, params: Params | None = None, run: Run | None = None,
+              sensitivity: Sequence[str] = (), batch_size: int = 256,
               client=None, threads: int = 1, progress: bool | TextProgress = False) -> dict[str, np.ndarray]:
     """Run every variant of ``columns`` (see :func:`design`) and return the result table.
 
@@ -1087,8 +1094,8 @@ def run_sweep(columns: Mapping[str, np.ndarray], *, params: Params | None = None
     columns : mapping name -> array (P,), SI
     params : Params
         The values of every parameter not swept (default Table 1).
-    variant : {'paper', 'series'}
-    scenario : Scenario, default the paper's
+    run : Run, default the paper's (``Run()``)
+        Model variant, manoeuvre, duration, step and rate.
     sensitivity : sequence of str
         Add max_t |∂a/∂p| columns for these parameters (see :func:`run_batch`).
     client : distributed.Client, optional
@@ -1107,7 +1114,7 @@ def run_sweep(columns: Mapping[str, np.ndarray], *, params: Params | None = None
     dict name -> array (P,): ``variant`` (row index), the swept parameters,
     then :func:`run_batch`'s columns, in the design's order.
     """
-    get_variant(variant)
+    run = _run_for(run)
     if not isinstance(batch_size, int) or batch_size < 1:
         raise ParameterError(f'batch size = {batch_size!r}; expected a whole number >= 1')
     for p in sensitivity:
@@ -1118,15 +1125,14 @@ def run_sweep(columns: Mapping[str, np.ndarray], *, params: Params | None = None
         raise ParameterError(f'threads = {threads!r}; expected a whole number >= 1')
     if not columns or not len(next(iter(columns.values()))):
         raise ParameterError('no variants to run')
-    scenario = scenario or Scenario()
     params = params or Params()
     base = params.as_dict()
     columns = check_columns(columns, base)     # bad input is refused before any batch starts
-    _check_plant(columns, base, variant)
+    _check_plant(columns, base, run.model)
     batches = _batches(columns, batch_size)
     P = sum(len(next(iter(b.values()))) for b in batches)
     bar = progress if isinstance(progress, TextProgress) else TextProgress(P, enabled=bool(progress))
-    kwargs = dict(base=base, variant=variant, scenario=scenario, sensitivity=tuple(sensitivity))
+    kwargs = dict(base=base, run=run, sensitivity=tuple(sensitivity))
     if client is None and threads == 1:
         results = []
         for b in batches:
