@@ -52,7 +52,7 @@ import numpy as np
 from .discretize import zoh
 from .model import System
 from .model.elements import njit as _njit, q11_dual_lanes
-from .params import PARAM_SPECS, SPEC_BY_NAME, ParameterError, Params, validate_value
+from .params import PARAM_SPECS, PLANT_KEYS, SPEC_BY_NAME, ParameterError, Params, split_plant, validate_value
 from .run import Run
 
 __all__ = ['SensitivityResult', 'Table2Row', 'TABLE2', 'TABLE2_COLUMNS', 'COMPLEX_STEP',
@@ -101,6 +101,7 @@ _SENS_UNITS = {
     'rad': 'm/(s²·rad)',
     'N/m': 'm²/(N·s²)',
     'm/s': '1/s',
+    's': 'm/s³',
 }
 
 
@@ -310,7 +311,15 @@ def _lane_arrays(lanes, variant, scenario: Run, G0: np.ndarray) -> tuple:
     of every matrix, coefficient and the equilibrium is the complex system's imaginary part.
     """
     h = scenario.step
-    keys = list(lanes[0][0])
+    for values, name in lanes:
+        _, plant = split_plant(values)
+        if plant:
+            raise ParameterError(
+                'sensitivity takes the linear model only, not the HIL plant (' + ', '.join(
+                    f'{k} = {v!r}' for k, v in plant.items()) + '): across contact changes of the backlash '
+                'the derivatives would need the dead zone\'s jump conditions, which are not implemented; '
+                'set the plant parameters to 0')
+    keys = [k for k in lanes[0][0] if k not in PLANT_KEYS]
     for values, name in lanes:
         if name is not None and name not in values:
             raise ParameterError(f"parameter '{name}' is not in the parameter set; "
@@ -375,6 +384,14 @@ def simulate_sensitivity(lanes: Sequence[tuple[Mapping[str, float], str | None]]
     scenario = _run_for(run, 'a sensitivity')
     variant = scenario.model
     lanes = list(lanes)
+    if any(split_plant(values)[1] for values, _ in lanes):
+        # the HIL plant: lane by lane through its exact steps (truck_drivetrain.plant), correct
+        # through the engine lag and delay; a contact change of the backlash is refused there
+        from .plant import plant_sensitivity
+        out = [plant_sensitivity(values, name or 'M_emin', variant, scenario) for values, name in lanes]
+        a = np.array([o[0] for o in out])
+        S = np.array([o[1] if name is not None else np.zeros_like(o[1]) for o, (_, name) in zip(out, lanes)])
+        return a, S
     if not lanes:
         raise ParameterError('no parameter sets to run; expected at least one')
     G, G0 = scenario.torque_basis()

@@ -20,7 +20,8 @@ import numpy as np
 
 from .integrators import Integrator, simulate_adaptive
 from .model import DrivetrainModel
-from .params import Params
+from .params import ParameterError, Params
+from .plant import Plant, uses_plant
 from .run import PAPER_DURATION, Run
 
 __all__ = ['SimulationResult', 'Block', 'simulate', 'iter_simulation', 'record', 'PAPER_DURATION']
@@ -35,6 +36,10 @@ class Block:
     states: np.ndarray
     torque: np.ndarray
     acceleration: np.ndarray
+    #: The HIL plant only (else None): the torque requested (N·m, the commands as received;
+    #: ``torque`` is then the torque delivered) and contact changes in each record period.
+    commands: np.ndarray | None = None
+    contact_changes: np.ndarray | None = None
 
 
 @dataclass
@@ -74,6 +79,16 @@ def _prepare(run: Run, params: Params | None, model: DrivetrainModel | None):
     # Everything that can refuse the run, before anything is run or written.
     run.offline()
     model = model or DrivetrainModel(params or Params(), run.model)
+    if model.params.sensors:   # refuses a sensor_delay off the record period
+        from .sensors import Sensors
+        Sensors(model.params, run.rate)
+    if uses_plant(model):
+        # the HIL plant (backlash, engine dynamics): exact per contact state, fixed step; the Plant
+        # refuses another integrator and an engine_delay that is not a whole number of steps
+        if run.adaptive:
+            raise ParameterError(f"adaptive stepping with the HIL plant ({' and '.join(model.nonlinear)}); "
+                                 "the plant runs 'exact' at a fixed step")
+        return model, Plant(model, run.step, run.integrator)
     integ = None if run.adaptive else Integrator(model, run.integrator, run.step)  # UnstableStepError
     return model, integ
 
@@ -90,6 +105,9 @@ def iter_simulation(run: Run, block_records: int = 10000, model: DrivetrainModel
 
 
 def _blocks(run: Run, model: DrivetrainModel, integ: Integrator | None, block_records: int):
+    if isinstance(integ, Plant):
+        yield from _plant_blocks(run, model, integ, block_records)
+        return
     x0 = _initial_state(model, run)
     profile = run.torque_input(model.params)
     n_rec = run.n_records
@@ -114,6 +132,27 @@ def _blocks(run: Run, model: DrivetrainModel, integ: Integrator | None, block_re
         yield _make_block(model, r0, states, torque, run.rate)
 
 
+def _plant_blocks(run: Run, model: DrivetrainModel, plant: Plant, block_records: int):
+    # the HIL plant (truck_drivetrain.plant): backlash, engine delay, lag and map
+    profile = run.torque_input(model.params)
+    m0 = run.start_torque(model.params)
+    z0 = np.zeros(plant.nz) if run.start_at_rest else plant.equilibrium(m0, run.initial_speed)
+    plant.reset(z0, m0)
+    spr, n_rec = run.steps_per_record, run.n_records
+    for r0 in range(0, n_rec, block_records):
+        count = min(block_records, n_rec - r0)
+        k0 = r0 * spr
+        t_steps = (k0 + np.arange(count * spr)) * run.step
+        cmd = profile(t_steps + run.step * 1e-6)
+        b = plant.run(cmd, spr)
+        r = np.arange(r0, r0 + count)
+        x = b.states[:, :2 * model.n]
+        # a from the model (as the node's Stepper computes it; the kernel's agrees to rounding)
+        yield Block(r / run.rate, np.round(r * (1e9 / run.rate)).astype(np.int64), x,
+                    b.torque_applied, model.acceleration(x, b.torque_applied), cmd[::spr].copy(),
+                    b.contact_changes)
+
+
 def simulate(run: Run | None = None, *, params: Params | None = None, **fields) -> SimulationResult:
     """Run ``run`` on the truck ``params`` (default Table 1) and return its whole record.
 
@@ -128,8 +167,10 @@ def simulate(run: Run | None = None, *, params: Params | None = None, **fields) 
     run = run or Run(**fields)
     model, integ = _prepare(run, params, None)
     blocks = list(_blocks(run, model, integ, 10000))
-    cat = {k: np.concatenate([getattr(b, k) for b in blocks])
-           for k in ('t', 'stamps_ns', 'states', 'torque', 'acceleration')}
+    keys = ['t', 'stamps_ns', 'states', 'torque', 'acceleration']
+    if blocks and blocks[0].commands is not None:
+        keys += ['commands', 'contact_changes']
+    cat = {k: np.concatenate([getattr(b, k) for b in blocks]) for k in keys}
     return SimulationResult(**cat, model=model, run=run)
 
 
@@ -157,6 +198,68 @@ class _Progress:
             self.stream.write('\n')
 
 
+class PlantTopics:
+    """The HIL plant's recorded topics beside the state topics (written only when the plant is on).
+
+    - ``engine/torque``: the torque requested at each record instant, as the
+      commands were received (``engine/torque_applied`` is the delivered one),
+      when the engine has dynamics;
+    - ``drivetrain/backlash`` (sensor_msgs/JointState), with backlash: joint
+      ``half_shafts`` (position θ = q_wheel − q_gear10 in rad, velocity θ' in
+      rad/s, effort the half-shaft torque −2c_u·D(θ) in N·m, drive positive)
+      and joint ``play_open`` (position 1.0 while |θ| <= α, else 0.0);
+    - ``sensors/speeds`` (JointState, joints ``wheel`` and ``flywheel``) and
+      ``sensors/acceleration`` (AccelStamped), with ``sensors`` true,
+      stamped with the measurement time (truck_drivetrain.sensors).
+    """
+
+    def __init__(self, model: DrivetrainModel, params: Params, rate: float):
+        from .sensors import Sensors
+        self.model = model
+        self.sensors = Sensors(params, rate) if params.sensors else None
+        self.engine = model.engine_dynamics.active
+
+    def write(self, rec, b: Block) -> None:
+        from geometry_msgs.msg import AccelStamped
+        from sensor_msgs.msg import JointState
+        from std_msgs.msg import Float64
+        m = self.model
+        if self.engine and b.commands is not None:
+            rec.write_rows('engine/torque', Float64(), b.stamps_ns, {'data': b.commands})
+        if m.dead_zone is not None:
+            el, a = m.dead_zone
+            theta = b.states[:, :m.n] @ a
+            zero = np.zeros_like(theta)
+            opened = (np.abs(theta) <= el.alpha).astype(float)
+            js = JointState(name=['half_shafts', 'play_open'], position=[0.0, 0.0], velocity=[0.0, 0.0],
+                            effort=[0.0, 0.0])
+            js.header.frame_id = 'base_link'
+            rec.write_rows('drivetrain/backlash', js, b.stamps_ns, {
+                'position': np.stack([theta, opened], axis=1),
+                'velocity': np.stack([b.states[:, m.n:2 * m.n] @ a, zero], axis=1),
+                'effort': np.stack([m.shaft_torques(b.states)[el.name], zero], axis=1)})
+        if self.sensors is not None:
+            w, f = m.wheel, m.flywheel
+            meas = self.sensors.measure(b.stamps_ns, b.states[:, w], b.states[:, f], b.states[:, m.n + w],
+                                        b.states[:, m.n + f], b.acceleration)
+            if len(meas):
+                write_sensors(rec, meas)
+
+
+def write_sensors(rec, meas) -> None:
+    """Record :class:`~truck_drivetrain.sensors.Measurements` on sensors/speeds and sensors/acceleration."""
+    from geometry_msgs.msg import AccelStamped
+    from sensor_msgs.msg import JointState
+    js = JointState(name=['wheel', 'flywheel'], position=[0.0, 0.0], velocity=[0.0, 0.0])
+    js.header.frame_id = 'base_link'
+    rec.write_rows('sensors/speeds', js, meas.stamps_ns, {
+        'position': np.stack([meas.wheel_angle, meas.engine_angle], axis=1),
+        'velocity': np.stack([meas.wheel_speed, meas.engine_speed], axis=1)})
+    acc = AccelStamped()
+    acc.header.frame_id = 'base_link'
+    rec.write_rows('sensors/acceleration', acc, meas.stamps_ns, {'accel.linear.x': meas.acceleration})
+
+
 def record(run: Run, path, *, params: Params | None = None,
            progress: bool | Callable[[float], None] = True,
            metadata: dict[str, str] | None = None) -> dict:
@@ -172,14 +275,21 @@ def record(run: Run, path, *, params: Params | None = None,
     model, integ = _prepare(run, params, None)   # refuse before the file exists
     meta = {'model': model.variant, 'integrator': run.integrator, 'step': repr(run.step),
             'rate': repr(run.rate), 'source': 'truck-drivetrain simulate'}
+    if model.params.plant_changes:   # the HIL plant's settings (absent with the defaults)
+        import json
+        meta['plant'] = json.dumps({k: list(v) if isinstance(v, tuple) else v
+                                    for k, v in model.params.plant_changes.items()})
     meta.update(metadata or {})
     bar = _Progress(run.duration) if progress is True else None
+    extra = PlantTopics(model, model.params, run.rate) if model.params.plant_changes else None
     t0 = time.perf_counter()
     n = 0
     with Recorder(path, model.joints, metadata=meta) as rec:
         for b in _blocks(run, model, integ, 10000):
             rec.write_states(b.stamps_ns, b.states[:, :model.n], b.states[:, model.n:],
                              b.acceleration, b.torque)
+            if extra is not None:
+                extra.write(rec, b)
             n += len(b.t)
             if bar:
                 bar.update(n / run.rate)
