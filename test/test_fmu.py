@@ -29,6 +29,8 @@ from truck_drivetrain.simulation import simulate  # noqa: E402
 TIP_IN_AT = 1.0       # s: the series tip-in, 150 -> 825 N·m
 TIP_IN_DURATION = 6.0  # s
 C_S_CHANGED = 20000.0  # N·m/rad, a stiffer clutch through start_values
+#: The HIL plant through start_values: 0.01 rad of play, a 0.1 s engine lag and 0.02 s delay
+PLANT = {'backlash': 0.01, 'engine_lag': 0.1, 'engine_delay': 0.02}
 RETUNE_AT = 650        # record (6.5 s, during the pulse) from which the retuned c_s acts
 
 # The FMU runs of the tests, in a child process. Inputs are fmpy signals
@@ -123,6 +125,8 @@ def runs(fmus):
          'torque': ref_torque.tolist()},
         {'name': 'retune', 'fmu': paper, 'exact_loop': True, 'interval': 0.01,
          'torque': ref_torque.tolist(), 'retune': [RETUNE_AT, 'c_s', C_S_CHANGED]},
+        {'name': 'plant', 'fmu': series, 'stop': TIP_IN_DURATION, 'interval': 0.01,
+         'input': [*tip_in, 'M_e'], 'start_values': PLANT},
         {'name': 'bad_model', 'fmu': paper, 'stop': 0.1, 'interval': 0.01,
          'start_values': {'model': 'bogus'}},
         {'name': 'bad_step', 'fmu': paper, 'stop': 0.1, 'interval': 0.0015},
@@ -169,6 +173,19 @@ def test_paper_scenario_through_fmpy_matches_simulate_sample_for_sample(runs):
     m = ref.model
     _assert_matches(runs[('paper', 'wheel_speed')], ref.velocities[:, m.wheel], 'wheel_speed')
     _assert_matches(runs[('paper', 'engine_speed')], ref.velocities[:, m.flywheel], 'engine_speed')
+
+
+def test_the_hil_plant_through_fmpy_matches_simulate_with_the_plant(runs):
+    _no_error(runs, 'plant')
+    p = Params().replace(**PLANT)
+    ref = simulate(model='series', duration=TIP_IN_DURATION, params=p,
+                   manoeuvre=paper_pulse(p.M_emin, p.M_emax, t_on=TIP_IN_AT, t_off=1e6))
+    _assert_matches(runs[('plant', 'a')], ref.acceleration, 'plant a')
+    _assert_matches(runs[('plant', 'M_e_applied')], ref.torque, 'plant delivered torque')
+    _assert_matches(runs[('plant', 'wheel_speed')], ref.velocities[:, ref.model.wheel], 'plant wheel_speed')
+    # the lag and the delay are on: the delivered torque rises late and slowly after the tip-in
+    k = int(round((TIP_IN_AT + 0.02 + 0.1) * 100))
+    assert ref.torque[k] == pytest.approx(p.M_emin + (p.M_emax - p.M_emin) * (1 - np.exp(-1)), rel=1e-3)
 
 
 def test_series_tip_in_through_fmpy_matches_simulate(runs):

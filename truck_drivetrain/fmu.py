@@ -40,7 +40,8 @@ from . import __version__
 from .errors import TruckDrivetrainError
 from .integrators import METHODS, Integrator
 from .model import VARIANTS, DrivetrainModel
-from .params import PARAM_SPECS, ParameterError, Params
+from .params import PARAM_SPECS, PLANT_SPECS, ParameterError, Params
+from .plant import Plant, uses_plant
 
 __all__ = ['TruckDrivetrain', 'FmuError', 'build_fmu', 'fmi_unit', 'hold_namespace', 'MODEL_IDENTIFIER',
            'INPUTS', 'OUTPUTS', 'RUN_PARAMETERS', 'CONFIG_FILE']
@@ -123,9 +124,15 @@ def _param_range(kind: str) -> tuple[float | None, float | None]:
     return None, None
 
 
+#: The HIL plant's parameters the FMU carries: the driveline's and the engine's (the engine map's
+#: lists have no FMI 2.0 scalar; the sensors belong to the node's topics, not to the FMU's outputs).
+PLANT_PARAMETERS = ('backlash', 'engine_lag', 'engine_delay')
+
+
 def _model_param_specs():
-    """The PARAM_SPECS an FMI scalar can carry (numbers and flags; lists have no FMI 2.0 scalar)."""
-    return [s for s in PARAM_SPECS if isinstance(s.default, (bool, int, float))]
+    """The parameters an FMI scalar can carry: PARAM_SPECS, and the plant's PLANT_PARAMETERS."""
+    return ([s for s in PARAM_SPECS if isinstance(s.default, (bool, int, float))]
+            + [s for s in PLANT_SPECS if s.name in PLANT_PARAMETERS])
 
 
 # -- the slave ---------------------------------------------------------------------------------
@@ -172,7 +179,7 @@ class TruckDrivetrain(Fmi2Slave):
         self._initialized = False
         self._dirty = True           # a model parameter changed since the model was built
         self._model: DrivetrainModel | None = None
-        self._integrator: Integrator | None = None
+        self._integrator: Integrator | Plant | None = None
         self._x: np.ndarray | None = None
         self._k = 0                  # internal steps since the start time
         self._t0 = 0.0
@@ -244,7 +251,9 @@ class TruckDrivetrain(Fmi2Slave):
         try:
             params = self._params()
             model = DrivetrainModel(params, v['model'])
-            integ = Integrator(model, v['integrator'], h)   # refuses an unstable explicit step
+            # the HIL plant (backlash, engine lag and delay) steps as simulate steps it; else the
+            # Integrator, which refuses an unstable explicit step
+            integ = Plant(model, h, v['integrator']) if uses_plant(model) else Integrator(model, v['integrator'], h)
         except ValueError as exc:        # ParameterError, UnstableStepError
             raise FmuError(str(exc)) from None
         if not np.all(np.isfinite(model.A)):
@@ -269,8 +278,13 @@ class TruckDrivetrain(Fmi2Slave):
             raise FmuError(f'input M_e = {m_e!r} N·m; expected a finite torque')
         return m_e
 
+    def _applied(self, m_e: float) -> float:
+        """The torque on the flywheel over the next step, N·m: the plant's delivered one, else M_e."""
+        integ = self._integrator
+        return integ.delivered(m_e) if isinstance(integ, Plant) else m_e
+
     def _update_outputs(self, m_e: float):
-        model, x = self._model, self._x
+        model, x = self._model, self._x[:2 * self._model.n]
         self._outputs['a'] = float(model.acceleration(x, m_e))
         self._outputs['wheel_angle'] = float(x[model.wheel])
         self._outputs['wheel_speed'] = float(x[model.n + model.wheel])
@@ -287,12 +301,17 @@ class TruckDrivetrain(Fmi2Slave):
         self._build()
         m_e = self._torque()
         try:
-            self._x = self._model.equilibrium(m_e, self._values['initial_speed'])
+            if isinstance(self._integrator, Plant):
+                # the play closed on the side M_e pushes, the delay line full of it (as simulate starts)
+                self._x = self._integrator.equilibrium(m_e, self._values['initial_speed'])
+                self._integrator.reset(self._x, m_e)
+            else:
+                self._x = self._model.equilibrium(m_e, self._values['initial_speed'])
         except ValueError as exc:
             raise FmuError(str(exc)) from None
         self._k = 0
         self._initialized = True
-        self._update_outputs(m_e)
+        self._update_outputs(self._applied(m_e))
 
     def do_step(self, current_time: float, step_size: float) -> bool:
         """Advance ``step_size`` s from ``current_time`` (s) with the inputs held.
@@ -315,19 +334,34 @@ class TruckDrivetrain(Fmi2Slave):
                 f'{h:g} s ({step_size / h:.6g} steps); expected a multiple of {h:g} s such as '
                 f'{h * max(1, round(step_size / h)):g} s, or rebuild the FMU with a --step that divides it')
         if self._dirty:
+            old = self._integrator
             self._build()   # a tunable parameter changed: the state carries over
+            new = self._integrator
+            if isinstance(old, Plant) != isinstance(new, Plant) or isinstance(old, Plant) and (
+                    (old.nz, old.delay_steps, old.has_dz) != (new.nz, new.delay_steps, new.has_dz)):
+                raise FmuError('a parameter change that turns a part of the HIL plant on or off, or '
+                               'changes engine_delay (backlash, engine_lag or engine_delay from or to 0) '
+                               'cannot carry the state over; set it before initialisation')
+            if isinstance(old, Plant):   # the delay line and the contact state carry over too
+                plant = self._integrator
+                plant.reset(old.z, 0.0)
+                plant.buf_cmd, plant.buf_thr, plant.head = old.buf_cmd, old.buf_thr, old.head
         m_e = self._torque()
         integ = self._integrator
-        # The compiled loop of `simulate`: one record of n steps with the torque held.
-        for _ in integ.run(self._x, np.full(n, m_e), n, block_records=1):
-            pass
-        x = integ.final_state
+        if isinstance(integ, Plant):
+            integ.run(np.full(n, m_e), n)      # the plant's compiled loop, as simulate runs it
+            x = integ.z.copy()
+        else:
+            # The compiled loop of `simulate`: one record of n steps with the torque held.
+            for _ in integ.run(self._x, np.full(n, m_e), n, block_records=1):
+                pass
+            x = integ.final_state
         if not np.all(np.isfinite(x)):
             raise FmuError(f'the state became non-finite at t = {t_now + n * h:.6g} s '
                            f'(M_e = {m_e!r} N·m); the FMU stops rather than return it')
         self._x = x
         self._k += n
-        self._update_outputs(m_e)
+        self._update_outputs(self._applied(m_e))
         return True
 
 
