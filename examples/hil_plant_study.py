@@ -81,14 +81,21 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--k-d', type=float, default=100.0)
     ap.add_argument('--rate-limit', type=float, default=1000.0)
+    ap.add_argument('--play-band', type=float, default=40.0,
+                    help='N·m either side of --play-torque crossed at --play-rate (default 40)')
+    ap.add_argument('--play-rate', type=float, default=150.0, help='N·m/s inside the band (default 150)')
+    ap.add_argument('--play-torque', type=float, default=10.0,
+                    help='N·m at which the driveline carries no load (default 10: the rolling resistance)')
     args = ap.parse_args(argv)
     from truck_drivetrain.model import DrivetrainModel
     i = speed_ratio(DrivetrainModel(Params(), 'series'))
-    law = lambda k_d: ComfortControlLaw(i, k_d=k_d, rate_limit=args.rate_limit, torque_min=-300.0,  # noqa: E731
-                                        torque_max=900.0)
+    def law(k_d, band=0.0):
+        return ComfortControlLaw(i, k_d=k_d, rate_limit=args.rate_limit, torque_min=-300.0, torque_max=900.0,
+                                 play_band=band, play_rate=args.play_rate, play_torque=args.play_torque)
     ref = run(None)
     print(f'{"open loop":>28}: {summary(ref, None)}')
     for name, r in ((f'rate limit {args.rate_limit:g} N·m/s', run(law(0.0))),
+                    (f'+ play band ±{args.play_band:g} N·m', run(law(0.0, args.play_band))),
                     (f'+ damper k_d {args.k_d:g} (sensors)', run(law(args.k_d))),
                     (f'+ damper k_d {args.k_d:g} (true)', run(law(args.k_d), true_speeds=True))):
         print(f'{name:>28}: {summary(r, ref)}')

@@ -155,6 +155,16 @@ class ComfortControlLaw:
         Rate limit R of the shaped request, N·m/s (0: none).
     torque_min, torque_max : float
         Clamp of the commanded torque, N·m.
+    play_band : float
+        Half-width of the torque band around ``play_torque`` in which the
+        driveline's play opens and closes, N·m (0: no band). Inside it the
+        shaped request moves at ``play_rate``: the play is traversed slowly,
+        so its sides meet gently, before the torque builds at ``rate_limit``.
+    play_rate : float
+        Rate limit inside the play band, N·m/s (> 0).
+    play_torque : float
+        Centre of the band, N·m: the engine torque at which the driveline
+        carries no load (0; a little above with the rolling resistance).
 
     Examples
     --------
@@ -170,6 +180,9 @@ class ComfortControlLaw:
     rate_limit: float = 1000.0
     torque_min: float = 0.0
     torque_max: float = 825.0
+    play_band: float = 0.0
+    play_rate: float = 100.0
+    play_torque: float = 0.0
 
     def __post_init__(self):
         self.ratio = _number('ratio', self.ratio, '(-)')
@@ -179,6 +192,11 @@ class ComfortControlLaw:
         self.rate_limit = _number('rate_limit', self.rate_limit, 'N·m/s', 0.0)
         self.torque_min = _number('torque_min', self.torque_min, 'N·m')
         self.torque_max = _number('torque_max', self.torque_max, 'N·m')
+        self.play_band = _number('play_band', self.play_band, 'N·m', 0.0)
+        self.play_rate = _number('play_rate', self.play_rate, 'N·m/s', 0.0)
+        if self.play_rate <= 0:
+            raise ControllerError(f'play_rate = {self.play_rate!r} N·m/s; expected a rate > 0')
+        self.play_torque = _number('play_torque', self.play_torque, 'N·m')
         if not self.torque_min < self.torque_max:
             raise ControllerError(f'torque limits [{self.torque_min}, {self.torque_max}] N·m; '
                                   'expected torque_min < torque_max')
@@ -218,6 +236,8 @@ class ComfortControlLaw:
             step = target - self.reference
             if self.rate_limit > 0:
                 step = min(max(step, -self.rate_limit * dt), self.rate_limit * dt)
+            if self.play_band > 0:
+                step = self._through_the_play(step, dt)
             self.reference += step
         self._t = float(t)
         raw = self.reference - self.k_d * (omega_1 - self.ratio * omega_11)
@@ -225,6 +245,34 @@ class ComfortControlLaw:
         self.saturated = cmd != raw
         self.command = cmd
         return cmd
+
+    def _through_the_play(self, step: float, dt: float) -> float:
+        """The reference's move over dt when its path [ref, ref + step] meets the play band.
+
+        Outside the band the move keeps its rate; the part of the period spent
+        inside the band moves at ``play_rate`` only (time, not distance, is
+        shared), so a tip-in or tip-out crosses the band in 2·play_band/play_rate.
+        """
+        lo, hi = self.play_torque - self.play_band, self.play_torque + self.play_band
+        ref = self.reference
+        if step == 0 or (step > 0 and (ref >= hi or ref + step <= lo)) or (
+                step < 0 and (ref <= lo or ref + step >= hi)):
+            return step
+        fast = abs(step) / dt                     # the rate outside the band, N·m/s
+        sign = 1.0 if step > 0 else -1.0
+        entry, exit_ = (lo, hi) if step > 0 else (hi, lo)
+        pos, left = ref, dt
+        if (entry - pos) * sign > 0:              # reach the band at the fast rate
+            t_in = abs(entry - pos) / fast
+            pos, left = entry, left - t_in
+        slow = min(self.play_rate, fast)
+        room = abs(exit_ - pos)
+        if slow * left <= room:                   # the period ends inside the band
+            return pos + sign * slow * left - ref
+        left -= room / slow
+        pos = exit_ + sign * fast * left           # leave it at the fast rate again
+        end = ref + step
+        return (min(pos, end) if step > 0 else max(pos, end)) - ref
 
     def run(self, t, M_d, omega_1, omega_11) -> np.ndarray:
         """:meth:`update` over equal-length arrays (to replay a recording), N·m."""

@@ -67,6 +67,13 @@ class ComfortControllerNode(Node):
         rate_limit = d('rate_limit', 1000.0, 'rate limit of the shaped driver request; 0: none',
                        'N·m/s', low=0.0)
         self.enabled = d('enabled', True, 'false: pass the driver request through (open loop)')
+        play_band = d('play_band', 0.0, 'half-width of the torque band around play_torque where the '
+                      "driveline's play opens and closes, crossed at play_rate; 0: none", 'N·m',
+                      low=0.0, read_only=True)
+        play_rate = d('play_rate', 100.0, 'rate limit inside the play band', 'N·m/s', low=1e-9,
+                      read_only=True)
+        play_torque = d('play_torque', 0.0, 'engine torque at which the driveline carries no load '
+                        '(the centre of the play band)', 'N·m', read_only=True)
         ratio = d('ratio', 121.5, 'rigid-driveline speed ratio ω_flywheel/ω_wheel (series: '
                   'i1·i2·i3·i4)', '-', low=1e-9, read_only=True)
         t_min = d('torque_min', 0.0, 'lowest torque command', 'N·m', read_only=True)
@@ -79,7 +86,8 @@ class ComfortControllerNode(Node):
                              read_only=True)
         try:
             self.law = ComfortControlLaw(ratio=ratio, k_d=k_d, rate_limit=rate_limit,
-                                         torque_min=t_min, torque_max=t_max)
+                                         torque_min=t_min, torque_max=t_max, play_band=play_band,
+                                         play_rate=play_rate, play_torque=play_torque)
         except ControllerError as exc:
             raise NodeInputError(str(exc)) from None
         self.add_pre_set_parameters_callback(lambda ps: coerce_integers(self, ps))
@@ -106,6 +114,9 @@ class ComfortControllerNode(Node):
         self._warned = set()
         self.get_logger().info(
             f'k_d = {k_d:g} N·m·s/rad, rate limit {rate_limit:g} N·m/s, ratio {ratio:g}, '
+            + (f'play band ±{play_band:g} N·m about {play_torque:g} N·m at {play_rate:g} N·m/s, '
+               if play_band > 0 else '') +
+            f'
             f'torque [{t_min:g}, {t_max:g}] N·m; {self.pub.topic_name} from driver/torque and '
             'drivetrain/joint_states' + ('' if self.enabled else ' (disabled: pass-through)'))
 
