@@ -40,7 +40,7 @@ from . import __version__
 from .errors import TruckDrivetrainError
 from .integrators import METHODS, Integrator
 from .model import VARIANTS, DrivetrainModel
-from .params import PARAM_SPECS, PLANT_SPECS, ParameterError, Params
+from .params import PARAM_SPECS, PLANT_SPECS, Params
 from .plant import Plant, uses_plant
 
 __all__ = ['TruckDrivetrain', 'FmuError', 'build_fmu', 'fmi_unit', 'hold_namespace', 'MODEL_IDENTIFIER',

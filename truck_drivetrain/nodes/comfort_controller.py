@@ -116,7 +116,6 @@ class ComfortControllerNode(Node):
             f'k_d = {k_d:g} N·m·s/rad, rate limit {rate_limit:g} N·m/s, ratio {ratio:g}, '
             + (f'play band ±{play_band:g} N·m about {play_torque:g} N·m at {play_rate:g} N·m/s, '
                if play_band > 0 else '') +
-            f'
             f'torque [{t_min:g}, {t_max:g}] N·m; {self.pub.topic_name} from driver/torque and '
             'drivetrain/joint_states' + ('' if self.enabled else ' (disabled: pass-through)'))
 
