@@ -32,7 +32,6 @@ Units: rad, rad/s, N·m, m/s², s.
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np

@@ -220,7 +220,6 @@ class PlantTopics:
         self.engine = model.engine_dynamics.active
 
     def write(self, rec, b: Block) -> None:
-        from geometry_msgs.msg import AccelStamped
         from sensor_msgs.msg import JointState
         from std_msgs.msg import Float64
         m = self.model
