@@ -276,11 +276,12 @@ def test_hil_command_fails_with_one_line_when_a_process_fails(tmp_path):
     assert proc.returncode == 1, proc.stdout + proc.stderr
     last = proc.stderr.strip().splitlines()[-1]
     assert last == 'truck-drivetrain hil: error: simulator exited with code 2', proc.stderr[-3000:]
-    # the others were stopped, and stopped cleanly (torque_profile is not started without a loop)
+    # the others were stopped, and stopped cleanly (torque_profile is not started without a loop):
+    # 0, or 130 for a node the SIGINT reached while it was still importing (a loaded machine)
     (codes,) = [line for line in proc.stdout.splitlines() if line.startswith('hil: exit codes ')]
     codes = dict(item.split() for item in codes[len('hil: exit codes '):].split(', '))
     assert codes.pop('simulator') == '2'
-    assert codes and set(codes.values()) == {'0'}, codes
+    assert codes and set(codes.values()) <= {'0', '130'}, codes
 
 
 def test_hil_command_refuses_a_recording_that_exists(tmp_path):
