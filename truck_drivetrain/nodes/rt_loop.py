@@ -388,16 +388,18 @@ class RtLoop:
         if timed_out:
             self.emit('warn', f'no command for {self.gate.command_timeout:g} s (simulation time): engine '
                       f'torque back to M_emin = {self.gate.M_emin:g} N·m until the next command')
-        a = st.acceleration(M_e)
+        u = self.gate.throttle            # read by an engine map (the HIL plant)
+        M_d = st.torque_applied(M_e, u)   # delivered (the HIL plant's engine); M_e for the ideal one
+        a = st.acceleration(M_e)          # as the node's other loops (SimulatorNode._tick)
         x = st.x
-        self.publish(t, x, a, M_e)
+        self.publish(t, x, a, M_d)
         self.published_stamp = t
         self.published += 3
-        self.applied = M_e
+        self.applied = M_d
         switches = _preemptions()
-        self.ring.put(STATE, t, late, woke, x, (a, M_e), self._work_ns, switches - self._switches)
+        self.ring.put(STATE, t, late, woke, x, (a, M_d), self._work_ns, switches - self._switches)
         self._switches = switches
-        st.advance(M_e)
+        st.advance(M_e, u)
 
     def _wait(self, deadline_ns: int) -> int | None:
         """Wait for tick k's deadline; returns the wake time (ns), None if paused meanwhile.

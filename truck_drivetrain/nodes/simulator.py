@@ -71,13 +71,14 @@ from std_srvs.srv import SetBool, Trigger
 from ..command_input import THROTTLE, TORQUE, CommandGate, validate_torque_limits
 from ..integrators import UnstableStepError
 from ..packets import Packet, joint_state_packet
-from ..params import PARAM_SPECS, SPEC_BY_NAME, ParameterError, Params, validate_value
+from ..params import PARAM_SPECS, PLANT_KEYS, SPEC_BY_NAME, ParameterError, Params, validate_value
 from ..ratelimit import RateLimitedLog
 from ..realtime import DEFAULT_RT_PRIORITY, DEFAULT_SPIN_NS, set_timer_slack
 from ..record_queue import RecordQueue
 from ..stepper import NodeConfig, Stepper
 from . import rclpy_adapter
 from ._main import run_node
+from ._plant_io import PlantOutputs, declare_plant_parameters, plant_values
 from .rt_loop import RtLoopHost, loop_arrangement
 
 __all__ = ['NODE_NAME', 'SimulatorNode', 'main', 'RUN_PARAMETERS']
@@ -358,10 +359,11 @@ class SimulatorNode(Node):
             elif name == 'torque_limits' and p.type_ == Parameter.Type.INTEGER_ARRAY:
                 overrides[name] = Parameter(name, Parameter.Type.DOUBLE_ARRAY, [float(v) for v in p.value])
         for name, p in overrides.items():
-            if name in SPEC_BY_NAME:
+            if name in SPEC_BY_NAME and name not in PLANT_KEYS:
                 validate_value(name, p.value)   # our reason, before rclpy's range check
         for spec in PARAM_SPECS:
             self._declare(spec.name, float(spec.default), _model_descriptor(spec))
+        declare_plant_parameters(self, overrides)   # the HIL plant's (lists, integers, bools too)
         M_emin = self.get_parameter('M_emin').value
         M_emax = self.get_parameter('M_emax').value
         for name, (default, *rest) in RUN_PARAMETERS.items():
@@ -405,6 +407,7 @@ class SimulatorNode(Node):
 
     def _read_parameters(self) -> tuple[Params, NodeConfig]:
         values = {s.name: self.get_parameter(s.name).value for s in PARAM_SPECS}
+        values.update(plant_values(self))
         params = Params.from_mapping(values, source='parameters')
         config = NodeConfig.from_parameters({n: self.get_parameter(n).value for n in (
             'model', 'integrator', 'step', 'publish_rate', 'duration', 'initial_torque', 'initial_speed',
@@ -499,6 +502,9 @@ class SimulatorNode(Node):
         self.pub_accel = pub(AccelStamped, 'vehicle/acceleration', state_qos(), True)
         self.pub_torque = pub(Float64, 'engine/torque_applied', state_qos(), True)
         self.qos = self.pub_accel.qos_profile   # as offered, overrides applied
+        # the HIL plant's drivetrain/backlash and sensors/* (truck_drivetrain.nodes._plant_io)
+        self._plant_out = PlantOutputs(self, self.stepper, None, FRAME_ID,
+                                       lambda t, name, _q: pub(t, name, state_qos(), True))
         # /clock: depth 1 (only the latest time matters). Reliable, so that reliable
         # subscribers match too; rclpy's TimeSource and rclcpp's ClockQoS subscribe
         # best effort, which costs a reliable writer nothing extra (measured).
@@ -739,6 +745,8 @@ class SimulatorNode(Node):
             self._live_accel.log(ab, t_ns)
         self._published_stamp = t_ns
         self.messages_published += 2
+        if self._plant_out.active:
+            self._plant_out.publish(t_ns, x, a, self.records)
 
     def _live_states(self, stamps, q, qd, acc, tq) -> None:
         """realtime: the rows the loop published, as the same bytes, to the Foxglove clients."""
@@ -793,6 +801,10 @@ class SimulatorNode(Node):
         """Hand stepping, commands and publishing to the real-time loop (nodes/rt_loop.py)."""
         arrangement = self._rt.arrangement
         st, gate = self.stepper, self.gate
+        if self._plant_out.active:
+            self.get_logger().warning(
+                'realtime: the loop (nodes/rt_loop.py) does not publish or record the HIL plant\'s '
+                'drivetrain/backlash and sensors/* yet; use clock_mode fast or lockstep for them')
         state_pubs = {'joint_states': self.pub_joints, 'acceleration': self.pub_accel,
                       'torque_applied': self.pub_torque}
         # The names and QoS as this node resolved them (namespace, remaps, QoS overrides).
@@ -942,10 +954,12 @@ class SimulatorNode(Node):
         M_e = self._command_at(t)
         a = st.acceleration(M_e)
         self._publish_observation(t, st.x, a)
-        self._publish_applied(M_e)
+        u = self.gate.throttle         # read by an engine map (the HIL plant)
+        M_d = st.torque_applied(M_e, u)   # delivered (the HIL plant's engine); M_e for the ideal one
+        self._publish_applied(M_d)
         if self.records is not None:
-            self.records.put_state(t, st.x, a, M_e)
-        st.advance(M_e)
+            self.records.put_state(t, st.x, a, M_d)
+        st.advance(M_e, u)
 
     def _handle(self, kind, payload, done) -> bool:
         """Apply one request between ticks; True if it asks for a tick (lockstep/paused step)."""
@@ -1085,10 +1099,12 @@ class SimulatorNode(Node):
         t = st.stamp_ns
         M_e = self._command_at(t)
         a = st.acceleration(M_e)
-        self._publish_applied(M_e)
+        u = self.gate.throttle         # read by an engine map (the HIL plant)
+        M_d = st.torque_applied(M_e, u)   # delivered (the HIL plant's engine); M_e for the ideal one
+        self._publish_applied(M_d)
         if self.records is not None:
-            self.records.put_state(t, st.x, a, M_e)
-        st.advance(M_e)
+            self.records.put_state(t, st.x, a, M_d)
+        st.advance(M_e, u)
 
     # ------------------------------------------------------------------ diagnostics
     def _diagnostics(self) -> None:

@@ -32,7 +32,7 @@ import threading
 import time
 import weakref
 from pathlib import Path
-from typing import Mapping, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
@@ -481,6 +481,72 @@ class Recorder:
         data = bytearray(template)
         struct.pack_into('<d', data, layout.leaves['data'].offset, float(value))
         self._add(full, type_name, stamp, bytes(data), None)
+
+    def write_rows(self, topic: str, template_msg, stamps_ns, values: Mapping[str, Any]) -> None:
+        """Record N messages of one fixed-size type in bulk (the HIL plant's topics).
+
+        ``template_msg`` (an rclpy message; its sequences fix the size) is
+        copied N times with, per row, header.stamp (if the type has one), log
+        and publish time from ``stamps_ns`` (N,) and each leaf of ``values``
+        (field path -> array (N,) or (N, k) of float64, e.g. 'position',
+        'accel.linear.x') set. Through the state rows' bulk path where it is available.
+        """
+        stamps = self._stamps(stamps_ns)
+        n = len(stamps)
+        full = self._resolve_topic(topic)
+        key = (full, tuple(values))
+        bulk_rows = self.__dict__.setdefault('_plant_rows', {})
+        cached = bulk_rows.get(key)
+        if cached is None:
+            type_name, data, layout = _template(template_msg)
+            with self._lock:
+                cid = self._channel(full, type_name)
+            head = _MSG_HEAD.pack(_OP_MESSAGE, 22 + len(data), cid, 0, 0, 0)
+            lv = layout.leaves
+            body = _MSG_HEAD.size
+            names, formats, offsets = ['time'], [('<u8', (2,))], [15]   # log_time, publish_time
+            if 'header.stamp.sec' in lv:
+                names += ['sec', 'nsec']
+                formats += ['<i4', '<u4']
+                offsets += [body + lv['header.stamp.sec'].offset, body + lv['header.stamp.nanosec'].offset]
+            for name, v in values.items():
+                if name not in lv:
+                    raise RecordingError(f"{type_name} has no field '{name}'")
+                shape = np.shape(v)[1:]
+                names.append(name)
+                formats.append(('<f8', shape) if shape else '<f8')
+                offsets.append(body + lv[name].offset)
+            dtype = np.dtype({'names': names, 'formats': formats, 'offsets': offsets,
+                              'itemsize': len(head) + len(data)})
+            cached = bulk_rows[key] = (cid, dtype, np.frombuffer(head + data, np.uint8), len(data))
+        cid, dtype, template, length = cached
+        rows = np.empty(n, dtype=dtype)
+        raw = rows.view(np.uint8).reshape(n, -1)
+        raw[:] = template
+        rows['time'] = stamps.astype(np.uint64)[:, None]
+        if 'sec' in dtype.names:
+            rows['sec'] = stamps // _NS
+            rows['nsec'] = stamps % _NS
+        for name, v in values.items():
+            rows[name] = np.asarray(v, np.float64)
+        with self._lock:
+            self._check_open()
+            if self._bulk is not None:
+                self._bulk.add(raw, [(cid, 0, length)], stamps, self.chunk_size)
+            else:
+                head = _MSG_HEAD.size
+                for row, t in zip(raw, stamps.tolist()):
+                    self._w.add_message(cid, t, row[head:head + length].tobytes(), t)
+            self.messages_written[full] += n
+            self._wrote()
+
+    def write_serialized(self, topic: str, type_name: str, stamp_ns: int, data: bytes) -> None:
+        """Record one message already serialised as a publisher sends it (CDR; e.g. a Packet's bytes).
+
+        ``type_name`` is its ROS type ('sensor_msgs/msg/JointState'); log_time
+        = publish_time = ``stamp_ns``.
+        """
+        self._add(self._resolve_topic(topic), type_name, self._stamp(stamp_ns), bytes(data), None)
 
     def write_message(self, topic: str, msg, stamp_ns: int, *, qos: dict | None = None) -> None:
         """Record any rclpy message (e.g. a comfort or diagnostics topic).
