@@ -23,6 +23,10 @@ take the public path instead: subscription callbacks run by an executor
 (:func:`public_only` says which applies). test/test_rclpy_adapter.py runs
 the node both ways.
 
+:func:`parameter_overrides`
+    The node's overrides before they are declared (to coerce ``-p c_s:=20000``
+    to a double and to name a bad value in the node's words).
+
 Also here, because rclpy's QoSProfile does not pickle (its durations are
 C objects): :func:`qos_to_dict` / :func:`qos_from_dict`, to hand a profile
 to the real-time loop's process.
@@ -34,7 +38,7 @@ from importlib import metadata
 from typing import Iterable
 
 __all__ = ['TESTED_RCLPY_MAJOR', 'rclpy_version', 'internals_available', 'public_only', 'take_raw',
-           'received_ns', 'message_key', 'overridden_qos',
+           'received_ns', 'message_key', 'overridden_qos', 'parameter_overrides',
            'RawWaitSet', 'qos_to_dict', 'qos_from_dict', 'PUBLIC_ONLY_ENV']
 
 #: rclpy major versions whose internals this module was tested against (7 = Jazzy).
@@ -197,6 +201,26 @@ def overridden_qos(node, topic_name: str, qos, options, entity: str = 'subscript
             value = Duration(nanoseconds=int(value))
         setattr(qos, pname, value)
     return qos
+
+
+def parameter_overrides(node) -> dict:
+    """The node's parameter overrides (-p, --params-file): name -> rclpy Parameter, changeable.
+
+    rclpy has no public reader of them before declaring, and its
+    ``automatically_declare_parameters_from_overrides`` refuses an empty list
+    (``engine_speed_rpm: []`` in config/truck.yaml: "statically typed
+    parameter ... PARAMETER_NOT_SET"). So on a tested rclpy this is the dict
+    ``declare_parameter`` reads (``Node._parameter_overrides``; a coerced
+    entry put back here is what gets declared); anywhere else, or with the
+    public API forced, an empty dict: the node then declares its defaults
+    and rclpy applies the overrides itself, without the node's integer-to-
+    double coercion or its own wording of a bad value.
+    """
+    if internals_available()[0]:
+        overrides = getattr(node, '_parameter_overrides', None)
+        if isinstance(overrides, dict):
+            return overrides
+    return {}
 
 
 _QOS_ENUMS = ('history', 'reliability', 'durability', 'liveliness')

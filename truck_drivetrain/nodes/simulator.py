@@ -122,8 +122,6 @@ RUN_PARAMETERS = {
                       'mode; a rolling start (e.g. 1 m/s) has none', True, (-100.0, 100.0), ''),
 }
 
-# Parameters a plain rclpy Node declares itself (an override of them is not ours to take).
-_RCLPY_OWN_PARAMETERS = ('use_sim_time', 'start_type_description_service')
 
 # Start gating and live view (shared/INTERFACE.md, "Additions"): name -> (default,
 # description with unit, integer range or None). Read-only; kept apart from
@@ -256,7 +254,7 @@ class SimulatorNode(Node):
     _BUILD_AT_INIT = True
 
     def __init__(self, **kwargs):
-        super().__init__(NODE_NAME, automatically_declare_parameters_from_overrides=True, **kwargs)
+        super().__init__(NODE_NAME, **kwargs)
         self._declare_parameters()
         self.stepper: Stepper | None = None   # None until built (lifecycle: unconfigured)
         self.records: RecordQueue | None = None
@@ -339,17 +337,9 @@ class SimulatorNode(Node):
 
     # ------------------------------------------------------------------ parameters
     def _declare_parameters(self) -> None:
-        # The overrides (-p, --params-file) through rclpy's public API: the node was
-        # built with automatically_declare_parameters_from_overrides, so each one is a
-        # declared parameter of the override's own type; read them, undeclare them, and
-        # declare ours below with their descriptors and the value (ignore_override).
         # A `-p c_s:=20000` override arrives as an integer; the parameters are
         # doubles. Take it as the number it is rather than refuse it.
-        names = [n for n in self.get_parameters_by_prefix('') if n not in _RCLPY_OWN_PARAMETERS]
-        overrides = {p.name: p for p in self.get_parameters(names)}
-        for name in overrides:
-            self.undeclare_parameter(name)   # qos_overrides.* too: QoSOverridingOptions declares them
-        self._overrides = overrides
+        overrides = rclpy_adapter.parameter_overrides(self)
         double_names = {s.name for s in PARAM_SPECS} | {
             n for n, spec in RUN_PARAMETERS.items() if isinstance(spec[0], float) or spec[0] is None}
         for name in list(overrides):
@@ -378,28 +368,22 @@ class SimulatorNode(Node):
         # silently leave the default in place. Say which (a warning: a `/**` file
         # may carry other nodes' parameters too).
         unknown = sorted(n for n in overrides if not self.has_parameter(n) and '.' not in n)
-
         if unknown:
             self.get_logger().warning(
                 f"ignoring parameter(s) this node does not have: {', '.join(unknown)} "
                 f'(see `simulator --help` for its parameters)')
 
     def _declare(self, name, default, descriptor) -> None:
-        given = self._overrides.get(name)
-        if given is not None and given.type_.value != descriptor.type:
-            raise ParameterError(f"parameter '{name}' = {given.value!r} is of type "
-                                 f"{given.type_.name.lower()}; expected "
-                                 f'{Parameter.Type(descriptor.type).name.lower()}')
         try:
-            self.declare_parameter(name, default if given is None else given.value, descriptor,
-                                   ignore_override=True)
+            self.declare_parameter(name, default, descriptor)
         except rclpy.exceptions.InvalidParameterTypeException as exc:
             raise ParameterError(f"parameter '{name}': {exc}; expected "
                                  f'{Parameter.Type(descriptor.type).name.lower()}') from None
         except rclpy.exceptions.InvalidParameterValueException as exc:
             rng = descriptor.floating_point_range or descriptor.integer_range
             if rng:
-                value = given.value if given is not None else '?'
+                value = rclpy_adapter.parameter_overrides(self).get(name)
+                value = value.value if value is not None else '?'
                 raise ParameterError(
                     f"parameter '{name}' = {value!r} is outside [{rng[0].from_value:g}, "
                     f"{rng[0].to_value:g}]; {descriptor.description}") from None
