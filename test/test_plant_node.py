@@ -3,6 +3,7 @@ import numpy as np
 from geometry_msgs.msg import AccelStamped
 from mcap_ros2.reader import read_ros2_messages
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64
 
 from nodetools import RosHarness, SimulatorProcess, stamp_ns
@@ -102,3 +103,28 @@ def test_bad_plant_parameters_are_refused_at_start_and_at_run_time():
             assert ros.wait_for_publishers('/drivetrain/backlash', timeout=10) is not False
     finally:
         sim.stop()
+
+
+def test_realtime_publishes_and_records_the_plant_topics_from_the_loop_rows(tmp_path):
+    # the realtime loop runs in a process of its own; the node makes the plant's topics from
+    # the rows it hands back: one of each per tick, stamped like the state, the edge count exact
+    path = tmp_path / 'rt_plant.mcap'
+    params = {k: v for k, v in PLANT.items() if k not in ('sensor_noise_rad_s', 'accel_noise')}
+    sim = SimulatorProcess(params={**params, 'clock_mode': 'realtime', 'duration': 2.0,
+                                   'initial_torque': 150.0, 'record_path': str(path)}).start()
+    try:
+        with RosHarness('plant_rt_listener') as ros:
+            speeds = ros.subscribe('/sensors/speeds', JointState, 10, keep=stamp_ns)
+            assert sim.wait_exit(timeout=120) == 0, sim.output
+            live = speeds.snapshot()
+    finally:
+        sim.stop()
+    assert live, 'no sensors/speeds over DDS in realtime'
+    got = messages(path)
+    joints = got['/drivetrain/joint_states']
+    for topic in ('/sensors/speeds', '/sensors/acceleration', '/drivetrain/backlash'):
+        assert [t for t, _ in got[topic]] == [t for t, _ in joints], topic
+    wheel = [m.name.index('wheel') for _, m in joints[:1]][0]
+    q = np.array([m.position[wheel] for _, m in joints])
+    measured = np.array([m.velocity[0] for _, m in got['/sensors/speeds']])
+    assert np.array_equal(measured[1:], edge_count_speed(q[1:], q[:-1], 60, 0.01))

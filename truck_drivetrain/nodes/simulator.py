@@ -732,6 +732,11 @@ class SimulatorNode(Node):
         if self._plant_out.active:
             self._plant_out.publish(t_ns, x, a, self.records)
 
+    def _plant_rows(self, stamps, q, qd, acc, tq) -> None:
+        """realtime: the plant's topics for each row the loop published (state x_k, a_k at t_k)."""
+        for t, qk, qdk, a in zip(stamps.tolist(), q, qd, acc.tolist()):
+            self._plant_out.publish(t, np.concatenate([qk, qdk]), a, self.records)
+
     def _live_states(self, stamps, q, qd, acc, tq) -> None:
         """realtime: the rows the loop published, as the same bytes, to the Foxglove clients."""
         for t, qk, qdk, a, m in zip(stamps.tolist(), q, qd, acc.tolist(), tq.tolist()):
@@ -785,10 +790,6 @@ class SimulatorNode(Node):
         """Hand stepping, commands and publishing to the real-time loop (nodes/rt_loop.py)."""
         arrangement = self._rt.arrangement
         st, gate = self.stepper, self.gate
-        if self._plant_out.active:
-            self.get_logger().warning(
-                'realtime: the loop (nodes/rt_loop.py) does not publish or record the HIL plant\'s '
-                'drivetrain/backlash and sensors/* yet; use clock_mode fast or lockstep for them')
         state_pubs = {'joint_states': self.pub_joints, 'acceleration': self.pub_accel,
                       'torque_applied': self.pub_torque}
         # The names and QoS as this node resolved them (namespace, remaps, QoS overrides).
@@ -822,8 +823,17 @@ class SimulatorNode(Node):
             parts = {'node': self, 'subs': list(cmd_subs.values()), 'pubs': state_pubs}
         if self.records is not None:
             self.records.on_write = self._rt.note
+        hooks = []
         if self.live is not None:   # the Foxglove clients get the loop's rows from here
-            self._rt.on_states = self._live_states
+            hooks.append(self._live_states)
+        if self._plant_out.active:
+            # The HIL plant's own topics (drivetrain/backlash, sensors/*) are made here from the
+            # rows the loop hands back, in order: the same numbers as the other clock modes, stamped
+            # with their measurement time, published a few ms after the loop published the state.
+            hooks.append(self._plant_rows)
+        if hooks:
+            self._rt.on_states = hooks[0] if len(hooks) == 1 else (
+                lambda *rows: [h(*rows) for h in hooks])
         self._rt.start(spec, self.records, self._parameter_event,
                        (topics['torque_cmd'][0], topics['throttle_cmd'][0]), parts,
                        on_finished=self._rt_finished, logger=self._emit_log)
