@@ -30,7 +30,8 @@ LAUNCH = {'hil': SOURCE / 'launch' / 'hil.launch.py',
           'simulator': SOURCE / 'launch' / 'simulator.launch.py'}
 #: Arguments the issue names for both files, and the one hil.launch.py adds.
 REQUIRED_ARGUMENTS = {'model', 'clock_mode', 'record_path', 'params_file'}
-HIL_DURATION = 6.0    # s: past the tip-in at 5 s, so the controller's ramp shows in the commands
+HIL_DURATION = 10.0   # s: past the tip-in at 5 s (the controller's ramp shows in the commands), and long
+#                      enough in wall time (~3 s in lockstep) for comfort_monitor's 1 s reports to reach the test
 
 
 def _call_name(node: ast.Call) -> str:
