@@ -89,8 +89,11 @@ def test_pulse_150_825_150_at_the_rate_with_increasing_stamps_and_the_offline_ac
     acc = sim.acc.snapshot()[n0:]
     recv = np.array(sim.acc.times()[n0:]) / 1e9
     js = sim.js.snapshot()
-    # the rate: 100 Hz on the wall clock, each message one period after the last
-    wall_rate = (len(recv) - 1) / (recv[-1] - recv[0])
+    # the rate: 100 Hz on the wall clock, each message one period after the last. Measured from
+    # 0.5 s into the window: a stall as the loop process takes over the commands at start
+    # (0.3-2 s after it starts) is caught up in a burst, by design, and would read as a high rate.
+    settled = recv >= recv[0] + 0.5
+    wall_rate = (settled.sum() - 1) / (recv[settled][-1] - recv[settled][0])
     assert wall_rate == pytest.approx(RATE, rel=0.03)
     assert len(acc) >= 0.95 * RATE * (time.monotonic() - t_wall0 - 0.1)
     stamps = np.array([a[0] for a in acc])
