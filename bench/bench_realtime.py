@@ -164,16 +164,33 @@ def baseline_cpu(seconds: float) -> float:
         p.wait(10)
 
 
-class CommandStream:
+class _Background:
+    """A daemon thread running ``self._run`` for the ``with`` block; ``stop`` ends it."""
+
+    join_s = 2.0
+
+    def _make_thread(self):
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+
+    def __enter__(self):
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self.stop.set()
+        self.thread.join(self.join_s)
+
+
+class CommandStream(_Background):
     """engine/torque at ``rate`` Hz from this process (a controller's load on the node)."""
 
     def __init__(self, ros: RosHarness, rate: float = 1000.0):
         from std_msgs.msg import Float64
         self.pub = ros.publisher('/engine/torque', Float64, 100)
         self.msg_type, self.rate = Float64, rate
-        self.stop = threading.Event()
         self.sent = 0
-        self.thread = threading.Thread(target=self._run, daemon=True)
+        self._make_thread()
 
     def _run(self):
         t0 = time.monotonic()
@@ -186,16 +203,10 @@ class CommandStream:
             if delay > 0:
                 time.sleep(delay)
 
-    def __enter__(self):
-        self.thread.start()
-        return self
 
-    def __exit__(self, *exc):
-        self.stop.set()
-        self.thread.join(2)
+class ParameterChanger(_Background):
+    join_s = 3.0   # a set_parameters call may take up to 2 s
 
-
-class ParameterChanger:
     """c_s set through the parameter service every ``period`` s, alternating two values."""
 
     def __init__(self, ros: RosHarness, node_name: str, period: float = 0.1):
@@ -204,9 +215,8 @@ class ParameterChanger:
         self.client = ros.node.create_client(SetParameters, f'{node_name}/set_parameters')
         self.Parameter, self.SetParameters = Parameter, SetParameters
         self.period = period
-        self.stop = threading.Event()
         self.sent = self.accepted = 0
-        self.thread = threading.Thread(target=self._run, daemon=True)
+        self._make_thread()
 
     def _run(self):
         self.client.wait_for_service(timeout_sec=10)
@@ -227,14 +237,6 @@ class ParameterChanger:
             delay = t0 + k * self.period - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
-
-    def __enter__(self):
-        self.thread.start()
-        return self
-
-    def __exit__(self, *exc):
-        self.stop.set()
-        self.thread.join(3)
 
 
 def floor_loop(seconds: float, priority: int) -> dict:
