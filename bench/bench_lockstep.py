@@ -1,6 +1,6 @@
 """Benchmark of issue 11: lockstep throughput with a Python controller, against a plain rclpy echo.
 
-    python bench/bench_lockstep.py [--seconds 20]
+    python bench/bench_lockstep.py [--rounds 7] [--seconds 3] [--old-tree DIR]
 
 1. baseline: a minimal rclpy echo node (subscribe, publish back) in its own
    process; this process, a Python "controller" on rclpy, publishes the next
@@ -11,15 +11,19 @@
    per second.
 
 Both loops are the same code on this side (one subscription callback that
-publishes), so the ratio is the node's cost over a bare rclpy node. Target
-(issue 11): periods/s >= 70 % of the echo round trips/s. The load average is
-printed beside the numbers.
+publishes, on one executor), so the ratio is the node's cost over a bare
+rclpy node. Both run all along and take turns, round after round: on a
+shared machine the echo alone varied 1,900-3,200 round trips/s from one
+10 s run to the next, so only rounds side by side compare. Target (issue 11):
+periods/s >= 70 % of the echo round trips/s (median of the rounds' ratios).
+The load average is printed beside the numbers.
 """
 from __future__ import annotations
 
 import argparse
 import os
 import signal
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -58,94 +62,112 @@ def load() -> str:
 
 
 class PingPong:
-    """Publish on ``out`` each time ``back`` delivers (the controller's loop); counts per second."""
+    """The controller's loop: publish on ``out`` each time ``back`` delivers, while active.
 
-    def __init__(self, ros, out, back_topic, back_type, qos, make_reply):
-        self.count = 0
-        self.times = []
+    Several share one executor (the harness's), so that each sees the same
+    executor cost; only the active one answers.
+    """
+
+    def __init__(self, ros, out, back_topic, back_type, qos, make_reply, kick):
+        self.times: list[float] = []
         self.pub = out
         self.make_reply = make_reply
-        self.done = threading.Event()
+        self.kick = kick              # the message that starts a round
+        self.active = False
         ros.node.create_subscription(back_type, back_topic, self._on, qos)
 
     def _on(self, msg):
-        self.count += 1
-        self.times.append(time.monotonic())
-        if not self.done.is_set():
+        if self.active:
+            self.times.append(time.monotonic())
             self.pub.publish(self.make_reply(msg))
 
-    def rate(self, skip_s: float = 1.0) -> float:
-        t = [x for x in self.times if x >= self.times[0] + skip_s]
+    def round(self, seconds: float, skip_s: float = 0.3) -> float:
+        """Run the loop for ``seconds``; closed-loop periods per second after ``skip_s``."""
+        self.times = []
+        self.active = True
+        self.pub.publish(self.kick)
+        time.sleep(seconds)
+        self.active = False
+        time.sleep(0.05)              # what is in flight arrives and is not answered
+        t = [x for x in self.times if x >= self.times[0] + skip_s] if self.times else []
         return (len(t) - 1) / (t[-1] - t[0]) if len(t) > 1 else float('nan')
 
 
-def echo_rate(seconds: float) -> float:
-    from std_msgs.msg import Float64
+def echo_loop(ros):
+    """The baseline: a plain rclpy echo node in its own process, and this side's loop on it."""
     from rclpy.qos import QoSProfile, ReliabilityPolicy
-    p = subprocess.Popen([PYTHON, '-c', _ECHO_NODE])
-    try:
-        with RosHarness('echo_controller') as ros:
-            q = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
-            pub = ros.publisher('/echo_in', Float64, 10)
-            pp = PingPong(ros, pub, '/echo_out', Float64, q, lambda m: Float64(data=m.data + 1.0))
-            ros.wait_for_subscribers(pub, timeout=30)
-            ros.wait_until(lambda: ros.node.count_publishers('/echo_out') > 0, 30)
-            time.sleep(0.5)
-            pub.publish(Float64(data=0.0))
-            time.sleep(seconds)
-            pp.done.set()
-            return pp.rate()
-    finally:
-        p.send_signal(signal.SIGINT)
-        p.wait(10)
+    from std_msgs.msg import Float64
+    proc = subprocess.Popen([PYTHON, '-c', _ECHO_NODE])
+    q = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+    pub = ros.publisher('/echo_in', Float64, 10)
+    pp = PingPong(ros, pub, '/echo_out', Float64, q, lambda m: Float64(data=m.data + 1.0),
+                  Float64(data=0.0))
+    ros.wait_for_subscribers(pub, timeout=30)
+    ros.wait_until(lambda: ros.node.count_publishers('/echo_out') > 0, 30)
+    return proc, pp
 
 
-def lockstep_rate(seconds: float, tree: str | None = None) -> tuple[float, str]:
+def lockstep_loop(ros, tree: str | None, tag: str):
+    """The simulator in lockstep (100 Hz publish, recording) under namespace ``tag``, and the loop on it."""
     from geometry_msgs.msg import AccelStamped
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
     from std_msgs.msg import Float64
     tmp = Path(tempfile.mkdtemp(prefix='bench_lockstep_'))
     env, cwd = ({'PYTHONPATH': tree}, str(tmp)) if tree else (None, None)
     sim = SimulatorProcess(params={'clock_mode': 'lockstep', 'record_path': str(tmp / 'run.mcap')},
-                           env=env, cwd=cwd).start()
-    try:
-        with RosHarness('lockstep_controller') as ros:
-            latest = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                                durability=DurabilityPolicy.TRANSIENT_LOCAL)
-            pub = ros.publisher('/engine/torque', Float64, 10)
-            pp = PingPong(ros, pub, '/vehicle/acceleration', AccelStamped, latest,
-                          lambda m: Float64(data=150.0 - 4.0e4 * m.accel.linear.x))
-            sim.wait_ready(ros, timeout=60)
-            ros.wait_for_subscribers(pub, timeout=30)
-            # the first state arrived before we could answer it (TRANSIENT_LOCAL): start the loop
-            ros.wait_until(lambda: pp.count > 0, 20)
-            pub.publish(Float64(data=150.0))
-            time.sleep(seconds)
-            pp.done.set()
-            rate = pp.rate()
-        rc = sim.stop()
-    finally:
-        sim.stop()
-    return rate, f'exit {rc}'
+                           env=env, cwd=cwd, namespace=f'/{tag}').start()
+    latest = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                        durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    pub = ros.publisher(f'/{tag}/engine/torque', Float64, 10)
+    pp = PingPong(ros, pub, f'/{tag}/vehicle/acceleration', AccelStamped, latest,
+                  lambda m: Float64(data=150.0 - 4.0e4 * m.accel.linear.x), Float64(data=150.0))
+    sim.wait_ready(ros, timeout=60)
+    ros.wait_for_subscribers(pub, timeout=30)
+    return sim, pp
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument('--seconds', type=float, default=20.0)
+    ap.add_argument('--seconds', type=float, default=3.0, help='per round and loop')
+    ap.add_argument('--rounds', type=int, default=7, help='echo/lockstep rounds, interleaved')
     ap.add_argument('--old-tree', default=None, help='also run the simulator of this source tree')
     args = ap.parse_args(argv)
     print(f'machine: {os.cpu_count()} cores, {load()} at start')
-    echo = echo_rate(args.seconds)
-    print(f'baseline: rclpy echo round trips: {echo:.0f} /s ({args.seconds:g} s; {load()})', flush=True)
-    lock, how = lockstep_rate(args.seconds)
-    print(f'simulator lockstep, Python controller: {lock:.0f} closed-loop periods/s ({args.seconds:g} s; '
-          f'{load()}; {how})')
-    if args.old_tree:
-        old, how = lockstep_rate(args.seconds, args.old_tree)
-        print(f'the simulator of {args.old_tree}, the same: {old:.0f} periods/s ({load()}; {how}); '
-              f'this tree / that one = {lock / old:.2f}')
-    ratio = lock / echo
-    print(f'ratio periods/s / echo round trips/s = {ratio:.2f}; target >= 0.70: '
+    loops, procs = {}, []
+    try:
+        with RosHarness('lockstep_controller') as ros:
+            echo_proc, loops['echo'] = echo_loop(ros)
+            procs.append(echo_proc)
+            sim, loops['this'] = lockstep_loop(ros, None, 'this')
+            procs.append(sim)
+            if args.old_tree:
+                old, loops['old'] = lockstep_loop(ros, args.old_tree, 'old')
+                procs.append(old)
+            time.sleep(1.0)
+            rates = {k: [] for k in loops}
+            for r in range(args.rounds):
+                for name, pp in loops.items():
+                    rates[name].append(pp.round(args.seconds))
+                print(f'round {r + 1}: ' + ', '.join(f'{k} {v[-1]:.0f}/s' for k, v in rates.items())
+                      + f' ({load()})', flush=True)
+    finally:
+        for p in procs:
+            if isinstance(p, subprocess.Popen):
+                p.send_signal(signal.SIGINT)
+                p.wait(10)
+            else:
+                p.stop()
+    med = {k: statistics.median(v) for k, v in rates.items()}
+    ratios = [t / e for t, e in zip(rates['this'], rates['echo'])]
+    print(f'baseline: rclpy echo round trips, median {med["echo"]:.0f} /s '
+          f'({args.rounds} rounds of {args.seconds:g} s, interleaved)')
+    print(f'simulator lockstep, Python controller: median {med["this"]:.0f} closed-loop periods/s')
+    if 'old' in med:
+        print(f'the simulator of {args.old_tree}: median {med["old"]:.0f} periods/s; '
+              f'this / that = {med["this"] / med["old"]:.2f}')
+    ratio = statistics.median(ratios)
+    print(f'ratio periods/s / echo round trips/s, median of the rounds = {ratio:.2f} '
+          f'(range {min(ratios):.2f}-{max(ratios):.2f}); target >= 0.70: '
           f'{"MET" if ratio >= 0.70 else "NOT MET"}')
     return 0
 

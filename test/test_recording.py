@@ -333,6 +333,47 @@ def test_the_bulk_path_writes_the_records_writer_add_message_writes(tmp_path, co
         assert list(bag.read_signal('/engine/torque').t_ns) == [5, 9]
 
 
+@pytest.mark.parametrize('chunk_size', [4 * 1024, 1 << 30])
+def test_a_node_queue_of_mixed_rows_and_commands_writes_what_add_message_writes(tmp_path, chunk_size):
+    """A node's queue holds a command before nearly every row (lockstep, a 1 kHz controller).
+    Written as one block (Recorder.write_interleaved), against the library's add_message per
+    message: the same records in the same file order, chunks closed at the same items."""
+    from truck_drivetrain.record_queue import RecordQueue
+    stamps, pos, vel, acc, tq = _states(600)
+    rng = np.random.default_rng(3)
+    files = {}
+    for bulk in (True, False):
+        path = tmp_path / f'{bulk}.mcap'
+        r = Recorder(path, JOINTS, chunk_interval=None, chunk_size=chunk_size, bulk=bulk)
+        if chunk_size == 1 << 30:
+            # channels known before the block (a block registers its topics first, add_message
+            # at first use: the same records, a channel record elsewhere in the chunk)
+            r.write_command('engine/torque', 0, 0.0)
+            r.write_command('engine/throttle', 0, 0.0)
+        q = RecordQueue(r, len(JOINTS), batch_s=3600.0)   # drained by close() only: one batch
+        rng = np.random.default_rng(3)
+        for k in range(600):
+            for _ in range(int(rng.integers(0, 3))):   # none, one or two commands before the row
+                topic = 'engine/torque' if rng.random() < 0.8 else 'engine/throttle'
+                q.put_command(topic, int(stamps[k]), float(rng.normal(150.0, 50.0)))
+            if k == 300:
+                q.put_command('engine/torque', int(stamps[k]), float('nan'))
+                q.put_state_block(stamps[k:k + 1], pos[k:k + 1], vel[k:k + 1], acc[k:k + 1], tq[k:k + 1])
+                q.put_message('/vicon/pose', PoseStamped(), int(stamps[k]))
+                continue
+            q.put_state(int(stamps[k]), np.concatenate([pos[k], vel[k]]), float(acc[k]), float(tq[k]))
+        q.close()
+        assert q.rows_written == 600 and q.error is None
+        files[bulk] = path
+    assert _all_records(files[True]) == _all_records(files[False])
+    if chunk_size == 1 << 30:
+        assert files[True].read_bytes() == files[False].read_bytes()
+    with BagReader(files[True]) as bag:
+        assert not bag.truncated
+        assert np.array_equal(bag.read_signal('/drivetrain/joint_states:position[wheel]').values, pos[:, 5])
+        assert np.isnan(bag.read_signal('/engine/torque').values).sum() == 1
+
+
 def test_topics_are_namespaced_and_commands_recorded_as_received(tmp_path):
     path = tmp_path / 'ns.mcap'
     with Recorder(path, JOINTS, namespace='truck1') as r:

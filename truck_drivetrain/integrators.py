@@ -260,6 +260,23 @@ class Integrator:
             yield out, seg[::steps_per_record].copy()
 
 
+    def advance(self, x0, torque_per_step, steps_per_record: int, out: np.ndarray | None = None
+                ) -> np.ndarray:
+        """The state after ``torque_per_step`` (one record of steps) from x0, as a new array.
+
+        The compiled loop of :meth:`run` for one record, without its generator
+        and copies: a node's tick. ``out`` (1, 2n), if given, is scratch space
+        reused between calls. ``torque_per_step`` must be float64, contiguous.
+        """
+        x = np.array(x0, dtype=float, copy=True)
+        if out is None:
+            out = np.empty((1, x.shape[0]))
+        if self.method == 'exact':
+            return _run_exact(self.Ad, self.Bd, self._rc, x, torque_per_step, steps_per_record, out)
+        return _run_rk(self.model.A, self.model.B, self._rc, self._a, self._b, self.h, x,
+                       torque_per_step, steps_per_record, out)
+
+
 def simulate_adaptive(model: DrivetrainModel, x0, torque_at, t_records, *, rtol: float = 1e-8,
                       atol: float = 1e-12, h0: float = 0.01, breakpoints=()):
     """Kutta-Merson with step-size control (offline), states at ``t_records`` (s).

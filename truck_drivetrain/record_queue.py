@@ -29,6 +29,7 @@ import numpy as np
 __all__ = ['RecordQueue']
 
 _STATE, _COMMAND, _MESSAGE, _RAW, _BLOCK = 0, 1, 2, 3, 4
+_BULK_KINDS = (_STATE, _COMMAND, _BLOCK)   # written together, in one block, where they come mixed
 
 
 class RecordQueue:
@@ -184,11 +185,54 @@ class RecordQueue:
             except BaseException:  # noqa: BLE001 - the first error is the one to report
                 pass
 
+    def _write_interleaved(self, items) -> None:
+        """State rows and commands as they came, in one block (Recorder.write_interleaved)."""
+        n = self.n
+        order, stamps, xs, acc, tq = [], [], [], [], []
+        topics: dict[str, int] = {}
+        c_stamps, c_values = [], []
+        for it in items:
+            kind = it[0]
+            if kind == _STATE:
+                order.append(-1)
+                stamps.append(it[1])
+                xs.append(it[2])
+                acc.append(it[3])
+                tq.append(it[4])
+            elif kind == _BLOCK:
+                _, st, q, qd, a, m = it
+                order.extend([-1] * len(st))
+                stamps.extend(st.tolist())
+                xs.extend(np.concatenate([q, qd], axis=1))
+                acc.extend(a.tolist())
+                tq.extend(m.tolist())
+            else:
+                _, topic, stamp, value = it
+                order.append(topics.setdefault(topic, len(topics)))
+                c_stamps.append(stamp)
+                c_values.append(value)
+        x = np.stack(xs)
+        self.recorder.write_interleaved(order, np.array(stamps, dtype=np.int64), x[:, :n], x[:, n:],
+                                        np.array(acc), np.array(tq), list(topics),
+                                        np.array(c_stamps, dtype=np.int64), np.array(c_values))
+        rows = len(stamps)
+        self.rows_written += rows
+        self.commands_written += len(c_stamps)
+        self.messages_written += 3 * rows + len(c_stamps)
+
     def _write(self, items) -> None:
         rec, n = self.recorder, self.n
         i, count = 0, len(items)
         while i < count:
             kind = items[i][0]
+            if kind in _BULK_KINDS:
+                j = i
+                while j < count and items[j][0] in _BULK_KINDS:
+                    j += 1
+                if any(it[0] == _COMMAND for it in items[i:j]) and any(it[0] != _COMMAND for it in items[i:j]):
+                    self._write_interleaved(items[i:j])
+                    i = j
+                    continue
             if kind == _STATE:
                 j = i
                 while j < count and items[j][0] == _STATE:

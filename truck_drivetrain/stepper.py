@@ -157,6 +157,7 @@ class Stepper:
         # the node's torque comes from commands: M_emin before the first (the paper pulse at t = 0)
         self.initial_torque = run.start_torque(params)
         self._torque_buf = np.empty(self.spr)
+        self._record_buf = np.empty((1, 2 * self.model.n))
         self.k = 0
         self._last_request = self.initial_torque
         self.sensors = None
@@ -222,9 +223,9 @@ class Stepper:
         self.x = self.initial_state()
 
     # -- one tick ------------------------------------------------------------
-    def acceleration(self, M_e: float) -> float:
-        """a_k = r_d·q11''(x_k) under M_e (N·m), m/s² (eq 20)."""
-        return float(self.model.acceleration(self.x, M_e))
+    def acceleration(self, M_e: float, x: np.ndarray | None = None) -> float:
+        """a_k = r_d·q11''(x_k) under M_e (N·m), m/s² (eq 20); of state ``x`` if given."""
+        return float(self.model.acceleration(self.x if x is None else x, M_e))
 
     def torque_applied(self, M_e: float, throttle: float | None = None) -> float:
         """The torque delivered to the flywheel from tick k when M_e (N·m) is requested, N·m.
@@ -257,10 +258,9 @@ class Stepper:
                 integ.run(self._torque_buf, self.spr)
             x = integ.z[:2 * self.model.n].copy()
         else:
-            for _ in integ.run(self.x, self._torque_buf, self.spr, block_records=1):
-                pass
-            x = integ.final_state
-        if not np.all(np.isfinite(x)):
+            x = integ.advance(self.x, self._torque_buf, self.spr, self._record_buf)
+        # one sum for a dozen values (a finite state cannot sum to NaN; only an overflow to inf, checked)
+        if not math.isfinite(x.sum()) and not np.all(np.isfinite(x)):
             raise FloatingPointError(
                 f'the state became non-finite at t = {self.stamp_of(self.k + 1) / 1e9:.6g} s '
                 f'(M_e = {M_e!r} N·m); the simulation stops rather than publish it')

@@ -15,6 +15,7 @@ from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from ..errors import TruckDrivetrainError
+from . import rclpy_adapter
 
 __all__ = ['NodeInputError', 'declare', 'coerce_integers', 'subscribe_when_published']
 
@@ -41,7 +42,8 @@ def declare(node, name: str, default, description: str, unit: str = '', *, read_
             low: float | None = None, high: float | None = None, choices=None):
     """Declare one parameter with a descriptor; return its value (checked against range/choices)."""
     ptype = _TYPES[type(default)]
-    overrides = getattr(node, '_parameter_overrides', {})
+    # rclpy has no public reader of overrides before declaring: the adapter's (empty on the public path)
+    overrides = rclpy_adapter.parameter_overrides(node)
     p = overrides.get(name)
     if p is not None and ptype == Parameter.Type.DOUBLE and p.type_ == Parameter.Type.INTEGER:
         overrides[name] = Parameter(name, Parameter.Type.DOUBLE, float(p.value))
@@ -60,7 +62,8 @@ def declare(node, name: str, default, description: str, unit: str = '', *, read_
     try:
         value = node.declare_parameter(name, default, d).value
     except rclpy.exceptions.InvalidParameterTypeException as exc:
-        raise NodeInputError(f"parameter '{name}': {exc}; expected a {ptype.name.lower()}") from None
+        hint = ' (with a decimal point, e.g. 100.0)' if ptype == Parameter.Type.DOUBLE else ''
+        raise NodeInputError(f"parameter '{name}': {exc}; expected a {ptype.name.lower()}{hint}") from None
     except rclpy.exceptions.InvalidParameterValueException as exc:
         raise NodeInputError(f"parameter '{name}': {exc}") from None
     check(name, value, unit, low=low, high=high, choices=choices)

@@ -13,14 +13,15 @@ own executors and ``rclpy.wait_for_message`` take messages with
     Take one serialised message waiting on a ``raw=True`` subscription,
     with its reception time, without blocking (~5 µs).
 :class:`RawWaitSet`
-    Block (GIL released) until any of a few subscriptions has a message.
+    Block (GIL released) until any of a few subscriptions has a message or a
+    guard condition is triggered.
 
 Version check: both are used only on an rclpy whose major version is in
 :data:`TESTED_RCLPY_MAJOR` and where the calls exist with the expected
 shape (probed once, :func:`internals_available`); anywhere else, or with
 ``TRUCK_DRIVETRAIN_RCLPY_PUBLIC_ONLY=1`` in the environment, the callers
 take the public path instead: subscription callbacks run by an executor
-(:func:`public_only` says which applies). test/test_rclpy_adapter.py runs
+(:func:`public_only` says which applies). test/test_rt_loop.py runs
 the node both ways.
 
 :func:`parameter_overrides`
@@ -89,7 +90,8 @@ def _check() -> tuple[bool, str]:
         sub_cls = impl.Subscription
     except (ImportError, AttributeError) as exc:
         return False, f'public rclpy API only (rclpy {version}: {exc})'
-    for cls, names in ((ws_cls, ('clear_entities', 'add_subscription', 'wait', 'get_ready_entities')),
+    for cls, names in ((ws_cls, ('clear_entities', 'add_subscription', 'add_guard_condition', 'wait',
+                                 'get_ready_entities')),
                        (sub_cls, ('take_message',))):
         missing = [n for n in names if not hasattr(cls, n)]
         if missing:
@@ -130,30 +132,36 @@ def message_key(info) -> tuple:
 
 
 class RawWaitSet:
-    """A wait set over a few subscriptions, kept for their lifetime (only when internals_available).
+    """A wait set over a few subscriptions and guard conditions, kept for their lifetime.
 
-    ``wait(timeout_ns)`` blocks with the GIL released until a message waits
-    on one of them (or the timeout), and returns those subscriptions.
+    Only when :func:`internals_available`. ``wait(timeout_ns)`` blocks with
+    the GIL released until a message waits on one of the subscriptions, a
+    guard condition (rclpy.guard_condition.GuardCondition, public) is
+    triggered, or the timeout; it returns the subscriptions with a message.
     """
 
-    def __init__(self, context, subscriptions: Iterable):
+    def __init__(self, context, subscriptions: Iterable, guards: Iterable = ()):
         from rclpy.impl.implementation_singleton import rclpy_implementation as impl
         self._subs = list(subscriptions)
-        self._ws = impl.WaitSet(len(self._subs), 0, 0, 0, 0, 0, context.handle)
+        self._guards = list(guards)
+        self._ws = impl.WaitSet(len(self._subs), len(self._guards), 0, 0, 0, 0, context.handle)
 
     def wait(self, timeout_ns: int) -> list:
         """The subscriptions with a message waiting after at most ``timeout_ns`` (may be empty)."""
         handles = [s.handle for s in self._subs]
-        for h in handles:
+        guards = [g.handle for g in self._guards]
+        for h in handles + guards:
             h.__enter__()
         try:
             self._ws.clear_entities()
             for h in handles:
                 self._ws.add_subscription(h)
+            for g in guards:
+                self._ws.add_guard_condition(g)
             self._ws.wait(int(timeout_ns))
             ready = self._ws.get_ready_entities('subscription')
         finally:
-            for h in reversed(handles):
+            for h in reversed(handles + guards):
                 h.__exit__(None, None, None)
         return [s for s in self._subs if s.handle.pointer in ready]
 

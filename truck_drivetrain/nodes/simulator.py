@@ -56,6 +56,7 @@ from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescri
 from rclpy.callback_groups import CallbackGroup
 from rclpy.duration import Duration
 from rclpy.event_handler import PublisherEventCallbacks
+from rclpy.guard_condition import GuardCondition
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.publisher import Publisher
@@ -303,6 +304,7 @@ class SimulatorNode(Node):
         self._diag_last = (time.monotonic_ns(), 0)
         self._thread = threading.Thread(target=self._loop, name='sim-loop', daemon=True)
         self._listener = None
+        self._wake = None     # lockstep: a guard condition in the loop's wait set (requests, stop)
 
         # realtime: the loop runs in nodes/rt_loop.py (its own process by default);
         # only it may ask for SCHED_FIFO. This process's threads keep normal scheduling.
@@ -525,8 +527,12 @@ class SimulatorNode(Node):
                 cmd_qos(), raw=True, callback_group=self._listener_group,
                 qos_overriding_options=QOS_OVERRIDES)
             ents.append(self._subs[topic])
+        if self.mode == 'lockstep' and self._listener_group is not None:
+            self._wake = GuardCondition(None, None, self.context)
+        # fast: a thread of their own. lockstep: the loop thread takes them itself, between ticks
+        # (one thread from command to published state: no hand-over on the closed loop's path).
         self._listener = (threading.Thread(target=self._listen_commands, name='commands', daemon=True)
-                          if self._listener_group is not None else None)
+                          if self._listener_group is not None and self.mode == 'fast' else None)
         ents.append(self.create_service(Trigger, '~/reset', self._srv_reset))
         ents.append(self.create_service(SetBool, '~/pause', self._srv_pause))
         ents.append(self.create_service(Trigger, '~/step', self._srv_step))
@@ -633,14 +639,18 @@ class SimulatorNode(Node):
             self.request_stop(f'error: command listener: {exc}')
 
     def _on_command(self, topic: str, value: float) -> None:
+        payload = self._received(topic, value)
+        if self.mode == 'lockstep':
+            self._request('command', payload)
+            return
+        self._report(self.gate.offer(*payload))
+
+    def _received(self, topic: str, value: float) -> tuple:
+        """Record a command as received (the name it came on, remaps included); (topic, value, stamp)."""
         stamp = self._sim_now_ns()
         if self.records is not None:
-            # as received, under the name it was received on (remaps included)
             self.records.put_command(self._subs[topic].topic_name, stamp, value)
-        if self.mode == 'lockstep':
-            self._request('command', (topic, value, stamp))
-            return
-        self._report(self.gate.offer(topic, value, stamp))
+        return topic, value, stamp
 
     def _report(self, verdict) -> None:
         if verdict.outcome == 'rejected':
@@ -661,6 +671,8 @@ class SimulatorNode(Node):
         with self._cond:
             self._requests.append((kind, payload, done))
             self._cond.notify_all()
+        if threading.current_thread() is not self._thread:
+            self._wake_loop()
 
     def _srv_reset(self, request, response):
         self._request('reset')
@@ -708,13 +720,12 @@ class SimulatorNode(Node):
 
     # ------------------------------------------------------------------ publishing
     def _publish_observation(self, t_ns: int, x: np.ndarray, a: float) -> None:
+        self._publish_state(t_ns, x, a)
+        self._publish_after_state(t_ns, x, a)
+
+    def _publish_state(self, t_ns: int, x: np.ndarray, a: float) -> None:
+        """joint_states and acceleration of state x at t_ns (what a closed loop waits for)."""
         n = self.stepper.n
-        live = self.live
-        if self.pub_clock is not None:
-            clock = self._pk_clock.stamp(t_ns).bytes()
-            self.pub_clock.publish(clock)
-            if live is not None:
-                self._live_clock.log(clock, t_ns)
         js = self._pk_joints.stamp(t_ns)
         js.put_doubles(self._off_q, x[:n])
         js.put_doubles(self._off_qd, x[n:])
@@ -724,11 +735,20 @@ class SimulatorNode(Node):
         acc.put_double(self._off_a, a)
         ab = acc.bytes()
         self.pub_accel.publish(ab)
-        if live is not None:   # the very bytes published, to the Foxglove clients
+        if self.live is not None:   # the very bytes published, to the Foxglove clients
             self._live_joints.log(jb, t_ns)
             self._live_accel.log(ab, t_ns)
         self._published_stamp = t_ns
         self.messages_published += 2
+
+    def _publish_after_state(self, t_ns: int, x: np.ndarray, a: float) -> None:
+        """/clock at t_ns and the HIL plant's topics of state x (after the state: DDS keeps no
+        order across topics, and a closed loop waits for the state)."""
+        if self.pub_clock is not None:
+            clock = self._pk_clock.stamp(t_ns).bytes()
+            self.pub_clock.publish(clock)
+            if self.live is not None:
+                self._live_clock.log(clock, t_ns)
         if self._plant_out.active:
             self._plant_out.publish(t_ns, x, a, self.records)
 
@@ -749,12 +769,12 @@ class SimulatorNode(Node):
             self._pk_torque.put_double(self._off_tq, m)
             self._live_torque.log(self._pk_torque.bytes(), t)
 
-    def _publish_applied(self, M_e: float) -> None:
+    def _publish_applied(self, M_e: float, t_ns: int | None = None) -> None:
         self._pk_torque.put_double(self._off_tq, M_e)
         tb = self._pk_torque.bytes()
         self.pub_torque.publish(tb)
         if self.live is not None:
-            self._live_torque.log(tb, self.stepper.stamp_ns)
+            self._live_torque.log(tb, self.stepper.stamp_ns if t_ns is None else t_ns)
         self._last_torque = M_e
         self.messages_published += 1
 
@@ -853,6 +873,15 @@ class SimulatorNode(Node):
             self._rt.send('stop', reason)
         with self._cond:
             self._cond.notify_all()
+        self._wake_loop()
+
+    def _wake_loop(self) -> None:
+        wake = self._wake
+        if wake is not None:
+            try:
+                wake.trigger()
+            except rclpy.exceptions.InvalidHandle:
+                pass   # closed: the loop has ended
 
     def _loop(self) -> None:
         try:
@@ -1048,30 +1077,53 @@ class SimulatorNode(Node):
 
     def _loop_lockstep(self) -> None:
         st = self.stepper
-        self._publish_observation(st.stamp_ns, st.x, st.acceleration(self.gate.torque))
+        a0 = st.acceleration(self.gate.torque)
+        self._publish_state(st.stamp_ns, st.x, a0)
+        self._publish_after_state(st.stamp_ns, st.x, a0)
         if self._wait_for > 0:
             self._await_acks()
+        ws = None
+        if self._listener_group is not None:   # rclpy_adapter: commands and requests in one wait
+            ws = rclpy_adapter.RawWaitSet(self.context, list(self._subs.values()), [self._wake])
         while not self._done():
-            with self._cond:
-                if not self._requests and not self._stop.is_set():
-                    self._cond.wait(0.1)
-                item = self._requests.popleft() if self._requests else None
+            if ws is None:   # the public path: the executor's callbacks queue the commands
+                with self._cond:
+                    if not self._requests and not self._stop.is_set():
+                        self._cond.wait(0.1)
+                self._serve_lockstep(self._take_requests())
+            else:
+                try:
+                    ready = ws.wait(100_000_000)   # 0.1 s: how long a stop may wait
+                except rclpy.exceptions.InvalidHandle:
+                    return   # the node is being destroyed
+                self._serve_lockstep(self._take_requests())   # services, parameters: first come
+                for topic, sub in self._subs.items():
+                    # One command each, taken and ticked here: the closed loop's path has no
+                    # hand-over; if more are waiting, the next wait returns at once.
+                    if sub in ready:
+                        taken = rclpy_adapter.take_raw(sub, Float64)
+                        if taken is not None:
+                            self._serve_lockstep(
+                                (('command', self._received(topic, _float64(taken[0])), None),))
             self._diagnostics()
-            if item is None:
-                continue
-            kind, payload, done = item
+            if self.records is not None and self.records.backlog > self.records.max_rows:
+                self.records.wait_for_room()
+
+    def _serve_lockstep(self, items) -> None:
+        st = self.stepper
+        for kind, payload, done in items:
             try:
                 tick = self._handle(kind, payload, done)
                 if kind == 'reset':
-                    self._publish_observation(st.stamp_ns, st.x, st.acceleration(self.gate.torque))
+                    a = st.acceleration(self.gate.torque)
+                    self._publish_state(st.stamp_ns, st.x, a)
+                    self._publish_after_state(st.stamp_ns, st.x, a)
                 if tick:
                     self._tick_lockstep()
             finally:
                 if done is not None:
                     done.stamp = st.stamp_ns
                     done.set()
-            if self.records is not None and self.records.backlog > self.records.max_rows:
-                self.records.wait_for_room()
 
     def _tick_lockstep(self) -> None:
         """Tick k on a trigger: M_e_k applied and recorded, then x_{k+1} published for the controller.
@@ -1079,26 +1131,25 @@ class SimulatorNode(Node):
         The state x_k and a_k were published when the loop arrived at t_k;
         a_k does not depend on M_e_k (the engine torque acts on the flywheel,
         the acceleration is the wheel's: D_a[0] = 0), so the recorded a_k is
-        the one the controller saw.
+        the one the controller saw. The controller waits for x_{k+1}: it goes
+        out first; the record of tick k, /clock and the torque applied after.
         """
-        self._tick_record_only()
         st = self.stepper
-        if self.n_ticks is not None and st.k >= self.n_ticks:
-            return
-        # The torque held from t_k (a timeout is applied, and said, when t_{k+1} is ticked).
-        self._publish_observation(st.stamp_ns, st.x, st.acceleration(self.gate.torque))
-
-    def _tick_record_only(self) -> None:
-        st = self.stepper
-        t = st.stamp_ns
+        t, x_k = st.stamp_ns, st.x    # advance() makes a new x; x_k stays as it was
         M_e = self._command_at(t)
-        a = st.acceleration(M_e)
-        u = self.gate.throttle         # read by an engine map (the HIL plant)
-        M_d = st.torque_applied(M_e, u)   # delivered (the HIL plant's engine); M_e for the ideal one
-        self._publish_applied(M_d)
-        if self.records is not None:
-            self.records.put_state(t, st.x, a, M_d)
+        u = self.gate.throttle
+        M_d = st.torque_applied(M_e, u)
         st.advance(M_e, u)
+        more = self.n_ticks is None or st.k < self.n_ticks
+        if more:
+            # The torque held from t_k (a timeout is applied, and said, when t_{k+1} is ticked).
+            a_next = st.acceleration(self.gate.torque)
+            self._publish_state(st.stamp_ns, st.x, a_next)
+        if self.records is not None:
+            self.records.put_state(t, x_k, st.acceleration(M_e, x_k), M_d)
+        if more:
+            self._publish_after_state(st.stamp_ns, st.x, a_next)
+        self._publish_applied(M_d, t)
 
     # ------------------------------------------------------------------ diagnostics
     def _diagnostics(self) -> None:
@@ -1200,6 +1251,9 @@ class SimulatorNode(Node):
             self._thread.join(timeout)
         if self._listener is not None and self._listener.is_alive():
             self._listener.join(timeout)
+        if self._wake is not None and not self._thread.is_alive():
+            wake, self._wake = self._wake, None
+            wake.destroy()
         if self.records is not None:
             self.records.drain(timeout=max(timeout, 5.0))
         try:

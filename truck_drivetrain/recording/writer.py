@@ -178,27 +178,58 @@ class _BulkRows:
             start = stop
 
     def _add(self, rows, messages, t, width):
-        ch, st = self.chunk, self.stats
         n = len(rows)
-        tmin, tmax = int(t.min()), int(t.max())
-        base = ch.count
         rel = np.arange(n, dtype=np.uint64) * np.uint64(width)
-        for cid, rec, _ in messages:
+        self._append(rows, [(cid, t, rel + np.uint64(rec)) for cid, rec, _ in messages], n * len(messages))
+
+    def add_mixed(self, buf: np.ndarray, blocks, chunk_size: int):
+        """Append records of several channels and sizes, in the order they are in ``buf`` (uint8).
+
+        ``blocks``: per kind of record, (channel id, its byte offsets in
+        ``buf`` (increasing), log times (uint64)). A chunk is closed where
+        ``Writer.add_message`` would close it: after the record that takes it
+        over ``chunk_size`` bytes.
+        """
+        starts = np.sort(np.concatenate([off for _, off, _ in blocks]))
+        m, total = len(starts), len(buf)
+        i0 = 0
+        while i0 < m:
+            room = int(np.searchsorted(starts[i0:] - starts[i0], chunk_size - self.chunk.count, side='right'))
+            i1 = min(m, i0 + max(1, room))
+            b0, b1 = int(starts[i0]), (int(starts[i1]) if i1 < m else total)
+            parts, count = [], 0
+            for cid, off, t in blocks:
+                lo, hi = np.searchsorted(off, (b0, b1))
+                if hi > lo:
+                    parts.append((cid, t[lo:hi], (off[lo:hi] - b0).astype(np.uint64)))
+                    count += int(hi - lo)
+            self._append(buf[b0:b1], parts, count)
+            if self.chunk.count > chunk_size:
+                self.writer.flush()
+            i0 = i1
+
+    def _append(self, data, blocks, n_messages: int):
+        """``data``'s bytes into the open chunk; ``blocks``: (channel id, log times, offsets in data)."""
+        ch, st = self.chunk, self.stats
+        base = np.uint64(ch.count)
+        tmin = min(int(t.min()) for _, t, _ in blocks)
+        tmax = max(int(t.max()) for _, t, _ in blocks)
+        for cid, t, rel in blocks:
             index = ch.message_indices.get(cid)
             if not isinstance(index, _BlockIndex):
                 old, index = index, _BlockIndex(cid)
                 if old is not None:
                     index.records = list(old.records)
                 ch.message_indices[cid] = index
-            index.blocks.append(np.stack([t, rel + np.uint64(base + rec)], axis=1))
-            st.channel_message_counts[cid] += n
+            index.blocks.append(np.stack([t, rel + base], axis=1))
+            st.channel_message_counts[cid] += len(t)
         ch.message_start_time = tmin if ch.num_messages == 0 else min(ch.message_start_time, tmin)
         ch.message_end_time = max(ch.message_end_time, tmax)
-        ch.num_messages += n * len(messages)
+        ch.num_messages += n_messages
         st.message_start_time = tmin if st.message_count == 0 else min(st.message_start_time, tmin)
         st.message_end_time = max(st.message_end_time, tmax)
-        st.message_count += n * len(messages)
-        ch.record_writer.write(rows)   # a C-contiguous block: its buffer, without a copy
+        st.message_count += n_messages
+        ch.record_writer.write(data)   # a C-contiguous block: its buffer, without a copy
 
 
 class Recorder:
@@ -327,6 +358,7 @@ class Recorder:
                                 self._packets[1].offset('accel.linear.x'), self._packets[2].offset('data'))
         self._bulk = _BulkRows.attach(self._w) if bulk else None
         self.bulk = self._bulk is not None
+        self._encoders = {}   # (topic, field paths) -> a fixed-size message type's row encoder
         self._unflushed_since = None   # monotonic time of the first write after the last flush
 
     # -- set-up -------------------------------------------------------------------------------
@@ -495,40 +527,11 @@ class Recorder:
         n = len(stamps)
         full = self._resolve_topic(topic)
         key = (full, tuple(values))
-        bulk_rows = self.__dict__.setdefault('_plant_rows', {})
-        cached = bulk_rows.get(key)
-        if cached is None:
-            type_name, data, layout = _template(template_msg)
-            with self._lock:
-                cid = self._channel(full, type_name)
-            head = _MSG_HEAD.pack(_OP_MESSAGE, 22 + len(data), cid, 0, 0, 0)
-            lv = layout.leaves
-            body = _MSG_HEAD.size
-            names, formats, offsets = ['time'], [('<u8', (2,))], [15]   # log_time, publish_time
-            if 'header.stamp.sec' in lv:
-                names += ['sec', 'nsec']
-                formats += ['<i4', '<u4']
-                offsets += [body + lv['header.stamp.sec'].offset, body + lv['header.stamp.nanosec'].offset]
-            for name, v in values.items():
-                if name not in lv:
-                    raise RecordingError(f"{type_name} has no field '{name}'")
-                shape = np.shape(v)[1:]
-                names.append(name)
-                formats.append(('<f8', shape) if shape else '<f8')
-                offsets.append(body + lv[name].offset)
-            dtype = np.dtype({'names': names, 'formats': formats, 'offsets': offsets,
-                              'itemsize': len(head) + len(data)})
-            cached = bulk_rows[key] = (cid, dtype, np.frombuffer(head + data, np.uint8), len(data))
-        cid, dtype, template, length = cached
-        rows = np.empty(n, dtype=dtype)
-        raw = rows.view(np.uint8).reshape(n, -1)
-        raw[:] = template
-        rows['time'] = stamps.astype(np.uint64)[:, None]
-        if 'sec' in dtype.names:
-            rows['sec'] = stamps // _NS
-            rows['nsec'] = stamps % _NS
-        for name, v in values.items():
-            rows[name] = np.asarray(v, np.float64)
+        enc = self._encoders.get(key)
+        if enc is None:
+            enc = self._encoder(key, *_template(template_msg), {k: np.shape(v)[1:] for k, v in values.items()})
+        cid, _, _, length = enc
+        raw = self._encode(enc, stamps, values)
         with self._lock:
             self._check_open()
             if self._bulk is not None:
@@ -539,6 +542,147 @@ class Recorder:
                     self._w.add_message(cid, t, row[head:head + length].tobytes(), t)
             self.messages_written[full] += n
             self._wrote()
+
+    def _encoder(self, key, type_name, data, layout, shapes):
+        """Rows of one fixed-size message type on one topic: (channel id, dtype, record template, data length).
+
+        ``shapes``: field path -> shape of one row's value (() for a scalar).
+        """
+        full = key[0]
+        with self._lock:
+            cid = self._channel(full, type_name)
+        head = _MSG_HEAD.pack(_OP_MESSAGE, 22 + len(data), cid, 0, 0, 0)
+        lv = layout.leaves
+        body = _MSG_HEAD.size
+        names, formats, offsets = ['time'], [('<u8', (2,))], [15]   # log_time, publish_time
+        if 'header.stamp.sec' in lv:
+            names += ['sec', 'nsec']
+            formats += ['<i4', '<u4']
+            offsets += [body + lv['header.stamp.sec'].offset, body + lv['header.stamp.nanosec'].offset]
+        for name, shape in shapes.items():
+            if name not in lv:
+                raise RecordingError(f"{type_name} has no field '{name}'")
+            names.append(name)
+            formats.append(('<f8', shape) if shape else '<f8')
+            offsets.append(body + lv[name].offset)
+        dtype = np.dtype({'names': names, 'formats': formats, 'offsets': offsets,
+                          'itemsize': len(head) + len(data)})
+        enc = self._encoders[key] = (cid, dtype, np.frombuffer(head + data, np.uint8), len(data))
+        return enc
+
+    @staticmethod
+    def _encode(enc, stamps, values) -> np.ndarray:
+        """(N, record bytes) uint8 of N messages from an :meth:`_encoder`."""
+        _, dtype, template, _ = enc
+        n = len(stamps)
+        rows = np.empty(n, dtype=dtype)
+        raw = rows.view(np.uint8).reshape(n, -1)
+        raw[:] = template
+        rows['time'] = stamps.astype(np.uint64)[:, None]
+        if 'sec' in dtype.names:
+            rows['sec'] = stamps // _NS
+            rows['nsec'] = stamps % _NS
+        for name, v in values.items():
+            rows[name] = np.asarray(v, np.float64)
+        return raw
+
+    def write_interleaved(self, order, stamps_ns, positions, velocities, acceleration, torque_applied,
+                          command_topics, command_stamps_ns, command_values) -> None:
+        """State rows and commands in the order they happened, in one block (a node's recording).
+
+        The same records, in the same order, as :meth:`write_states` for each
+        row and :meth:`write_command` for each command, at the state rows'
+        bulk cost: a node records a command per tick, and record by record
+        that cost 100 µs a tick of the writer thread's GIL.
+
+        Parameters
+        ----------
+        order : array_like of int, shape (M,)
+            -1 for the next state row, j >= 0 for the next command, on ``command_topics[j]``.
+        stamps_ns, positions, velocities, acceleration, torque_applied
+            The state rows, as :meth:`write_states` takes them (N = count of -1 in ``order``).
+        command_topics : sequence of str
+        command_stamps_ns, command_values : array_like, shape (number of commands,)
+            The commands in the order they are in ``order``: stamp (ns), value (N·m or 0..1).
+        """
+        order = np.asarray(order, dtype=np.int64)
+        is_state = order < 0
+        n_states, n_cmds = int(is_state.sum()), int((~is_state).sum())
+        cmd_stamps = self._stamps(command_stamps_ns) if n_cmds else np.zeros(0, np.int64)
+        cmd_values = np.asarray(command_values, dtype=np.float64).reshape(-1)
+        if len(cmd_stamps) != n_cmds or len(cmd_values) != n_cmds:
+            raise RecordingError(f'{n_cmds} commands in order; {len(cmd_stamps)} stamps and '
+                                 f'{len(cmd_values)} values given')
+        if n_states == 0 or n_cmds == 0 or self._bulk is None:
+            self._interleaved_one_by_one(order, stamps_ns, positions, velocities, acceleration,
+                                         torque_applied, command_topics, cmd_stamps, cmd_values)
+            return
+        stamps = self._stamps(stamps_ns)
+        j = len(self.joints)
+        pos = np.asarray(positions, dtype=np.float64).reshape(n_states, j)
+        vel = np.asarray(velocities, dtype=np.float64).reshape(n_states, j)
+        acc = np.asarray(acceleration, dtype=np.float64).reshape(n_states)
+        tq = np.asarray(torque_applied, dtype=np.float64).reshape(n_states)
+        if len(stamps) != n_states:
+            raise RecordingError(f'{n_states} state rows in order; {len(stamps)} stamps given')
+        state_raw = self._rows.encode(stamps, pos, vel, acc, tq)
+        width = state_raw.shape[1]
+        cmd_order = order[~is_state]
+        encoded = []   # (topic, item numbers, raw records)
+        for k, topic in enumerate(command_topics):
+            pick = np.flatnonzero(cmd_order == k)
+            if len(pick) == 0:
+                continue
+            full = self._resolve_topic(topic)
+            key = (full, ('data',))
+            enc = self._encoders.get(key) or self._encoder(key, *self._float64, {'data': ()})
+            encoded.append((full, enc, pick, self._encode(enc, cmd_stamps[pick], {'data': cmd_values[pick]})))
+        sizes = np.full(len(order), width, dtype=np.int64)
+        item_of_cmd = np.flatnonzero(~is_state)
+        for _, enc, pick, raw in encoded:
+            sizes[item_of_cmd[pick]] = raw.shape[1]
+        starts = np.zeros(len(order), dtype=np.int64)
+        np.cumsum(sizes[:-1], out=starts[1:])
+        buf = np.empty(int(sizes.sum()), dtype=np.uint8)
+        state_at = starts[is_state]
+        buf[state_at[:, None] + np.arange(width)] = state_raw
+        t_states = stamps.astype(np.uint64)
+        blocks = [(cid, state_at + rec, t_states) for cid, rec, _ in self._rows.messages]
+        for full, enc, pick, raw in encoded:
+            at = starts[item_of_cmd[pick]]
+            buf[at[:, None] + np.arange(raw.shape[1])] = raw
+            blocks.append((enc[0], at, cmd_stamps[pick].astype(np.uint64)))
+        with self._lock:
+            self._check_open()
+            self._bulk.add_mixed(buf, blocks, self.chunk_size)
+            for topic in self.topics.values():
+                self.messages_written[topic] += n_states
+            for full, _, pick, _ in encoded:
+                self.messages_written[full] += len(pick)
+            self._wrote()
+
+    def _interleaved_one_by_one(self, order, stamps_ns, positions, velocities, acceleration,
+                                torque_applied, command_topics, cmd_stamps, cmd_values) -> None:
+        stamps = np.atleast_1d(np.asarray(stamps_ns))
+        j = len(self.joints)
+        pos = np.asarray(positions, dtype=np.float64).reshape(-1, j)
+        vel = np.asarray(velocities, dtype=np.float64).reshape(-1, j)
+        acc = np.asarray(acceleration, dtype=np.float64).reshape(-1)
+        tq = np.asarray(torque_applied, dtype=np.float64).reshape(-1)
+        r = c = 0
+        run = []   # consecutive state rows go together
+        for kind in order.tolist() + [None]:
+            if kind is not None and kind < 0:
+                run.append(r)
+                r += 1
+                continue
+            if run:
+                sl = slice(run[0], run[-1] + 1)
+                self.write_states(stamps[sl], pos[sl], vel[sl], acc[sl], tq[sl])
+                run = []
+            if kind is not None:
+                self.write_command(command_topics[kind], int(cmd_stamps[c]), float(cmd_values[c]))
+                c += 1
 
     def write_serialized(self, topic: str, type_name: str, stamp_ns: int, data: bytes) -> None:
         """Record one message already serialised as a publisher sends it (CDR; e.g. a Packet's bytes).
