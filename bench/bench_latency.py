@@ -5,25 +5,29 @@
 For each publish rate, ``--trials`` times: ``~/reset`` (the truck at rest in
 its equilibrium at 150 N·m, the acceleration constant to the bit), wait a
 random 20-60 ms (so the command lands at a random phase of the publish
-period), note the wall time, publish engine/torque = 825 N·m, and wait for
+period), note the time, publish engine/torque = 825 N·m, and find
 
-* **applied**: the first published tick that applies it (its
-  engine/torque_applied is 825; that tick's vehicle/acceleration, computed
-  with the new torque, goes out 5 µs before it);
+* **the tick**: the first published tick that applies it (its
+  engine/torque_applied is 825), at the time the simulator wrote that
+  message (DDS source timestamp): command to effect in the plant;
+* **seen here**: the same message's arrival in this process (DDS reception
+  timestamp, before this process's executor runs): what a controller could
+  sense at the earliest;
 * **acceleration moves**: the first vehicle/acceleration that differs from
-  the resting value. The engine torque reaches the wheel through five
-  inertias and springs, so the acceleration moves one tick (100 Hz) or two
-  (1 kHz) after the tick that applied the torque: physics, not latency.
+  the resting value, seen here. The engine torque reaches the wheel through
+  five inertias and springs, so the acceleration moves one tick (100 Hz) or
+  two (1 kHz) after the tick that applied the torque: physics, not latency.
 
-Latency is measured on CLOCK_MONOTONIC, shared by the processes; the probe
-and the echo node run SCHED_FIFO 40 where allowed (``--no-rt``: not), so
-that the instrument's own scheduling on a busy machine is not what is
-measured. Targets: issue 3, p99 of *applied* <= 1.5 ms + one publish
-period; issue 11, at 1 kHz, p99 of *applied* <= 1.5 ms. Baseline in the
-same run: the round trip through a minimal rclpy echo node (subscribe,
-publish back), the floor any node's reaction over DDS stands on.
-``--old-tree DIR`` also measures the simulator of another source tree (e.g.
-/work/main before issue 11) at 1 kHz, in the same run.
+Times are the middleware's, on the system clock the processes share, so
+the probe's own executor (0.1-0.3 ms of Python per wake-up) is in neither
+the simulator's figures nor the baseline's. The probe and the echo node run
+SCHED_FIFO 40 where allowed (``--no-rt``: not). Baseline in the same run: a
+minimal rclpy echo node (subscribe, publish back): its round trip (seen here)
+and the time to its publish (source timestamp), the floor any node's
+reaction over DDS stands on. Targets: issue 3, p99 seen here <= 1.5 ms + one
+publish period; issue 11, at 1 kHz, p99 of the tick <= 1.5 ms.
+``--old-tree DIR`` also measures the simulator of another source tree at
+1 kHz, in the same run.
 """
 from __future__ import annotations
 
@@ -32,6 +36,7 @@ import os
 import random
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -70,24 +75,63 @@ def pct(values, q):
     return float(np.percentile(np.asarray(values), q))
 
 
-def echo_baseline(trials: int, rt: bool) -> list[float]:
-    """Round-trip times (ms) through a minimal rclpy echo node."""
+class Seen:
+    """Every message on a topic with the middleware's two times (system clock, ns).
+
+    ``received``: when it arrived in this process (DDS reception, before any
+    executor); ``source``: when its publisher wrote it. So the probe's own
+    executor is not part of what is measured.
+    """
+
+    def __init__(self, node, topic, msg_type, keep, qos=100):
+        self.keep = keep
+        self.items: list[tuple] = []    # (kept value, received ns, source ns)
+        self.cond = threading.Condition()
+        node.create_subscription(msg_type, topic, self._on, qos)
+
+    def _on(self, msg, info):
+        with self.cond:
+            self.items.append((self.keep(msg), int(info['received_timestamp']), int(info['source_timestamp'])))
+            self.cond.notify_all()
+
+    def __len__(self):
+        return len(self.items)
+
+    def first(self, start: int, where, timeout: float):
+        """The first item from index ``start`` whose value satisfies ``where`` (None after timeout)."""
+        deadline = time.monotonic() + timeout
+        with self.cond:
+            i = start
+            while True:
+                while i < len(self.items):
+                    if where(self.items[i][0]):
+                        return self.items[i]
+                    i += 1
+                left = deadline - time.monotonic()
+                if left <= 0 or not self.cond.wait(left):
+                    return None
+
+
+def echo_baseline(trials: int, rt: bool) -> dict:
+    """Through a minimal rclpy echo node, ms: the round trip, and to the echo's publish."""
     from std_msgs.msg import Float64
     p = subprocess.Popen([PYTHON, '-c', _ECHO_NODE, *(['rt'] if rt else [])])
     try:
         with RosHarness('echo_probe') as ros:
-            back = ros.subscribe('/echo_out', Float64, keep=lambda m: m.data)
+            back = Seen(ros.node, '/echo_out', Float64, lambda m: m.data)
             pub = ros.publisher('/echo_in', Float64, 10)
             ros.wait_for_subscribers(pub, timeout=20)
             ros.wait_until(lambda: ros.node.count_publishers('/echo_out') > 0, 20)
             time.sleep(0.5)
-            out = []
+            out = {'round_trip': [], 'to_publish': []}
             for k in range(trials):
                 n = len(back)
-                t0 = time.monotonic_ns()
+                t0 = time.time_ns()
                 pub.publish(Float64(data=float(k)))
-                if back.wait_for(n + 1, timeout=2):
-                    out.append((back.times()[n] - t0) / 1e6)
+                got = back.first(n, lambda v, k=k: v == float(k), timeout=2)
+                if got:
+                    out['round_trip'].append((got[1] - t0) / 1e6)
+                    out['to_publish'].append((got[2] - t0) / 1e6)
                 time.sleep(random.uniform(0.005, 0.02))
             return out
     finally:
@@ -102,43 +146,46 @@ def sim_latency(rate: float, trials: int, tree: str | None = None) -> dict:
     from std_srvs.srv import Trigger
     env, cwd = ({'PYTHONPATH': tree}, tempfile.mkdtemp(prefix='bench_lat_')) if tree else (None, None)
     sim = SimulatorProcess(params={'publish_rate': rate}, env=env, cwd=cwd).start()
+    out = {'tick': [], 'seen': [], 'moved': [], 'ticks_after': []}
     try:
         with RosHarness('latency_probe') as ros:
-            applied = ros.subscribe('/engine/torque_applied', Float64, keep=lambda m: m.data)
-            acc = ros.subscribe('/vehicle/acceleration', AccelStamped,
-                                keep=lambda m: (stamp_ns(m), m.accel.linear.x))
+            applied = Seen(ros.node, '/engine/torque_applied', Float64, lambda m: m.data)
+            acc = Seen(ros.node, '/vehicle/acceleration', AccelStamped,
+                       lambda m: (stamp_ns(m), m.accel.linear.x))
             pub = ros.publisher('/engine/torque', Float64, 10)
             sim.wait_ready(ros, timeout=60)
             ros.wait_for_subscribers(pub, timeout=30)
-            assert acc.wait_for(10, timeout=10)
+            assert acc.first(9, lambda v: True, timeout=10)
             reset = ros.node.create_client(Trigger, f'{sim.node_name}/reset')
             reset.wait_for_service(timeout_sec=10)
-            t_applied, t_moved, ticks_after = [], [], []
             for _ in range(trials):
                 reset.call_async(Trigger.Request())
                 time.sleep(0.05)                       # reset acts at the next tick; settle
-                resting = acc.last()[1]
+                resting = acc.items[-1][0][1]
                 n_tq, n_acc = len(applied), len(acc)
                 time.sleep(random.uniform(0.0, 1.0 / rate) + 0.01)
-                t0 = time.monotonic_ns()
+                t0 = time.time_ns()
                 pub.publish(Float64(data=825.0))
-                ok1 = applied.wait_for(timeout=2, where=lambda v: v == 825.0, start=n_tq)
-                ok2 = acc.wait_for(timeout=2, where=lambda m: m[1] != resting, start=n_acc)
-                if not (ok1 and ok2):
-                    continue
-                tq_times, tq_vals = applied.times()[n_tq:], applied.snapshot()[n_tq:]
-                k = next(i for i, v in enumerate(tq_vals) if v == 825.0)
-                t_applied.append((tq_times[k] - t0) / 1e6)
-                acc_all = acc.snapshot()[n_acc:]
-                acc_t = acc.times()[n_acc:]
-                j = next(i for i, m in enumerate(acc_all) if m[1] != resting)
-                t_moved.append((acc_t[j] - t0) / 1e6)
-                ticks_after.append(j - k)
+                tick = applied.first(n_tq, lambda v: v == 825.0, timeout=2)
+                moved = acc.first(n_acc, lambda m: m[1] != resting, timeout=2)
+                if tick and moved:
+                    out['tick'].append((tick[2] - t0) / 1e6)
+                    out['seen'].append((tick[1] - t0) / 1e6)
+                    out['moved'].append((moved[1] - t0) / 1e6)
+                    stamps = [m[0] for m, _, _ in acc.items[n_acc:]]
+                    out['ticks_after'].append(stamps.index(moved[0][0]) - _index_of_tick(acc, n_acc, tick))
                 pub.publish(Float64(data=150.0))
         sim.stop()
     finally:
         sim.stop()
-    return {'applied': t_applied, 'moved': t_moved, 'ticks_after': ticks_after}
+    return out
+
+
+def _index_of_tick(acc: Seen, start: int, tick) -> int:
+    """Index (from ``start``) of the acceleration published with the torque ``tick`` (same source time, +-0.2 ms)."""
+    src = tick[2]
+    diffs = [abs(s - src) for _, _, s in acc.items[start:]]
+    return int(np.argmin(diffs))
 
 
 def main(argv=None) -> int:
@@ -160,34 +207,36 @@ def main(argv=None) -> int:
     load0 = os.getloadavg()
     print(f'machine: {os.cpu_count()} cores, load average {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f}; '
           f'probe and echo node: {probe}')
-    echo = echo_baseline(args.trials, rt=not args.no_rt)
-    print(f'baseline: round trip through an rclpy echo node: p50 {pct(echo, 50):.3f} ms, '
-          f'p99 {pct(echo, 99):.3f} ms ({len(echo)} trials)')
+    e = echo_baseline(args.trials, rt=not args.no_rt)
+    echo = e['round_trip']
+    print(f'baseline: rclpy echo node, {len(echo)} trials: round trip p50 {pct(echo, 50):.3f} ms, '
+          f'p99 {pct(echo, 99):.3f} ms; to its publish p50 {pct(e["to_publish"], 50):.3f} ms, '
+          f'p99 {pct(e["to_publish"], 99):.3f} ms')
     verdicts = []
     runs = [(rate, None) for rate in args.rates] + ([(1000.0, args.old_tree)] if args.old_tree else [])
     for rate, tree in runs:
         r = sim_latency(rate, args.trials, tree)
-        if tree:
-            a = r['applied']
-            print(f'the simulator of {tree} at {rate:g} Hz ({len(a)} trials): command -> tick applying it: '
-                  f'p50 {pct(a, 50):.3f} ms, p99 {pct(a, 99):.3f} ms, max {max(a):.3f} ms; '
-                  f'load {os.getloadavg()[0]:.2f}')
-            continue
+        a, seen, m = r['tick'], r['seen'], r['moved']
+        who = f'the simulator of {tree}' if tree else 'simulator'
         period = 1e3 / rate
-        a, m = r['applied'], r['moved']
-        target = 1.5 + period
-        print(f'simulator at {rate:g} Hz publish ({len(a)} trials): command -> tick applying it: '
-              f'p50 {pct(a, 50):.3f} ms, p99 {pct(a, 99):.3f} ms, max {max(a):.3f} ms '
-              f'(waiting for the next tick alone: uniform 0-{period:g} ms); '
-              f'-> first acceleration that moves: p50 {pct(m, 50):.3f} ms, p99 {pct(m, 99):.3f} ms '
+        print(f'{who} at {rate:g} Hz publish ({len(a)} trials): command -> the tick applying it '
+              f'(its publish): p50 {pct(a, 50):.3f} ms, p99 {pct(a, 99):.3f} ms, max {max(a):.3f} ms '
+              f'(waiting for the next tick alone: uniform 0-{period:g} ms); seen here: p50 '
+              f'{pct(seen, 50):.3f} ms, p99 {pct(seen, 99):.3f} ms; first acceleration that moves, seen '
+              f'here: p50 {pct(m, 50):.3f} ms, p99 {pct(m, 99):.3f} ms '
               f'({int(np.median(r["ticks_after"]))} tick(s) after the applying one)')
-        print(f'  ratio: p99 (applied) / echo round-trip p99 = {pct(a, 99) / pct(echo, 99):.2f}; '
+        print(f'  ratios: p99 (tick) / echo to-publish p99 = {pct(a, 99) / pct(e["to_publish"], 99):.2f}; '
+              f'p99 (seen) / echo round-trip p99 = {pct(seen, 99) / pct(echo, 99):.2f}; '
               f'load {os.getloadavg()[0]:.2f}')
-        verdicts.append(f'  {rate:g} Hz: p99 {pct(a, 99):.3f} ms <= {target:.1f} ms (issue 3): '
-                        f'{"MET" if pct(a, 99) <= target else "NOT MET"}')
+        if tree:
+            continue
+        target = 1.5 + period
+        verdicts.append(f'  {rate:g} Hz: p99 {pct(seen, 99):.3f} ms (seen here) <= {target:.1f} ms (issue 3): '
+                        f'{"MET" if pct(seen, 99) <= target else "NOT MET"}')
         if rate == 1000.0:
-            verdicts.append(f'  1 kHz: p99 {pct(a, 99):.3f} ms <= 1.5 ms (issue 11): '
-                            f'{"MET" if pct(a, 99) <= 1.5 else "NOT MET"}')
+            verdicts.append(f'  1 kHz: p99 {pct(a, 99):.3f} ms (the tick) <= 1.5 ms (issue 11): '
+                            f'{"MET" if pct(a, 99) <= 1.5 else "NOT MET"}; seen here '
+                            f'{pct(seen, 99):.3f} ms')
     print('targets (p99 command-to-effect):')
     print('\n'.join(verdicts))
     load1 = os.getloadavg()

@@ -88,3 +88,24 @@ def test_step_service_advances_one_period_and_the_command_timeout_falls_back_to_
     finally:
         sim.stop()
     assert sim.output.count('no command for 0.05 s (simulation time)') == 1
+
+
+def test_a_use_sim_time_node_that_joins_between_two_ticks_still_learns_the_time():
+    """rclpy's /clock reader is volatile: a node matched just after the last /clock went out
+    would sit at t = 0 and never answer (a closed loop deadlocked, seen in test_hil). Waiting
+    for a command, the simulator says the time again every 0.1 s."""
+    sim = SimulatorProcess(params={'clock_mode': 'lockstep'}).start()
+    try:
+        with RosHarness('stepper') as ros:
+            acc = ros.subscribe('/vehicle/acceleration', AccelStamped, LATEST_STATE, keep=stamp_ns)
+            sim.wait_ready(ros)
+            for _ in range(3):
+                assert ros.call(Trigger, f'{sim.node_name}/step').success
+            assert acc.wait_for(4, timeout=5) and acc.last() == 3 * PERIOD_NS
+            with RosHarness('late_sim_time_node', use_sim_time=True) as late:
+                clock = late.node.get_clock()
+                assert late.wait_until(lambda: clock.now().nanoseconds == 3 * PERIOD_NS, 3.0), \
+                    clock.now().nanoseconds
+        assert sim.stop() == 0
+    finally:
+        sim.stop()

@@ -1090,12 +1090,17 @@ class SimulatorNode(Node):
                 with self._cond:
                     if not self._requests and not self._stop.is_set():
                         self._cond.wait(0.1)
-                self._serve_lockstep(self._take_requests())
+                items = self._take_requests()
+                if not items:
+                    self._clock_again()
+                self._serve_lockstep(items)
             else:
                 try:
                     ready = ws.wait(100_000_000)   # 0.1 s: how long a stop may wait
                 except rclpy.exceptions.InvalidHandle:
                     return   # the node is being destroyed
+                if not ready:
+                    self._clock_again()
                 self._serve_lockstep(self._take_requests())   # services, parameters: first come
                 for topic, sub in self._subs.items():
                     # One command each, taken and ticked here: the closed loop's path has no
@@ -1108,6 +1113,17 @@ class SimulatorNode(Node):
             self._diagnostics()
             if self.records is not None and self.records.backlog > self.records.max_rows:
                 self.records.wait_for_room()
+
+    def _clock_again(self) -> None:
+        """Waiting 0.1 s for a command: /clock once more, at the time it stands at.
+
+        A use_sim_time node whose /clock reader was matched just after the
+        last /clock went out (discovery matches endpoints one by one; rclpy's
+        reader is volatile) would never see that time and never answer. The
+        same time again moves no clock and fires no timer twice.
+        """
+        if self.pub_clock is not None and self._published_stamp is not None:
+            self.pub_clock.publish(self._pk_clock.stamp(self._published_stamp).bytes())
 
     def _serve_lockstep(self, items) -> None:
         st = self.stepper
