@@ -30,7 +30,12 @@ Runs (``--only`` picks some):
               arrangement before issue 11: loop thread, command thread, executor, writer).
 
 Also measured first, as the floor any loop stands on here: a bare 1 kHz
-loop (no ROS, no work) waiting the same way at the same priority.
+loop (no ROS, no work) waiting the same way at the same priority. And beside
+every measured run, for the same seconds: bench/floor.c, a cyclictest-like
+C loop (absolute clock_nanosleep, SCHED_FIFO one above the loop, memory
+locked), built with the system's C compiler where there is one. What makes
+it late is the machine (hypervisor, kernel): its counts of ticks later than
+1, 2 and 10 ms are printed beside the loop's missed deadlines.
 
 The comparison runs take ``--short`` s each. Targets (issue 11, 10-minute runs):
 1 kHz p99 <= 0.2 ms, max <= 2 ms, missed <= 1 in 100,000; 100 Hz no missed
@@ -239,6 +244,54 @@ class ParameterChanger(_Background):
                 time.sleep(delay)
 
 
+class FloorBeside:
+    """bench/floor.c (a cyclictest-like 1 kHz C loop) running beside a measured run, same seconds.
+
+    The machine's own stalls in the same minutes: a C loop with no Python
+    and no ROS in it, one above the loop's priority so that the loop's spin
+    before each deadline cannot be what delays it (it takes ~2 µs a tick
+    from the loop at most). Compiled with the system's C compiler; without one, None.
+    """
+
+    _exe: str | None = None
+
+    @classmethod
+    def build(cls) -> str | None:
+        if cls._exe is None:
+            import shutil
+            cc = shutil.which('cc') or shutil.which('gcc')
+            if cc is None:
+                cls._exe = ''
+            else:
+                exe = str(Path(tempfile.mkdtemp(prefix='bench_floor_')) / 'floor')
+                ok = subprocess.run([cc, '-O2', '-o', exe, str(HERE / 'floor.c')],
+                                    capture_output=True).returncode == 0
+                cls._exe = exe if ok else ''
+        return cls._exe or None
+
+    def __init__(self, seconds: float, priority: int):
+        exe = self.build()
+        self.proc = (subprocess.Popen([exe, str(seconds), str(priority + 1 if priority > 0 else 0)], stdout=subprocess.PIPE,
+                                      text=True) if exe else None)
+
+    def result(self) -> dict | None:
+        if self.proc is None:
+            return None
+        out, _ = self.proc.communicate(timeout=120)
+        try:
+            return json.loads(out.strip().splitlines()[-1])
+        except (ValueError, IndexError):
+            return None
+
+
+def floor_text(f: dict | None) -> str:
+    if not f:
+        return 'no C compiler: no floor beside it'
+    return (f'C floor beside it ({f["scheduling"]}): p99 {f["p99_ms"]:.4f} ms, p99.9 {f["p999_ms"]:.3f} ms, '
+            f'max {f["max_ms"]:.3f} ms; {f["over_1ms"]} of {f["ticks"]} ticks > 1 ms late, '
+            f'{f["over_2ms"]} > 2 ms, {f["over_10ms"]} > 10 ms')
+
+
 def floor_loop(seconds: float, priority: int) -> dict:
     out = subprocess.run([PYTHON, '-c', _FLOOR_LOOP, str(priority), str(seconds)], capture_output=True,
                          text=True, timeout=seconds + 60, cwd=str(HERE.parent))
@@ -294,7 +347,9 @@ def run_node(rate: float, seconds: float, env=None, params_every=None, subscribe
             diag.wait_for(n0 + 1, timeout=5)
             first = diag.last()
             load0 = os.getloadavg()[0]
+            beside = FloorBeside(seconds, _loop_priority(env))
             cpu = cpu_percent(psutil.Process(sim.pid), seconds)
+            floor = beside.result()
             load1 = os.getloadavg()[0]
             if changer:
                 changer.__exit__()
@@ -323,7 +378,7 @@ def run_node(rate: float, seconds: float, env=None, params_every=None, subscribe
            'commands_received': int(d['commands_received']),
            'scheduling': d.get('loop_scheduling', '?'),
            'stall': d.get('longest_stall_coincided_with', 'n/a'),
-           'load': (load0 + load1) / 2, 'exit_code': rc,
+           'load': (load0 + load1) / 2, 'exit_code': rc, 'floor': floor,
            'foxglove_received': fox.received if fox is not None else 0,
            'foxglove_channels': len(fox.topics) if fox is not None else 0}
     if changer:
@@ -331,6 +386,14 @@ def run_node(rate: float, seconds: float, env=None, params_every=None, subscribe
     if subs is not None:
         out['subscribers'] = sub_out.strip()
     return out
+
+
+def _loop_priority(env: dict | None) -> int:
+    text = (env or {}).get('TRUCK_DRIVETRAIN_RT_PRIORITY', os.environ.get('TRUCK_DRIVETRAIN_RT_PRIORITY', '50'))
+    try:
+        return int(text or 0)
+    except ValueError:
+        return 50
 
 
 def show(name: str, r: dict, base: float) -> str:
@@ -343,7 +406,8 @@ def show(name: str, r: dict, base: float) -> str:
             f'p99.9 {r["p999_ms"]:.4f} ms, max {r["max_ms"]:.3f} ms; missed {r["missed"]} of {r["ticks"]} '
             f'ticks; CPU {r["cpu_percent"]:.1f} % ({r["cpu_percent"] / base:.2f}x the empty 1 kHz timer '
             f'node); {r["commands_received"]} commands; load {r["load"]:.2f}; longest stall with: '
-            f'{r["stall"]}; loop: {r["scheduling"]}; exit {r["exit_code"]}{extra}')
+            f'{r["stall"]}; loop: {r["scheduling"]}; exit {r["exit_code"]}{extra}\n'
+            f'                {floor_text(r.get("floor"))}')
 
 
 def verdict(ok: bool) -> str:
@@ -498,13 +562,19 @@ def main(argv=None) -> int:
     for name in ('process', 'process-load'):
         r = results.get(name)
         if r:
+            f = r.get('floor') or {}
             print(f'  {name} 1 kHz: p99 <= 0.2 ms: {r["p99_ms"]:.4f} {verdict(r["p99_ms"] <= 0.2)}; '
                   f'max <= 2 ms: {r["max_ms"]:.3f} {verdict(r["max_ms"] <= 2.0)}; missed <= 1e-5: '
-                  f'{r["missed"]} of {r["ticks"]} {verdict(r["missed"] <= max(r["ticks"], 1) * 1e-5)}')
+                  f'{r["missed"]} of {r["ticks"]} {verdict(r["missed"] <= max(r["ticks"], 1) * 1e-5)}'
+                  + (f'  [the C floor beside it: p99 {f["p99_ms"]:.4f}, max {f["max_ms"]:.3f} ms, '
+                     f'{f["over_1ms"]} of {f["ticks"]} > 1 ms]' if f else ''))
     r = results.get('process-100hz')
     if r:
+        f = r.get('floor') or {}
         print(f'  100 Hz: no missed deadline: {r["missed"]} {verdict(r["missed"] == 0)}; CPU <= 25 %: '
-              f'{r["cpu_percent"]:.1f} % {verdict(r["cpu_percent"] <= 25)}')
+              f'{r["cpu_percent"]:.1f} % {verdict(r["cpu_percent"] <= 25)}'
+              + (f'  [the C floor beside it: {f["over_10ms"]} of {f["ticks"]} ticks > 10 ms late, '
+                 f'max {f["max_ms"]:.3f} ms]' if f else ''))
     return 0
 
 

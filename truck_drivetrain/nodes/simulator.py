@@ -17,11 +17,15 @@ publishing) runs in a process of its own, nodes/rt_loop.py, beside nothing
 that could hold it up; this node keeps parameters (validated and built
 here, handed over ready), services, /diagnostics and the recording, fed
 through a shared-memory ring (bench/bench_realtime.py has the numbers, and
-the in-process alternatives they were measured against). In ``fast`` and
-``lockstep`` the loop is a thread of this node, the commands have a thread
-of their own blocked on a wait set (nodes/rclpy_adapter.py; with rclpy's
-public API only, the executor serves them), services and parameters run
-in a SingleThreadedExecutor, the MCAP writer in truck_drivetrain.record_queue.
+the in-process alternatives they were measured against). In ``fast`` the
+loop is a thread of this node and the commands have a thread of their own
+blocked on a wait set (nodes/rclpy_adapter.py). In ``lockstep`` the loop
+thread waits itself, on the command subscriptions and a guard condition
+that requests (services, parameters) trigger: from command to published
+state nothing changes threads (bench/bench_lockstep.py). With rclpy's
+public API only, the executor serves the commands in both. Services and
+parameters run in a SingleThreadedExecutor, the MCAP writer in
+truck_drivetrain.record_queue.
 
 Time. Every message is stamped with simulation time: t_k = k/publish_rate,
 from 0 at the first state, in every clock mode (so a node run and an offline
