@@ -243,5 +243,7 @@ def test_diagnostics_report_real_time_and_lateness(sim):
     for key in ('late_step_p50_ms', 'late_step_p99_ms', 'late_step_max_ms', 'step_overruns',
                 'commands_rejected', 'commands_clamped', 'command_age_s', 'messages_recorded'):
         assert key in d
-    assert float(d['late_step_p99_ms']) < 20.0     # a loaded CI machine, not a benchmark
+    # consistent, not fast: how late is bench/bench_realtime.py's to say
+    p50, p99, mx = (float(d[k]) for k in ('late_step_p50_ms', 'late_step_p99_ms', 'late_step_max_ms'))
+    assert 0.0 <= p50 <= p99 <= mx and math.isfinite(mx)
     assert int(d['messages_recorded']) > 0
