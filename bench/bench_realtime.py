@@ -35,7 +35,9 @@ every measured run, for the same seconds: bench/floor.c, a cyclictest-like
 C loop (absolute clock_nanosleep, SCHED_FIFO one above the loop, memory
 locked), built with the system's C compiler where there is one. What makes
 it late is the machine (hypervisor, kernel): its counts of ticks later than
-1, 2 and 10 ms are printed beside the loop's missed deadlines.
+1, 2 and 10 ms are printed beside the loop's missed deadlines, with the
+host's steal time over the run (/proc/stat: time the hypervisor gave each
+of this guest's CPUs to someone else while it wanted to run).
 
 The comparison runs take ``--short`` s each. Targets (issue 11, 10-minute runs):
 1 kHz p99 <= 0.2 ms, max <= 2 ms, missed <= 1 in 100,000; 100 Hz no missed
@@ -284,6 +286,25 @@ class FloorBeside:
             return None
 
 
+def steal_ticks() -> list[int]:
+    """Per CPU, the time the hypervisor ran something else while this guest's CPU wanted to run
+    (/proc/stat 'steal', clock ticks); [] where unknown."""
+    try:
+        with open('/proc/stat') as fh:
+            return [int(line.split()[8]) for line in fh
+                    if line.startswith('cpu') and line[3:4].isdigit() and len(line.split()) > 8]
+    except (OSError, ValueError, IndexError):
+        return []
+
+
+def steal_text(before: list[int], after: list[int], seconds: float) -> str:
+    if not before or len(before) != len(after):
+        return 'host steal unknown'
+    hz = os.sysconf('SC_CLK_TCK')
+    return 'host steal ' + ', '.join(f'CPU {k} {100 * (b - a) / (hz * seconds):.1f} %'
+                                     for k, (a, b) in enumerate(zip(before, after)))
+
+
 def floor_text(f: dict | None) -> str:
     if not f:
         return 'no C compiler: no floor beside it'
@@ -348,7 +369,9 @@ def run_node(rate: float, seconds: float, env=None, params_every=None, subscribe
             first = diag.last()
             load0 = os.getloadavg()[0]
             beside = FloorBeside(seconds, _loop_priority(env))
+            steal0 = steal_ticks()
             cpu = cpu_percent(psutil.Process(sim.pid), seconds)
+            steal = steal_text(steal0, steal_ticks(), seconds)
             floor = beside.result()
             load1 = os.getloadavg()[0]
             if changer:
@@ -378,7 +401,7 @@ def run_node(rate: float, seconds: float, env=None, params_every=None, subscribe
            'commands_received': int(d['commands_received']),
            'scheduling': d.get('loop_scheduling', '?'),
            'stall': d.get('longest_stall_coincided_with', 'n/a'),
-           'load': (load0 + load1) / 2, 'exit_code': rc, 'floor': floor,
+           'load': (load0 + load1) / 2, 'exit_code': rc, 'floor': floor, 'steal': steal,
            'foxglove_received': fox.received if fox is not None else 0,
            'foxglove_channels': len(fox.topics) if fox is not None else 0}
     if changer:
@@ -407,7 +430,7 @@ def show(name: str, r: dict, base: float) -> str:
             f'ticks; CPU {r["cpu_percent"]:.1f} % ({r["cpu_percent"] / base:.2f}x the empty 1 kHz timer '
             f'node); {r["commands_received"]} commands; load {r["load"]:.2f}; longest stall with: '
             f'{r["stall"]}; loop: {r["scheduling"]}; exit {r["exit_code"]}{extra}\n'
-            f'                {floor_text(r.get("floor"))}')
+            f'                {floor_text(r.get("floor"))}; {r.get("steal", "")}')
 
 
 def verdict(ok: bool) -> str:
