@@ -1103,9 +1103,10 @@ class SimulatorNode(Node):
                     ready = ws.wait(100_000_000)   # 0.1 s: how long a stop may wait
                 except rclpy.exceptions.InvalidHandle:
                     return   # the node is being destroyed
-                if not ready:
+                items = self._take_requests()   # services, parameters: first come
+                if not ready and not items:
                     self._clock_again()
-                self._serve_lockstep(self._take_requests())   # services, parameters: first come
+                self._serve_lockstep(items)
                 for topic, sub in self._subs.items():
                     # One command each, taken and ticked here: the closed loop's path has no
                     # hand-over; if more are waiting, the next wait returns at once.
@@ -1157,8 +1158,8 @@ class SimulatorNode(Node):
         st = self.stepper
         t, x_k = st.stamp_ns, st.x    # advance() makes a new x; x_k stays as it was
         M_e = self._command_at(t)
-        u = self.gate.throttle
-        M_d = st.torque_applied(M_e, u)
+        u = self.gate.throttle            # read by an engine map (the HIL plant)
+        M_d = st.torque_applied(M_e, u)   # delivered (the HIL plant's engine); M_e for the ideal one
         st.advance(M_e, u)
         more = self.n_ticks is None or st.k < self.n_ticks
         if more:
