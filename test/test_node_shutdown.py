@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from geometry_msgs.msg import AccelStamped
 from mcap.reader import make_reader
+from std_msgs.msg import Float64
 
 from nodetools import PYTHON, RosHarness, SimulatorProcess, ros_args
 from truck_drivetrain.recording import BagReader
@@ -51,6 +52,28 @@ def test_a_signal_stops_it_within_2_s_with_exit_0_and_a_complete_file(tmp_path, 
         tq = bag.read_signal('/engine/torque_applied')
     assert len(a) >= 30 and np.all(np.diff(a.t_ns) == 10_000_000) and np.array_equal(a.t_ns, tq.t_ns)
     assert f'stopped: signal {signal.Signals(sig).name}' in sim.output
+
+
+def test_sigint_stops_lockstep_waiting_for_a_command_within_2_s(tmp_path):
+    """The lockstep loop waits on the command subscriptions (and a guard condition): a signal
+    ends that wait at once, the ticks taken so far are in a complete file."""
+    path = tmp_path / 'lockstep.mcap'
+    sim = SimulatorProcess(params={'clock_mode': 'lockstep', 'record_path': str(path)}).start()
+    with RosHarness('lockstep_driver') as ros:
+        sim.wait_ready(ros)
+        torque = ros.publisher('/engine/torque', Float64, 10)
+        ros.wait_for_subscribers(torque)
+        for k in range(5):
+            torque.publish(Float64(data=150.0 + k))
+        time.sleep(1.0)     # five ticks, then nothing: the loop waits
+    t0 = time.monotonic()
+    rc = sim.stop(signal.SIGINT, timeout=10)
+    took = time.monotonic() - t0
+    assert rc == 0 and took < 2.0, (took, sim.output)
+    assert complete_mcap(path)
+    with BagReader(path) as bag:
+        assert list(bag.read_signal('/engine/torque').values) == [150.0, 151.0, 152.0, 153.0, 154.0]
+        assert list(bag.read_signal('/engine/torque_applied').values) == [150.0, 151.0, 152.0, 153.0, 154.0]
 
 
 def test_sigkill_after_5_s_leaves_at_least_4_s_readable(tmp_path):
