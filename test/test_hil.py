@@ -20,8 +20,13 @@ DURATION = 14.0   # s: the 5 s tip-in, the 8 s tip-out and 6 s of settling
 
 
 def _run_lockstep(path, *, controller: bool, monitor: bool = False, duration=DURATION,
-                  profile=None, model='series', timeout=60.0):
-    """Simulator (lockstep) + torque_profile (+ comfort_controller, + comfort_monitor); returns outputs."""
+                  profile=None, model='series', timeout=60.0, before_run=None, before_stop=None):
+    """Simulator (lockstep) + torque_profile (+ comfort_controller, + comfort_monitor); returns outputs.
+
+    ``before_run()`` runs once the nodes are up, just before the run starts; ``before_stop()``
+    once the simulator has finished, before the other nodes are stopped (a lockstep run of
+    10 s takes about 1 s of wall time: what listens to them must be ready first).
+    """
     profile = profile or {'manoeuvre': 'tip_in_out', 't_on': 5.0, 't_off': 8.0}
     nodes = []
     sim = SimulatorProcess(params={'model': model, 'clock_mode': 'lockstep', 'duration': duration,
@@ -44,11 +49,15 @@ def _run_lockstep(path, *, controller: bool, monitor: bool = False, duration=DUR
                 if not ros.wait_until(lambda: ros.node.count_subscribers('/vehicle/acceleration') >= 1,
                                       20.0):
                     raise TimeoutError('comfort_monitor did not subscribe: ' + nodes[-1].output)
+        if before_run is not None:
+            before_run()
         prof.start()
         try:
             rc = sim.wait_exit(timeout=timeout)
         except TimeoutError:
             rc = None
+        if rc == 0 and before_stop is not None:
+            before_stop()
     finally:
         codes = {n.executable: n.stop() for n in nodes[1:]}
         codes['simulator'] = sim.stop()
@@ -102,9 +111,16 @@ def test_comfort_monitor_publishes_the_metrics_of_what_the_simulator_published(t
     path = tmp_path / 'monitored.mcap'
     with RosHarness('comfort_probe') as ros:
         got = ros.subscribe('comfort', DiagnosticArray)
-        nodes, codes = _run_lockstep(path, controller=False, monitor=True, duration=10.0)
-        time.sleep(0.6)   # let the last period pass (the monitor publishes every 0.25 s)
-        assert ros.wait_until(lambda: len(got) > 0, 5.0), nodes[-1].output
+
+        def samples():
+            kv = {k.key: k.value for k in got.last().status[0].values} if len(got) else {}
+            return int(kv.get('samples', -1))
+        # The monitor publishes every 0.25 s from the start: one received, and we are matched.
+        nodes, codes = _run_lockstep(
+            path, controller=False, monitor=True, duration=10.0,
+            before_run=lambda: ros.wait_until(lambda: len(got) > 0, 20.0),
+            before_stop=lambda: ros.wait_until(lambda: samples() >= 1000, 5.0))
+        assert len(got) > 0, nodes[-1].output
         last = got.last()
     assert codes['comfort_monitor'] == 0, nodes[-1].output    # stopped cleanly on SIGINT
     st = last.status[0]
@@ -121,6 +137,35 @@ def test_comfort_monitor_publishes_the_metrics_of_what_the_simulator_published(t
         assert float(kv[key]) == pytest.approx(ref[key], rel=1e-8, abs=1e-12), key
     assert stamp_ns(last) == a.t_ns[n - 1]
     assert st.message in ('not uncomfortable', 'a little uncomfortable')
+
+
+def test_comfort_monitor_says_its_last_metrics_when_stopped():
+    """A run shorter than the monitor's period still gets its metrics: one last report on SIGINT,
+    with every sample received, and exit 0."""
+    from geometry_msgs.msg import AccelStamped
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    mon = NodeProcess('comfort_monitor', params={'period': 3600.0, 'sample_rate': 100.0}).start()
+    try:
+        with RosHarness('comfort_last') as ros:
+            got = ros.subscribe('comfort', DiagnosticArray)
+            pub = ros.publisher('/vehicle/acceleration', AccelStamped,
+                                QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
+            ros.wait_for_subscribers(pub, timeout=20)
+            assert ros.wait_until(lambda: ros.node.count_publishers('/comfort') >= 1, 20)
+            time.sleep(0.5)
+            for k in range(50):
+                m = AccelStamped()
+                m.header.stamp.sec, m.header.stamp.nanosec = divmod(k * 10_000_000, 1_000_000_000)
+                m.accel.linear.x = 0.1 * np.sin(k / 5.0)
+                pub.publish(m)
+            time.sleep(0.5)           # taken and weighted (process_period 0.1 s)
+            assert len(got) == 0      # nothing yet: the period is an hour
+            assert mon.stop() == 0, mon.output
+            assert ros.wait_until(lambda: len(got) > 0, 5.0), mon.output
+            kv = {k.key: k.value for k in got.last().status[0].values}
+    finally:
+        mon.stop()
+    assert int(kv['samples']) == 50 and float(kv['a_w']) > 0.0
 
 
 def test_chirp_through_dds_gives_the_model_frf_where_coherent(tmp_path):

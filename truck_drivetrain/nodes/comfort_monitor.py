@@ -2,7 +2,9 @@
 
 Subscribes ``vehicle/acceleration`` (geometry_msgs/AccelStamped, linear.x in
 m/s²), weights it with Wd and publishes the running metrics on ``comfort``
-as a diagnostic_msgs/DiagnosticArray, about once a second (``period``).
+as a diagnostic_msgs/DiagnosticArray, about once a second (``period``),
+and once more on SIGINT or SIGTERM with every sample received so far (a
+run shorter than a period still gets its metrics).
 DiagnosticArray because every ROS 2 tool shows it (``ros2 topic echo``,
 rqt_runtime_monitor, Foxglove, PlotJuggler) and its key/value list carries
 named numbers with no custom message to build.
@@ -42,6 +44,7 @@ import threading
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import AccelStamped
+from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.qos import QoSProfile
 from std_srvs.srv import Trigger
@@ -212,6 +215,14 @@ class ComfortMonitorNode(Node):
                        ('restarts', self.restarts))]
         return st
 
+    def close(self):
+        """The last report, with every sample received, before the node goes (reliable readers get it)."""
+        try:
+            self._publish()
+            self.pub.wait_for_all_acked(Duration(nanoseconds=500_000_000))
+        except Exception:  # noqa: BLE001 - shutting down: nothing to report it to
+            pass
+
     def _publish(self):
         self._process()
         arr = DiagnosticArray()
@@ -225,7 +236,8 @@ class ComfortMonitorNode(Node):
 
 def main(argv=None) -> int:
     """Run the node until stopped; 2 with one line on stderr for bad parameters."""
-    return run_node(ComfortMonitorNode, argv, NODE_NAME)
+    # Our own signal handling: rclpy's would end the context before the last report is out.
+    return run_node(ComfortMonitorNode, argv, NODE_NAME, on_signal=lambda node, signum: node.finished.set())
 
 
 if __name__ == '__main__':
