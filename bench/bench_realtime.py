@@ -24,6 +24,9 @@ Runs (``--only`` picks some):
 ``process-prio80`` SCHED_FIFO 80 instead of 50 (above the kernel's interrupt threads, 50);
 ``process-ddsnormal`` the loop process's middleware threads on normal scheduling
               (TRUCK_DRIVETRAIN_RT_DDS_PRIORITY=0) instead of SCHED_FIFO 45 (the default);
+``process-load-udp`` the loaded run with the simulator's processes on Fast DDS's UDPv4 transport
+              only (FASTDDS_BUILTIN_TRANSPORTS=UDPv4), not shared memory, whose ports have locks
+              shared with the subscribers' processes;
 ``thread``    the same loop in a thread of the node's process (TRUCK_DRIVETRAIN_RT_LOOP=thread),
               the recording writer and the executor beside it;
 ``old``       with ``--old-tree DIR``: the simulator of that source tree (e.g. /work/main, the
@@ -529,7 +532,8 @@ def main(argv=None) -> int:
     ap.add_argument('--baseline-seconds', type=float, default=10.0)
     ap.add_argument('--only', nargs='+', default=None,
                     choices=['process', 'process-100hz', 'process-load', 'process-normal',
-                             'process-pinned', 'process-prio80', 'process-ddsnormal', 'thread', 'old'])
+                             'process-pinned', 'process-prio80', 'process-ddsnormal', 'process-load-udp',
+                             'thread', 'old'])
     ap.add_argument('--old-tree', default=None, help='a source tree whose simulator to compare with')
     ap.add_argument('--foxglove', action='store_true',
                     help='only the Foxglove comparison: 1 kHz with the server off and on (one client '
@@ -558,6 +562,8 @@ def main(argv=None) -> int:
         'process-pinned': (1000.0, args.short, {'TRUCK_DRIVETRAIN_RT_CPUS': '1'}, {}),
         'process-prio80': (1000.0, args.short, {'TRUCK_DRIVETRAIN_RT_PRIORITY': '80'}, {}),
         'process-ddsnormal': (1000.0, args.short, {'TRUCK_DRIVETRAIN_RT_DDS_PRIORITY': '0'}, {}),
+        'process-load-udp': (1000.0, args.short, {'FASTDDS_BUILTIN_TRANSPORTS': 'UDPv4'},
+                             {'params_every': 0.1, 'subscribers': True}),
         'thread': (1000.0, args.short, {'TRUCK_DRIVETRAIN_RT_LOOP': 'thread'}, {}),
     }
     if args.old_tree:
