@@ -204,3 +204,18 @@ def test_lockstep_on_the_public_api_only_closes_the_loop(tmp_path):
     assert len(applied) == 50 and len(cmd) >= 50
     # tick k applies the command answering state k
     np.testing.assert_array_equal(applied.values, 150.0 + np.arange(50))
+
+
+def test_the_loop_process_says_whether_its_memory_is_locked(monkeypatch):
+    from truck_drivetrain.realtime import MLOCK_ENV, lock_memory
+    monkeypatch.setenv(MLOCK_ENV, '0')
+    assert lock_memory() == (False, f'memory not locked ({MLOCK_ENV}=0)')
+    monkeypatch.delenv(MLOCK_ENV)
+    # In a child, so that this test process's memory stays as it was.
+    import subprocess
+    import sys
+    out = subprocess.run([sys.executable, '-c', 'from truck_drivetrain.realtime import lock_memory; '
+                          'print(lock_memory())'], capture_output=True, text=True, timeout=60)
+    import ast
+    ok, text = ast.literal_eval(out.stdout.strip())
+    assert (ok and text == 'memory locked') or (not ok and text.startswith('memory not locked (mlockall: '))

@@ -257,6 +257,38 @@ def set_timer_slack(slack_ns: int = 1000) -> bool:
         return False
 
 
+#: Set to 0 to leave the real-time loop's memory unlocked.
+MLOCK_ENV = 'TRUCK_DRIVETRAIN_RT_MLOCK'
+_MCL_CURRENT, _MCL_FUTURE, _MCL_ONFAULT = 1, 2, 4
+
+
+def lock_memory() -> tuple[bool, str]:
+    """Keep the calling process's pages in RAM: mlockall, current and future, as they are touched.
+
+    A page the kernel has dropped (a cold page of a library, reclaimed, e.g.
+    by DAMON's proactive pageout, which this machine runs) costs a major
+    fault, a disk read, on the tick that next touches it. ``MCL_ONFAULT``
+    locks pages when first touched, so thread stacks and reserved arenas
+    are not committed whole. Returns (locked, what happened in words); where
+    not allowed (no CAP_IPC_LOCK, RLIMIT_MEMLOCK) the memory stays unlocked:
+    a worse tail, not an error. ``TRUCK_DRIVETRAIN_RT_MLOCK=0`` skips it.
+    """
+    if os.environ.get(MLOCK_ENV, '').strip() == '0':
+        return False, f'memory not locked ({MLOCK_ENV}=0)'
+    if os.uname().sysname != 'Linux':
+        return False, 'memory not locked (not Linux)'
+    try:
+        libc = _libc()
+        if libc is None:
+            return False, 'memory not locked (no libc)'
+        if libc.mlockall(_MCL_CURRENT | _MCL_FUTURE | _MCL_ONFAULT) != 0:
+            err = ctypes.get_errno()
+            return False, f'memory not locked (mlockall: {os.strerror(err)})'
+    except (OSError, AttributeError) as exc:
+        return False, f'memory not locked ({exc})'
+    return True, 'memory locked'
+
+
 def try_realtime_priority(priority: int) -> tuple[bool, str]:
     """Ask for SCHED_FIFO at ``priority`` (1-99) for the calling thread.
 

@@ -38,6 +38,8 @@ normal scheduling) and ``TRUCK_DRIVETRAIN_RT_CPUS`` (CPU numbers the loop
 is pinned to, e.g. ``1``; empty: not pinned) and
 ``TRUCK_DRIVETRAIN_RT_DDS_PRIORITY`` (SCHED_FIFO priority the loop process's
 middleware threads inherit; default 5 below the loop's, 0: normal scheduling).
+With a real-time priority the loop's process also locks its memory
+(realtime.lock_memory; ``TRUCK_DRIVETRAIN_RT_MLOCK=0``: not).
 
 Lateness of tick k (ns) is its wake time minus its deadline; a tick more
 than one period late has missed its deadline: counted, run at once, never
@@ -67,7 +69,7 @@ import numpy as np
 from ..command_input import THROTTLE, TORQUE, CommandCounters, CommandGate
 from ..ratelimit import RateLimitedLog
 from ..realtime import (DEFAULT_SPIN_NS, DeadlineSchedule, LatenessHistogram, normal_priority,
-                        set_timer_slack, try_realtime_priority)
+                        lock_memory, set_timer_slack, try_realtime_priority)
 from . import rclpy_adapter
 
 __all__ = ['Ring', 'RtLoop', 'RtLoopHost', 'loop_arrangement', 'STATE', 'COMMAND', 'PARAMS', 'GC',
@@ -640,6 +642,8 @@ def _build_and_run(spec: dict, conn, ring: Ring, in_thread: bool, node=None, sub
     if owned:
         dds = _dds_priority_setting(spec['rt_priority'])
         scheduling += f', middleware threads SCHED_FIFO {dds}' if dds else ', middleware threads normal'
+        if spec['rt_priority'] > 0:
+            scheduling += ', ' + lock_memory()[1]   # its own process: the node's memory is not locked
     where = f'thread of pid {os.getpid()}' if in_thread else f'process pid {os.getpid()}'
     scheduling = f'{where}, {scheduling}, commands: {intake.how if intake.take_path else "executor (public API)"}'
     loop = RtLoop(st, gate, publish, intake, ring, conn, n_ticks=spec['n_ticks'],
