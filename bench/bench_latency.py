@@ -36,7 +36,6 @@ import os
 import random
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -47,7 +46,7 @@ sys.path.insert(0, str(HERE.parent / 'test'))
 os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
 os.environ.setdefault('ROS_DOMAIN_ID', str(150 + os.getpid() % 80))
 
-from nodetools import PYTHON, RosHarness, SimulatorProcess, stamp_ns  # noqa: E402
+from nodetools import PYTHON, Collector, RosHarness, SimulatorProcess, stamp_ns  # noqa: E402
 
 _ECHO_NODE = """
 import os, sys
@@ -75,41 +74,22 @@ def pct(values, q):
     return float(np.percentile(np.asarray(values), q))
 
 
-class Seen:
-    """Every message on a topic with the middleware's two times (system clock, ns).
+def seen(node, topic, msg_type, keep, qos=100) -> Collector:
+    """Every message on a topic as (kept value, received ns, source ns), the middleware's times
+    (system clock): ``received``, its arrival in this process (DDS reception, before any
+    executor); ``source``, when its publisher wrote it. So the probe's own executor is not
+    part of what is measured."""
+    col = Collector()
+    node.create_subscription(msg_type, topic, lambda m, info: col(
+        (keep(m), int(info['received_timestamp']), int(info['source_timestamp']))), qos)
+    return col
 
-    ``received``: when it arrived in this process (DDS reception, before any
-    executor); ``source``: when its publisher wrote it. So the probe's own
-    executor is not part of what is measured.
-    """
 
-    def __init__(self, node, topic, msg_type, keep, qos=100):
-        self.keep = keep
-        self.items: list[tuple] = []    # (kept value, received ns, source ns)
-        self.cond = threading.Condition()
-        node.create_subscription(msg_type, topic, self._on, qos)
-
-    def _on(self, msg, info):
-        with self.cond:
-            self.items.append((self.keep(msg), int(info['received_timestamp']), int(info['source_timestamp'])))
-            self.cond.notify_all()
-
-    def __len__(self):
-        return len(self.items)
-
-    def first(self, start: int, where, timeout: float):
-        """The first item from index ``start`` whose value satisfies ``where`` (None after timeout)."""
-        deadline = time.monotonic() + timeout
-        with self.cond:
-            i = start
-            while True:
-                while i < len(self.items):
-                    if where(self.items[i][0]):
-                        return self.items[i]
-                    i += 1
-                left = deadline - time.monotonic()
-                if left <= 0 or not self.cond.wait(left):
-                    return None
+def first(col: Collector, start: int, where, timeout: float):
+    """The first item from index ``start`` whose kept value satisfies ``where`` (None after timeout)."""
+    if not col.wait_for(timeout=timeout, where=lambda item: where(item[0]), start=start):
+        return None
+    return next(item for item in col.snapshot()[start:] if where(item[0]))
 
 
 def echo_baseline(trials: int, rt: bool) -> dict:
@@ -118,7 +98,7 @@ def echo_baseline(trials: int, rt: bool) -> dict:
     p = subprocess.Popen([PYTHON, '-c', _ECHO_NODE, *(['rt'] if rt else [])])
     try:
         with RosHarness('echo_probe') as ros:
-            back = Seen(ros.node, '/echo_out', Float64, lambda m: m.data)
+            back = seen(ros.node, '/echo_out', Float64, lambda m: m.data)
             pub = ros.publisher('/echo_in', Float64, 10)
             ros.wait_for_subscribers(pub, timeout=20)
             ros.wait_until(lambda: ros.node.count_publishers('/echo_out') > 0, 20)
@@ -128,7 +108,7 @@ def echo_baseline(trials: int, rt: bool) -> dict:
                 n = len(back)
                 t0 = time.time_ns()
                 pub.publish(Float64(data=float(k)))
-                got = back.first(n, lambda v, k=k: v == float(k), timeout=2)
+                got = first(back, n, lambda v, k=k: v == float(k), timeout=2)
                 if got:
                     out['round_trip'].append((got[1] - t0) / 1e6)
                     out['to_publish'].append((got[2] - t0) / 1e6)
@@ -149,30 +129,30 @@ def sim_latency(rate: float, trials: int, tree: str | None = None) -> dict:
     out = {'tick': [], 'seen': [], 'moved': [], 'ticks_after': []}
     try:
         with RosHarness('latency_probe') as ros:
-            applied = Seen(ros.node, '/engine/torque_applied', Float64, lambda m: m.data)
-            acc = Seen(ros.node, '/vehicle/acceleration', AccelStamped,
+            applied = seen(ros.node, '/engine/torque_applied', Float64, lambda m: m.data)
+            acc = seen(ros.node, '/vehicle/acceleration', AccelStamped,
                        lambda m: (stamp_ns(m), m.accel.linear.x))
             pub = ros.publisher('/engine/torque', Float64, 10)
             sim.wait_ready(ros, timeout=60)
             ros.wait_for_subscribers(pub, timeout=30)
-            assert acc.first(9, lambda v: True, timeout=10)
+            assert first(acc, 9, lambda v: True, timeout=10)
             reset = ros.node.create_client(Trigger, f'{sim.node_name}/reset')
             reset.wait_for_service(timeout_sec=10)
             for _ in range(trials):
                 reset.call_async(Trigger.Request())
                 time.sleep(0.05)                       # reset acts at the next tick; settle
-                resting = acc.items[-1][0][1]
+                resting = acc.last()[0][1]
                 n_tq, n_acc = len(applied), len(acc)
                 time.sleep(random.uniform(0.0, 1.0 / rate) + 0.01)
                 t0 = time.time_ns()
                 pub.publish(Float64(data=825.0))
-                tick = applied.first(n_tq, lambda v: v == 825.0, timeout=2)
-                moved = acc.first(n_acc, lambda m: m[1] != resting, timeout=2)
+                tick = first(applied, n_tq, lambda v: v == 825.0, timeout=2)
+                moved = first(acc, n_acc, lambda m: m[1] != resting, timeout=2)
                 if tick and moved:
                     out['tick'].append((tick[2] - t0) / 1e6)
                     out['seen'].append((tick[1] - t0) / 1e6)
                     out['moved'].append((moved[1] - t0) / 1e6)
-                    stamps = [m[0] for m, _, _ in acc.items[n_acc:]]
+                    stamps = [m[0] for m, _, _ in acc.snapshot()[n_acc:]]
                     out['ticks_after'].append(stamps.index(moved[0][0]) - _index_of_tick(acc, n_acc, tick))
                 pub.publish(Float64(data=150.0))
         sim.stop()
@@ -181,10 +161,10 @@ def sim_latency(rate: float, trials: int, tree: str | None = None) -> dict:
     return out
 
 
-def _index_of_tick(acc: Seen, start: int, tick) -> int:
+def _index_of_tick(acc: Collector, start: int, tick) -> int:
     """Index (from ``start``) of the acceleration published with the torque ``tick`` (same source time, +-0.2 ms)."""
     src = tick[2]
-    diffs = [abs(s - src) for _, _, s in acc.items[start:]]
+    diffs = [abs(s - src) for _, _, s in acc.snapshot()[start:]]
     return int(np.argmin(diffs))
 
 

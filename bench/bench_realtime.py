@@ -548,7 +548,7 @@ def main(argv=None) -> int:
     base = baseline_cpu(args.baseline_seconds)
     print(f'baseline: empty rclpy 1 kHz timer node: CPU {base:.2f} % of one core '
           f'({args.baseline_seconds:g} s; {load()})', flush=True)
-    prio = int(os.environ.get('TRUCK_DRIVETRAIN_RT_PRIORITY', '50') or 0)
+    prio = _loop_priority(None)
     fl = floor_loop(args.short, prio)
     print(f'floor: a bare 1 kHz loop, no ROS, same wait, {fl["scheduling"]}: lateness p50 '
           f'{fl["p50_ms"]:.4f} ms, p99 {fl["p99_ms"]:.4f} ms, p99.9 {fl["p999_ms"]:.4f} ms, max '

@@ -251,11 +251,7 @@ class Integrator:
             count = min(block_records, n_rec - start)
             out = np.empty((count, x.shape[0]))
             seg = torque_per_step[start * steps_per_record:(start + count) * steps_per_record]
-            if self.method == 'exact':
-                x = _run_exact(self.Ad, self.Bd, self._rc, x, seg, steps_per_record, out)
-            else:
-                x = _run_rk(self.model.A, self.model.B, self._rc, self._a, self._b, self.h, x, seg,
-                            steps_per_record, out)
+            x = self._kernel(x, seg, steps_per_record, out)
             self.final_state = x  # the state after the block, for a caller that resumes
             yield out, seg[::steps_per_record].copy()
 
@@ -271,6 +267,10 @@ class Integrator:
         x = np.array(x0, dtype=float, copy=True)
         if out is None:
             out = np.empty((1, x.shape[0]))
+        return self._kernel(x, torque_per_step, steps_per_record, out)
+
+    def _kernel(self, x, torque_per_step, steps_per_record: int, out) -> np.ndarray:
+        """The compiled loop of this method: x (changed in place) through the steps; records into out."""
         if self.method == 'exact':
             return _run_exact(self.Ad, self.Bd, self._rc, x, torque_per_step, steps_per_record, out)
         return _run_rk(self.model.A, self.model.B, self._rc, self._a, self._b, self.h, x,

@@ -675,8 +675,7 @@ class SimulatorNode(Node):
         with self._cond:
             self._requests.append((kind, payload, done))
             self._cond.notify_all()
-        if threading.current_thread() is not self._thread:
-            self._wake_loop()
+        self._wake_loop()
 
     def _srv_reset(self, request, response):
         self._request('reset')
@@ -1081,9 +1080,7 @@ class SimulatorNode(Node):
 
     def _loop_lockstep(self) -> None:
         st = self.stepper
-        a0 = st.acceleration(self.gate.torque)
-        self._publish_state(st.stamp_ns, st.x, a0)
-        self._publish_after_state(st.stamp_ns, st.x, a0)
+        self._publish_observation(st.stamp_ns, st.x, st.acceleration(self.gate.torque))
         if self._wait_for > 0:
             self._await_acks()
         ws = None
@@ -1127,7 +1124,7 @@ class SimulatorNode(Node):
         reader is volatile) would never see that time and never answer. The
         same time again moves no clock and fires no timer twice.
         """
-        if self.pub_clock is not None and self._published_stamp is not None:
+        if self.pub_clock is not None:
             self.pub_clock.publish(self._pk_clock.stamp(self._published_stamp).bytes())
 
     def _serve_lockstep(self, items) -> None:
@@ -1136,9 +1133,7 @@ class SimulatorNode(Node):
             try:
                 tick = self._handle(kind, payload, done)
                 if kind == 'reset':
-                    a = st.acceleration(self.gate.torque)
-                    self._publish_state(st.stamp_ns, st.x, a)
-                    self._publish_after_state(st.stamp_ns, st.x, a)
+                    self._publish_observation(st.stamp_ns, st.x, st.acceleration(self.gate.torque))
                 if tick:
                     self._tick_lockstep()
             finally:
