@@ -103,6 +103,9 @@ def test_a_use_sim_time_node_that_joins_between_two_ticks_still_learns_the_time(
                 assert ros.call(Trigger, f'{sim.node_name}/step').success
             assert acc.wait_for(4, timeout=5) and acc.last() == 3 * PERIOD_NS
             with RosHarness('late_sim_time_node', use_sim_time=True) as late:
+                # Discovery of a new participant now and then takes 3 s (the others' periodic
+                # announcement): first the /clock writer is known, then the time must follow.
+                assert late.wait_until(lambda: late.node.count_publishers('/clock') >= 1, 20.0)
                 clock = late.node.get_clock()
                 assert late.wait_until(lambda: clock.now().nanoseconds == 3 * PERIOD_NS, 3.0), \
                     clock.now().nanoseconds
