@@ -258,28 +258,38 @@ def test_file_has_rosbag2s_schemas_channels_and_statistics(tmp_path):
         assert n == 500
 
 
-def test_an_independent_rosbag2_reader_opens_the_file(tmp_path):
+@pytest.mark.parametrize('compression', ['none', 'zstd'])
+def test_an_independent_rosbag2_reader_opens_the_file(tmp_path, compression):
     """rosbags (a pure-Python rosbag2 implementation, strict about CDR lengths and QoS)
-    reads the single .mcap without metadata.yaml, as ros2 bag does."""
-    pytest.importorskip('rosbags', reason='pip install rosbags for this cross-check')
+    reads the single .mcap without metadata.yaml, as ros2 bag does: every message of every topic,
+    decoded from the schema text in the file, holds what was written."""
+    # rosbags is in the `test` extra: without it the install is incomplete, which fails, not skips
     from rosbags.highlevel import AnyReader
     path = tmp_path / 'run.mcap'
-    stamps, pos, vel, acc, tq = _write(path)
+    stamps, pos, vel, acc, tq = _write(path, chunk_size=16 * 1024, compression=compression)
     with AnyReader([path]) as bag:
         conns = {c.topic: c for c in bag.connections}
         assert {t: (c.msgtype, c.msgcount) for t, c in conns.items()} == {
             '/drivetrain/joint_states': ('sensor_msgs/msg/JointState', 500),
             '/vehicle/acceleration': ('geometry_msgs/msg/AccelStamped', 500),
             '/engine/torque_applied': ('std_msgs/msg/Float64', 500)}
-        q = conns['/vehicle/acceleration'].ext.offered_qos_profiles[0]
-        assert q.depth == 10 and q.reliability.name == 'RELIABLE'
-        wheel = []
-        for c, t, raw in bag.messages(connections=[conns['/drivetrain/joint_states']]):
-            m = bag.deserialize(raw, c.msgtype)   # from the schema text in the file
-            assert list(m.name) == JOINTS
-            wheel.append((t, m.position[5]))
-        assert [t for t, _ in wheel] == stamps.tolist()
-        assert np.array_equal([v for _, v in wheel], pos[:, 5])
+        for c in conns.values():
+            (q,) = c.ext.offered_qos_profiles
+            assert q.depth == 10 and q.reliability.name == 'RELIABLE', c.topic
+        got = {t: [] for t in conns}
+        for c, t, raw in bag.messages():
+            got[c.topic].append((t, bag.deserialize(raw, c.msgtype)))
+    for topic, msgs in got.items():
+        assert [t for t, _ in msgs] == stamps.tolist(), topic
+        if topic != '/engine/torque_applied':
+            assert [m.header.stamp.sec * 10 ** 9 + m.header.stamp.nanosec for _, m in msgs] == stamps.tolist()
+    js = [m for _, m in got['/drivetrain/joint_states']]
+    assert all(list(m.name) == JOINTS and len(m.effort) == 0 for m in js)
+    # bit patterns (negative zero, subnormals) survive: compare the bytes, not the values
+    assert np.array([m.position for m in js]).tobytes() == pos.tobytes()
+    assert np.array([m.velocity for m in js]).tobytes() == vel.tobytes()
+    assert np.array([m.accel.linear.x for _, m in got['/vehicle/acceleration']]).tobytes() == acc.tobytes()
+    assert np.array([m.data for _, m in got['/engine/torque_applied']]).tobytes() == tq.tobytes()
 
 
 def _all_records(path):
