@@ -6,7 +6,8 @@ first use, so ``import truck_drivetrain`` stays cheap and pulls in no rclpy):
 - parameters: :class:`Params`, :func:`load_params`
 - the model: :class:`DrivetrainModel` (one parameter set), :class:`System` (a
   batch, complex-safe), :class:`Variant`, :class:`Layout`, :class:`SpringDamper`,
-  :func:`spring`, :class:`Resistance`, :func:`register_variant`, :func:`zoh`
+  :func:`spring`, switching elements :class:`FrictionClutch` (:func:`friction_clutch`) and
+  :class:`DeadZone`, the engine that steps them (:class:`HybridEngine`), :class:`Resistance`, :func:`register_variant`, :func:`zoh`
 - a run and its runners: :class:`Run`, :class:`Manoeuvre` (and the
   :mod:`~truck_drivetrain.manoeuvres` module), :class:`Integrator`,
   :func:`simulate`, :func:`iter_simulation`, :func:`record`
@@ -47,6 +48,10 @@ _EXPORTS = {
     'Layout': ('model', 'Layout'),
     'SpringDamper': ('model', 'SpringDamper'),
     'spring': ('model', 'spring'),
+    'FrictionClutch': ('model', 'FrictionClutch'),
+    'friction_clutch': ('model', 'friction_clutch'),
+    'DeadZone': ('model', 'DeadZone'),
+    'HybridEngine': ('hybrid', 'HybridEngine'),
     'Resistance': ('model', 'Resistance'),
     'register_variant': ('model', 'register'),
     'VARIANTS': ('model', 'VARIANTS'),

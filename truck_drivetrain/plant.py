@@ -3,8 +3,10 @@
 shared/MODEL.md "The HIL plant" defines the physics; the elements are in
 :mod:`truck_drivetrain.model.elements` (:class:`DeadZone`,
 :class:`EngineDynamics`) and their linear parts come from
-:meth:`DrivetrainModel.plant_matrices`. This module advances them, exactly
-for the linear part of each contact state:
+:meth:`DrivetrainModel.plant_matrices`. They are stepped by the one hybrid
+engine (:class:`~truck_drivetrain.hybrid.HybridEngine`, of which
+:class:`Plant` is the HIL plant's view), exactly for the linear part of
+each contact state:
 
 - the state is z = [q, q', M_e] (M_e only with ``engine_lag`` > 0: with the
   lag the delivered torque is one more state of the linear part, so a held
@@ -37,113 +39,15 @@ from dataclasses import dataclass
 import numpy as np
 
 from .discretize import zoh
+from .hybrid import LEVELS, HybridEngine, _deliver
 from .model import DrivetrainModel
-from .model.elements import contact_region, engine_map_limits, njit, q11
 from .params import ParameterError, whole_multiple
 
 __all__ = ['LEVELS', 'Plant', 'PlantBlock', 'uses_plant']
 
-#: Binary levels of the contact location: a change is located to within step/2**LEVELS.
-LEVELS = 10
-
-
 def uses_plant(model: DrivetrainModel) -> bool:
-    """Whether ``model`` has backlash or engine dynamics (so runs go through :class:`Plant`)."""
+    """Whether ``model`` has backlash, engine dynamics or clutches (runs go through the hybrid engine)."""
     return bool(model.nonlinear)
-
-
-@njit
-def _deliver(cmd, thr, table, has_map, M_lo, M_hi, speed):
-    # the requested torque (N·m) for a command (torque, or throttle when thr) at flywheel speed (rad/s)
-    if has_map:
-        drag, full = engine_map_limits(table, speed)
-        if thr:
-            u = min(max(cmd, 0.0), 1.0)
-            return drag + u * (full - drag)
-        return min(max(cmd, drag), full)
-    if thr:
-        return M_lo + min(max(cmd, 0.0), 1.0) * (M_hi - M_lo)
-    return cmd
-
-
-@njit
-def _mv(Ad, Bd, z, u0, u1, u2, y):
-    nz = z.shape[0]
-    for i in range(nz):
-        acc = Bd[i, 0] * u0 + Bd[i, 1] * u1 + Bd[i, 2] * u2
-        for j in range(nz):
-            acc += Ad[i, j] * z[j]
-        y[i] = acc
-
-
-@njit
-def _twist(z, ia, ib):
-    # θ = z[ia] − z[ib]  (q11 − q10)
-    return z[ia] - z[ib]
-
-
-@njit
-def _run_plant(Ad, Bd, arow, brow, rc, alpha, ia, ib, has_dz, lag, n2, table, has_map, M_lo, M_hi,
-               cmd, thr, delay, buf_cmd, buf_thr, head, z, spr, out_z, out_me, out_a, out_ev):
-    """Advance len(out_z) records of spr steps; out_* [r] describe the start of record r."""
-    nz = z.shape[0]
-    y = np.empty(nz)
-    L = Ad.shape[1] - 1
-    N = 1 << L
-    k = 0
-    fly = n2 // 2  # flywheel speed index: the engine joint is the first coordinate
-    for r in range(out_z.shape[0]):
-        events = 0
-        for s in range(spr):
-            # the command enters the delay line; the one d steps old leaves it
-            if delay > 0:
-                h = head[0]
-                c_out, t_out = buf_cmd[h], buf_thr[h]
-                buf_cmd[h], buf_thr[h] = cmd[k], thr[k]
-                head[0] = (h + 1) % delay
-            else:
-                c_out, t_out = cmd[k], thr[k]
-            m_in = _deliver(c_out, t_out > 0.5, table, has_map, M_lo, M_hi, z[fly])
-            q = q11(z, rc)
-            reg = contact_region(_twist(z, ia, ib), alpha) if has_dz else 1
-            if s == 0:
-                for i in range(nz):
-                    out_z[r, i] = z[i]
-                cs = 0 if reg != 0 else 1
-                acc = brow[cs, 0] * m_in + brow[cs, 1] * q + brow[cs, 2] * reg * alpha
-                for j in range(nz):
-                    acc += arow[cs, j] * z[j]
-                out_a[r] = acc
-                out_me[r] = z[n2] if lag else m_in
-            # the whole step in the current contact state; only a contact change is redone
-            cs = 0 if reg != 0 else 1
-            _mv(Ad[cs, 0], Bd[cs, 0], z, m_in, q, reg * alpha, y)
-            new = contact_region(_twist(y, ia, ib), alpha) if has_dz else 1
-            if new == reg:
-                for i in range(nz):
-                    z[i] = y[i]
-            else:
-                units = 0
-                while units < N:
-                    lev = 0
-                    while units % (N >> lev) != 0:
-                        lev += 1
-                    while True:
-                        cs = 0 if reg != 0 else 1
-                        _mv(Ad[cs, lev], Bd[cs, lev], z, m_in, q, reg * alpha, y)
-                        new = contact_region(_twist(y, ia, ib), alpha) if has_dz else 1
-                        if new == reg or lev == L:
-                            break
-                        lev += 1
-                    for i in range(nz):
-                        z[i] = y[i]
-                    units += N >> lev
-                    if new != reg:
-                        events += 1
-                        reg = new
-            k += 1
-        out_ev[r] = events
-    return z
 
 
 @dataclass
@@ -156,8 +60,12 @@ class PlantBlock:
     contact_changes: np.ndarray
 
 
-class Plant:
+class Plant(HybridEngine):
     """The HIL plant of ``model`` stepped at ``step`` (s): exact per contact state, contacts located.
+
+    The :class:`~truck_drivetrain.hybrid.HybridEngine` with the plant's
+    start (the play closed on the side the torque pushes) and its views of
+    the dead zone; the stepping is the engine's.
 
     Parameters
     ----------
@@ -183,43 +91,19 @@ class Plant:
             raise ParameterError(
                 f"integrator = '{method}' with the HIL plant ({' and '.join(model.nonlinear)}); the plant "
                 "runs 'exact' only (each contact state's exact discretisation, contacts located in the step)")
-        self.model, self.h = model, float(step)
-        eng = model.engine_dynamics
-        self.delay_steps = whole_multiple('engine_delay', eng.delay, self.h, f'{self.h * 1e3:g} ms steps')
-        n, n2 = model.n, 2 * model.n
-        self.n, self.n2 = n, n2
-        Ac, Ao, B = model.plant_matrices()
-        self.nz = Ac.shape[0]
-        self.lag = eng.lag > 0
-        self.Ac, self.Ao, self.B = Ac, Ao, B
-        A2 = np.stack([Ac, Ao])
-        Ad = np.empty((2, levels + 1, self.nz, self.nz))
-        Bd = np.empty((2, levels + 1, self.nz, 3))
-        for lev in range(levels + 1):
-            Ad[:, lev], Bd[:, lev] = zoh(A2, np.stack([B, B]), self.h / 2 ** lev)
-        self.Ad, self.Bd = Ad, Bd
-        r_d = model.params.r_d
-        w = n + model.wheel
-        self.arow = np.ascontiguousarray(r_d * A2[:, w, :])
-        self.brow = np.ascontiguousarray(r_d * np.stack([B[w], B[w]]))
+        super().__init__(model, step, levels)
+        if model.flywheel != 0:
+            raise ParameterError('the plant expects the engine joint first')
         dz = model.dead_zone
         self.has_dz = dz is not None
         self.alpha = dz[0].alpha if dz is not None else 0.0
+        self.ia = self.ib = 0
         if dz is not None:
             a = dz[1]
             plus, minus = np.flatnonzero(a == 1.0), np.flatnonzero(a == -1.0)
             if len(plus) != 1 or len(minus) != 1 or np.count_nonzero(a) != 2:
                 raise ParameterError(f"dead zone '{dz[0].name}': the plant takes a twist q_i − q_j only")
             self.ia, self.ib = int(plus[0]), int(minus[0])
-        else:
-            self.ia = self.ib = 0
-        if model.flywheel != 0:
-            raise ParameterError('the plant expects the engine joint first')
-        self.table = eng.map_table() if eng.has_map else np.zeros((3, 1))
-        self.has_map = eng.has_map
-        self.rc = np.ascontiguousarray(model.rc, dtype=float)
-        self.M_lo, self.M_hi = float(model.params.M_emin), float(model.params.M_emax)
-        self.z = None
         self.contact_changes = 0
 
     # -- the start ------------------------------------------------------------------
@@ -248,36 +132,20 @@ class Plant:
             z[self.n2] = M_e0
         return z
 
-    def reset(self, z0: np.ndarray, command0: float, throttle0: bool = False) -> None:
+    def reset(self, z0: np.ndarray, command0: float, throttle0: bool = False, inputs0=None) -> None:
         """Start at z0 with the delay line full of command0 (the request before t = 0)."""
-        self.z = np.array(z0, float, copy=True)
-        d = max(self.delay_steps, 1)
-        self.buf_cmd = np.full(d, float(command0))
-        self.buf_thr = np.full(d, 1.0 if throttle0 else 0.0)
-        self.head = np.zeros(1, np.int64)
+        super().reset(z0, command0, inputs0, throttle0)
         self.contact_changes = 0
 
     # -- stepping ---------------------------------------------------------------------
-    def run(self, commands, steps_per_record: int, throttle=None) -> PlantBlock:
+    def run(self, commands, steps_per_record: int, throttle=None, inputs=None) -> PlantBlock:
         """Advance through ``commands`` (one per step: N·m, or throttle 0..1 where ``throttle`` is true).
 
         Returns the records at the start of every ``steps_per_record``-th step.
         """
-        cmd = np.ascontiguousarray(commands, dtype=float)
-        if cmd.shape[0] % steps_per_record:
-            raise ValueError(f'{cmd.shape[0]} steps is not a whole number of records of {steps_per_record}')
-        thr = (np.zeros(cmd.shape[0]) if throttle is None
-               else np.ascontiguousarray(np.broadcast_to(np.asarray(throttle, float), cmd.shape)))
-        R = cmd.shape[0] // steps_per_record
-        out_z = np.empty((R, self.nz))
-        out_me, out_a = np.empty(R), np.empty(R)
-        out_ev = np.zeros(R, np.int64)
-        self.z = _run_plant(self.Ad, self.Bd, self.arow, self.brow, self.rc, self.alpha, self.ia, self.ib,
-                            self.has_dz, self.lag, self.n2, self.table, self.has_map, self.M_lo, self.M_hi,
-                            cmd, thr, self.delay_steps, self.buf_cmd, self.buf_thr, self.head, self.z, steps_per_record,
-                            out_z, out_me, out_a, out_ev)
-        self.contact_changes += int(out_ev.sum())
-        return PlantBlock(out_z, out_me, out_a, out_ev)
+        b = super().run(commands, steps_per_record, inputs, throttle)
+        self.contact_changes += int(b.events.sum())
+        return PlantBlock(b.states, b.torque_applied, b.acceleration, b.events)
 
     def delivered(self, command: float, throttle: bool = False) -> float:
         """The torque (N·m) the next step delivers to the flywheel if ``command`` is given now.

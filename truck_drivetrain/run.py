@@ -141,6 +141,14 @@ class Run:
         Kutta-Merson with step-size control, ``step`` the first step (offline only).
     rtol : float
         Relative tolerance of the adaptive integrator.
+    inputs : mapping of str to Manoeuvre, or None
+        The inputs of the model's switching elements over time, by name: a
+        friction clutch's u(t) (its normal force as a fraction of its
+        capacity; <= 0 frees it). An element without one is fully engaged
+        (u = 1). Stored as a tuple of (name, Manoeuvre) pairs.
+    initial_state : sequence of float or None
+        The state at t = 0, angles (rad) then speeds (rad/s) of every joint,
+        in place of the equilibrium.
     """
 
     model: str | Variant = 'paper'
@@ -154,6 +162,8 @@ class Run:
     start_at_rest: bool = False
     adaptive: bool = False
     rtol: float = 1e-8
+    inputs: tuple | None = None
+    initial_state: tuple | None = None
 
     def __post_init__(self):
         try:
@@ -196,6 +206,23 @@ class Run:
         if self.adaptive and self.integrator != 'kutta-merson':
             raise RunError('adaptive', f"{{adaptive}} stepping needs {{integrator}} 'kutta-merson', not "
                                        f"{_v(repr(self.integrator))}")
+        if self.inputs is not None:
+            pairs = tuple(self.inputs.items()) if isinstance(self.inputs, Mapping) else tuple(self.inputs)
+            for pair in pairs:
+                if not (isinstance(pair, tuple) and len(pair) == 2 and isinstance(pair[0], str)
+                        and isinstance(pair[1], Manoeuvre)):
+                    raise RunError('inputs', f'{{inputs}} entry {_v(repr(pair))}; expected name -> Manoeuvre '
+                                             '(truck_drivetrain.manoeuvres)')
+            object.__setattr__(self, 'inputs', pairs)
+        if self.initial_state is not None:
+            x0 = np.asarray(self.initial_state, dtype=float)
+            if x0.ndim != 1 or not np.all(np.isfinite(x0)):
+                raise RunError('initial_state', f'{{initial_state}} = {_v(repr(self.initial_state))}; expected '
+                                                'a list of finite angles (rad) then speeds (rad/s)')
+            if self.start_at_rest or self.initial_speed != 0.0:
+                raise RunError('initial_state', '{initial_state} contradicts {start_at_rest} and '
+                                                '{initial_speed}; give one')
+            object.__setattr__(self, 'initial_state', tuple(float(x) for x in x0))
         if not (_number(self.rtol) and 0 < self.rtol < 1):
             raise RunError('rtol', f'{{rtol}} = {_v(repr(self.rtol))}; expected a relative tolerance '
                                    'between 0 and 1')
@@ -272,11 +299,30 @@ class Run:
                 ('start_at_rest', self.start_at_rest, '{start_at_rest}'),
                 ('initial_torque', self.initial_torque is not None,
                  f'{{initial_torque}} = {self.initial_torque!r} N·m'),
-                ('initial_speed', self.initial_speed != 0.0, f'{{initial_speed}} = {self.initial_speed!r} m/s')):
+                ('initial_speed', self.initial_speed != 0.0, f'{{initial_speed}} = {self.initial_speed!r} m/s'),
+                ('initial_state', self.initial_state is not None, '{initial_state}'),
+                ('inputs', bool(self.inputs), '{inputs} of switching elements')):
             if bad:
                 raise RunError(fld, f'{by} runs the exact zero-order hold from the static equilibrium under '
                                     f'M_e(0): {what} is not supported; leave it at its default', names)
         return self
+
+    def element_inputs(self, names, n_steps: int | None = None) -> np.ndarray:
+        """The switching elements' inputs ``names`` per step, (len(names), steps): 1 where none is given.
+
+        Refuses an input no element of the model reads.
+        """
+        given = dict(self.inputs or ())
+        unknown = sorted(set(given) - set(names))
+        if unknown:
+            raise RunError('inputs', f"{{inputs}} names {', '.join(map(repr, unknown))}, which no element of the "
+                                     f"model reads; expected some of {', '.join(map(repr, names)) or 'none'}")
+        n = self.n_steps if n_steps is None else n_steps
+        out = np.ones((len(names), n))
+        for i, name in enumerate(names):
+            if name in given:
+                out[i] = given[name].per_step(self.step, n)
+        return out
 
     # -- the torque input ----------------------------------------------------------------------
     def torque_input(self, params: Params) -> Manoeuvre:

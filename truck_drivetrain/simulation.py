@@ -21,6 +21,7 @@ import numpy as np
 from .integrators import Integrator, simulate_adaptive
 from .model import DrivetrainModel
 from .params import ParameterError, Params
+from .hybrid import HybridEngine, uses_hybrid
 from .plant import Plant, uses_plant
 from .run import PAPER_DURATION, Run
 
@@ -40,6 +41,10 @@ class Block:
     #: ``torque`` is then the torque delivered) and contact changes in each record period.
     commands: np.ndarray | None = None
     contact_changes: np.ndarray | None = None
+    #: Friction clutches only (else None): each clutch's mode (±1 sliding, 0 stuck, 2 free) and the
+    #: torque it transmits to its driven side (N·m), at each record instant, (N, C).
+    clutch_modes: np.ndarray | None = None
+    clutch_torque: np.ndarray | None = None
 
 
 @dataclass
@@ -48,6 +53,9 @@ class SimulationResult(Block):
 
     model: DrivetrainModel = None
     run: Run = None
+    #: The hybrid engine that ran it (switching elements only; else None): its located
+    #: ``events``, ``clutch_heat``, ``engine_work`` and energies.
+    engine: HybridEngine | None = None
 
     @property
     def positions(self) -> np.ndarray:
@@ -64,9 +72,19 @@ class SimulationResult(Block):
 
 
 def _initial_state(model: DrivetrainModel, run: Run) -> np.ndarray:
+    if run.initial_state is not None:
+        return _given_state(model, run)
     if run.start_at_rest:
         return np.zeros(2 * model.n)
     return model.equilibrium(run.start_torque(model.params), run.initial_speed)
+
+
+def _given_state(model: DrivetrainModel, run: Run) -> np.ndarray:
+    x0 = np.array(run.initial_state, float)
+    if x0.shape != (2 * model.n,):
+        raise ParameterError(f'initial_state has {x0.size} values; expected {2 * model.n}: the angles (rad) '
+                             f'then the speeds (rad/s) of {", ".join(model.joints)}')
+    return x0
 
 
 def _make_block(model, r0, states, torque, rate) -> Block:
@@ -82,6 +100,19 @@ def _prepare(run: Run, params: Params | None, model: DrivetrainModel | None):
     if model.params.sensors:   # refuses a sensor_delay off the record period
         from .sensors import Sensors
         Sensors(model.params, run.rate)
+    if run.initial_state is not None:
+        _given_state(model, run)
+    if uses_hybrid(model):
+        # switching elements (friction clutches, several dead zones): the hybrid engine, exact per mode
+        if run.adaptive or run.integrator != 'exact':
+            raise ParameterError(f"integrator = '{run.integrator}'{' (adaptive)' if run.adaptive else ''} with "
+                                 f"switching elements ({' and '.join(model.nonlinear)}); they run 'exact' at a "
+                                 'fixed step (each mode\'s exact discretisation, mode changes located)')
+        engine = HybridEngine(model, run.step)
+        run.element_inputs(engine.inputs, 0)   # refuses an input no element reads
+        return model, engine
+    if run.inputs:
+        run.element_inputs((), 0)
     if uses_plant(model):
         # the HIL plant (backlash, engine dynamics): exact per contact state, fixed step; the Plant
         # refuses another integrator and an engine_delay that is not a whole number of steps
@@ -104,9 +135,12 @@ def iter_simulation(run: Run, block_records: int = 10000, model: DrivetrainModel
     yield from _blocks(run, model, integ, block_records)
 
 
-def _blocks(run: Run, model: DrivetrainModel, integ: Integrator | None, block_records: int):
+def _blocks(run: Run, model: DrivetrainModel, integ, block_records: int):
     if isinstance(integ, Plant):
         yield from _plant_blocks(run, model, integ, block_records)
+        return
+    if isinstance(integ, HybridEngine):
+        yield from _hybrid_blocks(run, model, integ, block_records)
         return
     x0 = _initial_state(model, run)
     profile = run.torque_input(model.params)
@@ -132,11 +166,35 @@ def _blocks(run: Run, model: DrivetrainModel, integ: Integrator | None, block_re
         yield _make_block(model, r0, states, torque, run.rate)
 
 
+def _hybrid_blocks(run: Run, model: DrivetrainModel, engine: HybridEngine, block_records: int):
+    profile = run.torque_input(model.params)
+    m0 = run.start_torque(model.params)
+    z0 = np.zeros(engine.nz)
+    z0[:2 * model.n] = _initial_state(model, run)
+    if engine.lag:
+        z0[2 * model.n] = m0
+    spr, n_rec = run.steps_per_record, run.n_records
+    inputs = run.element_inputs(engine.inputs)
+    engine.reset(z0, m0, inputs[:, 0] if inputs.shape[1] else None)
+    for r0 in range(0, n_rec, block_records):
+        count = min(block_records, n_rec - r0)
+        k0 = r0 * spr
+        t_steps = (k0 + np.arange(count * spr)) * run.step
+        cmd = profile(t_steps + run.step * 1e-6)
+        b = engine.run(cmd, spr, inputs[:, k0:k0 + count * spr])
+        r = np.arange(r0, r0 + count)
+        yield Block(r / run.rate, np.round(r * (1e9 / run.rate)).astype(np.int64), b.states[:, :2 * model.n],
+                    b.torque_applied, b.acceleration, cmd[::spr].copy(), b.events, b.clutch_modes,
+                    b.clutch_torque)
+
+
 def _plant_blocks(run: Run, model: DrivetrainModel, plant: Plant, block_records: int):
     # the HIL plant (truck_drivetrain.plant): backlash, engine delay, lag and map
     profile = run.torque_input(model.params)
     m0 = run.start_torque(model.params)
     z0 = np.zeros(plant.nz) if run.start_at_rest else plant.equilibrium(m0, run.initial_speed)
+    if run.initial_state is not None:
+        z0[:2 * model.n] = _given_state(model, run)
     plant.reset(z0, m0)
     spr, n_rec = run.steps_per_record, run.n_records
     for r0 in range(0, n_rec, block_records):
@@ -170,8 +228,13 @@ def simulate(run: Run | None = None, *, params: Params | None = None, **fields) 
     keys = ['t', 'stamps_ns', 'states', 'torque', 'acceleration']
     if blocks and blocks[0].commands is not None:
         keys += ['commands', 'contact_changes']
+    if blocks and blocks[0].clutch_modes is not None:
+        keys += ['clutch_modes', 'clutch_torque']
     cat = {k: np.concatenate([getattr(b, k) for b in blocks]) for k in keys}
-    return SimulationResult(**cat, model=model, run=run)
+    res = SimulationResult(**cat, model=model, run=run)
+    if isinstance(integ, HybridEngine) and not isinstance(integ, Plant):
+        res.engine = integ
+    return res
 
 
 class _Progress:

@@ -12,12 +12,13 @@ from __future__ import annotations
 from typing import Any, Mapping
 
 from ..params import Params
-from .elements import RESISTANCE_KINDS, ModelError, Resistance, SpringDamper, spring
+from .elements import (RESISTANCE_KINDS, DeadZone, FrictionClutch, ModelError, Resistance, SpringDamper,
+                       friction_clutch, spring)
 from .system import DrivetrainModel, Mode, System, modes_of
 from .variants import PAPER, SERIES, VARIANTS, Layout, Variant, get as get_variant, register
 
 __all__ = ['VARIANTS', 'JOINTS', 'SHAFTS', 'DrivetrainModel', 'System', 'Mode', 'modes_of', 'Variant',
-           'Layout', 'SpringDamper', 'Resistance', 'RESISTANCE_KINDS', 'spring', 'get_variant', 'register',
+           'Layout', 'SpringDamper', 'DeadZone', 'FrictionClutch', 'friction_clutch', 'Resistance', 'RESISTANCE_KINDS', 'spring', 'get_variant', 'register',
            'ModelError', 'PAPER', 'SERIES', 'second_order_matrices', 'resistance_torque']
 
 #: Inertial coordinates of each built-in variant, as joint names (shared/INTERFACE.md).

@@ -27,6 +27,14 @@ the matrices, whatever the variant. These kinds exist:
     the closed contact state (so modes and FRFs are those of the play
     closed) and a runner that steps it must switch contact states, or
     refuse it (:attr:`System.nonlinear` lists it).
+:class:`FrictionClutch`
+    Stick/slip friction on one combination of coordinates, slip Δω = Σ a_j·q_j'
+    (Modelica's Rotational.Components.Clutch): kinetic torque u·T_c·φ(|Δω|)
+    against the slip, stuck while the torque that holds Δω = 0 stays within
+    ``peak`` times u·T_c, free when its input u (the normal force as a
+    fraction of the capacity) is <= 0. No contribution to K and C: a runner
+    that steps it switches modes (:mod:`truck_drivetrain.hybrid`), or refuses
+    it.
 :class:`EngineDynamics`
     The actuator between the requested and the delivered engine torque:
     transport delay T_d, first-order lag τ_e and an optional full-load/drag
@@ -67,7 +75,7 @@ except ImportError:  # pragma: no cover - exercised only where numba is missing
         return fn
     HAVE_NUMBA = False
 
-__all__ = ['ModelError', 'SpringDamper', 'DeadZone', 'EngineDynamics', 'Resistance', 'RESISTANCE_KINDS',
+__all__ = ['ModelError', 'SpringDamper', 'DeadZone', 'FrictionClutch', 'friction_clutch', 'EngineDynamics', 'Resistance', 'RESISTANCE_KINDS',
            'spring', 'q11', 'q11_lanes', 'q11_dual_lanes', 'engine_map_limits', 'contact_region']
 
 
@@ -150,6 +158,95 @@ class DeadZone(SpringDamper):
         delta = np.asarray(delta, dtype=float)
         closed = np.abs(delta) > self.alpha
         return self.stiffness * self.deflection(delta) + self.damping * np.asarray(delta_dot) * closed
+
+
+@dataclass(frozen=True)
+class FrictionClutch:
+    """Coulomb stick/slip friction on the slip Δω = Σ a_j·q_j' (a clutch, a brake, a synchroniser).
+
+    Attributes
+    ----------
+    name : str
+        The element's name; also the name of its input in a run (``Run.inputs``)
+        unless ``input`` says otherwise.
+    coeffs : tuple of (joint, a_j)
+        The combination of coordinates whose rate is the slip, rad/s per rad/s
+        (+1 on the driven side, −1 on the driving side: Modelica's w_rel =
+        w_b − w_a).
+    capacity : float
+        T_c, N·m: the kinetic torque at input u = 1 and zero slip (μ·c_geo·F_n,max,
+        or the clutch's rated torque).
+    peak : float
+        Static over kinetic friction (>= 1): stuck while |T_hold| <= peak·u·T_c.
+    slip_speeds, mu_scale : tuple of float
+        φ(|Δω|), the friction coefficient over its value at zero slip, as a
+        table (rad/s strictly increasing from 0, dimensionless >= 0), linear
+        between its points and held beyond the last; ``((0,), (1,))``: constant.
+    input : str
+        The run input that carries u(t) (dimensionless; <= 0: free); '' means ``name``.
+    """
+
+    name: str
+    coeffs: tuple
+    capacity: float
+    peak: float = 1.0
+    slip_speeds: tuple = (0.0,)
+    mu_scale: tuple = (1.0,)
+    input: str = ''
+
+    def __post_init__(self):
+        what = f"friction clutch '{self.name}'"
+        if not self.coeffs:
+            raise ModelError(f'{what}: no coordinates; expected a combination of joints {{joint: a_j}}')
+        if not (np.ndim(self.capacity) == 0 and math.isfinite(float(np.real(self.capacity)))
+                and float(np.real(self.capacity)) > 0):
+            raise ModelError(f'{what}: capacity = {self.capacity!r} N·m; expected one number > 0')
+        if not (np.ndim(self.peak) == 0 and math.isfinite(float(np.real(self.peak)))
+                and float(np.real(self.peak)) >= 1.0):
+            raise ModelError(f'{what}: peak = {self.peak!r}; expected a number >= 1 (static over kinetic friction)')
+        w, f = np.asarray(self.slip_speeds, float), np.asarray(self.mu_scale, float)
+        if w.ndim != 1 or w.shape != f.shape or w.size < 1:
+            raise ModelError(f'{what}: slip_speeds ({w.size}) and mu_scale ({f.size}) must be lists of equal, '
+                             'non-zero length')
+        if w[0] != 0.0 or np.any(np.diff(w) <= 0) or not np.all(np.isfinite(w)):
+            raise ModelError(f'{what}: slip_speeds = {list(w)} rad/s; expected 0 first, then strictly increasing')
+        if np.any(f < 0) or not np.all(np.isfinite(f)):
+            raise ModelError(f'{what}: mu_scale = {list(f)}; expected finite numbers >= 0')
+
+    @property
+    def input_name(self) -> str:
+        """The run input that carries this clutch's u(t)."""
+        return self.input or self.name
+
+    def phi(self, slip):
+        """φ(|Δω|), dimensionless, at slip ``slip`` (rad/s; any shape)."""
+        return np.interp(np.abs(slip), self.slip_speeds, self.mu_scale)
+
+    def kinetic_torque(self, u, slip):
+        """u·T_c·φ(|Δω|), N·m (>= 0), at input ``u`` and slip ``slip`` (0 where u <= 0)."""
+        return np.maximum(np.asarray(u, float), 0.0) * float(np.real(self.capacity)) * self.phi(slip)
+
+
+def friction_clutch(name: str, coeffs: Mapping[str, Any], capacity, peak=1.0, mu_slope: float = 0.0,
+                    table=None, input: str = '') -> FrictionClutch:
+    """A :class:`FrictionClutch` named ``name`` slipping at Δω = Σ coeffs[j]·q_j'.
+
+    ``capacity`` T_c (N·m at input 1), ``peak`` (>= 1), and the slip dependence
+    of μ either as ``mu_slope`` (1/(rad/s): φ = max(0, 1 + slope·|Δω|), MODEL.md's
+    ``clutch_mu_slope``) or as ``table`` = (slip speeds rad/s, φ values).
+    ``input``: the run input carrying u(t) (default: ``name``).
+    """
+    if table is not None:
+        if mu_slope:
+            raise ModelError(f"friction clutch '{name}': give mu_slope or table, not both")
+        w, f = (tuple(float(x) for x in col) for col in table)
+    elif mu_slope < 0:
+        w, f = (0.0, -1.0 / mu_slope), (1.0, 0.0)
+    elif mu_slope > 0:   # rises without bound: a table far beyond any slip a drivetrain reaches
+        w, f = (0.0, 1e6), (1.0, 1.0 + mu_slope * 1e6)
+    else:
+        w, f = (0.0,), (1.0,)
+    return FrictionClutch(name, tuple(coeffs.items()), capacity, peak, w, f, input)
 
 
 @njit

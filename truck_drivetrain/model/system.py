@@ -30,7 +30,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from ..params import Params
-from .elements import DeadZone, ModelError
+from .elements import DeadZone, FrictionClutch, ModelError
 from .variants import Variant, get
 
 __all__ = ['System', 'DrivetrainModel', 'Mode', 'modes_of', 'plant_matrices']
@@ -110,7 +110,17 @@ class System:
         K = np.zeros((P, n, n), dtype)
         C = np.zeros((P, n, n), dtype)
         S_rows, names = [], []
+        self.clutches = []     # (element, its slip combination a (n,)) of each FrictionClutch
         for el in layout.elements:
+            if isinstance(el, FrictionClutch):   # no stiffness: it acts through the switching engine only
+                ac = np.zeros(n)
+                for joint, coef in el.coeffs:
+                    if joint not in ix:
+                        raise ModelError(f"clutch '{el.name}' acts on '{joint}', not a joint of '{var.name}' "
+                                         f"{joints}")
+                    ac[ix[joint]] = float(np.real(coef))
+                self.clutches.append((el, ac))
+                continue
             a = np.zeros((P, n), dtype)
             for joint, coef in el.coeffs:
                 if joint not in ix:
@@ -160,6 +170,7 @@ class System:
                     a[ix[joint]] = float(np.real(coef))
                 self.dead_zones.append((el, a))
         nonlinear = [f"backlash {el.play:g} rad at '{el.name}'" for el, _ in self.dead_zones]
+        nonlinear += [f"friction clutch '{el.name}'" for el, _ in self.clutches]
         eng = layout.engine
         nonlinear += [f'{name} {val:g} s' for name, val in (('engine_lag', eng.lag), ('engine_delay', eng.delay))
                       if val > 0]
@@ -357,6 +368,8 @@ class DrivetrainModel:
         self.rc = s.rc[0]
         self.resistance_element = s.resistance
         self.dead_zone = s.dead_zones[0] if s.dead_zones else None   #: (DeadZone, a (n,)) or None
+        self.dead_zones = s.dead_zones   #: every (DeadZone, a (n,))
+        self.clutches = s.clutches       #: every (FrictionClutch, a (n,))
         self.engine_dynamics = s.engine_dynamics
         self.nonlinear = s.nonlinear
 
