@@ -453,3 +453,58 @@ class RosHarness:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+# -- loops that start on a matched graph ---------------------------------------------------------
+#: How long a wait on DDS discovery may take here (a participant's periodic announcement can
+#: be missed, and under load the next one, seconds later, is what pairs two endpoints).
+DISCOVERY_TIMEOUT_S = 20.0
+
+
+def wait_for_match(endpoint, count: int = 1, timeout: float = DISCOVERY_TIMEOUT_S) -> None:
+    """Wait until a publisher or subscription is matched with ``count`` endpoints of the other kind.
+
+    The count is what DDS has paired with this very endpoint (a publisher's
+    subscriptions, a subscription's publishers), not what the graph knows of
+    the topic: discovery matches endpoints one by one, so a name in the graph
+    is not yet a path for data. TimeoutError naming the endpoint if not.
+    """
+    is_pub = hasattr(endpoint, 'get_subscription_count')
+    matched = endpoint.get_subscription_count if is_pub else endpoint.get_publisher_count
+    if not RosHarness.wait_until(lambda: matched() >= count, timeout):
+        what = 'publisher' if is_pub else 'subscription'
+        other = 'subscription' if is_pub else 'publisher'
+        raise TimeoutError(f'{what} on {endpoint.topic_name}: matched with {matched()} {other}(s) '
+                           f'after {timeout:g} s; expected {count}')
+
+
+def lockstep_controller(ros: RosHarness, answer: Callable[[Any], float], *, sim: SimulatorProcess | None = None,
+                        state_topic: str = '/vehicle/acceleration', state_type=None,
+                        command_topic: str = '/engine/torque', keep: Callable[[Any], Any] | None = stamp_ns,
+                        timeout: float = DISCOVERY_TIMEOUT_S) -> Collector:
+    """A controller that answers each state with one Float64 command, ``answer(state)``.
+
+    It starts on a matched graph. Its command writer is matched with the
+    simulator's reader before it subscribes to the state, so even its first
+    answer (to the state at t = 0, which the simulator keeps for a late
+    joiner) reaches the simulator; a command written before that match is
+    lost, and a lockstep simulator would wait for it for ever. Then its state
+    subscription is matched with the simulator's writer. ``sim``: first wait
+    until that simulator is up (its log if it exits). Returns the
+    :class:`Collector` of the states it answered (``keep`` applied).
+    """
+    from geometry_msgs.msg import AccelStamped
+    from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
+    from std_msgs.msg import Float64
+    if sim is not None:
+        sim.wait_ready(ros, timeout=60.0)
+    command = ros.publisher(command_topic, Float64, 10)
+    wait_for_match(command, 1, timeout)
+    seen = Collector(keep)
+    seen.callbacks.append(lambda msg: command.publish(Float64(data=float(answer(msg)))))
+    # The latest state, kept for a late joiner: what a lockstep simulator offers.
+    latest = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                        durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    sub = ros.node.create_subscription(state_type or AccelStamped, state_topic, seen, latest)
+    wait_for_match(sub, 1, timeout)
+    return seen

@@ -1,5 +1,6 @@
 """HIL use over real DDS: torque_profile, comfort_controller and comfort_monitor with the simulator."""
 import json
+import re
 import time
 
 import numpy as np
@@ -7,7 +8,8 @@ import pytest
 from diagnostic_msgs.msg import DiagnosticArray
 from std_msgs.msg import Float64
 
-from nodetools import NodeProcess, RosHarness, SimulatorProcess, stamp_ns
+from nodetools import (DISCOVERY_TIMEOUT_S, Collector, NodeProcess, RosHarness, SimulatorProcess, stamp_ns,
+                       wait_for_match)
 from truck_drivetrain import comfort
 from truck_drivetrain.analysis import run_report
 from truck_drivetrain.controllers import ComfortControlLaw, simulate_loop
@@ -29,8 +31,10 @@ def _run_lockstep(path, *, controller: bool, monitor: bool = False, duration=DUR
     """
     profile = profile or {'manoeuvre': 'tip_in_out', 't_on': 5.0, 't_off': 8.0}
     nodes = []
+    # With the monitor: the first step waits until its reader is matched (the only subscriber of
+    # the acceleration), so its metrics cover the run, a second of wall time, from t = 0.
     sim = SimulatorProcess(params={'model': model, 'clock_mode': 'lockstep', 'duration': duration,
-                                   'record_path': str(path)})
+                                   'record_path': str(path), 'wait_for_subscribers': 1 if monitor else 0})
     nodes.append(sim)
     prof = NodeProcess('torque_profile', params={**profile, 'rate': 100.0, 'use_sim_time': True},
                        remaps={'engine/torque': 'driver/torque'} if controller else None)
@@ -43,12 +47,6 @@ def _run_lockstep(path, *, controller: bool, monitor: bool = False, duration=DUR
         if n is not prof:
             n.start()
     try:
-        if monitor:
-            # The monitor must be listening before the run (seconds of wall time) begins.
-            with RosHarness('monitor_wait') as ros:
-                if not ros.wait_until(lambda: ros.node.count_subscribers('/vehicle/acceleration') >= 1,
-                                      20.0):
-                    raise TimeoutError('comfort_monitor did not subscribe: ' + nodes[-1].output)
         if before_run is not None:
             before_run()
         prof.start()
@@ -115,11 +113,15 @@ def test_comfort_monitor_publishes_the_metrics_of_what_the_simulator_published(t
         def samples():
             kv = {k.key: k.value for k in got.last().status[0].values} if len(got) else {}
             return int(kv.get('samples', -1))
-        # The monitor publishes every 0.25 s from the start: one received, and we are matched.
-        nodes, codes = _run_lockstep(
-            path, controller=False, monitor=True, duration=10.0,
-            before_run=lambda: ros.wait_until(lambda: len(got) > 0, 20.0),
-            before_stop=lambda: ros.wait_until(lambda: samples() >= 1000, 5.0))
+        def matched():
+            # The monitor publishes every 0.25 s from the start: one received, and we are matched.
+            assert got.wait_for(1, timeout=DISCOVERY_TIMEOUT_S), 'no comfort report'
+
+        def covered():
+            # its reports caught up with the run: all 1000 samples (10 s at 100 Hz) weighted
+            assert ros.wait_until(lambda: samples() >= 1000, DISCOVERY_TIMEOUT_S), samples()
+        nodes, codes = _run_lockstep(path, controller=False, monitor=True, duration=10.0,
+                                     before_run=matched, before_stop=covered)
         assert len(got) > 0, nodes[-1].output
         last = got.last()
     assert codes['comfort_monitor'] == 0, nodes[-1].output    # stopped cleanly on SIGINT
@@ -130,7 +132,7 @@ def test_comfort_monitor_publishes_the_metrics_of_what_the_simulator_published(t
     assert int(kv['gaps_filled']) == 0 and int(kv['restarts']) == 0
     assert float(kv['sample_rate_hz']) == pytest.approx(100.0)
     a = read_signal(path, '/vehicle/acceleration')
-    assert n <= len(a) and n >= 0.9 * len(a)
+    assert n == len(a) == 1000        # matched before the first step: every sample, from t = 0
     # The monitor's stream metrics = the offline metrics of the same samples (to the 9 digits sent).
     ref = comfort.metrics(a.t[:n], a.values[:n])
     for key in comfort.METRIC_KEYS:
@@ -143,25 +145,30 @@ def test_comfort_monitor_says_its_last_metrics_when_stopped():
     """A run shorter than the monitor's period still gets its metrics: one last report on SIGINT,
     with every sample received, and exit 0."""
     from geometry_msgs.msg import AccelStamped
+    from rclpy.duration import Duration
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     mon = NodeProcess('comfort_monitor', params={'period': 3600.0, 'sample_rate': 100.0}).start()
     try:
         with RosHarness('comfort_last') as ros:
-            got = ros.subscribe('comfort', DiagnosticArray)
+            got = Collector()
+            reader = ros.node.create_subscription(DiagnosticArray, 'comfort', got, 10)
+            wait_for_match(reader, 1, timeout=60.0)       # the monitor is up; its writer known here
+            # ... and this reader known there: a service it answers was announced after the
+            # reader, on the same in-order discovery stream, so the monitor has paired both
+            ros.get_parameters('/comfort_monitor', ['period'], timeout=DISCOVERY_TIMEOUT_S)
             pub = ros.publisher('/vehicle/acceleration', AccelStamped,
                                 QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
-            ros.wait_for_subscribers(pub, timeout=20)
-            assert ros.wait_until(lambda: ros.node.count_publishers('/comfort') >= 1, 20)
-            time.sleep(0.5)
+            ros.wait_for_subscribers(pub, timeout=DISCOVERY_TIMEOUT_S)
             for k in range(50):
                 m = AccelStamped()
                 m.header.stamp.sec, m.header.stamp.nanosec = divmod(k * 10_000_000, 1_000_000_000)
                 m.accel.linear.x = 0.1 * np.sin(k / 5.0)
                 pub.publish(m)
-            time.sleep(0.5)           # taken and weighted (process_period 0.1 s)
+            # every sample in the monitor's reader (what it has not taken yet, it takes on stop)
+            assert pub.wait_for_all_acked(Duration(seconds=DISCOVERY_TIMEOUT_S))
             assert len(got) == 0      # nothing yet: the period is an hour
             assert mon.stop() == 0, mon.output
-            assert ros.wait_until(lambda: len(got) > 0, 5.0), mon.output
+            assert got.wait_for(1, timeout=5.0), mon.output
             kv = {k.key: k.value for k in got.last().status[0].values}
     finally:
         mon.stop()
@@ -207,28 +214,73 @@ def test_torque_profile_bad_input_is_one_line_and_exit_2(tmp_path, params, expec
     assert len(lines) == 1 and expect in lines[0] and lines[0].startswith('torque_profile: error:')
 
 
-def test_torque_profile_waits_then_publishes_the_manoeuvre_at_its_rate_and_stops(tmp_path):
+RAMP = {'manoeuvre': 'ramp', 't_on': 0.2, 'low': 150.0, 'high': 825.0, 'ramp_rate': 1350.0,
+        'output': 'throttle', 'rate': 50.0, 'duration': 1.0, 'start_delay': 0.5}
+
+
+def _ramp_throttle(tau: float) -> float:
+    """What torque_profile publishes for RAMP at manoeuvre time tau: the throttle of the torque."""
+    M = float(build('ramp', t_on=0.2, low=150.0, high=825.0, ramp_rate=1350.0)(tau))
+    return min(max((M - 150.0) / 675.0, 0.0), 1.0)
+
+
+def test_torque_profile_waits_for_the_time_then_publishes_one_value_per_period_and_stops():
+    """On a clock the test drives (use_sim_time): after the start delay, a subscriber and the first
+    /clock, τ = 0 at the time that /clock gave, then exactly one message per 1/rate of it, the
+    manoeuvre's value at each τ, and the node ends by itself after its duration."""
+    from rosgraph_msgs.msg import Clock
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    t0, period = 2_000_000_000, 20_000_000    # the clock stands at 2 s, not at a fresh clock's 0
+    with RosHarness('profile_clock') as ros:
+        got = ros.subscribe('/engine/throttle', Float64, keep=lambda m: (time.monotonic(), m.data))
+        clock = ros.publisher('/clock', Clock, QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE))
+        node = NodeProcess('torque_profile', params={**RAMP, 'use_sim_time': True}).start()
+        t_launch = time.monotonic()
+
+        def say_time(t_ns, until):
+            # /clock as a lockstep simulator says it: again every 0.1 s until the answer comes
+            # (one sent before DDS has paired both ends is lost; the same time again fires nothing)
+            msg = Clock()
+            msg.clock.sec, msg.clock.nanosec = divmod(t_ns, 1_000_000_000)
+            deadline = time.monotonic() + DISCOVERY_TIMEOUT_S
+            while not until():
+                assert time.monotonic() < deadline and node.alive(), node.output
+                clock.publish(msg)
+        try:
+            wait_for_match(clock, 1, timeout=60.0)      # the node is up, its /clock reader matched
+            for k in range(51):                         # τ = 0, 0.02, ... 1.0 s
+                say_time(t0 + k * period, lambda k=k: got.wait_for(k + 1, timeout=0.1))
+            # one period more: τ = 1.02 s is past the duration (and half a period): done
+            say_time(t0 + 51 * period, lambda: got.wait_for(52, timeout=0.1) or not node.alive())
+            assert node.wait_exit(timeout=20) == 0, node.output
+        finally:
+            node.stop()
+        msgs = got.snapshot()
+    assert len(msgs) == 51 and '51 messages over 1 s: done' in node.output, node.output
+    assert f'first message at t = {t0 / 1e9:.6f} s' in node.output, node.output
+    assert msgs[0][0] - t_launch >= 0.5                   # the start delay, in wall time
+    assert [v for _, v in msgs] == [_ramp_throttle(k * period / 1e9) for k in range(51)]
+    assert msgs[10][1] == 0.0 and msgs[35][1] == 1.0      # from 0 at τ = 0.2 s to 1 at 0.7 s
+
+
+def test_torque_profile_on_the_wall_clock_waits_then_publishes_the_manoeuvre_and_stops():
+    """The wall-clock path: how regular its rate is under load is bench/bench_torque_profile.py's to
+    say; here what holds on any machine: the start delay, τ = 0 first, the ramp in order, the end."""
     with RosHarness('profile_probe') as ros:
         got = ros.subscribe('/engine/throttle', Float64, keep=lambda m: (time.monotonic(), m.data))
-        node = NodeProcess('torque_profile', params={
-            'manoeuvre': 'ramp', 't_on': 0.2, 'low': 150.0, 'high': 825.0, 'ramp_rate': 1350.0,
-            'output': 'throttle', 'rate': 50.0, 'duration': 1.0, 'start_delay': 0.5}).start()
+        node = NodeProcess('torque_profile', params=RAMP).start()
         t_launch = time.monotonic()
-        assert node.wait_exit(timeout=20) == 0, node.output
-        ros.wait_until(lambda: len(got) >= 51, 2.0)
+        assert node.wait_exit(timeout=60) == 0, node.output
+        sent = re.search(r'(\d+) messages over 1 s: done', node.output)
+        assert sent, node.output
+        sent = int(sent.group(1))
+        assert got.wait_for(1, timeout=DISCOVERY_TIMEOUT_S), node.output
         msgs = got.snapshot()
-    # τ = 0, 0.02, ... 1.0 s; the last one is lost when the box is so busy that the
-    # timer fires more than 10 ms late.
-    assert 50 <= len(msgs) <= 51, node.output
-    times = np.array([m[0] for m in msgs])
-    assert times[0] - t_launch >= 0.5                     # the start delay
-    span = times[-1] - times[0]
-    assert 0.8 < span < 1.6                               # 1 s of wall time, give or take a busy box
+    # τ = 0, then one per timer period (a late timer skips periods, it never bunches them)
+    assert 1 <= len(msgs) <= sent <= 51, (len(msgs), sent)
+    assert msgs[0][0] - t_launch >= 0.5                   # the start delay
     vals = np.array([m[1] for m in msgs])
-    # values follow the clock the node read: a ramp from 0 at τ = 0.2 s to 1 at 0.7 s
-    assert np.all(np.diff(vals) >= 0) and vals[0] == 0.0 and vals[-1] == 1.0
-    assert np.all(vals[:10] == 0.0) and np.all(vals[36:] == 1.0)
-    assert np.all(np.diff(vals) <= 2 * 0.02 * 2.0 + 1e-9)   # 2 /s, two periods at most per step
+    assert vals[0] == 0.0 and np.all(np.diff(vals) >= 0) and np.all((vals >= 0) & (vals <= 1))
 
 
 def test_comfort_controller_parameters(tmp_path):

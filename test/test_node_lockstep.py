@@ -2,11 +2,13 @@
 import numpy as np
 from geometry_msgs.msg import AccelStamped
 from mcap.reader import make_reader
+from rosgraph_msgs.msg import Clock
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64
 from std_srvs.srv import Trigger
 
-from nodetools import RosHarness, SimulatorProcess, stamp_ns
+from nodetools import DISCOVERY_TIMEOUT_S, RosHarness, SimulatorProcess, lockstep_controller, stamp_ns, \
+    wait_for_match
 
 PERIOD_NS = 10_000_000
 #: What a lockstep controller subscribes with: the node keeps the latest state
@@ -27,12 +29,8 @@ def run_closed_loop(path, duration=10.0):
                                    'record_path': str(path)}).start()
     try:
         with RosHarness('anti_jerk_controller') as ctl:
-            torque = ctl.publisher('/engine/torque', Float64, 10)
-
-            def react(msg):
-                torque.publish(Float64(data=anti_jerk_torque(stamp_ns(msg), msg.accel.linear.x)))
-            seen = ctl.subscribe('/vehicle/acceleration', AccelStamped, LATEST_STATE, keep=stamp_ns)
-            seen.callbacks.append(react)
+            seen = lockstep_controller(
+                ctl, lambda msg: anti_jerk_torque(stamp_ns(msg), msg.accel.linear.x), sim=sim)
             rc = sim.wait_exit(timeout=120)
             assert rc == 0, sim.output
             stamps = seen.snapshot()
@@ -72,10 +70,13 @@ def test_step_service_advances_one_period_and_the_command_timeout_falls_back_to_
                                    'command_timeout': 0.05}).start()
     try:
         with RosHarness('stepper') as ros:
-            acc = ros.subscribe('/vehicle/acceleration', AccelStamped, LATEST_STATE, keep=stamp_ns)
+            # torque_applied first: DDS announces a participant's readers in order, on one
+            # reliable stream, so the state at t = 0 arriving on the second proves the node
+            # knows the first too (its volatile reader gets every tick from the first step on).
             tq = ros.subscribe('/engine/torque_applied', Float64, keep=lambda m: m.data)
-            sim.wait_ready(ros)
-            assert acc.wait_for(1, timeout=10) and acc.snapshot() == [0]
+            acc = ros.subscribe('/vehicle/acceleration', AccelStamped, LATEST_STATE, keep=stamp_ns)
+            sim.wait_ready(ros, timeout=60)
+            assert acc.wait_for(1, timeout=DISCOVERY_TIMEOUT_S) and acc.snapshot() == [0]
             for k in range(1, 9):
                 res = ros.call(Trigger, f'{sim.node_name}/step')
                 assert res.success and res.message == f'advanced to t = {k * 0.01:.6f} s'
@@ -98,16 +99,20 @@ def test_a_use_sim_time_node_that_joins_between_two_ticks_still_learns_the_time(
     try:
         with RosHarness('stepper') as ros:
             acc = ros.subscribe('/vehicle/acceleration', AccelStamped, LATEST_STATE, keep=stamp_ns)
-            sim.wait_ready(ros)
+            sim.wait_ready(ros, timeout=60)
+            # matched (the state at t = 0 came) before the steps: each of their states then comes too
+            assert acc.wait_for(1, timeout=DISCOVERY_TIMEOUT_S) and acc.snapshot() == [0]
             for _ in range(3):
                 assert ros.call(Trigger, f'{sim.node_name}/step').success
             assert acc.wait_for(4, timeout=5) and acc.last() == 3 * PERIOD_NS
             with RosHarness('late_sim_time_node', use_sim_time=True) as late:
-                # Discovery of a new participant now and then takes 3 s (the others' periodic
-                # announcement): first the /clock writer is known, then the time must follow.
-                assert late.wait_until(lambda: late.node.count_publishers('/clock') >= 1, 20.0)
+                # The events in turn, each given what discovery may take: rclpy's /clock
+                # reader matched with the simulator's writer, then the time received.
+                reader = [sub for sub in late.node.subscriptions if sub.msg_type is Clock]
+                assert len(reader) == 1, 'use_sim_time: rclpy subscribes to /clock'
+                wait_for_match(reader[0], 1)
                 clock = late.node.get_clock()
-                assert late.wait_until(lambda: clock.now().nanoseconds == 3 * PERIOD_NS, 3.0), \
+                assert late.wait_until(lambda: clock.now().nanoseconds == 3 * PERIOD_NS, DISCOVERY_TIMEOUT_S), \
                     clock.now().nanoseconds
         assert sim.stop() == 0
     finally:

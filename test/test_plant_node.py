@@ -1,16 +1,12 @@
 """The HIL plant in the simulator node: lockstep over DDS, recorded, validated at start and at run time."""
 import numpy as np
-from geometry_msgs.msg import AccelStamped
+from mcap.reader import make_reader
 from mcap_ros2.reader import read_ros2_messages
-from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64
 
-from nodetools import RosHarness, SimulatorProcess, stamp_ns
+from nodetools import DISCOVERY_TIMEOUT_S, RosHarness, SimulatorProcess, lockstep_controller, stamp_ns
 from truck_drivetrain.sensors import edge_count_speed
 
-LATEST_STATE = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
 PLANT = {'model': 'series', 'initial_speed': 1.0, 'backlash': 0.01, 'engine_lag': 0.1, 'engine_delay': 0.02,
          'wheel_speed_teeth': 60, 'sensors': True, 'sensor_noise_rad_s': 0.05, 'accel_noise': 0.01, 'seed': 7}
 
@@ -21,21 +17,27 @@ def run_closed_loop(path, duration=4.0):
                                    'initial_torque': 150.0, 'record_path': str(path)}).start()
     try:
         with RosHarness('plant_controller') as ctl:
-            torque = ctl.publisher('/engine/torque', Float64, 10)
-
-            def react(msg):
+            def answer(msg):
                 t = stamp_ns(msg)
                 demand = -200.0 if 1e9 <= t < 2.5e9 else 600.0
-                torque.publish(Float64(data=demand - 2.0e3 * msg.accel.linear.x))
+                return demand - 2.0e3 * msg.accel.linear.x
             # the sensor is as old as the state (no sensor_delay): one message per tick
-            seen = ctl.subscribe('/sensors/acceleration', AccelStamped, LATEST_STATE, keep=stamp_ns)
-            seen.callbacks.append(react)
+            seen = lockstep_controller(ctl, answer, sim=sim, state_topic='/sensors/acceleration')
             rc = sim.wait_exit(timeout=180)
             assert rc == 0, sim.output
             stamps = seen.snapshot()
     finally:
         sim.stop()
     return stamps
+
+
+def raw_messages(path):
+    """Per topic, every message of a recording as written: (log time, publish time, CDR bytes)."""
+    out = {}
+    with open(path, 'rb') as f:
+        for _, channel, m in make_reader(f).iter_messages(log_time_order=False):
+            out.setdefault(channel.topic, []).append((m.log_time, m.publish_time, m.data))
+    return out
 
 
 def messages(path):
@@ -48,12 +50,14 @@ def messages(path):
 def test_lockstep_with_the_plant_and_noisy_sensors_is_bit_identical_and_recorded(tmp_path):
     stamps = [run_closed_loop(tmp_path / f'run{k}.mcap') for k in (1, 2)][0]
     assert stamps == [k * 10_000_000 for k in range(400)]
-    raw = [open(tmp_path / f'run{k}.mcap', 'rb').read() for k in (1, 2)]
-    msgs = [messages(tmp_path / f'run{k}.mcap') for k in (1, 2)]
+    raw = [raw_messages(tmp_path / f'run{k}.mcap') for k in (1, 2)]
+    assert set(raw[0]) == set(raw[1])
     for topic in ('/drivetrain/joint_states', '/sensors/speeds', '/sensors/acceleration', '/drivetrain/backlash',
                   '/engine/torque', '/engine/torque_applied'):
-        assert topic in msgs[0]
-        assert [(t, repr(m)) for t, m in msgs[0][topic]] == [(t, repr(m)) for t, m in msgs[1][topic]], topic
+        assert topic in raw[0] and len(raw[0][topic]) >= 400, topic
+        # the same CDR bytes at the same log times, message for message
+        assert raw[0][topic] == raw[1][topic], topic
+    msgs = [messages(tmp_path / f'run{k}.mcap') for k in (1, 2)]
     js = msgs[0]['/drivetrain/joint_states']
     q_wheel = np.array([m.position[-1] for _, m in js])
     speeds = msgs[0]['/sensors/speeds']
@@ -71,7 +75,6 @@ def test_lockstep_with_the_plant_and_noisy_sensors_is_bit_identical_and_recorded
     cmd = np.array([m.data for _, m in msgs[0]['/engine/torque']])
     applied = np.array([m.data for _, m in msgs[0]['/engine/torque_applied']])
     assert not np.allclose(applied[1:len(cmd)], cmd[:len(applied) - 1])
-    assert len(raw[0]) > 0
 
 
 def test_bad_plant_parameters_are_refused_at_start_and_at_run_time():
@@ -98,9 +101,12 @@ def test_bad_plant_parameters_are_refused_at_start_and_at_run_time():
                                                      'engine_full_load_nm': [1000.0, 1000.0],
                                                      'engine_drag_nm': [0.0, 0.0]})
             assert not all(r.successful for r in res)
+            backlash = ros.subscribe('/drivetrain/backlash', JointState, keep=lambda m: list(m.name))
             res = ros.set_parameters(sim.node_name, {'backlash': 0.01})
             assert res[0].successful, res[0].reason
-            assert ros.wait_for_publishers('/drivetrain/backlash', timeout=10) is not False
+            # accepted at run time: the play is simulated, and its topic published, from then on
+            assert backlash.wait_for(1, timeout=DISCOVERY_TIMEOUT_S), sim.output[-2000:]
+            assert backlash.last() == ['half_shafts', 'play_open']
     finally:
         sim.stop()
 

@@ -16,7 +16,7 @@ from geometry_msgs.msg import AccelStamped
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64
 
-from nodetools import RosHarness, SimulatorProcess, stamp_ns
+from nodetools import RosHarness, SimulatorProcess, lockstep_controller, stamp_ns
 from truck_drivetrain.nodes import rclpy_adapter
 from truck_drivetrain.nodes.rt_loop import COMMAND, STATE, Ring
 from truck_drivetrain.realtime import LatenessHistogram
@@ -87,6 +87,7 @@ def _diag(msg):
     return {}
 
 
+PERIOD_NS = 1_000_000   # publish_rate 1000 Hz: one tick per ms
 ARRANGEMENTS = {
     'process': {},
     'thread': {'TRUCK_DRIVETRAIN_RT_LOOP': 'thread'},
@@ -138,12 +139,21 @@ def test_each_arrangement_takes_commands_publishes_and_records_them(tmp_path, na
         applied = bag.read_signal('/engine/torque_applied')
         events = list(bag.messages('/parameter_events'))
         a = bag.read_signal('/vehicle/acceleration')
-    assert cmd.values.tolist() == [300.0, 400.0, 500.0]
-    assert np.all(np.diff(a.t_ns) == 1_000_000) and a.t_ns[0] == 0 and len(a) == len(applied)
-    # each command recorded at the simulation time it arrived: before the tick that applied it
+    assert cmd.values.tolist() == [300.0, 400.0, 500.0]          # no command lost, none twice
+    assert np.all(np.diff(a.t_ns) == PERIOD_NS) and a.t_ns[0] == 0   # each tick once, in order
+    assert np.array_equal(applied.t_ns, a.t_ns)
+    # Each command is recorded at the simulation time it arrived and applied from the first
+    # tick at or after that time (the tick being published then, or the next if it came late),
+    # never on a state stamped before it; it holds until the next command.
+    firsts = []
     for t, v in zip(cmd.t_ns, cmd.values):
-        first = applied.t_ns[np.argmax(applied.values == v)]
-        assert 0 <= first - t <= 50_000_000, (t, first)   # causal: never a state stamped before it
+        assert v in applied.values, (t, v)
+        firsts.append(int(applied.t_ns[np.argmax(applied.values == v)]))
+        assert 0 <= firsts[-1] - t <= PERIOD_NS, (t, firsts[-1])
+    assert firsts == sorted(firsts) and np.all(applied.values[:np.searchsorted(applied.t_ns, firsts[0])] == 150.0)
+    for (v, start), end in zip(zip(cmd.values, firsts), firsts[1:] + [int(applied.t_ns[-1]) + 1]):
+        held = applied.values[(applied.t_ns >= start) & (applied.t_ns < end)]
+        assert held.size and np.all(held == v), (v, np.unique(held))
     assert len(events) == 1
 
 
@@ -190,11 +200,7 @@ def test_lockstep_on_the_public_api_only_closes_the_loop(tmp_path):
                            env={rclpy_adapter.PUBLIC_ONLY_ENV: '1'}).start()
     try:
         with RosHarness('public_controller') as ctl:
-            torque = ctl.publisher('/engine/torque', Float64, 10)
-            latest = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                                durability=DurabilityPolicy.TRANSIENT_LOCAL)
-            seen = ctl.subscribe('/vehicle/acceleration', AccelStamped, latest, keep=stamp_ns)
-            seen.callbacks.append(lambda m: torque.publish(Float64(data=150.0 + stamp_ns(m) / 1e7)))
+            lockstep_controller(ctl, lambda m: 150.0 + stamp_ns(m) / 1e7, sim=sim)
             assert sim.wait_exit(timeout=60) == 0, sim.output[-3000:]
     finally:
         sim.stop()

@@ -218,10 +218,22 @@ class ComfortMonitorNode(Node):
     def close(self):
         """The last report, with every sample received, before the node goes (reliable readers get it)."""
         try:
+            self._take_waiting()
             self._publish()
             self.pub.wait_for_all_acked(Duration(nanoseconds=500_000_000))
         except Exception:  # noqa: BLE001 - shutting down: nothing to report it to
             pass
+
+    def _take_waiting(self) -> None:
+        """Samples DDS holds that no callback has taken yet: a stop can come between the two."""
+        from rclpy.serialization import deserialize_message
+
+        from . import rclpy_adapter
+        sub = self._sub.get('sub')
+        if sub is None or not rclpy_adapter.internals_available()[0]:
+            return
+        while (taken := rclpy_adapter.take_raw(sub, AccelStamped)) is not None:
+            self._on_accel(deserialize_message(taken[0], AccelStamped))
 
     def _publish(self):
         self._process()

@@ -15,11 +15,13 @@ together (give both the same rate); the simulator holds each value for one
 publish period, so the offline twin of such a run is ``simulate`` on
 ``manoeuvre.held(rate)`` (test/test_run_lockstep.py). Before starting, the node waits
 ``start_delay`` s of wall time (for a recorder to come up) and, with
-``wait_for_subscriber``, until someone subscribes to its topic; with
-``use_sim_time``, also until a /clock publisher has been discovered and
-half a second more (DDS matches the two ends of /clock separately, and a
-lockstep tick published before the simulator's writer knows this node's
-reader would be lost, stalling the loop). The
+``wait_for_subscriber``, until its publisher is matched with a
+subscription (DDS has paired the two ends, so the first value reaches it);
+with ``use_sim_time``, also until its clock has been set from a /clock
+message, so τ starts at the simulator's time, not at the 0 of a clock that
+has heard nothing yet (a lockstep simulator says its time again every 0.1 s
+while it waits for a command). It waits for these events as long as it
+takes, saying once what it waits for. The
 publisher is transient local with depth 1, so a subscriber that joins later
 still receives the value in force (and no backlog).
 
@@ -47,8 +49,6 @@ from ._node_params import NodeInputError, coerce_integers, declare
 __all__ = ['NODE_NAME', 'TorqueProfileNode', 'main']
 
 NODE_NAME = 'torque_profile'
-#: Wall time between discovering a /clock writer and the first message (use_sim_time), s.
-CLOCK_SETTLE_S = 0.5
 
 
 class TorqueProfileNode(Node):
@@ -117,7 +117,9 @@ class TorqueProfileNode(Node):
         self._waiting_logged = False
         self.sim_time = bool(self.get_parameter('use_sim_time').value)
         self._clock_logged = False
-        self._clock_seen = None
+        self._clock_set = threading.Event()
+        if self.sim_time:
+            self._watch_clock()
         # Polls until the start conditions hold (wall clock, whatever use_sim_time says).
         self._starter = self.create_timer(0.02, self._try_start, clock=self._wall_clock())
         self.get_logger().info(
@@ -125,6 +127,25 @@ class TorqueProfileNode(Node):
             + (f' after {self.start_delay:g} s' if self.start_delay else '')
             + (', looped' if self.loop else '')
             + (f', for {self.duration:g} s' if self.duration else ''))
+
+    def _watch_clock(self) -> None:
+        """Note the first /clock message that sets this node's clock (use_sim_time).
+
+        rclpy's TimeSource sets the clock from its own /clock subscription;
+        its callback is wrapped, so the event is exactly "the clock has the
+        simulator's time", not a second reader's that DDS matches separately.
+        """
+        from rosgraph_msgs.msg import Clock
+        subs = [s for s in self.subscriptions if s.msg_type is Clock]
+        if len(subs) != 1:
+            raise RuntimeError(f'use_sim_time: expected the one /clock subscription rclpy makes, '
+                               f'found {len(subs)}')
+        set_clock = subs[0].callback
+
+        def on_clock(msg):
+            set_clock(msg)
+            self._clock_set.set()
+        subs[0].callback = on_clock
 
     def _wall_clock(self):
         from rclpy.clock import Clock, ClockType
@@ -138,31 +159,25 @@ class TorqueProfileNode(Node):
         return M
 
     def _try_start(self):
-        now = time.monotonic()
-        if now < self._wall_ready:
+        if time.monotonic() < self._wall_ready:
             return
         if self.wait_for_subscriber and self.pub.get_subscription_count() == 0:
             if not self._waiting_logged:
                 self.get_logger().info(f'waiting for a subscriber on {self.pub.topic_name}')
                 self._waiting_logged = True
             return
-        if self.sim_time:
-            # /clock is volatile: a tick published before the simulator's writer has matched
-            # our reader is lost, and a lockstep loop then waits for us forever. DDS matches
-            # the two ends separately, so wait for the writer and then a little longer.
-            if self.count_publishers('/clock') == 0:
-                if not self._clock_logged:
-                    self.get_logger().info('use_sim_time: waiting for a /clock publisher')
-                    self._clock_logged = True
-                self._clock_seen = None
-                return
-            if self._clock_seen is None:
-                self._clock_seen = now
-            if now - self._clock_seen < CLOCK_SETTLE_S:
-                return
+        if self.sim_time and not self._clock_set.is_set():
+            # Until a /clock message has set the clock it reads 0, which is not the
+            # simulator's time unless it happens to stand there.
+            if not self._clock_logged:
+                self.get_logger().info('use_sim_time: waiting for the time on /clock')
+                self._clock_logged = True
+            return
         self._starter.cancel()
         self.destroy_timer(self._starter)
         self._t_start = self.get_clock().now().nanoseconds
+        if self.sim_time:
+            self.get_logger().info(f'first message at t = {self._t_start / 1e9:.6f} s (/clock)')
         self._publish(0.0)
         self._timer = self.create_timer(1.0 / self.rate, self._on_timer)
 
