@@ -4,9 +4,12 @@ Four unit inertias J1 … J4 in a row, joined by three friction clutches
 (Modelica.Mechanics.Rotational.Examples.CoupledClutches): J1 starts at
 10 rad/s and is driven by 10·sin(2π·5·t) N·m; each clutch has μ = 0.5,
 c_geo = 1, fn_max = 20 N (a capacity T_c = μ·c_geo·fn_max = 10 N·m) and
-peak 1.1; the normal forces are fn_max·cos(0.4πt) on clutch 1 (free once
-it turns negative), a step to fn_max at 0.4 s on clutch 2 and one at 0.9 s
-on clutch 3. Nothing here integrates: the package's hybrid engine locates
+peak 1.1; the normal forces are fn_max·sin(2π·0.2·t + 1.57) on clutch 1
+(free once it turns negative), a step to fn_max at 0.4 s on clutch 2 and
+one at 0.9 s on clutch 3. The phase is the example's 1.57 of the Modelica
+Standard Library before version 4, the model the FMI cross-check reference
+result was computed from (its first phase fits 1.57 to 2e-8 rad/s and π/2,
+cos(0.4πt), only to 8e-4); MSL 4 writes π/2 (:data:`PHASE_MSL4`). Nothing here integrates: the package's hybrid engine locates
 every stick, slip and release, and resolves the three coupled clutches as
 one set.
 
@@ -32,6 +35,8 @@ import truck_drivetrain as td
 JOINTS = ('J1', 'J2', 'J3', 'J4')
 MU, CGEO, FN_MAX, PEAK = 0.5, 1.0, 20.0, 1.1
 DURATION = 1.5
+PHASE = 1.57                 #: clutch 1's normal-force phase, rad (MSL 3.x, the reference result's model)
+PHASE_MSL4 = math.pi / 2
 
 
 def _layout(values):
@@ -46,11 +51,14 @@ COUPLED_CLUTCHES = td.Variant('coupled_clutches', JOINTS, _layout, rolls=True, e
                               description="Modelica's CoupledClutches: four inertias, three clutches")
 
 
-def run(step: float = 0.001) -> td.Run:
-    """The example as a :class:`truck_drivetrain.Run` at the fixed step ``step`` (s), recorded every 1 ms."""
+def run(step: float = 0.001, phase: float = PHASE) -> td.Run:
+    """The example as a :class:`truck_drivetrain.Run` at the fixed step ``step`` (s), recorded every 1 ms.
+
+    ``phase``: of clutch 1's normal force sin(2π·0.2·t + phase), rad.
+    """
     drive = td.Manoeuvre('10 sin(2π·5 t)', lambda t: 10.0 * np.sin(2 * np.pi * 5.0 * t), DURATION, 5.0)
     inputs = {
-        'clutch1': td.Manoeuvre('cos(0.4π t)', lambda t: np.cos(0.4 * np.pi * t), DURATION, 0.2),
+        'clutch1': td.Manoeuvre(f'sin(0.4π t + {phase:g})', lambda t: np.sin(0.4 * np.pi * t + phase), DURATION, 0.2),
         'clutch2': td.manoeuvres.step(0.4, 0.0, 1.0, 'step at 0.4 s'),
         'clutch3': td.manoeuvres.step(0.9, 0.0, 1.0, 'step at 0.9 s'),
     }

@@ -61,7 +61,13 @@ import numpy as np
 from .discretize import zoh
 from .errors import TruckDrivetrainError
 from .model import DrivetrainModel
-from .model.elements import contact_region, engine_map_limits, njit, q11
+from .model.elements import HAVE_NUMBA, contact_region, engine_map_limits, njit, q11
+
+if HAVE_NUMBA:   # the step's helpers inlined: a call passing a dozen arrays costs more than its body
+    import numba
+    _inline = numba.njit(cache=True, fastmath=False, nogil=True, inline='always')
+else:  # pragma: no cover
+    _inline = njit
 from .params import ParameterError, whole_multiple
 
 __all__ = ['LEVELS', 'FREE', 'STUCK', 'HybridEngine', 'HybridBlock', 'HybridError', 'uses_hybrid']
@@ -86,7 +92,7 @@ def uses_hybrid(model: DrivetrainModel) -> bool:
 
 # -- the compiled kernel ----------------------------------------------------------------------
 
-@njit
+@_inline
 def _phi(tw, tf, tl, c, w):
     # φ(|w|) of clutch c from its table (linear, held beyond the last point)
     w = abs(w)
@@ -103,7 +109,7 @@ def _phi(tw, tf, tl, c, w):
     return tf[c, lo] + (w - tw[c, lo]) / (tw[c, hi] - tw[c, lo]) * (tf[c, hi] - tf[c, lo])
 
 
-@njit
+@_inline
 def _dot(a, z, n):
     acc = 0.0
     for j in range(n):
@@ -111,7 +117,19 @@ def _dot(a, z, n):
     return acc
 
 
-@njit
+@_inline
+def _sdot(ix, cf, e, z, off):
+    # Σ_j cf[e, j]·z[off + ix[e, j]] over the element's nonzero coefficients (ix < 0 ends the list)
+    acc = 0.0
+    for j in range(ix.shape[1]):
+        i = ix[e, j]
+        if i < 0:
+            break
+        acc += cf[e, j] * z[off + i]
+    return acc
+
+
+@_inline
 def _key(dz_reg, cl_mode):
     key = 0
     D = dz_reg.shape[0]
@@ -124,8 +142,9 @@ def _key(dz_reg, cl_mode):
     return key
 
 
-@njit
+@_inline
 def _inputs(u, m_in, q, dz_reg, dz_alpha, cl_mode, tmax, cl_a, tw, tf, tl, z, n):
+    # cl_a here is the (ix, cf) pair of the clutches' sparse slip combinations
     # u = [M_in, Q11, s_d·α_d ..., f_c ...]; a sliding clutch's f = −s·T_max·φ(|Δω|) at the state z
     D = dz_reg.shape[0]
     u[0] = m_in
@@ -135,13 +154,13 @@ def _inputs(u, m_in, q, dz_reg, dz_alpha, cl_mode, tmax, cl_a, tw, tf, tl, z, n)
     for c in range(cl_mode.shape[0]):
         mo = cl_mode[c]
         if mo == 1 or mo == -1:
-            w = _dot(cl_a[c], z[n:], n)
+            w = _sdot(cl_a[0], cl_a[1], c, z, n)
             u[2 + D + c] = -mo * tmax[c] * _phi(tw, tf, tl, c, w)
         else:
             u[2 + D + c] = 0.0
 
 
-@njit
+@_inline
 def _mv(A, B, z, u, y):
     nz = z.shape[0]
     nu = u.shape[0]
@@ -154,7 +173,7 @@ def _mv(A, B, z, u, y):
         y[i] = acc
 
 
-@njit
+@_inline
 def _lam(Lx, Lu, c, z, u):
     acc = 0.0
     for j in range(u.shape[0]):
@@ -164,16 +183,16 @@ def _lam(Lx, Lu, c, z, u):
     return acc
 
 
-@njit
+@_inline
 def _stays(y, u, slot, dz_reg, dz_a, dz_alpha, cl_mode, cl_a, cl_peak, tmax, Lx, Lu, n):
     # whether the state y lies in the modes of the step's start
     for d in range(dz_reg.shape[0]):
-        if contact_region(_dot(dz_a[d], y, n), dz_alpha[d]) != dz_reg[d]:
+        if contact_region(_sdot(dz_a[0], dz_a[1], d, y, 0), dz_alpha[d]) != dz_reg[d]:
             return False
     for c in range(cl_mode.shape[0]):
         mo = cl_mode[c]
         if mo == 1 or mo == -1:
-            if mo * _dot(cl_a[c], y[n:], n) <= 0.0:
+            if mo * _sdot(cl_a[0], cl_a[1], c, y, n) <= 0.0:
                 return False
         elif mo == 0:
             if abs(_lam(Lx[slot], Lu[slot], c, y, u)) > cl_peak[c] * tmax[c]:
@@ -246,7 +265,7 @@ def _project(z, Pj, slot, n, Mdiag):
     return e0 - e1
 
 
-@njit
+@_inline
 def _deliver(cmd, thr, table, has_map, M_lo, M_hi, speed):
     # the requested torque (N·m) for a command (torque, or throttle when thr) at flywheel speed (rad/s)
     if has_map:
@@ -265,7 +284,7 @@ def _run(Ad, Bd, Lx, Lu, Pj, arow, brow, slot_of, rc, n, lag, engine, wheel, Mdi
          dz_a, dz_alpha, dz_reg, cl_a, cl_cap, cl_peak, tw, tf, tl, cl_mode,
          table, has_map, M_lo, M_hi, cmd, thr, clin, delay, buf_cmd, buf_thr, head,
          z, spr, k0, k1, out_z, out_me, out_a, out_mode, out_tq, out_ev,
-         heat, work, ev_k, ev_f, ev_e, ev_old, ev_new, ev_n, need):
+         heat, work, ev_k, ev_f, ev_e, ev_old, ev_new, ev_n, need, complete):
     """Advance steps k0 .. k1-1 (of this call's arrays); records at every spr-th step from the call's start.
 
     Returns the step reached: k1 when done, or the step to restart from after
@@ -288,12 +307,14 @@ def _run(Ad, Bd, Lx, Lu, Pj, arow, brow, slot_of, rc, n, lag, engine, wheel, Mdi
     cl_save = np.empty(C, np.int64)
     for k in range(k0, k1):
         # the start of the step, kept so that a missing mode combination restarts it exactly
-        z_save[:] = z
-        dz_save[:] = dz_reg
-        cl_save[:] = cl_mode
-        heat_save[:] = heat
-        work_save[:] = work
+        # (never needed when every combination's matrices are there)
         ev_save = ev_n[0]
+        if not complete:
+            z_save[:] = z
+            dz_save[:] = dz_reg
+            cl_save[:] = cl_mode
+            heat_save[:] = heat
+            work_save[:] = work
         r, s = k // spr, k % spr
         if delay > 0:
             c_out, t_out = buf_cmd[head[0]], buf_thr[head[0]]
@@ -312,7 +333,7 @@ def _run(Ad, Bd, Lx, Lu, Pj, arow, brow, slot_of, rc, n, lag, engine, wheel, Mdi
                     _log(ev_k, ev_f, ev_e, ev_old, ev_new, ev_n, k, 0, D + c, cl_mode[c], FREE)
                     cl_mode[c] = FREE
             elif cl_mode[c] == FREE:
-                w = _dot(cl_a[c], z[n:], n)
+                w = _sdot(cl_a[0], cl_a[1], c, z, n)
                 new = 1 if w > 0.0 else (-1 if w < 0.0 else FREE)
                 if new == FREE:
                     cand[c] = True
@@ -378,7 +399,7 @@ def _run(Ad, Bd, Lx, Lu, Pj, arow, brow, slot_of, rc, n, lag, engine, wheel, Mdi
             for c in range(C):
                 mo = cl_mode[c]
                 if mo == 1 or mo == -1:
-                    heat[c] -= u[2 + D + c] * (_dot(cl_a[c], y, n) - _dot(cl_a[c], z, n))
+                    heat[c] -= u[2 + D + c] * (_sdot(cl_a[0], cl_a[1], c, y, 0) - _sdot(cl_a[0], cl_a[1], c, z, 0))
             for i in range(nz):
                 z[i] = y[i]
             units += N >> lev
@@ -387,7 +408,7 @@ def _run(Ad, Bd, Lx, Lu, Pj, arow, brow, slot_of, rc, n, lag, engine, wheel, Mdi
             # located to within h/2^L: the elements that left their mode take their new one
             frac = units
             for d in range(D):
-                reg = contact_region(_dot(dz_a[d], z, n), dz_alpha[d])
+                reg = contact_region(_sdot(dz_a[0], dz_a[1], d, z, 0), dz_alpha[d])
                 if reg != dz_reg[d]:
                     _log(ev_k, ev_f, ev_e, ev_old, ev_new, ev_n, k, frac, d, dz_reg[d], reg)
                     dz_reg[d] = reg
@@ -395,7 +416,7 @@ def _run(Ad, Bd, Lx, Lu, Pj, arow, brow, slot_of, rc, n, lag, engine, wheel, Mdi
             for c in range(C):
                 cand[c] = False
                 mo = cl_mode[c]
-                if (mo == 1 or mo == -1) and mo * _dot(cl_a[c], z[n:], n) <= 0.0:
+                if (mo == 1 or mo == -1) and mo * _sdot(cl_a[0], cl_a[1], c, z, n) <= 0.0:
                     cand[c] = True          # the slip passed zero: stick, or slide on the other side
                     any_cand = True
                 elif mo == 0:
@@ -432,6 +453,17 @@ def _run(Ad, Bd, Lx, Lu, Pj, arow, brow, slot_of, rc, n, lag, engine, wheel, Mdi
 
 
 # -- the Python side --------------------------------------------------------------------------
+
+def _sparse(a: np.ndarray):
+    # (indices, coefficients) of each row's nonzeros, -1 padded: an element acts on a few coordinates
+    width = max(1, max((int(np.count_nonzero(r)) for r in a), default=1))
+    ix = np.full((a.shape[0], width), -1, np.int64)
+    cf = np.zeros((a.shape[0], width))
+    for e, row in enumerate(a):
+        nz = np.flatnonzero(row)
+        ix[e, :len(nz)], cf[e, :len(nz)] = nz, row[nz]
+    return ix, cf
+
 
 @dataclass
 class HybridBlock:
@@ -518,6 +550,7 @@ class HybridEngine:
         self.cl_a = np.ascontiguousarray(np.array([a for _, a in self.clutches]).reshape(C, n))
         self.cl_cap = np.array([float(np.real(el.capacity)) for el, _ in self.clutches])
         self.cl_peak = np.array([float(np.real(el.peak)) for el, _ in self.clutches])
+        self.dz_sp, self.cl_sp = _sparse(self.dz_a), _sparse(self.cl_a)
         T = max([len(el.slip_speeds) for el, _ in self.clutches], default=1)
         self.tw, self.tf = np.zeros((C, T)), np.zeros((C, T))
         self.tl = np.ones(C, np.int64)
@@ -682,11 +715,11 @@ class HybridEngine:
         while k < N:
             k = _run(self.Ad, self.Bd, self.Lx, self.Lu, self.Pj, self.arow, self.brow, self.slot_of, self.rc,
                      self.n, self.lag, self.model.flywheel, self.model.wheel, self.Mdiag,
-                     self.dz_a, self.dz_alpha, self.dz_reg, self.cl_a, self.cl_cap, self.cl_peak,
+                     self.dz_sp, self.dz_alpha, self.dz_reg, self.cl_sp, self.cl_cap, self.cl_peak,
                      self.tw, self.tf, self.tl, self.cl_mode, self.table, self.has_map, self.M_lo, self.M_hi,
                      cmd, thr, clin, self.delay_steps, self.buf_cmd, self.buf_thr, self.head,
                      self.z, spr, k, N, out_z, out_me, out_a, out_mode, out_tq, out_ev,
-                     self.heat, self.work, *ev, ev_n, need)
+                     self.heat, self.work, *ev, ev_n, need, self.n_keys <= self.slots)
             if k < N:
                 self._add(int(need[0]))
         m = min(int(ev_n[0]), cap)

@@ -305,6 +305,13 @@ class Run:
             if bad:
                 raise RunError(fld, f'{by} runs the exact zero-order hold from the static equilibrium under '
                                     f'M_e(0): {what} is not supported; leave it at its default', names)
+        from .model import System
+        clutches = System(self.model, Params().as_dict()).clutches
+        if clutches:
+            raise RunError('model', f"{by} of the '{get_variant(self.model).name}' model is not implemented: its "
+                                    f"friction clutches ({', '.join(el.name for el, _ in clutches)}) switch between "
+                                    'stick, slip and free, which the linear runners do not step; run it with '
+                                    'simulate', names)
         return self
 
     def element_inputs(self, names, n_steps: int | None = None) -> np.ndarray:
