@@ -6,6 +6,7 @@ this test process with it); the child writes its results to an .npz that
 the tests below read.
 """
 import json
+import os
 import subprocess
 import sys
 import textwrap
@@ -93,6 +94,85 @@ RUNNER = textwrap.dedent('''
     np.savez(sys.argv[2], **out)
     print('SAVED', flush=True)
 ''')
+
+
+# One process loads, runs, frees and re-loads the FMU again and again (each cycle unzips it anew,
+# so the master loads a new copy of the binary), a refused instance freed after its error among
+# them, then exits. At its very end (an exit handler registered first runs last) it reads, in
+# every loaded copy of the binary, the static shared_ptr pyState that exit() destroys before the
+# copy's ELF destructor writes to it: it must be empty by then (docs/fmu.md, fault 3).
+CYCLES = textwrap.dedent("""
+    import atexit, ctypes, gc, json, shutil, struct, sys
+    from pathlib import Path
+    import fmpy
+    import pythonfmu
+    from fmpy import read_model_description, extract
+    from fmpy.fmi2 import FMU2Slave
+
+    def elf_symbol(path, name):
+        # st_value of a .symtab symbol in an ELF64 little-endian shared object
+        data = Path(path).read_bytes()
+        shoff, = struct.unpack_from('<Q', data, 0x28)
+        shentsize, shnum = struct.unpack_from('<HH', data, 0x3A)
+        sections = [struct.unpack_from('<IIQQQQIIQQ', data, shoff + k * shentsize) for k in range(shnum)]
+        for _, kind, _, _, off, size, link, _, _, entsize in sections:
+            if kind == 2:                                   # SHT_SYMTAB
+                strtab = sections[link][4]
+                for e in range(off, off + size, entsize):
+                    st_name, _, _, _, value, _ = struct.unpack_from('<IBBHQQ', data, e)
+                    if data[strtab + st_name:data.index(b'\\0', strtab + st_name)] == name:
+                        return value
+        raise LookupError(name)
+
+    def check_pystate():
+        # runs after truck_drivetrain.fmu's own exit handler, before exit() destroys anything
+        binary = Path(pythonfmu.__file__).parent / 'resources/binaries/linux64/libpythonfmu-export.so'
+        offset = elf_symbol(binary, b'_ZN12_GLOBAL__N_17pyStateE')
+        bases = {}
+        for line in open('/proc/self/maps'):
+            fields = line.split(maxsplit=5)
+            if len(fields) == 6 and '/binaries/linux64/TruckDrivetrain.so' in fields[5] and int(fields[2], 16) == 0:
+                bases.setdefault(fields[5].strip(), int(fields[0].split('-')[0], 16))
+        live = sum(any(ctypes.c_void_p.from_address(b + offset + 8 * i).value for i in (0, 1))
+                   for b in bases.values())
+        print(f'COPIES {len(bases)} LIVE {live}', flush=True)
+
+    atexit.register(check_pystate)
+    fmu_path, n = sys.argv[1], int(sys.argv[2])
+    md = read_model_description(fmu_path)
+    vr = {v.name: v.valueReference for v in md.modelVariables}
+    OUT = [vr[k] for k in ('a', 'wheel_angle', 'wheel_speed', 'engine_speed')]
+    runs, refused, simulated = [], 0, 0
+    for k in range(n):
+        if k % 5 == 0:      # fmpy's own cycle: unzip, load, instantiate, run, free, delete
+            res = fmpy.simulate_fmu(fmu_path, stop_time=0.1, output_interval=0.01)
+            simulated += len(res) == 11
+            continue
+        unzipped = extract(fmu_path)
+        fmu = FMU2Slave(guid=md.guid, unzipDirectory=unzipped, modelIdentifier='TruckDrivetrain',
+                        instanceName=f'cycle{k}')
+        fmu.instantiate()
+        fmu.setupExperiment(startTime=0.0)
+        fmu.enterInitializationMode()
+        if k % 5 == 1:      # refused, collected, then freed: the binary's destructor touches it again
+            fmu.setReal([vr['c_s']], [-1.0])
+            try:
+                fmu.exitInitializationMode()
+            except Exception:
+                refused += 1
+            gc.collect()
+        else:
+            fmu.setReal([vr['M_e']], [825.0])
+            fmu.exitInitializationMode()
+            for j in range(10):
+                fmu.doStep(currentCommunicationPoint=j * 0.01, communicationStepSize=0.01)
+            runs.append(fmu.getReal(OUT))
+            fmu.terminate()
+        fmu.freeInstance()
+        shutil.rmtree(unzipped, ignore_errors=True)
+    print(json.dumps({'refused': refused, 'simulated': simulated, 'runs': len(runs),
+                      'identical': all(r == runs[0] for r in runs)}), flush=True)
+""")
 
 
 @pytest.fixture(scope='module')
@@ -294,6 +374,26 @@ def test_one_process_runs_many_instances_refused_ones_among_them(fmus, tmp_path)
         errors = sorted(k.split(':')[0] for k in z.files if k.endswith(':error'))
         assert errors == ['c', 'm', 's', 'u']
         np.testing.assert_array_equal(z['last:wheel_angle'], z['p0:wheel_angle'])
+
+
+@pytest.mark.parametrize('malloc', ['pymalloc', 'debug'])
+def test_one_process_loads_runs_frees_and_reloads_the_fmu_50_times_and_exits_cleanly(fmus, tmp_path, malloc):
+    # The three faults of pythonfmu 0.7.0's binary that truck_drivetrain.fmu balances (docs/fmu.md).
+    # Each one undone in a scratch copy of the package failed this child: without hold_namespace
+    # the namespace was freed at the first instantiation and the child crashed (SIGSEGV, both
+    # allocators); without the references a raising call keeps, at the first free after a refusal
+    # (PYTHONMALLOC=debug); without _drop_pystate the pyState of the copy still loaded at exit was
+    # set (COPIES 1 LIVE 1), and exit() wrote into freed heap: 3 of 6 such children aborted
+    # ("corrupted double-linked list"), the others passed by luck.
+    (tmp_path / 'cycles.py').write_text(CYCLES)
+    env = {**os.environ, 'PYTHONMALLOC': malloc}
+    proc = subprocess.run([sys.executable, str(tmp_path / 'cycles.py'), str(fmus['paper']), '50'],
+                          capture_output=True, text=True, timeout=600, env=env)
+    assert proc.returncode == 0, f'{proc.returncode}:\n{proc.stdout[-1000:]}\n{proc.stderr[-3000:]}'
+    lines = proc.stdout.strip().splitlines()
+    assert json.loads(lines[-2]) == {'refused': 10, 'simulated': 10, 'runs': 30, 'identical': True}
+    copies, live = (int(w) for w in lines[-1].split()[1::2])
+    assert copies >= 1 and live == 0, lines[-1]
 
 
 def test_model_description_passes_fmpys_checks_and_declares_every_parameter(fmus):

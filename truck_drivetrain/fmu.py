@@ -23,9 +23,14 @@ Units: SI (rad, rad/s, N·m, m/s², s).
 """
 from __future__ import annotations
 
+import _ctypes
+import ctypes
+import functools
 import json
 import math
+import os
 import re
+import sys
 import tempfile
 import zipfile
 from pathlib import Path
@@ -151,7 +156,7 @@ class TruckDrivetrain(Fmi2Slave):
     ----------
     **kwargs
         What pythonfmu passes: ``instance_name``, ``resources`` (the FMU's
-        resources folder), ``visible``.
+        resources folder), ``visible``; pythonfmu's binary adds ``logger``.
     """
 
     author = 'truck_drivetrain developers'
@@ -189,6 +194,10 @@ class TruckDrivetrain(Fmi2Slave):
         self.default_experiment = DefaultExperiment(start_time=0.0, stop_time=DEFAULT_STOP_TIME,
                                                     step_size=comm)
         self._register()
+        # only the binary passes its logger; a slave made in Python (build_fmu's probe) owes it nothing
+        self._made_by_binary = 'logger' in kwargs
+        if self._made_by_binary:
+            _drop_pystate(kwargs.get('resources'))
 
     # -- variables ---------------------------------------------------------------------------
     def _register(self):
@@ -365,23 +374,90 @@ class TruckDrivetrain(Fmi2Slave):
         return True
 
 
-# pythonfmu 0.7.0's binary, looking for the slave class at every instantiation, runs the FMU's
-# script once more in its module's namespace and then releases that namespace (a borrowed
-# reference) once too often. Left alone, the dict is freed while its module still uses it, and
-# the process crashes at the next garbage collection or at exit (heap corruption). Each run of
-# the script therefore adds one reference that nothing ever releases (the C API's Py_IncRef):
-# the first import leaves one to spare, every later instantiation adds one and takes one, and
-# the namespace lives until the process ends. A Python-owned reference (a list) would not do:
-# it is given back at interpreter exit, where the missing one then frees the dict early.
+# -- pythonfmu 0.7.0's binary ------------------------------------------------------------------
+# Three faults of the binary every FMU carries (pythonfmu/resources/binaries/linux64/
+# libpythonfmu-export.so), each balanced here from the Python side. Source: NTNU-IHB/PythonFMU at
+# its 0.7.0 commit f301adc, pythonfmu/pythonfmu-export/src/pythonfmu/PySlaveInstance.cpp; the
+# evidence (refcounts, gdb stacks, the disassembled sites) is in docs/fmu.md.
+#
+# 1. findClass runs the FMU's script once more, at every instantiation, in its module's namespace
+#    (PyModule_GetDict, a borrowed reference, line 57), and ends with Py_DECREF(pGlobals) (line
+#    116): the namespace loses one reference per instantiation and is freed while its module still
+#    holds it. Each run of the script adds one reference that nothing releases (hold_namespace).
+#    A Python-owned one (a list) would not do: it is given back at exit, one too many.
+# 2. handle_py_exception, when a call into the slave raises, releases the class, the instance and
+#    its log queue (cleanPyObject, line 632) without forgetting them; fmi2FreeInstance's destructor
+#    (line 568) reads the queue and releases all three again. A call that raises first adds one
+#    never-released reference to each (_binary_call): freed after the error, the counts balance;
+#    never freed (fmpy's simulate_fmu), the three stay alive with the leaked instance.
+# 3. At process exit, exit() runs the destructor of the static shared_ptr pyState (line 667), which
+#    frees the PyState, and only then the ELF destructor onLibraryUnload (line 722), whose
+#    finalizePythonInterpreter (line 695) assigns nullptr to the destroyed shared_ptr: a write
+#    into the freed block, by then often the list pointer of a free chunk ("corrupted double-linked
+#    list" at exit, now and then). It hits every copy of the binary still loaded at exit (the first
+#    one loaded always is: its unique C++ symbols pin it). The PyState only matters where the binary
+#    started Python itself; here it holds a finished thread. So each instance made by the binary
+#    has that copy drop it at once (_drop_pystate calls its finalizePythonInterpreter while the
+#    PyState is alive), and both destructors find an empty pointer, at exit as at dlclose.
 _HELD_NAMESPACES = 0
 
 
 def hold_namespace(namespace: dict) -> None:
-    """Add one never-released reference to the FMU script's module namespace ``namespace``."""
+    """Add one never-released reference to the FMU script's module namespace ``namespace`` (fault 1)."""
     global _HELD_NAMESPACES
-    import ctypes
     ctypes.pythonapi.Py_IncRef(ctypes.py_object(namespace))
     _HELD_NAMESPACES += 1
+
+
+def _keep_for_binary(slave: 'TruckDrivetrain') -> None:
+    """One never-released reference to what handle_py_exception releases early (fault 2)."""
+    for obj in (type(slave), slave, slave._get_log_queue()):
+        ctypes.pythonapi.Py_IncRef(ctypes.py_object(obj))
+
+
+#: The methods pythonfmu's binary calls on an instance (PyObject_CallMethod); an exception out of
+#: any of them goes through handle_py_exception.
+_BINARY_CALLS = ('setup_experiment', 'enter_initialization_mode', 'exit_initialization_mode', 'do_step',
+                 'terminate', 'set_real', 'set_integer', 'set_boolean', 'set_string', 'get_real',
+                 'get_integer', 'get_boolean', 'get_string', '_get_fmu_state', '_set_fmu_state')
+
+
+def _binary_call(method):
+    @functools.wraps(method)
+    def call(self, *args, **kwargs):
+        try:
+            return method(self, *args, **kwargs)
+        except BaseException:
+            if self._made_by_binary:
+                _keep_for_binary(self)
+            raise
+    return call
+
+
+for _name in _BINARY_CALLS:
+    setattr(TruckDrivetrain, _name, _binary_call(getattr(TruckDrivetrain, _name)))
+del _name
+
+
+def _drop_pystate(resources) -> None:
+    """Have the loaded binary of the FMU whose resources folder is ``resources`` drop its PyState (fault 3)."""
+    # Linux only (an ELF destructor's order), and only where a Python executable runs this
+    # interpreter: sys.orig_argv is empty where the binary started Python itself (a non-Python
+    # master), and there the PyState owns the interpreter.
+    if not (resources and sys.platform.startswith('linux') and sys.orig_argv):
+        return
+    path = Path(resources).parent / 'binaries' / 'linux64' / f'{MODEL_IDENTIFIER}.so'
+    try:
+        lib = ctypes.CDLL(str(path), mode=os.RTLD_NOLOAD)   # the copy the master loaded, never another
+    except OSError:
+        return
+    try:
+        finalize = getattr(lib, 'finalizePythonInterpreter', None)
+        if finalize is not None:
+            finalize.argtypes, finalize.restype = [], None
+            finalize()          # joins the PyState's finished thread; the next instance makes a new one
+    finally:
+        _ctypes.dlclose(lib._handle)     # the master's own handle keeps it loaded, and can unload it
 
 
 def _read_config(resources) -> dict:
