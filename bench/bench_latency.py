@@ -1,6 +1,7 @@
 """Benchmark of issues 3 and 11: command-to-effect latency of the simulator over DDS.
 
     python bench/bench_latency.py [--trials 200] [--rates 100 1000] [--old-tree DIR]
+    python bench/bench_latency.py --player SECONDS
 
 For each publish rate, ``--trials`` times: ``~/reset`` (the truck at rest in
 its equilibrium at 150 N·m, the acceleration constant to the bit), wait a
@@ -28,6 +29,14 @@ reaction over DDS stands on. Targets: issue 3, p99 seen here <= 1.5 ms + one
 publish period; issue 11, at 1 kHz, p99 of the tick <= 1.5 ms.
 ``--old-tree DIR`` also measures the simulator of another source tree at
 1 kHz, in the same run.
+
+``--player SECONDS`` measures instead the bag_player's pace on the wall clock
+(what test/test_bag_player.py checks on a /clock of its own, exactly, and on
+the wall clock only as "never early"): a bag of 100 Hz commands replayed at
+rate 1, the gaps between the commands' DDS source timestamps against the
+recorded 10 ms, and, looped, the gap from the last command back to the first
+(the recorded interval by design). Baseline in the same run: a minimal rclpy
+node publishing on a 10 ms timer, measured the same way.
 """
 from __future__ import annotations
 
@@ -46,7 +55,7 @@ sys.path.insert(0, str(HERE.parent / 'test'))
 os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
 os.environ.setdefault('ROS_DOMAIN_ID', str(150 + os.getpid() % 80))
 
-from nodetools import PYTHON, Collector, RosHarness, SimulatorProcess, stamp_ns  # noqa: E402
+from nodetools import PYTHON, Collector, NodeProcess, RosHarness, SimulatorProcess, stamp_ns  # noqa: E402
 
 _ECHO_NODE = """
 import os, sys
@@ -63,6 +72,27 @@ rclpy.init()
 n = Node('echo_baseline')
 pub = n.create_publisher(Float64, 'echo_out', 10)
 n.create_subscription(Float64, 'echo_in', pub.publish, 10)
+try:
+    rclpy.spin(n)
+except (KeyboardInterrupt, ExternalShutdownException):
+    pass
+"""
+
+
+_TIMER_NODE = """
+import sys
+import rclpy
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from std_msgs.msg import Float64
+rclpy.init(args=sys.argv)
+n = Node('timer_baseline')
+pub = n.create_publisher(Float64, 'timer_out', 100)
+k = [0.0]
+def tick():
+    k[0] += 1.0
+    pub.publish(Float64(data=k[0]))
+n.create_timer(0.01, tick)
 try:
     rclpy.spin(n)
 except (KeyboardInterrupt, ExternalShutdownException):
@@ -168,6 +198,61 @@ def _index_of_tick(acc: Collector, start: int, tick) -> int:
     return int(np.argmin(diffs))
 
 
+def gap_errors(col: Collector) -> np.ndarray:
+    """|gap - 10 ms| between consecutive messages' source timestamps, ms."""
+    src = np.array([s for _, _, s in col.snapshot()], dtype=np.int64)
+    return np.abs(np.diff(src) / 1e6 - 10.0)
+
+
+def player_pace(seconds: float) -> int:
+    """The bag player's wall-clock pace (straight and looped) against a 10 ms rclpy timer."""
+    import tempfile
+    from std_msgs.msg import Float64
+    from truck_drivetrain.recording import Recorder
+    tmp = Path(tempfile.mkdtemp(prefix='bench_pace_'))
+    n = int(seconds * 100)
+    for name, count in (('long', n), ('short', 20)):
+        with Recorder(tmp / f'{name}.mcap', ['flywheel', 'wheel']) as rec:
+            for k in range(count):
+                rec.write_command('engine/torque', k * 10_000_000, float(k))
+    ns = f'/pace{os.getpid()}'   # topics of this run only (a domain is shared by any bench here)
+    with RosHarness('pace_probe') as ros:
+        straight = seen(ros.node, f'{ns}/engine/torque', Float64, lambda m: m.data, qos=1000)
+        with NodeProcess('bag_player', namespace=ns, params={'bag_path': str(tmp / 'long.mcap'),
+                                                             'subscriber_timeout': 20.0}) as pl:
+            pl.wait_exit(seconds + 60)
+        straight.wait_for(n, timeout=20)
+        assert [v for v, _, _ in straight.snapshot()] == list(range(n)), 'lost or foreign commands'
+        player = gap_errors(straight)
+        looped = seen(ros.node, f'{ns}/loop/engine/torque', Float64, lambda m: m.data, qos=1000)
+        with NodeProcess('bag_player', namespace=f'{ns}/loop',
+                         params={'bag_path': str(tmp / 'short.mcap'), 'loop': True,
+                                 'subscriber_timeout': 20.0}):
+            looped.wait_for(n, timeout=seconds + 60)
+        values = np.array([v for v, _, _ in looped.snapshot()])
+        assert np.array_equal(values, np.arange(len(values)) % 20), 'lost or foreign commands'
+        errors = gap_errors(looped)
+        restart = errors[values[1:] == 0.0]          # the gaps back to the first command
+        timed = seen(ros.node, f'{ns}/timer_out', Float64, lambda m: m.data, qos=1000)
+        p = subprocess.Popen([PYTHON, '-c', _TIMER_NODE, '--ros-args', '-r', f'__ns:={ns}'])
+        try:
+            timed.wait_for(n + 1, timeout=seconds + 60)
+        finally:
+            p.send_signal(2)
+            p.wait(10)
+        timer = gap_errors(timed)[:n]
+    show = lambda e: f'p50 {pct(e, 50):.3f} ms, p99 {pct(e, 99):.3f} ms, max {e.max():.3f} ms'  # noqa: E731
+    print(f'baseline: rclpy node on a 10 ms timer, {len(timer)} gaps: |gap - 10 ms| {show(timer)}')
+    print(f'bag_player, rate 1, {len(player)} gaps: |gap - 10 ms| {show(player)}; '
+          f'p99 {pct(player, 99) / max(pct(timer, 99), 1e-6):.2f}x the timer\'s')
+    print(f'bag_player looped (20 commands), {len(restart)} restarts: |gap - 10 ms| back to the first '
+          f'{show(restart)}; all gaps {show(errors)}; p99 {pct(errors, 99) / max(pct(timer, 99), 1e-6):.2f}x '
+          f'the timer\'s')
+    load1 = os.getloadavg()
+    print(f'load average at end {load1[0]:.2f} {load1[1]:.2f} {load1[2]:.2f}')
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--trials', type=int, default=200)
@@ -175,7 +260,11 @@ def main(argv=None) -> int:
     ap.add_argument('--old-tree', default=None, help='also measure the simulator of this source tree')
     ap.add_argument('--no-rt', action='store_true',
                     help='run the probe and the echo node on normal scheduling')
+    ap.add_argument('--player', type=float, default=0.0, metavar='SECONDS',
+                    help="only the bag player's wall-clock pace, SECONDS of 100 Hz commands")
     args = ap.parse_args(argv)
+    if args.player > 0:
+        return player_pace(args.player)
     probe = 'normal scheduling'
     if not args.no_rt:
         # The instrument should not be what is late: the probe (and the threads rclpy

@@ -16,6 +16,8 @@ Runs (``--only`` picks some):
 ``process``   the node as it runs by default: the loop in a process of its own, SCHED_FIFO 50,
               its middleware threads SCHED_FIFO 45, 1 kHz publish (``--seconds``);
 ``process-100hz``  the same at 100 Hz publish (``--seconds``);
+``process-burst``  100 Hz publish under a 10 kHz engine/torque stream (``--short``; the unit test's
+              burst of 10,000 commands, sustained), against ``process-100hz``;
 ``process-load``   1 kHz, plus a parameter change every 100 ms through the parameter service
               (from this process) and a 1 kHz subscriber on every published topic (another
               process) (``--seconds``);
@@ -41,6 +43,10 @@ it late is the machine (hypervisor, kernel): its counts of ticks later than
 1, 2 and 10 ms are printed beside the loop's missed deadlines, with the
 host's steal time over the run (/proc/stat: time the hypervisor gave each
 of this guest's CPUs to someone else while it wanted to run).
+
+Every run also prints its publish rate on the wall clock (ticks over the span of the node's
+/diagnostics stamps) as a ratio to the nominal rate: test/test_node_realtime.py checks only
+that no tick comes before its deadline, this says how closely the rate is kept.
 
 The comparison runs take ``--short`` s each. Targets (issue 11, 10-minute runs):
 1 kHz p99 <= 0.2 ms, max <= 2 ms, missed <= 1 in 100,000; 100 Hz no missed
@@ -325,8 +331,8 @@ def floor_loop(seconds: float, priority: int) -> dict:
 
 
 def run_node(rate: float, seconds: float, env=None, params_every=None, subscribers=False,
-             tree: str | None = None, foxglove: bool = False) -> dict:
-    """The simulator at ``rate`` Hz publish with a 1 kHz command stream, recording, for ``seconds``.
+             tree: str | None = None, foxglove: bool = False, command_rate: float = 1000.0) -> dict:
+    """The simulator at ``rate`` Hz publish with a ``command_rate`` command stream, recording, for ``seconds``.
 
     ``foxglove``: with its Foxglove server on and one client (this process)
     subscribed to every channel it serves.
@@ -355,12 +361,14 @@ def run_node(rate: float, seconds: float, env=None, params_every=None, subscribe
             def ours(m):
                 for s in m.status:
                     if s.name.endswith('simulator'):
-                        return {kv.key: kv.value for kv in s.values}
+                        # with the message's stamp (the node's clock when it was sent)
+                        return {kv.key: kv.value for kv in s.values} | {
+                            '_stamp_ns': m.header.stamp.sec * 10 ** 9 + m.header.stamp.nanosec}
             diag = ros.subscribe('/diagnostics', DiagnosticArray, keep=ours)
             sim.wait_ready(ros, timeout=60)
             if subscribers:
                 subs = subprocess.Popen([PYTHON, '-c', _SUBSCRIBERS], stdout=subprocess.PIPE, text=True)
-            stream = CommandStream(ros)
+            stream = CommandStream(ros, command_rate)
             ros.wait_for_subscribers(stream.pub, timeout=30)
             stream.__enter__()
             changer = ParameterChanger(ros, sim.node_name, params_every) if params_every else None
@@ -397,11 +405,17 @@ def run_node(rate: float, seconds: float, env=None, params_every=None, subscribe
     f = lambda key: float(d.get(key, 'nan')) if d.get(key, 'n/a') not in ('n/a', '') else float('nan')  # noqa: E731
     ticks = int(d['publish_ticks']) - int(first['publish_ticks'])
     missed = int(d['step_overruns']) - int(first['step_overruns'])
+    # the counters are the loop's as of its last status (every 0.1 s), the stamps when the
+    # diagnostics were sent: +-0.1 s over the span
+    span_s = (d['_stamp_ns'] - first['_stamp_ns']) / 1e9
+    wall_rate = ticks / span_s if span_s > 0 else float('nan')
     out = {'rate_hz': rate, 'cpu_percent': cpu, 'p50_ms': f('late_step_p50_total_ms'),
            'p99_ms': f('late_step_p99_total_ms'), 'p999_ms': f('late_step_p999_total_ms'),
            'max_ms': f('late_step_max_total_ms'), 'missed': missed, 'ticks': ticks,
            'missed_total': int(d['step_overruns']), 'ticks_total': int(d['publish_ticks']),
-           'commands_received': int(d['commands_received']),
+           'commands_received': int(d['commands_received']), 'wall_rate_hz': wall_rate,
+           'commands_per_s': (int(d['commands_received']) - int(first['commands_received'])) / span_s
+           if span_s > 0 else float('nan'),
            'scheduling': d.get('loop_scheduling', '?'),
            'stall': d.get('longest_stall_coincided_with', 'n/a'),
            'load': (load0 + load1) / 2, 'exit_code': rc, 'floor': floor, 'steal': steal,
@@ -431,7 +445,9 @@ def show(name: str, r: dict, base: float) -> str:
     return (f'{name:15s} {r["rate_hz"]:6g} Hz: lateness p50 {r["p50_ms"]:.4f} ms, p99 {r["p99_ms"]:.4f} ms, '
             f'p99.9 {r["p999_ms"]:.4f} ms, max {r["max_ms"]:.3f} ms; missed {r["missed"]} of {r["ticks"]} '
             f'ticks; CPU {r["cpu_percent"]:.1f} % ({r["cpu_percent"] / base:.2f}x the empty 1 kHz timer '
-            f'node); {r["commands_received"]} commands; load {r["load"]:.2f}; longest stall with: '
+            f'node); {r["commands_received"]} commands ({r["commands_per_s"]:.0f}/s); wall rate '
+            f'{r["wall_rate_hz"]:.2f} Hz ({r["wall_rate_hz"] / r["rate_hz"]:.4f}x nominal); '
+            f'load {r["load"]:.2f}; longest stall with: '
             f'{r["stall"]}; loop: {r["scheduling"]}; exit {r["exit_code"]}{extra}\n'
             f'                {floor_text(r.get("floor"))}; {r.get("steal", "")}')
 
@@ -531,7 +547,7 @@ def main(argv=None) -> int:
     ap.add_argument('--short', type=float, default=20.0, help='per comparison run')
     ap.add_argument('--baseline-seconds', type=float, default=10.0)
     ap.add_argument('--only', nargs='+', default=None,
-                    choices=['process', 'process-100hz', 'process-load', 'process-normal',
+                    choices=['process', 'process-100hz', 'process-burst', 'process-load', 'process-normal',
                              'process-pinned', 'process-prio80', 'process-ddsnormal', 'process-load-udp',
                              'thread', 'old'])
     ap.add_argument('--old-tree', default=None, help='a source tree whose simulator to compare with')
@@ -557,6 +573,7 @@ def main(argv=None) -> int:
     runs = {
         'process': (1000.0, args.seconds, {}, {}),
         'process-100hz': (100.0, args.seconds, {}, {}),
+        'process-burst': (100.0, args.short, {}, {'command_rate': 10000.0}),
         'process-load': (1000.0, args.seconds, {}, {'params_every': 0.1, 'subscribers': True}),
         'process-normal': (1000.0, args.short, {'TRUCK_DRIVETRAIN_RT_PRIORITY': '0'}, {}),
         'process-pinned': (1000.0, args.short, {'TRUCK_DRIVETRAIN_RT_CPUS': '1'}, {}),
@@ -586,6 +603,14 @@ def main(argv=None) -> int:
                 print(f'ratio {name} / process at 1 kHz: p99 {r["p99_ms"] / max(ref["p99_ms"], 1e-6):.2f}x, '
                       f'max {r["max_ms"] / max(ref["max_ms"], 1e-6):.2f}x, '
                       f'CPU {r["cpu_percent"] / max(ref["cpu_percent"], 1e-6):.2f}x')
+    if 'process-100hz' in results:
+        ref = results['process-100hz']
+        for name, r in results.items():
+            if name != 'process-100hz' and r['rate_hz'] == 100.0:
+                print(f'ratio {name} / process-100hz at 100 Hz: p99 {r["p99_ms"] / max(ref["p99_ms"], 1e-6):.2f}x, '
+                      f'max {r["max_ms"] / max(ref["max_ms"], 1e-6):.2f}x, '
+                      f'CPU {r["cpu_percent"] / max(ref["cpu_percent"], 1e-6):.2f}x, commands '
+                      f'{r["commands_per_s"]:.0f}/s against {ref["commands_per_s"]:.0f}/s')
     print(f'{load()} at end')
     print('targets (issue 11):')
     for name in ('process', 'process-load'):

@@ -4,8 +4,12 @@ Speaks the protocol on the ``websockets`` package: reads ``serverInfo`` and
 ``advertise`` (JSON text frames), sends ``subscribe``, and splits the binary
 message-data frames: opcode 1 (u8), subscription id (u32 LE), log time
 (u64 LE, ns), then the payload (here CDR). ``FoxgloveClient(url, topics)``
-as a context manager returns once it is subscribed to every topic named
-(``topics=None``: every channel advertised at first).
+as a context manager returns once the server has taken its subscription to
+every topic named (``topics=None``: every channel advertised at first):
+after each ``subscribe`` it sends a request the server must answer
+(``getParameters``, refused with a ``status`` by a server without the
+parameters capability, as the nodes' are), and a server answers a client's
+requests in the order they came.
 """
 from __future__ import annotations
 
@@ -46,6 +50,7 @@ class FoxgloveClient:
         self.messages: dict[str, list] = {t: [] for t in self.topics}
         self.received = 0
         self.subscribed = threading.Event()
+        self._cond = threading.Condition()   # notified on every message received
         self.error: BaseException | None = None
         self.closed_by_server = False
         self._stop = threading.Event()
@@ -61,6 +66,20 @@ class FoxgloveClient:
     def __exit__(self, *exc):
         self._stop.set()
         self._thread.join(5)
+
+    def wait_for(self, topic: str, count: int = 1, timeout: float = 20.0, where=None) -> bool:
+        """Wait until ``count`` messages on ``topic`` (those for which ``where((log time, payload))``
+        is true, if given) have come; False on timeout."""
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while True:
+                got = self.messages.get(topic, [])
+                if (len(got) if where is None else sum(1 for m in got if where(m))) >= count:
+                    return True
+                left = deadline - time.monotonic()
+                if left <= 0 or self.error is not None or self.closed_by_server:
+                    return False
+                self._cond.wait(min(left, 0.05))
 
     def _run(self):
         try:
@@ -83,18 +102,25 @@ class FoxgloveClient:
         try:
             assert ws.subprotocol == SUBPROTOCOL
             sub_of = {}
+            pings = answered = 0   # requests sent after a subscribe, and answered
             while not self._stop.is_set():
                 try:
                     frame = await asyncio.wait_for(ws.recv(), 0.1)
                 except asyncio.TimeoutError:
                     continue
                 except websockets.ConnectionClosed:
-                    self.closed_by_server = True   # the node exited: the end of the session
+                    with self._cond:
+                        self.closed_by_server = True   # the node exited: the end of the session
+                        self._cond.notify_all()
                     return
                 if isinstance(frame, str):
                     msg = json.loads(frame)
                     if msg['op'] == 'serverInfo':
                         self.server_info = msg
+                    elif msg['op'] in ('status', 'parameterValues') and pings > answered:
+                        answered += 1   # the subscribes sent before it are in effect
+                        if answered == pings and all(t in sub_of.values() for t in self.topics):
+                            self.subscribed.set()
                     elif msg['op'] == 'advertise':
                         for ch in msg['channels']:
                             self.channels[ch['topic']] = ch
@@ -108,13 +134,16 @@ class FoxgloveClient:
                             for s, t in zip(subs, wanted):
                                 sub_of[s['id']] = t
                             await ws.send(json.dumps({'op': 'subscribe', 'subscriptions': subs}))
-                        if all(t in sub_of.values() for t in self.topics):
-                            self.subscribed.set()
+                            await ws.send(json.dumps({'op': 'getParameters', 'parameterNames': [],
+                                                      'id': f'subscribed-{pings}'}))
+                            pings += 1
                     continue
                 op, sub, log_time = _DATA.unpack_from(frame)
                 if op == 1 and sub in sub_of:
-                    self.received += 1
-                    if self.keep:
-                        self.messages[sub_of[sub]].append((log_time, bytes(frame[_DATA.size:])))
+                    with self._cond:
+                        self.received += 1
+                        if self.keep:
+                            self.messages[sub_of[sub]].append((log_time, bytes(frame[_DATA.size:])))
+                        self._cond.notify_all()
         finally:
             await ws.close()

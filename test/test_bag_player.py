@@ -1,4 +1,13 @@
-"""The bag_player node over real DDS: pace, rate, loop, /clock, bad input, and a replayed drive."""
+"""The bag_player node over real DDS: pace, rate, loop, /clock, bad input, and a replayed drive.
+
+The pace is checked on a /clock this test drives, not on the wall clock: every
+command must have been published once the player's clock had reached its
+time and never before, whatever the machine's load. "Before" is exact: the
+DDS source timestamp of each command (the player's system clock at publish)
+is compared with the system time at which this test sent each /clock value.
+How closely the wall-clock pace is kept is bench/bench_latency.py's to say.
+"""
+import bisect
 import time
 
 import numpy as np
@@ -8,11 +17,13 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64
 
-from nodetools import NodeProcess, RosHarness, SimulatorProcess
+from nodetools import Collector, NodeProcess, RosHarness, SimulatorProcess
 from truck_drivetrain.manoeuvres import paper
 from truck_drivetrain.recording import BagReader, Recorder
 
 PERIOD_NS = 10_000_000
+T0_NS = 10_000_000_000       # the first /clock: playback starts there
+DISCOVERY_S = 20.0
 
 
 def command_bag(path, n=200, period_ns=PERIOD_NS, first=150.0):
@@ -24,72 +35,143 @@ def command_bag(path, n=200, period_ns=PERIOD_NS, first=150.0):
 
 
 def player(bag, **params):
-    return NodeProcess('bag_player', params={'bag_path': str(bag), **params})
+    return NodeProcess('bag_player', params={'bag_path': str(bag), 'subscriber_timeout': DISCOVERY_S,
+                                             **params})
+
+
+def subscribe_commands(ros) -> Collector:
+    """/engine/torque as (value, DDS source timestamp in system-clock ns)."""
+    got = Collector()
+    ros.node.create_subscription(Float64, '/engine/torque',
+                                 lambda m, info: got((m.data, int(info['source_timestamp']))), 1000)
+    return got
+
+
+class ClockDriver:
+    """The /clock the player follows, each value remembered with the system time it was sent at.
+
+    rclpy's /clock subscription is best effort (depth 1): a value can be
+    lost, so :meth:`wait_for` sends the current one again while it waits
+    (the same time again changes nothing).
+    """
+
+    def __init__(self, ros):
+        self.pub = ros.publisher('/clock', Clock, QoSProfile(depth=10))
+        self.sent_wall, self.sent_ns = [], []
+        self._msg = None
+
+    def set(self, t_ns: int) -> None:
+        msg = Clock()
+        msg.clock.sec, msg.clock.nanosec = divmod(int(t_ns), 1_000_000_000)
+        self._msg = msg
+        # noted before it goes out: whatever the player does on it comes after this instant
+        self.sent_wall.append(time.time_ns())
+        self.sent_ns.append(int(t_ns))
+        self.pub.publish(msg)
+
+    def wait_for(self, got: Collector, count: int, timeout: float = 20.0) -> bool:
+        deadline = time.monotonic() + timeout
+        while not got.wait_for(count, timeout=0.05):
+            if time.monotonic() > deadline:
+                return False
+            self.pub.publish(self._msg)
+        return True
+
+    def time_at(self, wall_ns: int) -> int:
+        """The latest /clock value sent before system time ``wall_ns`` (0: none yet)."""
+        i = bisect.bisect_left(self.sent_wall, wall_ns)
+        return self.sent_ns[i - 1] if i else 0
+
+
+def assert_never_early(got: Collector, clock: ClockDriver, due_ns) -> None:
+    """Command k was published when /clock had reached due_ns[k] (not before)."""
+    early = [(k, due, clock.time_at(src)) for k, ((_, src), due) in enumerate(zip(got.snapshot(), due_ns))
+             if clock.time_at(src) < due]
+    assert not early, f'published before their time (k, due ns, /clock then): {early[:5]}'
 
 
 def test_replays_every_command_in_order_at_the_recorded_pace_times_rate(tmp_path):
     bag = command_bag(tmp_path / 'cmds.mcap')
+    rate = 2.0
+    # 10 ms recorded, played twice as fast: command k is due 5 ms x k after the start
+    due = [T0_NS + int(k * PERIOD_NS / rate) for k in range(200)]
     with RosHarness('probe_pace') as ros:
-        got = ros.subscribe('/engine/torque', Float64, 1000, keep=lambda m: m.data)
-        with player(bag, rate=2.0) as pl:
+        got = subscribe_commands(ros)
+        clock = ClockDriver(ros)
+        with player(bag, rate=rate, use_sim_time=True) as pl:
+            ros.wait_for_subscribers(clock.pub, timeout=DISCOVERY_S)
+            clock.set(T0_NS)
+            assert clock.wait_for(got, 1), f'nothing at the first /clock; {pl.output[-2000:]}'
+            # each /clock half-way between two commands releases exactly the next one
+            for k in range(200):
+                clock.set(due[k] + int(PERIOD_NS / rate / 2))
+                assert clock.wait_for(got, k + 1), f'{len(got)} of {k + 1} commands; {pl.output[-2000:]}'
             assert pl.wait_exit(30) == 0, pl.output
-        assert got.wait_for(200, timeout=5), f'{len(got)} of 200 messages; {pl.output[-2000:]}'
-        values, times = got.snapshot(), np.array(got.times())
-    assert values == [150.0 + k for k in range(200)]
-    dt_ms = np.diff(times) / 1e6
-    # 10 ms recorded, played twice as fast: 5 ms apart, 199 intervals ≈ 0.995 s.
-    assert np.median(dt_ms) == pytest.approx(5.0, abs=0.5)
-    assert (times[-1] - times[0]) / 1e9 == pytest.approx(0.995, abs=0.15)
+    assert [v for v, _ in got.snapshot()] == [150.0 + k for k in range(200)]
+    assert_never_early(got, clock, due)
+
+
+def test_on_the_wall_clock_it_plays_everything_in_order_and_nothing_ahead_of_its_time(tmp_path):
+    bag = command_bag(tmp_path / 'cmds.mcap')
+    with RosHarness('probe_wall') as ros:
+        got = subscribe_commands(ros)
+        with player(bag, rate=2.0) as pl:
+            started = time.time_ns()   # the player's start of playback comes after this
+            assert pl.wait_exit(60) == 0, pl.output
+        assert got.wait_for(200, timeout=DISCOVERY_S), f'{len(got)} of 200; {pl.output[-2000:]}'
+    values, src = zip(*got.snapshot())
+    assert list(values) == [150.0 + k for k in range(200)]
+    # command k is due 5 ms x k after a start later than `started`: a loaded machine can only delay it
+    src = np.array(src, dtype=np.int64)
+    assert np.all(src - started >= np.arange(200) * PERIOD_NS // 2)
+    assert np.all(np.diff(src) >= 0)
 
 
 def test_loop_starts_over_with_the_recorded_interval(tmp_path):
     bag = command_bag(tmp_path / 'short.mcap', n=20)
+    # the loop continues after the last command (190 ms) with the recorded interval: command k of
+    # the stream (k % 20 of the bag) is due at k x 10 ms, across the restarts too
+    n = 60
+    due = [T0_NS + k * PERIOD_NS for k in range(n)]
     with RosHarness('probe_loop') as ros:
-        got = ros.subscribe('/engine/torque', Float64, 1000, keep=lambda m: m.data)
-        with player(bag, loop=True, rate=1.0) as pl:
-            assert got.wait_for(55, timeout=20), pl.output[-2000:]
+        got = subscribe_commands(ros)
+        clock = ClockDriver(ros)
+        with player(bag, loop=True, use_sim_time=True) as pl:
+            ros.wait_for_subscribers(clock.pub, timeout=DISCOVERY_S)
+            clock.set(T0_NS)
+            assert clock.wait_for(got, 1), f'nothing at the first /clock; {pl.output[-2000:]}'
+            for k in range(n):
+                clock.set(due[k] + PERIOD_NS // 2)
+                assert clock.wait_for(got, k + 1), f'{len(got)} of {k + 1} commands; {pl.output[-2000:]}'
             assert pl.alive()
             assert pl.stop() == 0, pl.output
-        values, times = got.snapshot(), np.array(got.times())
-    assert values[:55] == [150.0 + (k % 20) for k in range(55)]
-    # The jump from the last command back to the first is one recorded interval, like the others.
-    boundary = (times[20] - times[19]) / 1e6
-    assert boundary == pytest.approx(10.0, abs=4.0)
+    assert [v for v, _ in got.snapshot()[:n]] == [150.0 + (k % 20) for k in range(n)]
+    assert_never_early(got, clock, due)
 
 
 def test_with_use_sim_time_it_follows_clock_and_waits_while_clock_stands_still(tmp_path):
     bag = command_bag(tmp_path / 'clocked.mcap')          # commands at 0.00 .. 1.99 s
-    qos_clock = QoSProfile(depth=10)
+    due = [T0_NS + k * PERIOD_NS for k in range(200)]
     with RosHarness('probe_clock') as ros:
-        got = ros.subscribe('/engine/torque', Float64, 1000, keep=lambda m: m.data)
-        clock = ros.publisher('/clock', Clock, qos_clock)
-
-        def tick(seconds):
-            msg = Clock()
-            msg.clock.sec, msg.clock.nanosec = int(seconds), int(round((seconds % 1) * 1e9))
-            clock.publish(msg)
-
+        got = subscribe_commands(ros)
+        clock = ClockDriver(ros)
         with player(bag, use_sim_time=True) as pl:
-            ros.wait_for_subscribers(clock)
-            ros.wait_until(lambda: pl.alive() and ros.node.count_subscribers('/engine/torque') >= 1, 10)
-            # Before any /clock nothing is played.
-            time.sleep(1.0)
-            assert len(got) == 0
+            ros.wait_for_subscribers(clock.pub, timeout=DISCOVERY_S)
+            # Before any /clock nothing is played. (Waits for what must not happen: a correct
+            # player cannot fail them, however loaded the machine; a wrong one has the time to.)
+            assert not got.wait_for(1, timeout=0.5), 'played before the first /clock'
             # Playback starts at the first /clock (t = 10 s): the first command is due at once.
-            for _ in range(3):
-                tick(10.0)
-                time.sleep(0.1)
-            assert got.wait_for(1, timeout=5), pl.output[-2000:]
-            time.sleep(0.5)
-            assert len(got) == 1, 'the clock stands still, so must the replay'
-            tick(10.5)                                     # commands recorded at 0.00 .. 0.50 s
-            assert got.wait_for(51, timeout=5), f'{len(got)}; {pl.output[-2000:]}'
-            time.sleep(0.3)
-            assert len(got) == 51
-            tick(100.0)
-            assert got.wait_for(200, timeout=5), f"{len(got)}; {pl.output[-3000:]}"
-            assert pl.wait_exit(10) == 0, pl.output
-    assert got.snapshot() == [150.0 + k for k in range(200)]
+            clock.set(T0_NS)
+            assert clock.wait_for(got, 1), pl.output[-2000:]
+            assert not got.wait_for(2, timeout=0.5), 'the clock stands still, so must the replay'
+            clock.set(T0_NS + 500_000_000)                 # commands recorded at 0.00 .. 0.50 s
+            assert clock.wait_for(got, 51), f'{len(got)}; {pl.output[-2000:]}'
+            assert not got.wait_for(52, timeout=0.3), 'played ahead of /clock'
+            clock.set(100 * 1_000_000_000)
+            assert clock.wait_for(got, 200), f'{len(got)}; {pl.output[-3000:]}'
+            assert pl.wait_exit(30) == 0, pl.output
+    assert [v for v, _ in got.snapshot()] == [150.0 + k for k in range(200)]
+    assert_never_early(got, clock, due)
 
 
 def test_a_missing_bag_or_topic_is_one_line_and_exit_code_2(tmp_path):
@@ -111,7 +193,7 @@ def _drive_lockstep(ros, sim, torque_pub, values):
     acc = ros.subscribe(sim.topic('vehicle/acceleration'), AccelStamped, qos,
                         keep=lambda m: m.header.stamp.sec * 10 ** 9 + m.header.stamp.nanosec)
     for k, v in enumerate(values):
-        assert acc.wait_for(1, timeout=10, where=lambda s, k=k: s == k * PERIOD_NS), \
+        assert acc.wait_for(1, timeout=DISCOVERY_S, where=lambda s, k=k: s == k * PERIOD_NS), \
             f'no state for step {k}; {sim.output[-2000:]}'
         torque_pub.publish(Float64(data=float(v)))
 
@@ -127,7 +209,7 @@ def test_bag_player_into_a_running_simulator_reproduces_a_recorded_runs_accelera
         pub = ros.publisher('/engine/torque', Float64, 1000)
         with SimulatorProcess(params={**sim_params, 'record_path': str(first)}) as sim:
             sim.wait_ready(ros)
-            ros.wait_for_subscribers(pub)
+            ros.wait_for_subscribers(pub, timeout=DISCOVERY_S)
             _drive_lockstep(ros, sim, pub, values)
             assert sim.wait_exit(30) == 0, sim.output[-2000:]
     with SimulatorProcess(params={**sim_params, 'record_path': str(second)}) as sim, \

@@ -3,11 +3,14 @@
 unconfigured -> (configure) inactive -> (activate) active -> (deactivate)
 inactive -> (cleanup) unconfigured -> (shutdown) finalized, checking what
 the recording does at each step: opened at configure, growing while active,
-still while inactive, a valid closed MCAP after cleanup.
+still while inactive, a valid closed MCAP after cleanup. Everything waits on
+events (a service answer, a message, the node's diagnostics, the file's
+contents), never on how long writing takes.
 """
 import time
 
 import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import AccelStamped
 from lifecycle_msgs.msg import State, Transition
 from lifecycle_msgs.srv import ChangeState, GetState
@@ -18,6 +21,8 @@ from truck_drivetrain.recording import BagReader
 
 NODE = '/truck_drivetrain_sim'
 PERIOD_NS = 10_000_000
+DISCOVERY_S = 20.0
+WAIT_S = 20.0
 
 
 def _state(ros) -> int:
@@ -30,10 +35,47 @@ def _change(ros, transition_id: int) -> bool:
     return ros.call(ChangeState, f'{NODE}/change_state', req, timeout=15).success
 
 
-def _size_settled(path, wait=1.6):
-    """File size after the writer's chunk interval (1 s) has passed."""
-    time.sleep(wait)
-    return path.stat().st_size
+def _sim_values(msg: DiagnosticArray) -> dict:
+    """The simulator's KeyValues from a /diagnostics message ({} if it is not ours)."""
+    for st in msg.status:
+        if st.name.endswith('truck_drivetrain_sim: simulator'):
+            return {kv.key: kv.value for kv in st.values}
+    return {}
+
+
+def _next_diagnostics(ros, diag, where=lambda d: True) -> dict:
+    """The first simulator diagnostics from now on that satisfy ``where``."""
+    n0 = len(diag)
+    found = []
+
+    def check():
+        found[:] = [d for d in diag.snapshot()[n0:] if d and where(d)][:1]
+        return bool(found)
+    assert ros.wait_until(check, WAIT_S, 0.02), f'no such diagnostics within {WAIT_S:g} s'
+    return found[0]
+
+
+def _stood_still(ros, diag) -> dict:
+    """Diagnostics once the loop stands still: two in a row with the same publish_ticks and a
+    real-time factor of 0 over the second one's window (the loop alive and not stepping)."""
+    prev = _next_diagnostics(ros, diag)
+    deadline = time.monotonic() + WAIT_S
+    while time.monotonic() < deadline:
+        d = _next_diagnostics(ros, diag)
+        if d['publish_ticks'] == prev['publish_ticks'] and d['real_time_factor'] == '0':
+            return d
+        prev = d
+    raise AssertionError(f'the loop did not stand still within {WAIT_S:g} s: {prev}')
+
+
+def _recorded_ticks(path) -> np.ndarray:
+    """Stamps of the acceleration in the recording as it is on disk now (open or closed)."""
+    if path.stat().st_size < 64:   # not even the header out of the writer's buffer yet
+        return np.zeros(0, dtype=np.int64)
+    with BagReader(path) as bag:
+        if '/vehicle/acceleration' not in bag.topics or not bag.topics['/vehicle/acceleration'].count:
+            return np.zeros(0, dtype=np.int64)
+        return bag.read_signal('/vehicle/acceleration').t_ns
 
 
 def test_full_lifecycle_transition_run(tmp_path):
@@ -41,8 +83,9 @@ def test_full_lifecycle_transition_run(tmp_path):
     with NodeProcess('simulator_managed', params={'clock_mode': 'realtime', 'record_path': str(path)}) as sim, \
             RosHarness('lifecycle_manager') as ros:
         acc = ros.subscribe('/vehicle/acceleration', AccelStamped, keep=stamp_ns, qos=1000)
+        diag = ros.subscribe('/diagnostics', DiagnosticArray, keep=_sim_values)
         client = ros.node.create_client(GetState, f'{NODE}/get_state')
-        assert client.wait_for_service(timeout_sec=20), sim.output
+        assert client.wait_for_service(timeout_sec=DISCOVERY_S), sim.output
         ros.node.destroy_client(client)
         assert _state(ros) == State.PRIMARY_STATE_UNCONFIGURED
         assert not path.exists()          # nothing is built before configure
@@ -50,33 +93,47 @@ def test_full_lifecycle_transition_run(tmp_path):
         assert _change(ros, Transition.TRANSITION_CONFIGURE), sim.output
         assert _state(ros) == State.PRIMARY_STATE_INACTIVE
         assert path.exists()              # the recording is opened at configure
-        ros.wait_for_publishers('/vehicle/acceleration')
-        time.sleep(1.0)
-        assert len(acc) == 0              # inactive: no step yet
         size_configured = path.stat().st_size
+        ros.wait_for_publishers('/vehicle/acceleration', timeout=DISCOVERY_S)
+        # inactive: no step yet (waits for what must not happen; a correct node cannot fail it)
+        assert not acc.wait_for(1, timeout=1.0)
 
         assert _change(ros, Transition.TRANSITION_ACTIVATE), sim.output
         assert _state(ros) == State.PRIMARY_STATE_ACTIVE
-        assert acc.wait_for(100, timeout=10), sim.output
-        size_active = _size_settled(path)
-        assert size_active > size_configured   # grows while active
+        assert acc.wait_for(100, timeout=WAIT_S), sim.output
+        # grows while active: chunks reach the file as it runs (one a second of writing)
+        assert ros.wait_until(lambda: len(_recorded_ticks(path)) > 0, WAIT_S, 0.2), sim.output[-2000:]
+        assert path.stat().st_size > size_configured
 
         assert _change(ros, Transition.TRANSITION_DEACTIVATE), sim.output
         assert _state(ros) == State.PRIMARY_STATE_INACTIVE
-        size_paused = _size_settled(path)
+        d = _stood_still(ros, diag)
+        k = int(d['publish_ticks'])       # ticks 0 .. k-1, then the pause
+        # every tick written (3 messages each, no command sent), then the idle writer closes the
+        # chunk: on disk, readable while the file is still open, up to the last tick
+        _next_diagnostics(ros, diag, lambda d: d['state_messages_recorded'] == str(3 * k)
+                          and d['record_backlog'] == '0')
+        assert ros.wait_until(lambda: len(_recorded_ticks(path)) == k, WAIT_S, 0.1), \
+            (len(_recorded_ticks(path)), k)
+        size_paused = path.stat().st_size
+        np.testing.assert_array_equal(_recorded_ticks(path), np.arange(k) * PERIOD_NS)
+        # still while inactive: a diagnostics period later nothing stepped, published or written
+        later = _next_diagnostics(ros, diag)
+        assert (later['publish_ticks'], later['messages_recorded']) == (str(k), d['messages_recorded'])
+        assert path.stat().st_size == size_paused
+        assert acc.wait_for(where=lambda s: s == (k - 1) * PERIOD_NS, timeout=WAIT_S)
         received = len(acc)
-        size_later = _size_settled(path, 2.0)
-        assert size_later == size_paused        # still while inactive
-        assert len(acc) == received             # and nothing published
+        assert max(acc.snapshot()) == (k - 1) * PERIOD_NS
 
         # active again: resumes where it stopped, the stamps run on without a gap
         assert _change(ros, Transition.TRANSITION_ACTIVATE), sim.output
-        assert acc.wait_for(50, timeout=10, start=received), sim.output
+        assert acc.wait_for(50, timeout=WAIT_S, start=received), sim.output
+        assert min(acc.snapshot()[received:]) >= k * PERIOD_NS
         assert _change(ros, Transition.TRANSITION_DEACTIVATE), sim.output
 
         assert _change(ros, Transition.TRANSITION_CLEANUP), sim.output
         assert _state(ros) == State.PRIMARY_STATE_UNCONFIGURED
-        assert ros.wait_until(lambda: ros.node.count_publishers('/vehicle/acceleration') == 0, 10)
+        assert ros.wait_until(lambda: ros.node.count_publishers('/vehicle/acceleration') == 0, DISCOVERY_S)
         # a valid, closed MCAP (footer and summary written) after cleanup
         with open(path, 'rb') as f:
             summary = make_reader(f).get_summary()
@@ -84,7 +141,7 @@ def test_full_lifecycle_transition_run(tmp_path):
         with BagReader(path) as bag:
             assert not bag.truncated
             a = bag.read_signal('/vehicle/acceleration')
-        assert a.t_ns[0] == 0 and np.all(np.diff(a.t_ns) == PERIOD_NS)
+        assert a.t_ns[0] == 0 and np.all(np.diff(a.t_ns) == PERIOD_NS) and len(a.t_ns) > k + 50
         assert set(acc.snapshot()) <= set(a.t_ns.tolist())
 
         assert _change(ros, Transition.TRANSITION_UNCONFIGURED_SHUTDOWN), sim.output
@@ -98,7 +155,7 @@ def test_configure_with_bad_parameters_fails_and_stays_unconfigured(tmp_path):
     with NodeProcess('simulator_managed', params={'record_path': str(existing)}) as sim, \
             RosHarness('lifecycle_manager_bad') as ros:
         client = ros.node.create_client(GetState, f'{NODE}/get_state')
-        assert client.wait_for_service(timeout_sec=20), sim.output
+        assert client.wait_for_service(timeout_sec=DISCOVERY_S), sim.output
         ros.node.destroy_client(client)
         assert not _change(ros, Transition.TRANSITION_CONFIGURE)
         assert _state(ros) == State.PRIMARY_STATE_UNCONFIGURED
@@ -113,17 +170,20 @@ def test_configure_again_after_cleanup_records_a_new_file(tmp_path):
     params = {'clock_mode': 'fast', 'record_path': str(runs) + '/', 'duration': 0.5}
     with NodeProcess('simulator_managed', params=params) as sim, RosHarness('lifecycle_again') as ros:
         client = ros.node.create_client(GetState, f'{NODE}/get_state')
-        assert client.wait_for_service(timeout_sec=20), sim.output
+        assert client.wait_for_service(timeout_sec=DISCOVERY_S), sim.output
         ros.node.destroy_client(client)
+        named_at = None
         for n in (1, 2):
+            if named_at is not None:   # the files are named to the second: the next one
+                assert ros.wait_until(lambda: int(time.time()) > named_at, 5)
             assert _change(ros, Transition.TRANSITION_CONFIGURE), sim.output
+            named_at = int(time.time())
             assert len(list(runs.glob('*.mcap'))) == n
             assert _change(ros, Transition.TRANSITION_ACTIVATE), sim.output
             assert ros.wait_until(lambda: 'loop stopped at t = 0.500 s: duration 0.5 s reached'
                                   in sim.output.split('configured:')[-1], 20), sim.output
             assert _change(ros, Transition.TRANSITION_DEACTIVATE), sim.output
             assert _change(ros, Transition.TRANSITION_CLEANUP), sim.output
-            time.sleep(1.1)   # the files are named to the second
         assert _change(ros, Transition.TRANSITION_UNCONFIGURED_SHUTDOWN)
         assert sim.wait_exit(15) == 0, sim.output
     files = sorted(runs.glob('*.mcap'))

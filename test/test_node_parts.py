@@ -1,6 +1,7 @@
 """The simulator node's ROS-free parts: deadlines, lateness, commands, logging, recording queue,
 the stepper and the pre-serialised packets."""
 import math
+import threading
 import time
 
 import numpy as np
@@ -8,6 +9,7 @@ import pytest
 from rclpy.serialization import deserialize_message, serialize_message
 
 from truck_drivetrain import cdr
+from truck_drivetrain import realtime as rt
 from truck_drivetrain.command_input import THROTTLE, TORQUE, CommandGate
 from truck_drivetrain.integrators import Integrator, UnstableStepError
 from truck_drivetrain.packets import Packet, joint_state_packet
@@ -83,13 +85,60 @@ def test_lateness_percentiles_agree_with_numpy_to_the_bin_width():
 
 
 def test_sleep_until_wakes_at_the_deadline_not_before():
-    lates = []
     for _ in range(20):
         deadline = time.monotonic_ns() + 2_000_000
-        woke = sleep_until(deadline, spin_ns=300_000)
-        assert woke >= deadline
-        lates.append(woke - deadline)
-    assert np.median(lates) < 200_000        # a loaded machine; the benchmark measures properly
+        assert sleep_until(deadline, spin_ns=300_000) >= deadline
+    # How late it wakes on this machine is bench/bench_realtime.py's floor (the same wait, beside
+    # a C loop); here, on a clock this test drives, how it waits.
+
+
+class SteppedClock:
+    """A monotonic clock for sleep_until: each reading costs 1 µs; ``sleep`` (in place of
+    time.sleep) moves it on by what was asked, plus ``oversleep_ns`` (a late kernel wake-up)."""
+
+    def __init__(self, oversleep_ns=0):
+        self.now, self.oversleep_ns = 1_000_000_000, oversleep_ns
+        self.readings, self.sleeps = [], []   # sleeps: (clock before, ns asked)
+
+    def __call__(self):
+        self.now += 1_000
+        self.readings.append(self.now)
+        return self.now
+
+    def sleep(self, seconds):
+        self.sleeps.append((self.now, round(seconds * 1e9)))
+        self.now += round(seconds * 1e9) + self.oversleep_ns
+
+
+@pytest.mark.parametrize('oversleep_ns', [0, 60_000, 5_000_000])
+def test_sleep_until_sleeps_to_spin_ns_before_the_deadline_then_spins_to_it(monkeypatch, oversleep_ns):
+    clock = SteppedClock(oversleep_ns)
+    monkeypatch.setattr(rt.time, 'sleep', clock.sleep)
+    spin = 300_000
+    deadline = clock.now + 120_000_000
+    woke = sleep_until(deadline, spin_ns=spin, clock=clock)
+    # never asks to sleep past spin_ns before the deadline, nor more than 50 ms at a time (stop)
+    assert clock.sleeps and all(0 < ns <= 50_000_000 and t + ns <= deadline - spin for t, ns in clock.sleeps)
+    # the last sleep is asked to end spin_ns before the deadline exactly: the rest is a spin
+    assert deadline - sum(clock.sleeps[-1]) == spin
+    # wakes at the first reading at or after the deadline (not before, not a reading later);
+    # woken past it by a late kernel, at the one reading after that wake-up
+    past = [r for r in clock.readings if r >= deadline]
+    assert woke == past[-1] == clock.readings[-1]
+    assert len(past) == (1 if oversleep_ns < spin else 2)
+
+
+def test_sleep_until_returns_early_when_stopped(monkeypatch):
+    clock = SteppedClock()
+    stop = threading.Event()
+
+    def sleep(seconds):
+        clock.sleep(seconds)
+        stop.set()                 # the stop comes while it sleeps
+    monkeypatch.setattr(rt.time, 'sleep', sleep)
+    deadline = clock.now + 10_000_000_000
+    woke = sleep_until(deadline, clock=clock, stop=stop)
+    assert len(clock.sleeps) == 1 and woke < deadline
 
 
 # -- commands --------------------------------------------------------------------------------

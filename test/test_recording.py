@@ -162,9 +162,11 @@ def test_recorded_bytes_are_what_a_subscriber_receives_over_dds(tmp_path, ros_do
         for topic, msgs in sent.items():
             node.create_subscription(type(msgs[0]), topic, got[topic].append, qos, raw=True)
             pubs[topic] = node.create_publisher(type(msgs[0]), topic, qos)
-        deadline = time.monotonic() + 10
+        deadline = time.monotonic() + 20   # DDS discovery may take that long here
         while any(p.get_subscription_count() == 0 for p in pubs.values()) and time.monotonic() < deadline:
             ex.spin_once(timeout_sec=0.05)
+        assert all(p.get_subscription_count() for p in pubs.values()), 'not matched within 20 s'
+        deadline = time.monotonic() + 20
         for topic, msgs in sent.items():
             for m in msgs:
                 pubs[topic].publish(m)
@@ -591,33 +593,50 @@ def test_a_damaged_chunk_is_skipped_and_the_rest_kept(tmp_path):
 
 
 def test_sigkill_loses_at_most_the_chunk_interval(tmp_path):
+    """A write chunk_interval s (the writer's monotonic clock) after the open chunk's first closes
+    it; a SIGKILL loses at most that open chunk. The child's writer reads a clock the child moves
+    on by 2**-10 s a write, so the chunk boundaries are known exactly, whatever the machine's load:
+    0.25 s = 256 steps, a chunk holds rows 257 j + 1 .. 257 (j + 1). It is killed mid-stream."""
     path = tmp_path / 'killed.mcap'
+    interval, per_chunk = 0.25, 257
     child = textwrap.dedent(f'''
-        import sys, time, numpy as np
-        from truck_drivetrain.recording import Recorder
-        r = Recorder({str(path)!r}, {JOINTS!r}, chunk_interval=0.2)
-        z = np.zeros(6)
-        t0 = time.monotonic()
+        import numpy as np
+        from truck_drivetrain.recording import writer
         i = 0
-        print('go', flush=True)
+        class Clock:   # the writer's time module: 2**-10 s per write
+            @staticmethod
+            def monotonic():
+                return i / 1024
+        writer.time = Clock
+        r = writer.Recorder({str(path)!r}, {JOINTS!r}, chunk_interval={interval}, chunk_size=1 << 30)
+        z = np.zeros(6)
         while True:
             i += 1
-            r.write_states(i * 1_000_000, z, z, 0.0, float(time.monotonic() - t0))
-            time.sleep(0.001)
+            r.write_states(i * 1_000_000, z, z, 0.0, float(i))
+            print(i, flush=True)
     ''')
-    p = subprocess.Popen([sys.executable, '-c', child], stdout=subprocess.PIPE)
-    assert p.stdout.readline().strip() == b'go'
-    t_go = time.monotonic()
-    time.sleep(1.5)
-    p.send_signal(signal.SIGKILL)
-    p.wait()
-    elapsed = time.monotonic() - t_go
+    p = subprocess.Popen([sys.executable, '-c', child], stdout=subprocess.PIPE, text=True)
+    try:
+        for line in p.stdout:            # well into the fourth chunk, then at whatever row it is
+            if int(line) >= 3 * per_chunk + 100:
+                break
+        p.send_signal(signal.SIGKILL)
+        p.wait(10)
+        printed = [int(x) for x in p.stdout.read().split()]
+    finally:
+        p.kill()
+        p.stdout.close()
+    last = printed[-1] if printed else int(line)   # written for sure; the next one may be too
     with BagReader(path) as bag:
         assert bag.truncated and bag.loss
-        wall = bag.read_signal('/engine/torque_applied').values  # wall time the child wrote
-        # everything up to one chunk interval (plus scheduling slack) before the kill is there
-        assert wall[-1] >= elapsed - 0.2 - 0.25, (wall[-1], elapsed)
-        assert np.all(np.diff(wall) > 0)
+        rows = bag.read_signal('/engine/torque_applied').values
+    kept = len(rows)
+    np.testing.assert_array_equal(rows, np.arange(1, kept + 1))   # every row up to the last kept
+    # the file ends at the last chunk closed before the kill: rows up to it are all there, and
+    # what was lost is the open chunk only (less than the interval of the child's clock)
+    assert kept % per_chunk == 0 and kept // per_chunk in (last // per_chunk, (last + 1) // per_chunk), \
+        (kept, last)
+    assert (last - kept) / 1024 < interval
 
 
 def test_chunks_close_by_wall_time_so_an_open_file_is_readable(tmp_path):
@@ -625,7 +644,7 @@ def test_chunks_close_by_wall_time_so_an_open_file_is_readable(tmp_path):
     r = Recorder(path, JOINTS, chunk_interval=0.05)
     stamps, pos, vel, acc, tq = _states(20)
     r.write_states(stamps[:10], pos[:10], vel[:10], acc[:10], tq[:10])
-    time.sleep(0.06)
+    time.sleep(0.06)   # at least the interval (a loaded machine only makes it longer)
     r.write_states(stamps[10:11], pos[10:11], vel[10:11], acc[10:11], tq[10:11])
     with BagReader(path) as bag:      # the writer is still open: no footer yet
         assert bag.truncated

@@ -43,8 +43,8 @@ import time
 
 import numpy as np
 import rclpy
-import rclpy.exceptions
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
+from rclpy.clock import JumpThreshold
 from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -111,6 +111,7 @@ class BagPlayerNode(Node):
         self.rate = float(self.get_parameter('rate').value)
         self.loop = bool(self.get_parameter('loop').value)
         self.published = 0
+        self.stop = threading.Event()   #: ends the playback (set on SIGINT/SIGTERM)
         self._open()
 
     # -- set-up ---------------------------------------------------------------------------------
@@ -188,11 +189,12 @@ class BagPlayerNode(Node):
                 return True
             self._burst = 0
             if self._sim_time:
-                # Sleep in slices so a stop request or a reset of /clock is noticed.
-                try:
-                    clock.sleep_until(min(target, clock.now() + Duration(seconds=0.2)), self.context)
-                except rclpy.exceptions.NotInitializedException:
-                    return False
+                # Woken by each /clock (a jump callback), and every 0.2 s of wall time so that a
+                # stop is noticed while /clock stands still: rclpy's Clock.sleep_until on ROS
+                # time waits in C until /clock passes the target, deaf to signals meanwhile.
+                with self._clock_moved:
+                    if clock.now() < target and not stop.is_set():
+                        self._clock_moved.wait(0.2)
             else:
                 left = (target - clock.now()).nanoseconds / 1e9
                 stop.wait(max(0.0, min(left, 0.2)))
@@ -218,8 +220,17 @@ class BagPlayerNode(Node):
         """Replay (once, or until stopped with ``loop``); returns the number of messages published."""
         self._sim_time = bool(self.get_parameter('use_sim_time').value)
         self._wait_for_subscribers(stop)
+        if self.live is not None:
+            self.live.refresh()   # a Foxglove client subscribed by now gets the first message too
         clock = self.get_clock()
+        self._clock_moved = threading.Condition()
         if self._sim_time:
+            def moved(_jump):
+                with self._clock_moved:
+                    self._clock_moved.notify_all()
+            self._jump = clock.create_jump_callback(
+                JumpThreshold(min_forward=Duration(nanoseconds=1), min_backward=None, on_clock_change=True),
+                post_callback=moved)
             self.get_logger().info('use_sim_time: waiting for /clock')
             while not stop.is_set() and clock.now().nanoseconds == 0:
                 stop.wait(0.01)
@@ -271,11 +282,14 @@ class BagPlayerNode(Node):
 
 def main(argv=None) -> int:
     """Play the bag (the executor thread serves /clock and parameters meanwhile); 0, or 2 for bad input."""
-    return run_node(BagPlayerNode, argv, NODE_NAME, work=_play, spin_in_thread=True)
+    return run_node(BagPlayerNode, argv, NODE_NAME, work=_play, spin_in_thread=True,
+                    on_signal=lambda node, signum: node.stop.set())
 
 
 def _play(node, executor) -> int:
-    stop = threading.Event()
+    # SIGINT/SIGTERM set node.stop (run_node's on_signal) rather than raise KeyboardInterrupt
+    # wherever the playback is: inside a C call (deserialising a message) that made exit code 1.
+    stop = node.stop
     rclpy.get_default_context().on_shutdown(stop.set)
     n = node.play(stop)
     if not stop.is_set():

@@ -140,9 +140,13 @@ class LiveServer:
         q = self._queue
         while not self._stop.wait(self.period):
             self._flush(q)
-            for ch in self.channels.values():
-                ch.wanted = ch._ch.has_sinks()
+            self.refresh()
         self._flush(q)
+
+    def refresh(self) -> None:
+        """Update each channel's ``wanted`` (a client subscribed) now, not at the next hand-over."""
+        for ch in self.channels.values():
+            ch.wanted = ch._ch.has_sinks()
 
     @staticmethod
     def _flush(q: deque) -> None:
