@@ -97,8 +97,8 @@ RUNNER = textwrap.dedent('''
 
 
 # One process loads, runs, frees and re-loads the FMU again and again (each cycle unzips it anew,
-# so the master loads a new copy of the binary), a refused instance freed after its error among
-# them, then exits. At its very end (an exit handler registered first runs last) it reads, in
+# so the master loads a new copy of the binary), refused instances among them (freed after the
+# error, or left as fmpy leaves them), then exits. At its very end (an exit handler registered first runs last) it reads, in
 # every loaded copy of the binary, the static shared_ptr pyState that exit() destroys before the
 # copy's ELF destructor writes to it: it must be empty by then (docs/fmu.md, fault 3).
 CYCLES = textwrap.dedent("""
@@ -144,9 +144,15 @@ CYCLES = textwrap.dedent("""
     OUT = [vr[k] for k in ('a', 'wheel_angle', 'wheel_speed', 'engine_speed')]
     runs, refused, simulated = [], 0, 0
     for k in range(n):
-        if k % 5 == 0:      # fmpy's own cycle: unzip, load, instantiate, run, free, delete
+        if k % 10 == 0:     # fmpy's own cycle: unzip, load, instantiate, run, free, delete
             res = fmpy.simulate_fmu(fmu_path, stop_time=0.1, output_interval=0.01)
             simulated += len(res) == 11
+            continue
+        if k % 10 == 5:     # refused there: fmpy neither frees the instance nor unloads the copy
+            try:
+                fmpy.simulate_fmu(fmu_path, stop_time=0.1, output_interval=0.01, start_values={'c_s': -1.0})
+            except Exception:
+                refused += 1
             continue
         unzipped = extract(fmu_path)
         fmu = FMU2Slave(guid=md.guid, unzipDirectory=unzipped, modelIdentifier='TruckDrivetrain',
@@ -380,18 +386,17 @@ def test_one_process_runs_many_instances_refused_ones_among_them(fmus, tmp_path)
 def test_one_process_loads_runs_frees_and_reloads_the_fmu_50_times_and_exits_cleanly(fmus, tmp_path, malloc):
     # The three faults of pythonfmu 0.7.0's binary that truck_drivetrain.fmu balances (docs/fmu.md).
     # Each one undone in a scratch copy of the package failed this child: without hold_namespace
-    # the namespace was freed at the first instantiation and the child crashed (SIGSEGV, both
-    # allocators); without the references a raising call keeps, at the first free after a refusal
-    # (PYTHONMALLOC=debug); without _drop_pystate the pyState of the copy still loaded at exit was
-    # set (COPIES 1 LIVE 1), and exit() wrote into freed heap: 3 of 6 such children aborted
-    # ("corrupted double-linked list"), the others passed by luck.
+    # the namespace was freed at the first instantiation and the child crashed; without the
+    # references a raising call keeps, at a free after a refusal; without _release_binaries the
+    # pyState of every copy still loaded at exit was set (COPIES 6 LIVE 6), and exit() wrote into
+    # freed heap, which aborts now and then ("corrupted double-linked list"), not every time.
     (tmp_path / 'cycles.py').write_text(CYCLES)
     env = {**os.environ, 'PYTHONMALLOC': malloc}
     proc = subprocess.run([sys.executable, str(tmp_path / 'cycles.py'), str(fmus['paper']), '50'],
                           capture_output=True, text=True, timeout=600, env=env)
     assert proc.returncode == 0, f'{proc.returncode}:\n{proc.stdout[-1000:]}\n{proc.stderr[-3000:]}'
     lines = proc.stdout.strip().splitlines()
-    assert json.loads(lines[-2]) == {'refused': 10, 'simulated': 10, 'runs': 30, 'identical': True}
+    assert json.loads(lines[-2]) == {'refused': 15, 'simulated': 5, 'runs': 30, 'identical': True}
     copies, live = (int(w) for w in lines[-1].split()[1::2])
     assert copies >= 1 and live == 0, lines[-1]
 

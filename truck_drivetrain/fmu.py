@@ -24,6 +24,7 @@ Units: SI (rad, rad/s, N·m, m/s², s).
 from __future__ import annotations
 
 import _ctypes
+import atexit
 import ctypes
 import functools
 import json
@@ -197,7 +198,7 @@ class TruckDrivetrain(Fmi2Slave):
         # only the binary passes its logger; a slave made in Python (build_fmu's probe) owes it nothing
         self._made_by_binary = 'logger' in kwargs
         if self._made_by_binary:
-            _drop_pystate(kwargs.get('resources'))
+            _note_binary(kwargs.get('resources'))
 
     # -- variables ---------------------------------------------------------------------------
     def _register(self):
@@ -394,11 +395,12 @@ class TruckDrivetrain(Fmi2Slave):
 #    frees the PyState, and only then the ELF destructor onLibraryUnload (line 722), whose
 #    finalizePythonInterpreter (line 695) assigns nullptr to the destroyed shared_ptr: a write
 #    into the freed block, by then often the list pointer of a free chunk ("corrupted double-linked
-#    list" at exit, now and then). It hits every copy of the binary still loaded at exit (the first
-#    one loaded always is: its unique C++ symbols pin it). The PyState only matters where the binary
-#    started Python itself; here it holds a finished thread. So each instance made by the binary
-#    has that copy drop it at once (_drop_pystate calls its finalizePythonInterpreter while the
-#    PyState is alive), and both destructors find an empty pointer, at exit as at dlclose.
+#    list" at exit, now and then). It hits each copy of the binary still loaded at exit: the first
+#    one loaded (its unique C++ symbols pin it) and any the master never unloaded (fmpy's, after a
+#    failed instance). At dlclose the order is right. The PyState only matters where the binary started
+#    Python itself; here it holds a finished thread. So this interpreter's exit handler, before
+#    exit() runs, has every copy still loaded drop it (_release_binaries calls the copy's own
+#    finalizePythonInterpreter), and both destructors then find an empty pointer.
 _HELD_NAMESPACES = 0
 
 
@@ -439,25 +441,40 @@ for _name in _BINARY_CALLS:
 del _name
 
 
-def _drop_pystate(resources) -> None:
-    """Have the loaded binary of the FMU whose resources folder is ``resources`` drop its PyState (fault 3)."""
+#: Where the binaries of the FMUs instantiated in this process were loaded from (fault 3).
+_BINARY_PATHS: set[str] = set()
+
+
+def _note_binary(resources) -> None:
+    """Note the binary of the FMU whose resources folder is ``resources``, to release it at exit."""
     # Linux only (an ELF destructor's order), and only where a Python executable runs this
     # interpreter: sys.orig_argv is empty where the binary started Python itself (a non-Python
     # master), and there the PyState owns the interpreter.
     if not (resources and sys.platform.startswith('linux') and sys.orig_argv):
         return
-    path = Path(resources).parent / 'binaries' / 'linux64' / f'{MODEL_IDENTIFIER}.so'
-    try:
-        lib = ctypes.CDLL(str(path), mode=os.RTLD_NOLOAD)   # the copy the master loaded, never another
-    except OSError:
-        return
-    try:
-        finalize = getattr(lib, 'finalizePythonInterpreter', None)
-        if finalize is not None:
-            finalize.argtypes, finalize.restype = [], None
-            finalize()          # joins the PyState's finished thread; the next instance makes a new one
-    finally:
-        _ctypes.dlclose(lib._handle)     # the master's own handle keeps it loaded, and can unload it
+    if not _BINARY_PATHS:
+        atexit.register(_release_binaries)
+    _BINARY_PATHS.add(str(Path(resources).parent / 'binaries' / 'linux64' / f'{MODEL_IDENTIFIER}.so'))
+
+
+def _release_binaries() -> None:
+    """Have each noted binary still loaded drop its PyState now, while it is alive (fault 3)."""
+    # Runs at exit, after the master's threads ended. RTLD_NOLOAD finds a copy by the name it was
+    # loaded under (its file may be deleted by now) and never loads one; a copy the master unloaded
+    # is simply not found.
+    for path in _BINARY_PATHS:
+        try:
+            lib = ctypes.CDLL(path, mode=os.RTLD_NOLOAD)
+        except OSError:
+            continue
+        try:
+            finalize = getattr(lib, 'finalizePythonInterpreter', None)
+            if finalize is not None:
+                finalize.argtypes, finalize.restype = [], None
+                finalize()      # joins the PyState's finished thread
+        finally:
+            _ctypes.dlclose(lib._handle)
+    _BINARY_PATHS.clear()
 
 
 def _read_config(resources) -> dict:
