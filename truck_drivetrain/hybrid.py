@@ -280,6 +280,16 @@ def _deliver(cmd, thr, table, has_map, M_lo, M_hi, speed):
 
 
 @njit
+def _lock(z, Pj, slot, n, Mdiag, was, cl_mode, heat):
+    # a clutch that has just stuck: the speeds projected onto the stuck set (momentum conserved), the
+    # kinetic energy this takes booked as its heat; none newly stuck, nothing touched (no rounding)
+    for c in range(cl_mode.shape[0]):
+        if cl_mode[c] == 0 and was[c] != 0:
+            heat[c] += _project(z, Pj, slot, n, Mdiag)
+            return
+
+
+@njit
 def _run(Ad, Bd, Lx, Lu, Pj, arow, brow, slot_of, rc, n, lag, engine, wheel, Mdiag,
          dz_a, dz_alpha, dz_reg, cl_a, cl_cap, cl_peak, tw, tf, tl, cl_mode,
          table, has_map, M_lo, M_hi, cmd, thr, clin, delay, buf_cmd, buf_thr, head,
@@ -305,6 +315,7 @@ def _run(Ad, Bd, Lx, Lu, Pj, arow, brow, slot_of, rc, n, lag, engine, wheel, Mdi
     work_save = np.empty(2)
     dz_save = np.empty(D, np.int64)
     cl_save = np.empty(C, np.int64)
+    was = np.empty(C, np.int64)
     for k in range(k0, k1):
         # the start of the step, kept so that a missing mode combination restarts it exactly
         # (never needed when every combination's matrices are there)
@@ -315,7 +326,8 @@ def _run(Ad, Bd, Lx, Lu, Pj, arow, brow, slot_of, rc, n, lag, engine, wheel, Mdi
             cl_save[:] = cl_mode
             heat_save[:] = heat
             work_save[:] = work
-        r, s = k // spr, k % spr
+        r = k // spr
+        s = k - r * spr
         if delay > 0:
             c_out, t_out = buf_cmd[head[0]], buf_thr[head[0]]
         else:
@@ -356,6 +368,7 @@ def _run(Ad, Bd, Lx, Lu, Pj, arow, brow, slot_of, rc, n, lag, engine, wheel, Mdi
                 if cl_mode[c] == 0 and abs(_lam(Lx[slot], Lu[slot], c, z, u)) > cl_peak[c] * tmax[c]:
                     any_cand = True
         if any_cand:
+            was[:] = cl_mode
             slot = _resolve(z, u, slot_of, Lx, Lu, dz_reg, cl_mode, cand, tmax, cl_peak, m_in, q, dz_alpha,
                             cl_a, tw, tf, tl, n, need, ev_k, ev_f, ev_e, ev_old, ev_new, ev_n, k, 0)
             if slot < 0:
@@ -364,12 +377,7 @@ def _run(Ad, Bd, Lx, Lu, Pj, arow, brow, slot_of, rc, n, lag, engine, wheel, Mdi
                 cl_mode[:] = cl_save
                 ev_n[0] = ev_save
                 return k
-            heat_lock = _project(z, Pj, slot, n, Mdiag)
-            if heat_lock != 0.0:
-                for c in range(C):
-                    if cand[c] and cl_mode[c] == 0:
-                        heat[c] += heat_lock
-                        break
+            _lock(z, Pj, slot, n, Mdiag, was, cl_mode, heat)
             _inputs(u, m_in, q, dz_reg, dz_alpha, cl_mode, tmax, cl_a, tw, tf, tl, z, n)
         if s == 0:
             for i in range(nz):
@@ -423,18 +431,14 @@ def _run(Ad, Bd, Lx, Lu, Pj, arow, brow, slot_of, rc, n, lag, engine, wheel, Mdi
                     any_cand = True         # a stuck clutch over its limit (the resolution finds which)
             slot = slot_of[_key(dz_reg, cl_mode)]
             if any_cand or slot < 0:
+                was[:] = cl_mode
                 slot = _resolve(z, u, slot_of, Lx, Lu, dz_reg, cl_mode, cand, tmax, cl_peak, m_in, q,
                                 dz_alpha, cl_a, tw, tf, tl, n, need, ev_k, ev_f, ev_e, ev_old, ev_new, ev_n, k,
                                 frac)
                 if slot < 0:
                     restart = True
                     break
-                heat_lock = _project(z, Pj, slot, n, Mdiag)
-                if heat_lock != 0.0:
-                    for c in range(C):
-                        if cand[c] and cl_mode[c] == 0:
-                            heat[c] += heat_lock
-                            break
+                _lock(z, Pj, slot, n, Mdiag, was, cl_mode, heat)
             _inputs(u, m_in, q, dz_reg, dz_alpha, cl_mode, tmax, cl_a, tw, tf, tl, z, n)
         if restart:
             z[:] = z_save
@@ -448,8 +452,19 @@ def _run(Ad, Bd, Lx, Lu, Pj, arow, brow, slot_of, rc, n, lag, engine, wheel, Mdi
             h = head[0]
             buf_cmd[h], buf_thr[h] = cmd[k], thr[k]
             head[0] = (h + 1) % delay
-        out_ev[r] += ev_n[0] - events_before
+        if ev_n[0] != events_before:
+            out_ev[r] += ev_n[0] - events_before
     return k1
+
+
+@njit
+def _preview(arow, brow, slot_of, rc, n, m_in, dz_reg, dz_alpha, cl_mode, tmax, cl_sp, tw, tf, tl, z):
+    slot = slot_of[_key(dz_reg, cl_mode)]
+    if slot < 0:
+        return np.nan
+    u = np.empty(2 + dz_reg.shape[0] + cl_mode.shape[0])
+    _inputs(u, m_in, q11(z, rc), dz_reg, dz_alpha, cl_mode, tmax, cl_sp, tw, tf, tl, z, n)
+    return _dot(arow[slot], z, z.shape[0]) + _dot(brow[slot], u, u.shape[0])
 
 
 # -- the Python side --------------------------------------------------------------------------
@@ -729,6 +744,33 @@ class HybridEngine:
             self._events.append(ModeEvent(t, self.elements[ev[2][i]], int(ev[3][i]), int(ev[4][i])))
         self.k += N
         return HybridBlock(out_z, out_me, out_a, out_ev, out_mode, out_tq)
+
+    def delivered(self, command: float, throttle: bool = False) -> float:
+        """The torque (N·m) the next step delivers to the engine joint if ``command`` is given now.
+
+        The lag's state with ``engine_lag``; else the command leaving the delay
+        line (``command`` itself without a delay), through the map at the
+        current engine speed.
+        """
+        if self.lag:
+            return float(self.z[self.n2])
+        if self.delay_steps:
+            c, t = self.buf_cmd[self.head[0]], self.buf_thr[self.head[0]] > 0.5
+        else:
+            c, t = float(command), throttle
+        return float(_deliver(c, t, self.table, self.has_map, self.M_lo, self.M_hi, self.z[self.n + self.model.flywheel]))
+
+    def preview_acceleration(self, m_in: float, inputs=None) -> float:
+        """a (m/s²) at the current state in the current modes under the delivered torque ``m_in`` (N·m).
+
+        What a record starting now would say unless an input changes a mode
+        first (the record itself, :attr:`HybridBlock.acceleration`, is taken
+        after the step's commanded changes).
+        """
+        u = np.ones(self.C) if inputs is None else np.asarray(inputs, float)
+        tmax = np.where(u > 0, u * self.cl_cap, 0.0)
+        return float(_preview(self.arow, self.brow, self.slot_of, self.rc, self.n, float(m_in), self.dz_reg,
+                              self.dz_alpha, self.cl_mode, tmax, self.cl_sp, self.tw, self.tf, self.tl, self.z))
 
     @property
     def events(self) -> list[ModeEvent]:

@@ -39,7 +39,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .discretize import zoh
-from .hybrid import LEVELS, HybridEngine, _deliver
+from .hybrid import LEVELS, HybridEngine
 from .model import DrivetrainModel
 from .params import ParameterError, whole_multiple
 
@@ -146,21 +146,6 @@ class Plant(HybridEngine):
         b = super().run(commands, steps_per_record, inputs, throttle)
         self.contact_changes += int(b.events.sum())
         return PlantBlock(b.states, b.torque_applied, b.acceleration, b.events)
-
-    def delivered(self, command: float, throttle: bool = False) -> float:
-        """The torque (N·m) the next step delivers to the flywheel if ``command`` is given now.
-
-        The lag's state with ``engine_lag``; else the command leaving the delay
-        line (``command`` itself without a delay), through the map at the
-        current flywheel speed.
-        """
-        if self.lag:
-            return float(self.z[self.n2])
-        if self.delay_steps:
-            c, t = self.buf_cmd[self.head[0]], self.buf_thr[self.head[0]] > 0.5
-        else:
-            c, t = float(command), throttle
-        return float(_deliver(c, t, self.table, self.has_map, self.M_lo, self.M_hi, self.z[self.n]))
 
     def twist(self, z) -> np.ndarray:
         """θ = q11 − q10 of states z (…, nz), rad (0 without backlash)."""

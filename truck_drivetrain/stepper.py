@@ -27,6 +27,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from .hybrid import HybridEngine, uses_hybrid
 from .integrators import Integrator, UnstableStepError
 from .model import DrivetrainModel
 from .params import SPEC_BY_NAME, ParameterError, Params
@@ -43,7 +44,7 @@ NODE_NAMES = {'rate': 'publish_rate'}
 
 #: Run fields that are node parameters (with their INTERFACE.md names, see NODE_NAMES).
 _RUN_FIELDS = ('model', 'integrator', 'step', 'rate', 'duration', 'initial_torque', 'initial_speed',
-               'start_at_rest')
+               'start_at_rest', 'initial_state')
 
 
 @dataclass(frozen=True)
@@ -83,12 +84,14 @@ class NodeConfig:
                 f'command_timeout = {self.command_timeout!r} s; expected a number >= 0 (0 disables)')
 
     @classmethod
-    def from_parameters(cls, values: Mapping[str, Any]) -> 'NodeConfig':
+    def from_parameters(cls, values: Mapping[str, Any], initial_state=()) -> 'NodeConfig':
         """The config of the node's run parameters ``values`` (INTERFACE.md names: ``publish_rate``, ...).
 
         Errors name the parameter as the node spells it.
         """
         values = dict(values)
+        if len(initial_state):
+            values['initial_state'] = tuple(initial_state)
         run_fields = {f: values.pop(NODE_NAMES.get(f, f)) for f in _RUN_FIELDS
                       if NODE_NAMES.get(f, f) in values}
         run = Run.named(NODE_NAMES, **run_fields)
@@ -108,14 +111,21 @@ class Candidate:
 
     params: Params
     model: DrivetrainModel
-    integrator: Integrator | Plant
+    integrator: Integrator | HybridEngine
     changes: Mapping[str, float] = field(default_factory=dict)  #: what differs from before
 
 
-def _build(params: Params, variant: str, method: str, step: float) -> tuple[DrivetrainModel, Integrator | Plant]:
+def _build(params: Params, variant: str, method: str, step: float) -> tuple[DrivetrainModel, Integrator | HybridEngine]:
     model = DrivetrainModel(params, variant)
-    # the HIL plant (backlash, engine dynamics) is stepped by the Plant, the linear model by the Integrator
-    integ = Plant(model, step, method) if uses_plant(model) else Integrator(model, method, step)
+    # switching elements and the HIL plant are stepped by the hybrid engine (the Plant is its view of
+    # the truck's backlash and engine), the linear model by the Integrator
+    if uses_hybrid(model):
+        if method != 'exact':
+            raise ParameterError(f"integrator = '{method}' with switching elements ({' and '.join(model.nonlinear)});"
+                                 " they run 'exact' (each mode's exact discretisation, mode changes located)")
+        integ = HybridEngine(model, step)
+    else:
+        integ = Plant(model, step, method) if uses_plant(model) else Integrator(model, method, step)
     if not np.all(np.isfinite(model.A)):
         raise ParameterError('the parameters give a model with non-finite coefficients')
     return model, integ
@@ -160,6 +170,10 @@ class Stepper:
         self._record_buf = np.empty((1, 2 * self.model.n))
         self.k = 0
         self._last_request = self.initial_torque
+        #: The switching elements' inputs (a clutch's u, 0..1), by name, held until set again.
+        self.input_names = self.engine.inputs if self.engine is not None else ()
+        self._inputs = np.ones(len(self.input_names))
+        self._a_rec = math.nan
         self.sensors = None
         if params.sensors:
             from .sensors import Sensors
@@ -172,9 +186,52 @@ class Stepper:
         """The HIL plant stepping the model, or None for the linear model."""
         return self.integrator if isinstance(self.integrator, Plant) else None
 
+    @property
+    def engine(self) -> HybridEngine | None:
+        """The hybrid engine of a model with friction clutches or several dead zones, else None."""
+        integ = self.integrator
+        return integ if isinstance(integ, HybridEngine) and not isinstance(integ, Plant) else None
+
+    def set_input(self, name: str, value: float) -> float:
+        """Hold ``value`` (a clutch's engagement, 0 open … 1 closed; clamped) on input ``name`` from the next tick.
+
+        Returns the value applied. NaN or infinity is refused (ParameterError).
+        """
+        if name not in self.input_names:
+            raise ParameterError(f"input '{name}': no element of the '{self.model.variant}' model reads it; "
+                                 f"expected one of {', '.join(self.input_names) or 'none'}")
+        if not math.isfinite(value):
+            raise ParameterError(f"input '{name}' = {value!r}; expected a finite number 0 … 1")
+        v = min(max(float(value), 0.0), 1.0)
+        self._inputs[self.input_names.index(name)] = v
+        return v
+
+    def recorded_state(self, x: np.ndarray) -> np.ndarray:
+        """x_k as the record has it, once tick k is advanced from its state ``x``.
+
+        ``x`` itself, but with a hybrid engine whose tick began with a clutch
+        locking (the speeds projected onto the lock): the state after that.
+        """
+        return self._x_rec if self.engine is not None else x
+
+    def recorded_acceleration(self, M_e: float, x: np.ndarray) -> float:
+        """a_k as the record has it, once tick k is advanced under M_e (N·m) from its state ``x``.
+
+        The hybrid engine's own (with the modes of tick k, its clutch inputs
+        applied), else :meth:`acceleration` of ``x``.
+        """
+        if self.engine is not None:
+            return float(self._a_rec)
+        return self.acceleration(M_e, x)
+
     def _warm_up(self) -> None:
         # The first call of a compiled loop loads it from numba's cache (~0.2 s):
         # pay that here, not in the first real-time tick.
+        if self.engine is not None:
+            import copy
+            probe = copy.deepcopy(self.engine)
+            probe.run(np.full(self.spr, self.initial_torque), self.spr, np.ones((len(self.input_names), self.spr)))
+            return
         if self.plant is not None:
             import copy
             probe = copy.copy(self.plant)
@@ -205,7 +262,26 @@ class Stepper:
         return stamp_ns(k, self.rate)
 
     def initial_state(self) -> np.ndarray:
-        """x at t = 0: the equilibrium under ``initial_torque`` (or zeros with start_at_rest)."""
+        """x at t = 0: the equilibrium under ``initial_torque`` (or zeros with start_at_rest, or the run's initial_state)."""
+        engine = self.engine
+        if engine is not None:
+            n2 = 2 * self.model.n
+            z = np.zeros(engine.nz)
+            if self.run.initial_state is not None:
+                x0 = np.asarray(self.run.initial_state, float)
+                if x0.shape != (n2,):
+                    raise ParameterError(f'initial_state has {x0.size} values; expected {n2}: the angles (rad) '
+                                         f"then the speeds (rad/s) of {', '.join(self.model.joints)}")
+                z[:n2] = x0
+            elif not self.run.start_at_rest:
+                z[:n2] = self.model.equilibrium(self.initial_torque, self.run.initial_speed)
+            if engine.lag:
+                z[n2] = self.initial_torque
+            engine.reset(z, self.initial_torque, self._inputs)
+            return z[:n2].copy()
+        if self.run.initial_state is not None:
+            raise ParameterError("initial_state is taken by models with switching elements only; leave it [] "
+                                 "(the equilibrium) or use start_at_rest / initial_speed")
         plant = self.plant
         if plant is not None:
             z = (np.zeros(plant.nz) if self.run.start_at_rest
@@ -225,6 +301,8 @@ class Stepper:
     # -- one tick ------------------------------------------------------------
     def acceleration(self, M_e: float, x: np.ndarray | None = None) -> float:
         """a_k = r_d·q11''(x_k) under M_e (N·m), m/s² (eq 20); of state ``x`` if given."""
+        if self.engine is not None and (x is None or x is self.x):
+            return self.engine.preview_acceleration(self.engine.delivered(M_e), self._inputs)
         return float(self.model.acceleration(self.x if x is None else x, M_e))
 
     def torque_applied(self, M_e: float, throttle: float | None = None) -> float:
@@ -236,7 +314,8 @@ class Stepper:
         """
         plant = self.plant
         if plant is None:
-            return float(M_e)
+            engine = self.engine
+            return float(M_e) if engine is None else engine.delivered(M_e)
         if throttle is not None and plant.has_map:
             return plant.delivered(throttle, True)
         return plant.delivered(M_e)
@@ -251,7 +330,12 @@ class Stepper:
         self._torque_buf[:] = M_e
         self._last_request = float(M_e)
         integ = self.integrator
-        if self.plant is not None:
+        if self.engine is not None:
+            b = integ.run(self._torque_buf, self.spr, np.repeat(self._inputs[:, None], self.spr, axis=1))
+            self._a_rec = b.acceleration[0]
+            self._x_rec = b.states[0, :2 * self.model.n]
+            x = integ.z[:2 * self.model.n].copy()
+        elif self.plant is not None:
             if throttle is not None and integ.has_map:
                 integ.run(np.full(self.spr, float(throttle)), self.spr, throttle=True)
             else:
@@ -296,6 +380,13 @@ class Stepper:
             raise ValueError('a parameter change cannot change the number of coordinates')
         old = self.plant
         new = cand.integrator if isinstance(cand.integrator, Plant) else None
+        if isinstance(cand.integrator, HybridEngine) and new is None:
+            # the state carries over; each element's mode is taken again from it
+            z = np.zeros(cand.integrator.nz)
+            z[:2 * self.model.n] = self.x
+            if cand.integrator.lag:
+                z[2 * self.model.n] = self.engine.delivered(self._last_request) if self.engine else self._last_request
+            cand.integrator.reset(z, self._last_request, self._inputs)
         if new is not None:
             # the state carries over; the lag's torque state starts at what was delivered last
             n2 = 2 * self.model.n

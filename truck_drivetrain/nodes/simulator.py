@@ -125,6 +125,9 @@ RUN_PARAMETERS = {
     'initial_speed': (0.0, "vehicle speed at t = 0 and after ~/reset [m/s]; 'series' only. At rest "
                       '(0) the rolling resistance appears as the truck starts and rings the shuffle '
                       'mode; a rolling start (e.g. 1 m/s) has none', True, (-100.0, 100.0), ''),
+    'initial_state': ([], 'the state at t = 0 and after ~/reset, angles [rad] then speeds [rad/s] of every '
+                      'joint, for a model with switching elements (friction clutches); [] starts at the '
+                      'equilibrium', True, None, 'empty, or 2 values per joint'),
 }
 
 
@@ -367,6 +370,14 @@ class SimulatorNode(Node):
                 default = float(M_emin)
             elif name == 'torque_limits':
                 default = [0.0, float(M_emax)]
+            elif name == 'initial_state':
+                p = overrides.get(name)
+                if p is not None and p.type_ == Parameter.Type.INTEGER_ARRAY:
+                    overrides[name] = Parameter(name, Parameter.Type.DOUBLE_ARRAY, [float(v) for v in p.value])
+                d = _run_descriptor(name, [0.0], *rest)
+                d.type, d.dynamic_typing = Parameter.Type.NOT_SET.value, True  # rclpy types [] as bytes
+                self._declare(name, [], d)
+                continue
             self._declare(name, default, _run_descriptor(name, default, *rest))
         for name, (default, text, rng) in START_PARAMETERS.items():
             self._declare(name, default, _start_descriptor(name, default, text, rng))
@@ -401,12 +412,21 @@ class SimulatorNode(Node):
         params = Params.from_mapping(values, source='parameters')
         config = NodeConfig.from_parameters({n: self.get_parameter(n).value for n in (
             'model', 'integrator', 'step', 'publish_rate', 'duration', 'initial_torque', 'initial_speed',
-            'start_at_rest', 'clock_mode', 'command_timeout', 'torque_limits', 'record_path')})
+            'start_at_rest', 'clock_mode', 'command_timeout', 'torque_limits', 'record_path')},
+            initial_state=self._initial_state_parameter())
         try:
             validate_torque_limits(config.torque_limits)
         except ValueError as exc:
             raise ParameterError(str(exc)) from None
         return params, config
+
+    def _initial_state_parameter(self) -> list:
+        v = self.get_parameter('initial_state').value
+        if v is None or (isinstance(v, (bytes, list, tuple)) and len(v) == 0):
+            return []
+        if not (isinstance(v, (list, tuple)) or hasattr(v, 'tolist')) or isinstance(v, (str, bytes)):
+            raise ParameterError(f'parameter initial_state = {v!r}; expected a list of numbers (rad, then rad/s)')
+        return [float(x) for x in v]
 
     def _coerce_numbers(self, parameters):
         # Run-time sets: `ros2 param set ... c_s 20000` sends an integer.
@@ -531,6 +551,21 @@ class SimulatorNode(Node):
                 cmd_qos(), raw=True, callback_group=self._listener_group,
                 qos_overriding_options=QOS_OVERRIDES)
             ents.append(self._subs[topic])
+        # The switching elements' inputs (a clutch's engagement, `<input>/command`): taken by the loop
+        # itself just before each tick, never a trigger of one. In lockstep a controller that has its
+        # input acknowledged (Publisher.wait_for_all_acked) before it sends the tick's torque has it
+        # applied from that tick.
+        self._input_subs = {}
+        self._input_queue = []
+        names = self.stepper.input_names
+        if names and self.mode == 'realtime':
+            raise ParameterError(f"clock_mode 'realtime' does not take the inputs of the model's switching "
+                                 f"elements ({', '.join(names)}) yet; use 'fast' or 'lockstep'")
+        for name in names:
+            self._input_subs[name] = sub = self.create_subscription(
+                Float64, f'{name}/command', lambda data, info=None, name=name: self._queue_input(name, data),
+                cmd_qos(), raw=True, callback_group=self._listener_group, qos_overriding_options=QOS_OVERRIDES)
+            ents.append(sub)
         if self.mode == 'lockstep' and self._listener_group is not None:
             self._wake = GuardCondition(None, None, self.context)
         # fast: a thread of their own. lockstep: the loop thread takes them itself, between ticks
@@ -641,6 +676,35 @@ class SimulatorNode(Node):
             self.get_logger().error(f'command listener failed: {type(exc).__name__}: {exc}')
             self.exit_code = 1
             self.request_stop(f'error: command listener: {exc}')
+
+    def _queue_input(self, name: str, data: bytes) -> None:
+        # the executor's path (rclpy's public API only): the loop applies them before its next tick
+        with self._cond:
+            self._input_queue.append((name, _float64(data)))
+
+    def _take_inputs(self) -> None:
+        """Apply every input command waiting, in arrival order per input (the loop thread, before a tick)."""
+        if not self._input_subs:
+            return
+        if self._listener_group is not None:
+            for name, sub in self._input_subs.items():
+                for _ in range(_DRAIN_MAX):
+                    taken = rclpy_adapter.take_raw(sub, Float64)
+                    if taken is None:
+                        break
+                    self._apply_input(name, _float64(taken[0]))
+        with self._cond:
+            queued, self._input_queue = self._input_queue, []
+        for name, value in queued:
+            self._apply_input(name, value)
+
+    def _apply_input(self, name: str, value: float) -> None:
+        if self.records is not None:
+            self.records.put_command(self._input_subs[name].topic_name, self._sim_now_ns(), value)
+        try:
+            self.stepper.set_input(name, value)
+        except ParameterError as exc:
+            self._log.log('input', 'warn', f'{name}/command rejected: {exc}')
 
     def _on_command(self, topic: str, value: float) -> None:
         payload = self._received(topic, value)
@@ -977,15 +1041,20 @@ class SimulatorNode(Node):
         """Publish and record tick k (state x_k, a_k, M_e_k), then advance to x_{k+1}."""
         st = self.stepper
         t = st.stamp_ns
+        self._take_inputs()
         M_e = self._command_at(t)
         a = st.acceleration(M_e)
         self._publish_observation(t, st.x, a)
         u = self.gate.throttle         # read by an engine map (the HIL plant)
         M_d = st.torque_applied(M_e, u)   # delivered (the HIL plant's engine); M_e for the ideal one
         self._publish_applied(M_d)
-        if self.records is not None:
-            self.records.put_state(t, st.x, a, M_d)
+        x_k = st.x
         st.advance(M_e, u)
+        if self.records is not None:   # a_k as recorded: with a hybrid engine, the one of tick k's modes
+            if st.engine is not None:
+                self.records.put_state(t, st.recorded_state(x_k), st.recorded_acceleration(M_e, x_k), M_d)
+            else:
+                self.records.put_state(t, x_k, a, M_d)
 
     def _handle(self, kind, payload, done) -> bool:
         """Apply one request between ticks; True if it asks for a tick (lockstep/paused step)."""
@@ -1152,6 +1221,7 @@ class SimulatorNode(Node):
         """
         st = self.stepper
         t, x_k = st.stamp_ns, st.x    # advance() makes a new x; x_k stays as it was
+        self._take_inputs()
         M_e = self._command_at(t)
         u = self.gate.throttle            # read by an engine map (the HIL plant)
         M_d = st.torque_applied(M_e, u)   # delivered (the HIL plant's engine); M_e for the ideal one
@@ -1162,7 +1232,7 @@ class SimulatorNode(Node):
             a_next = st.acceleration(self.gate.torque)
             self._publish_state(st.stamp_ns, st.x, a_next)
         if self.records is not None:
-            self.records.put_state(t, x_k, st.acceleration(M_e, x_k), M_d)
+            self.records.put_state(t, st.recorded_state(x_k), st.recorded_acceleration(M_e, x_k), M_d)
         if more:
             self._publish_after_state(st.stamp_ns, st.x, a_next)
         self._publish_applied(M_d, t)
