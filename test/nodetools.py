@@ -459,6 +459,9 @@ class RosHarness:
 #: How long a wait on DDS discovery may take here (a participant's periodic announcement can
 #: be missed, and under load the next one, seconds later, is what pairs two endpoints).
 DISCOVERY_TIMEOUT_S = 20.0
+#: How long a node's process may take to come up: on a loaded machine a start that compiles
+#: kernels (a changed source invalidates numba's cache) takes a minute or more.
+STARTUP_TIMEOUT_S = 180.0
 
 
 def wait_for_match(endpoint, count: int = 1, timeout: float = DISCOVERY_TIMEOUT_S) -> None:
@@ -481,7 +484,7 @@ def wait_for_match(endpoint, count: int = 1, timeout: float = DISCOVERY_TIMEOUT_
 def lockstep_controller(ros: RosHarness, answer: Callable[[Any], float], *, sim: SimulatorProcess | None = None,
                         state_topic: str = '/vehicle/acceleration', state_type=None,
                         command_topic: str = '/engine/torque', keep: Callable[[Any], Any] | None = stamp_ns,
-                        timeout: float = DISCOVERY_TIMEOUT_S) -> Collector:
+                        timeout: float = DISCOVERY_TIMEOUT_S, startup_timeout: float = STARTUP_TIMEOUT_S) -> Collector:
     """A controller that answers each state with one Float64 command, ``answer(state)``.
 
     It starts on a matched graph. Its command writer is matched with the
@@ -490,14 +493,15 @@ def lockstep_controller(ros: RosHarness, answer: Callable[[Any], float], *, sim:
     joiner) reaches the simulator; a command written before that match is
     lost, and a lockstep simulator would wait for it for ever. Then its state
     subscription is matched with the simulator's writer. ``sim``: first wait
-    until that simulator is up (its log if it exits). Returns the
+    until that simulator is up (its log if it exits; within
+    ``startup_timeout``), each discovery then within ``timeout``. Returns the
     :class:`Collector` of the states it answered (``keep`` applied).
     """
     from geometry_msgs.msg import AccelStamped
     from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
     from std_msgs.msg import Float64
     if sim is not None:
-        sim.wait_ready(ros, timeout=60.0)
+        sim.wait_ready(ros, timeout=startup_timeout)
     command = ros.publisher(command_topic, Float64, 10)
     wait_for_match(command, 1, timeout)
     seen = Collector(keep)

@@ -8,8 +8,8 @@ import pytest
 from diagnostic_msgs.msg import DiagnosticArray
 from std_msgs.msg import Float64
 
-from nodetools import (DISCOVERY_TIMEOUT_S, Collector, NodeProcess, RosHarness, SimulatorProcess, stamp_ns,
-                       wait_for_match)
+from nodetools import (DISCOVERY_TIMEOUT_S, STARTUP_TIMEOUT_S, Collector, NodeProcess, RosHarness, SimulatorProcess,
+                       stamp_ns, wait_for_match)
 from truck_drivetrain import comfort
 from truck_drivetrain.analysis import run_report
 from truck_drivetrain.controllers import ComfortControlLaw, simulate_loop
@@ -22,7 +22,8 @@ DURATION = 14.0   # s: the 5 s tip-in, the 8 s tip-out and 6 s of settling
 
 
 def _run_lockstep(path, *, controller: bool, monitor: bool = False, duration=DURATION,
-                  profile=None, model='series', timeout=60.0, before_run=None, before_stop=None):
+                  profile=None, model='series', timeout=STARTUP_TIMEOUT_S + 60, before_run=None,
+                  before_stop=None):
     """Simulator (lockstep) + torque_profile (+ comfort_controller, + comfort_monitor); returns outputs.
 
     ``before_run()`` runs once the nodes are up, just before the run starts; ``before_stop()``
@@ -152,7 +153,7 @@ def test_comfort_monitor_says_its_last_metrics_when_stopped():
         with RosHarness('comfort_last') as ros:
             got = Collector()
             reader = ros.node.create_subscription(DiagnosticArray, 'comfort', got, 10)
-            wait_for_match(reader, 1, timeout=60.0)       # the monitor is up; its writer known here
+            wait_for_match(reader, 1, timeout=STARTUP_TIMEOUT_S)       # the monitor is up; its writer known here
             # ... and this reader known there: a service it answers was announced after the
             # reader, on the same in-order discovery stream, so the monitor has paired both
             ros.get_parameters('/comfort_monitor', ['period'], timeout=DISCOVERY_TIMEOUT_S)
@@ -209,7 +210,7 @@ def test_torque_profile_bad_input_is_one_line_and_exit_2(tmp_path, params, expec
         p.write_text('time_s,torque_nm\n0,150\n2,300\n1,200\n')
         params = {**params, 'csv_path': str(p)}
     node = NodeProcess('torque_profile', params=params).start()
-    assert node.wait_exit(timeout=20) == 2, node.output
+    assert node.wait_exit(timeout=STARTUP_TIMEOUT_S) == 2, node.output
     lines = node.output.strip().splitlines()
     assert len(lines) == 1 and expect in lines[0] and lines[0].startswith('torque_profile: error:')
 
@@ -247,7 +248,7 @@ def test_torque_profile_waits_for_the_time_then_publishes_one_value_per_period_a
                 assert time.monotonic() < deadline and node.alive(), node.output
                 clock.publish(msg)
         try:
-            wait_for_match(clock, 1, timeout=60.0)      # the node is up, its /clock reader matched
+            wait_for_match(clock, 1, timeout=STARTUP_TIMEOUT_S)      # the node is up, its /clock reader matched
             for k in range(51):                         # τ = 0, 0.02, ... 1.0 s
                 say_time(t0 + k * period, lambda k=k: got.wait_for(k + 1, timeout=0.1))
             # one period more: τ = 1.02 s is past the duration (and half a period): done
@@ -270,7 +271,7 @@ def test_torque_profile_on_the_wall_clock_waits_then_publishes_the_manoeuvre_and
         got = ros.subscribe('/engine/throttle', Float64, keep=lambda m: (time.monotonic(), m.data))
         node = NodeProcess('torque_profile', params=RAMP).start()
         t_launch = time.monotonic()
-        assert node.wait_exit(timeout=60) == 0, node.output
+        assert node.wait_exit(timeout=STARTUP_TIMEOUT_S) == 0, node.output
         sent = re.search(r'(\d+) messages over 1 s: done', node.output)
         assert sent, node.output
         sent = int(sent.group(1))
@@ -285,11 +286,11 @@ def test_torque_profile_on_the_wall_clock_waits_then_publishes_the_manoeuvre_and
 
 def test_comfort_controller_parameters(tmp_path):
     bad = NodeProcess('comfort_controller', params={'k_d': -1.0}).start()
-    assert bad.wait_exit(timeout=20) == 2
+    assert bad.wait_exit(timeout=STARTUP_TIMEOUT_S) == 2
     assert bad.output.strip().splitlines()[-1].startswith('comfort_controller: error: parameter')
     with NodeProcess('comfort_controller') as node, RosHarness('ctl_probe') as ros:
-        ros.wait_until(lambda: 'comfort_controller' in ros.node.get_node_names(), 10.0)
-        res = ros.set_parameters('/comfort_controller', {'k_d': -5.0})
+        assert ros.wait_until(lambda: 'comfort_controller' in ros.node.get_node_names(), STARTUP_TIMEOUT_S)
+        res = ros.set_parameters('/comfort_controller', {'k_d': -5.0}, timeout=DISCOVERY_TIMEOUT_S)
         assert not res[0].successful and 'k_d' in res[0].reason   # refused by its range
         res = ros.set_parameters('/comfort_controller', {'k_d': 150.0, 'rate_limit': 500.0})
         assert all(r.successful for r in res)

@@ -7,8 +7,8 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64
 from std_srvs.srv import Trigger
 
-from nodetools import DISCOVERY_TIMEOUT_S, RosHarness, SimulatorProcess, lockstep_controller, stamp_ns, \
-    wait_for_match
+from nodetools import (DISCOVERY_TIMEOUT_S, STARTUP_TIMEOUT_S, RosHarness, SimulatorProcess, lockstep_controller,
+                       stamp_ns, wait_for_match)
 
 PERIOD_NS = 10_000_000
 #: What a lockstep controller subscribes with: the node keeps the latest state
@@ -75,7 +75,7 @@ def test_step_service_advances_one_period_and_the_command_timeout_falls_back_to_
             # knows the first too (its volatile reader gets every tick from the first step on).
             tq = ros.subscribe('/engine/torque_applied', Float64, keep=lambda m: m.data)
             acc = ros.subscribe('/vehicle/acceleration', AccelStamped, LATEST_STATE, keep=stamp_ns)
-            sim.wait_ready(ros, timeout=60)
+            sim.wait_ready(ros, timeout=STARTUP_TIMEOUT_S)
             assert acc.wait_for(1, timeout=DISCOVERY_TIMEOUT_S) and acc.snapshot() == [0]
             for k in range(1, 9):
                 res = ros.call(Trigger, f'{sim.node_name}/step')
@@ -99,7 +99,7 @@ def test_a_use_sim_time_node_that_joins_between_two_ticks_still_learns_the_time(
     try:
         with RosHarness('stepper') as ros:
             acc = ros.subscribe('/vehicle/acceleration', AccelStamped, LATEST_STATE, keep=stamp_ns)
-            sim.wait_ready(ros, timeout=60)
+            sim.wait_ready(ros, timeout=STARTUP_TIMEOUT_S)
             # matched (the state at t = 0 came) before the steps: each of their states then comes too
             assert acc.wait_for(1, timeout=DISCOVERY_TIMEOUT_S) and acc.snapshot() == [0]
             for _ in range(3):

@@ -4,7 +4,8 @@ from mcap.reader import make_reader
 from mcap_ros2.reader import read_ros2_messages
 from sensor_msgs.msg import JointState
 
-from nodetools import DISCOVERY_TIMEOUT_S, RosHarness, SimulatorProcess, lockstep_controller, stamp_ns
+from nodetools import (DISCOVERY_TIMEOUT_S, STARTUP_TIMEOUT_S, RosHarness, SimulatorProcess, lockstep_controller,
+                       stamp_ns)
 from truck_drivetrain.sensors import edge_count_speed
 
 PLANT = {'model': 'series', 'initial_speed': 1.0, 'backlash': 0.01, 'engine_lag': 0.1, 'engine_delay': 0.02,
@@ -80,21 +81,21 @@ def test_lockstep_with_the_plant_and_noisy_sensors_is_bit_identical_and_recorded
 def test_bad_plant_parameters_are_refused_at_start_and_at_run_time():
     sim = SimulatorProcess(params={'model': 'series', 'engine_delay': 0.0105}).start()
     try:
-        assert sim.wait_exit(timeout=60) == 2
+        assert sim.wait_exit(timeout=STARTUP_TIMEOUT_S) == 2
     finally:
         sim.stop()
     assert 'engine_delay = 0.0105 s is not a whole number of 1 ms steps; the nearest allowed values are ' \
            '0.01 s and 0.011 s' in sim.output, sim.output
     sim = SimulatorProcess(params={'model': 'paper', 'backlash': 0.01}).start()
     try:
-        assert sim.wait_exit(timeout=60) == 2
+        assert sim.wait_exit(timeout=STARTUP_TIMEOUT_S) == 2
     finally:
         sim.stop()
     assert "backlash = 0.01: the 'paper' model has no HIL plant" in sim.output, sim.output
     sim = SimulatorProcess(params={'model': 'series', 'clock_mode': 'fast', 'initial_speed': 1.0}).start()
     try:
         with RosHarness('plant_params') as ros:
-            sim.wait_ready(ros)
+            sim.wait_ready(ros, timeout=STARTUP_TIMEOUT_S)
             res = ros.set_parameters(sim.node_name, {'backlash': -0.01})
             assert not res[0].successful and "'backlash' = -0.01; must be >= 0 (rad)" in res[0].reason
             res = ros.set_parameters(sim.node_name, {'engine_speed_rpm': [1000.0, 900.0],
@@ -121,7 +122,7 @@ def test_realtime_publishes_and_records_the_plant_topics_from_the_loop_rows(tmp_
     try:
         with RosHarness('plant_rt_listener') as ros:
             speeds = ros.subscribe('/sensors/speeds', JointState, 10, keep=stamp_ns)
-            assert sim.wait_exit(timeout=120) == 0, sim.output
+            assert sim.wait_exit(timeout=STARTUP_TIMEOUT_S + 60) == 0, sim.output
             live = speeds.snapshot()
     finally:
         sim.stop()

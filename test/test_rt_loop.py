@@ -16,7 +16,7 @@ from geometry_msgs.msg import AccelStamped
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64
 
-from nodetools import RosHarness, SimulatorProcess, lockstep_controller, stamp_ns
+from nodetools import STARTUP_TIMEOUT_S, RosHarness, SimulatorProcess, lockstep_controller, stamp_ns
 from truck_drivetrain.nodes import rclpy_adapter
 from truck_drivetrain.nodes.rt_loop import COMMAND, STATE, Ring
 from truck_drivetrain.realtime import LatenessHistogram
@@ -107,7 +107,7 @@ def test_each_arrangement_takes_commands_publishes_and_records_them(tmp_path, na
             acc = ros.subscribe('/vehicle/acceleration', AccelStamped, keep=stamp_ns)
             diag = ros.subscribe('/diagnostics', DiagnosticArray, keep=_diag)
             pub = ros.publisher('/engine/torque', Float64, 100)
-            sim.wait_ready(ros, timeout=60)
+            sim.wait_ready(ros, timeout=STARTUP_TIMEOUT_S)
             ros.wait_for_subscribers(pub, timeout=30)
             assert acc.wait_for(100, timeout=20), sim.output
             for v in (300.0, 400.0, 500.0):
@@ -162,7 +162,7 @@ def test_the_loop_process_ends_with_the_node_even_on_sigkill(tmp_path):
     try:
         with RosHarness('kill_probe') as ros:
             acc = ros.subscribe('/vehicle/acceleration', AccelStamped)
-            sim.wait_ready(ros, timeout=60)
+            sim.wait_ready(ros, timeout=STARTUP_TIMEOUT_S)
             assert acc.wait_for(10, timeout=20)
         children = psutil.Process(sim.pid).children(recursive=True)
         assert children, 'the loop runs in a process of its own'
@@ -180,7 +180,7 @@ def test_a_stall_is_reported_with_what_it_coincided_with(tmp_path):
     try:
         with RosHarness('stall_probe') as ros:
             diag = ros.subscribe('/diagnostics', DiagnosticArray, keep=_diag)
-            sim.wait_ready(ros, timeout=60)
+            sim.wait_ready(ros, timeout=STARTUP_TIMEOUT_S)
             for k in range(20):
                 assert ros.set_parameters(sim.node_name, {'c_s': 14000.0 + 100 * k})[0].successful
                 time.sleep(0.05)
