@@ -15,6 +15,7 @@ import importlib
 import os
 import sys
 
+from . import errors
 from .errors import InputError, TruckDrivetrainError
 
 __all__ = ['main', 'InputError', 'TruckDrivetrainError', 'COMMANDS', 'BAD_INPUT']
@@ -36,7 +37,7 @@ COMMANDS = {
 
 #: What the CLI reports as bad input (exit 2, one line): the package's own errors, and the
 #: operating system's answer to a path the user gave that cannot be read or written.
-BAD_INPUT = (TruckDrivetrainError, FileNotFoundError, IsADirectoryError, PermissionError)
+BAD_INPUT = errors.BAD_INPUT
 
 
 def _reason(exc: BaseException) -> str:

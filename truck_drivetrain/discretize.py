@@ -1,8 +1,9 @@
 """The one zero-order-hold discretisation of the package (batched).
 
-Every exact step, everywhere (the integrators, sensitivity, sweeps, the
-comfort controller's loop analysis, the sampled FRF), comes from
-:func:`zoh`: the input u held constant over a step h,
+Every exact step (the integrators, the hybrid engine's mode combinations,
+sensitivity, the sweep's dense path, the comfort controller's loop
+analysis, the sampled FRF) comes from :func:`zoh`: the input u held
+constant over a step h,
 
     x_{k+1} = Ad x_k + Bd u_k,   Ad = e^{Ah},   Bd = ∫_0^h e^{As} ds B,
 
@@ -11,6 +12,13 @@ computed as Van Loan's block exponential expm([[A, B], [0, 0]]·h) =
 (scipy.signal.cont2discrete's 'zoh' method). A leading batch axis
 (A (..., n, n), B (..., n, m)) is discretised set by set; complex matrices
 (a complex-step derivative) pass through.
+
+One exception, on purpose: the sweep's modal fast path
+(:func:`truck_drivetrain.sweep.modal_batch`) forms the same hold from the
+eigen-decomposition of A (e^{λh} and (e^{λh} − 1)/λ per mode, with expm1),
+which is what makes thousands of lanes cheap; it is checked against
+:func:`zoh`'s dense map and falls back to it when the modal basis is
+ill-conditioned.
 """
 from __future__ import annotations
 

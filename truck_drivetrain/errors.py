@@ -12,7 +12,7 @@ Nothing here imports anything: setup-time and node code can use it cheaply.
 """
 from __future__ import annotations
 
-__all__ = ['TruckDrivetrainError', 'InputError']
+__all__ = ['TruckDrivetrainError', 'InputError', 'BAD_INPUT']
 
 
 class TruckDrivetrainError(Exception):
@@ -26,3 +26,8 @@ class TruckDrivetrainError(Exception):
 
 class InputError(TruckDrivetrainError, ValueError):
     """A command-line option or argument that cannot be used; the message says why."""
+
+
+#: What every entry point (the CLI's commands, every node's start) takes as bad input: the
+#: package's own errors and a file that cannot be opened, read or written. One line, exit 2.
+BAD_INPUT = (TruckDrivetrainError, OSError)

@@ -43,6 +43,14 @@ def _window(text: str):
                                          "numbers, e.g. tukey,0.25") from None
 
 
+def _model_choice(text: str) -> str:
+    # auto, none, or any variant the package can find (built in, registered, by import path)
+    if text in ('auto', 'none'):
+        return text
+    from .common import _variant   # the model only when a variant is named: parsers stay light
+    return _variant(text)
+
+
 def _int(text: str) -> int:
     try:
         v = int(text)
@@ -79,9 +87,10 @@ def register(sub):
     p.add_argument('--resample', choices=RESAMPLE_METHODS, default='auto',
                    help='how off-grid samples are put on the grid: linear, hold (zero-order), or '
                         'auto (hold for engine/torque and engine/throttle commands, else linear)')
-    p.add_argument('--model', choices=('auto', 'none', 'paper', 'series'), default='auto',
+    p.add_argument('--model', type=_model_choice, default='auto', metavar='auto|none|paper|series|MODULE:NAME',
                    help="model whose FRF and modes are overlaid on H1: auto (the bag's own variant, "
-                        'for engine torque -> vehicle acceleration), none, paper or series')
+                        "for engine torque -> vehicle acceleration), none, paper, series, or a variant of "
+                        "your own as 'package.module:NAME'")
     p.add_argument('--config', metavar='YAML', default=None,
                    help='truck parameters for the model (ROS 2 params format; default Table 1)')
     p.add_argument('--frf', choices=('auto', 'held', 'continuous'), default='auto',

@@ -160,14 +160,20 @@ def ros_arguments(p: HilProcess) -> list[str]:
     return out
 
 
+def _model_choice(text: str) -> str:
+    from .common import _variant   # the model only when parsed: parsers stay light
+    return _variant(text)
+
+
 def register(sub):
     """Add the ``hil`` subcommand to ``sub`` (the CLI's subparsers)."""
     import argparse
     p = sub.add_parser('hil', help='start the HIL set: simulator, torque_profile, comfort_controller, '
                        'comfort_monitor (what launch/hil.launch.py starts)',
                        description=__doc__.split('\n\n')[0])
-    p.add_argument('--model', choices=('series', 'paper'), default='series',
-                   help="simulator model variant (default series, the one that rolls)")
+    p.add_argument('--model', type=_model_choice, default='series', metavar='series|paper|MODULE:NAME',
+                   help="simulator model variant (default series, the one that rolls), or a variant of your "
+                        "own as 'package.module:NAME'")
     p.add_argument('--record', metavar='RUN.mcap', default='',
                    help='record the run to this MCAP file (must not exist); default: no recording')
     p.add_argument('--controller', action=argparse.BooleanOptionalAction, default=True,

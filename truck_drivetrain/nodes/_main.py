@@ -29,12 +29,15 @@ import rclpy.exceptions
 from rclpy.executors import ExternalShutdownException, ShutdownException, SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
 
-from ..errors import TruckDrivetrainError
+from rclpy.qos_overriding_options import InvalidQosOverridesError
+
+from ..errors import BAD_INPUT
 
 __all__ = ['run_node', 'BAD_NODE_INPUT']
 
 #: What a node reports as bad input (one line, exit 2) when it cannot be built.
-BAD_NODE_INPUT = (TruckDrivetrainError, rclpy.exceptions.ParameterException, OSError)
+#: errors.BAD_INPUT, plus rclpy's refusals of a parameter override and of a QoS override
+BAD_NODE_INPUT = BAD_INPUT + (rclpy.exceptions.ParameterException, InvalidQosOverridesError)
 
 
 def _help_requested(argv) -> bool:

@@ -67,6 +67,7 @@ from multiprocessing.connection import Connection
 import numpy as np
 
 from ..command_input import THROTTLE, TORQUE, CommandCounters, CommandGate
+from ..errors import TruckDrivetrainError
 from ..ratelimit import RateLimitedLog
 from ..realtime import (DEFAULT_SPIN_NS, DeadlineSchedule, LatenessHistogram, normal_priority,
                         lock_memory, set_timer_slack, try_realtime_priority)
@@ -74,6 +75,10 @@ from . import rclpy_adapter
 
 __all__ = ['Ring', 'RtLoop', 'RtLoopHost', 'loop_arrangement', 'STATE', 'COMMAND', 'PARAMS', 'GC',
            'ARRANGEMENT_ENV', 'CPUS_ENV']
+
+
+class LoopSettingError(TruckDrivetrainError, ValueError):
+    """A setting of the realtime loop (its environment variables) that cannot be used; says why."""
 
 ARRANGEMENT_ENV = 'TRUCK_DRIVETRAIN_RT_LOOP'
 CPUS_ENV = 'TRUCK_DRIVETRAIN_RT_CPUS'
@@ -94,7 +99,7 @@ def loop_arrangement() -> str:
     """'process' or 'thread' (TRUCK_DRIVETRAIN_RT_LOOP; process where the platform allows it)."""
     text = os.environ.get(ARRANGEMENT_ENV, '').strip().lower() or 'process'
     if text not in ('process', 'thread'):
-        raise ValueError(f"{ARRANGEMENT_ENV} = '{text}'; expected 'process' or 'thread'")
+        raise LoopSettingError(f"{ARRANGEMENT_ENV} = '{text}'; expected 'process' or 'thread'")
     if text == 'process' and not process_possible():
         return 'thread'
     return text
@@ -129,7 +134,7 @@ def _cpus_setting() -> set[int] | None:
     try:
         cpus = {int(c) for c in text.replace(',', ' ').split()}
     except ValueError:
-        raise ValueError(f"{CPUS_ENV} = '{text}'; expected CPU numbers such as '1' or '0,1'") from None
+        raise LoopSettingError(f"{CPUS_ENV} = '{text}'; expected CPU numbers such as '1' or '0,1'") from None
     return cpus
 
 
@@ -259,9 +264,11 @@ class _Intake:
 
 
 def _publisher_count(sub) -> int:
+    import rclpy.exceptions
+    from rclpy.impl.implementation_singleton import rclpy_implementation as impl
     try:
         return sub.get_publisher_count()
-    except Exception:  # noqa: BLE001 - destroyed, or a middleware error: unknown
+    except (rclpy.exceptions.InvalidHandle, impl.RCLError):   # destroyed, or a middleware error: unknown
         return -1
 
 

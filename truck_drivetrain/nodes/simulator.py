@@ -1423,7 +1423,6 @@ def main(argv=None) -> int:
     # Our own signal handlers, not rclpy's (which would shut the context down under the
     # loop thread): they stop the loop; closing then ends the recording, then ROS shuts down.
     return run_node(SimulatorNode, argv, NODE_NAME, help_text=_help_text,
-                    bad_input=(ParameterError, UnstableStepError, OSError),
                     work=_start_and_wait, spin_in_thread=True, thread_start=_executor_priority,
                     on_signal=_on_signal, close=_close)
 

@@ -37,8 +37,7 @@ from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackRet
 
 from ._main import run_node
 
-from ..integrators import UnstableStepError
-from ..params import ParameterError
+from ._main import BAD_NODE_INPUT
 from ..realtime import normal_priority, try_realtime_priority
 from .simulator import NODE_NAME, SimulatorNode, _help_text
 
@@ -71,7 +70,7 @@ class ManagedSimulatorNode(SimulatorNode, LifecycleNode):
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
         try:
             self._build()
-        except (ParameterError, UnstableStepError, OSError, ValueError) as exc:
+        except BAD_NODE_INPUT + (ValueError,) as exc:
             self.get_logger().error(f'configure failed: {exc}')
             self._discard()
             return TransitionCallbackReturn.FAILURE
@@ -151,7 +150,6 @@ def main(argv=None) -> int:
     return run_node(ManagedSimulatorNode, argv, NODE_NAME,
                     help_text=lambda: __doc__.strip() + '\n\n' + _help_text().replace(
                         'usage: simulator', 'usage: simulator_managed'),
-                    bad_input=(ParameterError, UnstableStepError, OSError),
                     work=_wait_for_exit, spin_in_thread=True, on_signal=_on_signal,
                     close=lambda node: node._discard())   # the recording is closed in any state
 
