@@ -226,3 +226,21 @@ def test_linear_runners_refuse_a_clutch_in_one_line():
     with pytest.raises(td.TruckDrivetrainError) as exc:
         td.Integrator(td.DrivetrainModel(td.Params(), cc.COUPLED_CLUTCHES), 'exact', 1e-3)
     assert 'clutch' in str(exc.value)
+
+
+def test_modes_are_those_with_every_clutch_locked_and_say_so():
+    # a flywheel and a wheel on a spring, a clutch between the flywheel and a third inertia: locked,
+    # the clutch adds that inertia to the flywheel (a two-mass oscillator with J1 + J3)
+    def build(v):
+        return Layout([1.0, 2.0, 0.5], [td.spring('shaft', {'a': -1.0, 'b': 1.0}, 100.0),
+                                         td.friction_clutch('c', {'a': -1.0, 'c': 1.0}, capacity=5.0)],
+                      Resistance(0.0, 0.0, 0.0, 1.0, 1.0, 1.0), [1.0, 1.0, 1.0], 1.0)
+    var = Variant('locked', ('a', 'b', 'c'), build, rolls=True, engine='a', wheel='b')
+    m = td.DrivetrainModel(td.Params(), var)
+    osc = [md for md in m.modes() if md.kind == 'oscillatory']
+    J1, J2 = 1.0 + 0.5, 2.0
+    assert len(osc) == 1
+    assert osc[0].frequency_hz == pytest.approx(np.sqrt(100.0 * (1 / J1 + 1 / J2)) / (2 * np.pi), rel=1e-9)
+    assert osc[0].shape[0] == pytest.approx(osc[0].shape[2], abs=1e-12)   # the locked pair turns as one
+    from truck_drivetrain.commands.modes import contact_state
+    assert "every friction clutch locked ('c')" in contact_state(m)

@@ -8,12 +8,16 @@ from .common import add_model_options, params_from_args
 
 
 def contact_state(model: DrivetrainModel) -> str:
-    """What state the modes of ``model`` are of, with backlash ('' without)."""
-    if model.dead_zone is None:
-        return ''
-    el = model.dead_zone[0]
-    return (f"contact state: play closed (backlash {el.play:g} rad at '{el.name}'; inside the play "
-            'the half shafts carry no torque and these modes do not apply)')
+    """What state the modes of ``model`` are of, with backlash or friction clutches ('' without)."""
+    said = []
+    for el, _ in model.dead_zones:
+        said.append(f"contact state: play closed (backlash {el.play:g} rad at '{el.name}'; inside the play "
+                    'it carries no torque and these modes do not apply)')
+    if model.clutches:
+        names = ', '.join(f"'{el.name}'" for el, _ in model.clutches)
+        said.append(f'clutch state: every friction clutch locked ({names}); while one slips the '
+                    'driveline splits there and these modes do not apply')
+    return '; '.join(said)
 
 
 def register(sub):

@@ -273,6 +273,7 @@ def modes_of(A: np.ndarray, n: int, rigid_mode: np.ndarray | None = None) -> lis
     """
     lam, vec = np.linalg.eig(A)
     scale = np.max(np.abs(lam)) if lam.size else 1.0
+    scale = scale if scale > 0 else 1.0   # every pole zero (free inertias, no springs): all rigid-body
     modes = []
     for k, l in enumerate(lam):
         wn = abs(l)
@@ -507,8 +508,36 @@ class DrivetrainModel:
         return np.linalg.eigvals(self.A)
 
     def modes(self) -> list[Mode]:
-        """Natural frequencies, damping ratios and shapes of A, lowest frequency first (:func:`modes_of`)."""
-        return modes_of(self.A, self.n, self.rigid_mode)
+        """Natural frequencies, damping ratios and shapes of A, lowest frequency first (:func:`modes_of`).
+
+        With friction clutches, the modes with every clutch locked (stuck):
+        the coordinates reduced to those the locks leave free (q = T·r, T the
+        null space of the clutches' slip rows), the shapes mapped back to
+        every joint. A slipping clutch passes a torque that does not depend
+        on the twist, so the slipping driveline's modes are those of its two
+        sides apart.
+        """
+        if not self.clutches:
+            return modes_of(self.A, self.n, self.rigid_mode)
+        import scipy.linalg
+        G = np.array([a for _, a in self.clutches])
+        T = scipy.linalg.null_space(G)
+        M, K, C = (np.real(x) for x in (self.M, self.K, self.C))
+        Mr, Kr, Cr = T.T @ M @ T, T.T @ K @ T, T.T @ C @ T
+        r = T.shape[1]
+        A = np.zeros((2 * r, 2 * r))
+        A[:r, r:] = np.eye(r)
+        A[r:, :r] = -np.linalg.solve(Mr, Kr)
+        A[r:, r:] = -np.linalg.solve(Mr, Cr)
+        out = []
+        for md in modes_of(A, r):
+            q = T @ np.asarray(md.shape)
+            if md.kind == 'rigid-body' and self.rigid_mode is not None:
+                q = self.rigid_mode
+            big = q[np.argmax(np.abs(q))]
+            q = q / big if big != 0 else q
+            out.append(Mode(md.frequency_hz, md.damping_ratio, tuple(float(v) for v in q), md.kind))
+        return out
 
     def frf(self, frequencies_hz) -> np.ndarray:
         """Analytic frequency response from M_e to a, (m/s²)/(N·m), complex.
