@@ -24,6 +24,7 @@ from truck_drivetrain.recording import BagReader, Recorder
 PERIOD_NS = 10_000_000
 T0_NS = 10_000_000_000       # the first /clock: playback starts there
 DISCOVERY_S = 20.0
+STARTUP_S = 60.0             # a process importing rclpy, numpy and mcap on a loaded 2-core machine
 
 
 def command_bag(path, n=200, period_ns=PERIOD_NS, first=150.0):
@@ -37,6 +38,14 @@ def command_bag(path, n=200, period_ns=PERIOD_NS, first=150.0):
 def player(bag, **params):
     return NodeProcess('bag_player', params={'bag_path': str(bag), 'subscriber_timeout': DISCOVERY_S,
                                              **params})
+
+
+def started(pl: NodeProcess) -> NodeProcess:
+    """The player once it has built its node (its publishers and /clock subscription): its
+    'replaying' line. Discovery is waited for after that, 20 s."""
+    RosHarness.wait_until(lambda: 'replaying ' in pl.output or not pl.alive(), STARTUP_S, 0.05)
+    assert 'replaying ' in pl.output, pl.output[-3000:]
+    return pl
 
 
 def subscribe_commands(ros) -> Collector:
@@ -99,6 +108,7 @@ def test_replays_every_command_in_order_at_the_recorded_pace_times_rate(tmp_path
         got = subscribe_commands(ros)
         clock = ClockDriver(ros)
         with player(bag, rate=rate, use_sim_time=True) as pl:
+            started(pl)
             ros.wait_for_subscribers(clock.pub, timeout=DISCOVERY_S)
             clock.set(T0_NS)
             assert clock.wait_for(got, 1), f'nothing at the first /clock; {pl.output[-2000:]}'
@@ -116,14 +126,14 @@ def test_on_the_wall_clock_it_plays_everything_in_order_and_nothing_ahead_of_its
     with RosHarness('probe_wall') as ros:
         got = subscribe_commands(ros)
         with player(bag, rate=2.0) as pl:
-            started = time.time_ns()   # the player's start of playback comes after this
-            assert pl.wait_exit(60) == 0, pl.output
+            t_start = time.time_ns()   # the player's start of playback comes after this
+            assert pl.wait_exit(STARTUP_S + DISCOVERY_S + 10) == 0, pl.output
         assert got.wait_for(200, timeout=DISCOVERY_S), f'{len(got)} of 200; {pl.output[-2000:]}'
     values, src = zip(*got.snapshot())
     assert list(values) == [150.0 + k for k in range(200)]
-    # command k is due 5 ms x k after a start later than `started`: a loaded machine can only delay it
+    # command k is due 5 ms x k after a start later than t_start: a loaded machine can only delay it
     src = np.array(src, dtype=np.int64)
-    assert np.all(src - started >= np.arange(200) * PERIOD_NS // 2)
+    assert np.all(src - t_start >= np.arange(200) * PERIOD_NS // 2)
     assert np.all(np.diff(src) >= 0)
 
 
@@ -137,6 +147,7 @@ def test_loop_starts_over_with_the_recorded_interval(tmp_path):
         got = subscribe_commands(ros)
         clock = ClockDriver(ros)
         with player(bag, loop=True, use_sim_time=True) as pl:
+            started(pl)
             ros.wait_for_subscribers(clock.pub, timeout=DISCOVERY_S)
             clock.set(T0_NS)
             assert clock.wait_for(got, 1), f'nothing at the first /clock; {pl.output[-2000:]}'
@@ -156,6 +167,7 @@ def test_with_use_sim_time_it_follows_clock_and_waits_while_clock_stands_still(t
         got = subscribe_commands(ros)
         clock = ClockDriver(ros)
         with player(bag, use_sim_time=True) as pl:
+            started(pl)
             ros.wait_for_subscribers(clock.pub, timeout=DISCOVERY_S)
             # Before any /clock nothing is played. (Waits for what must not happen: a correct
             # player cannot fail them, however loaded the machine; a wrong one has the time to.)
@@ -176,11 +188,11 @@ def test_with_use_sim_time_it_follows_clock_and_waits_while_clock_stands_still(t
 
 def test_a_missing_bag_or_topic_is_one_line_and_exit_code_2(tmp_path):
     with player(tmp_path / 'nope.mcap') as pl:
-        assert pl.wait_exit(20) == 2
+        assert pl.wait_exit(STARTUP_S) == 2
     assert 'not found' in pl.output and 'Traceback' not in pl.output
     bag = command_bag(tmp_path / 'cmds.mcap', n=5)
     with player(bag, topics=['/vehicle/acceleration']) as pl:
-        assert pl.wait_exit(20) == 2
+        assert pl.wait_exit(STARTUP_S) == 2
     out = pl.output
     assert 'Traceback' not in out
     assert '/vehicle/acceleration' in out and '/engine/torque (std_msgs/msg/Float64, 5)' in out
@@ -208,14 +220,16 @@ def test_bag_player_into_a_running_simulator_reproduces_a_recorded_runs_accelera
     with RosHarness('probe_replay') as ros:
         pub = ros.publisher('/engine/torque', Float64, 1000)
         with SimulatorProcess(params={**sim_params, 'record_path': str(first)}) as sim:
-            sim.wait_ready(ros)
+            sim.wait_ready(ros, timeout=STARTUP_S)
             ros.wait_for_subscribers(pub, timeout=DISCOVERY_S)
             _drive_lockstep(ros, sim, pub, values)
             assert sim.wait_exit(30) == 0, sim.output[-2000:]
-    with SimulatorProcess(params={**sim_params, 'record_path': str(second)}) as sim, \
-            player(first, rate=4.0) as pl:
-        assert pl.wait_exit(60) == 0, pl.output[-2000:]
-        assert sim.wait_exit(30) == 0, sim.output[-2000:]
+        # the simulator first: the player starts on its command subscription (20 s for discovery)
+        with SimulatorProcess(params={**sim_params, 'record_path': str(second)}) as sim:
+            sim.wait_ready(ros, timeout=STARTUP_S)
+            with player(first, rate=4.0) as pl:
+                assert pl.wait_exit(STARTUP_S + 60) == 0, pl.output[-2000:]
+            assert sim.wait_exit(30) == 0, sim.output[-2000:]
     with BagReader(first) as a, BagReader(second) as b:
         acc_a, acc_b = a.read_signal('/vehicle/acceleration'), b.read_signal('/vehicle/acceleration')
         tq_a, tq_b = a.read_signal('/engine/torque_applied'), b.read_signal('/engine/torque_applied')

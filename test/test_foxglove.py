@@ -25,6 +25,14 @@ from truck_drivetrain.msgdefs import full_definition  # noqa: E402
 from truck_drivetrain.recording import BagReader, Recorder  # noqa: E402
 
 DISCOVERY_S = 20.0
+STARTUP_S = 60.0   # a node's process starting on a loaded 2-core machine
+
+
+def started(node: NodeProcess, line: str) -> NodeProcess:
+    """The node once its log has ``line`` (it is built, its Foxglove server listening)."""
+    RosHarness.wait_until(lambda: line in node.output or not node.alive(), STARTUP_S, 0.05)
+    assert line in node.output, node.output[-3000:]
+    return node
 
 
 def _decode_accel(payload: bytes) -> tuple[int, float]:
@@ -40,7 +48,7 @@ def test_simulator_serves_the_published_acceleration_live(tmp_path):
         dds = ros.subscribe('/vehicle/acceleration', AccelStamped, keep=lambda m: (stamp_ns(m), m.accel.linear.x),
                             qos=QoSProfile(depth=1000))
         torque = ros.publisher('/engine/torque', Float64)
-        sim.wait_ready(ros)
+        sim.wait_ready(ros, timeout=STARTUP_S)
         with FoxgloveClient(f'ws://127.0.0.1:{port}', ['/vehicle/acceleration', '/engine/torque_applied']) as fox:
             ros.wait_for_subscribers(torque, timeout=DISCOVERY_S)
             torque.publish(Float64(data=600.0))   # a tip-in: the acceleration moves
@@ -88,7 +96,7 @@ def test_bag_player_serves_a_recording_being_replayed(tmp_path):
     # a short recording to replay
     path = tmp_path / 'replay.mcap'
     sim = SimulatorProcess(params={'clock_mode': 'fast', 'duration': 1.0, 'record_path': str(path)}).start()
-    assert sim.wait_exit(60) == 0, sim.output
+    assert sim.wait_exit(STARTUP_S + 60) == 0, sim.output
     with BagReader(path) as bag:
         a = bag.read_signal('/vehicle/acceleration')
     recorded = list(zip(a.t_ns.tolist(), a.values.tolist()))
@@ -97,6 +105,7 @@ def test_bag_player_serves_a_recording_being_replayed(tmp_path):
     params = {'bag_path': str(path), 'topics': ['/vehicle/acceleration'], 'rate': 5.0,
               'foxglove_port': port, 'wait_for_subscribers': True, 'subscriber_timeout': 30.0}
     with NodeProcess('bag_player', params=params) as player:
+        started(player, 'Foxglove WebSocket server at')
         with FoxgloveClient(f'ws://127.0.0.1:{port}', ['/vehicle/acceleration']) as fox:
             with RosHarness('fox_replay') as ros:
                 # the DDS subscriber starts the playback (wait_for_subscribers); the Foxglove
@@ -124,6 +133,7 @@ def test_bag_player_loop_serves_the_recorded_intervals_across_the_restarts(tmp_p
               'subscriber_timeout': DISCOVERY_S}
     n = 45
     with NodeProcess('bag_player', params=params) as player:
+        started(player, 'Foxglove WebSocket server at')
         with FoxgloveClient(f'ws://127.0.0.1:{port}', ['/engine/torque']) as fox:
             with RosHarness('fox_loop') as ros:
                 ros.subscribe('/engine/torque', Float64, qos=QoSProfile(depth=1000))   # starts it

@@ -22,6 +22,7 @@ from truck_drivetrain.recording import BagReader
 NODE = '/truck_drivetrain_sim'
 PERIOD_NS = 10_000_000
 DISCOVERY_S = 20.0
+STARTUP_S = 60.0   # the node's process starting and its services discovered, on a loaded machine
 WAIT_S = 20.0
 
 
@@ -85,7 +86,7 @@ def test_full_lifecycle_transition_run(tmp_path):
         acc = ros.subscribe('/vehicle/acceleration', AccelStamped, keep=stamp_ns, qos=1000)
         diag = ros.subscribe('/diagnostics', DiagnosticArray, keep=_sim_values)
         client = ros.node.create_client(GetState, f'{NODE}/get_state')
-        assert client.wait_for_service(timeout_sec=DISCOVERY_S), sim.output
+        assert client.wait_for_service(timeout_sec=STARTUP_S), sim.output
         ros.node.destroy_client(client)
         assert _state(ros) == State.PRIMARY_STATE_UNCONFIGURED
         assert not path.exists()          # nothing is built before configure
@@ -155,7 +156,7 @@ def test_configure_with_bad_parameters_fails_and_stays_unconfigured(tmp_path):
     with NodeProcess('simulator_managed', params={'record_path': str(existing)}) as sim, \
             RosHarness('lifecycle_manager_bad') as ros:
         client = ros.node.create_client(GetState, f'{NODE}/get_state')
-        assert client.wait_for_service(timeout_sec=DISCOVERY_S), sim.output
+        assert client.wait_for_service(timeout_sec=STARTUP_S), sim.output
         ros.node.destroy_client(client)
         assert not _change(ros, Transition.TRANSITION_CONFIGURE)
         assert _state(ros) == State.PRIMARY_STATE_UNCONFIGURED
@@ -170,7 +171,7 @@ def test_configure_again_after_cleanup_records_a_new_file(tmp_path):
     params = {'clock_mode': 'fast', 'record_path': str(runs) + '/', 'duration': 0.5}
     with NodeProcess('simulator_managed', params=params) as sim, RosHarness('lifecycle_again') as ros:
         client = ros.node.create_client(GetState, f'{NODE}/get_state')
-        assert client.wait_for_service(timeout_sec=DISCOVERY_S), sim.output
+        assert client.wait_for_service(timeout_sec=STARTUP_S), sim.output
         ros.node.destroy_client(client)
         named_at = None
         for n in (1, 2):

@@ -32,6 +32,7 @@ from truck_drivetrain.recording import BagReader
 RATE = 100.0
 PERIOD_NS = 10_000_000
 DISCOVERY_S = 20.0
+STARTUP_S = 60.0   # the node's process starting (imports, compiled loops) on a loaded machine
 WAIT_S = 20.0   # for anything the node is to do: generous, a loaded machine may be slow
 
 
@@ -59,7 +60,7 @@ class Sim:
         self.diag = self.ros.subscribe('/diagnostics', DiagnosticArray, keep=diag_values)
         self.torque = self.ros.publisher('/engine/torque', Float64, 1000)
         self.throttle = self.ros.publisher('/engine/throttle', Float64, 1000)
-        self.proc.wait_ready(self.ros, timeout=DISCOVERY_S)
+        self.proc.wait_ready(self.ros, timeout=STARTUP_S)
         self.ros.wait_for_subscribers(self.torque, timeout=DISCOVERY_S)
         self.ros.wait_for_subscribers(self.throttle, timeout=DISCOVERY_S)
         assert self.acc.wait_for(5, timeout=DISCOVERY_S), self.proc.output
