@@ -10,8 +10,8 @@ no figure), their error against 1/rate (p50, p99, max), the periods its
 timer skipped (an interval of 1.5 periods or more) and the messages it sent
 against seconds·rate + 1. Baseline in the same run, in alternation: a
 minimal rclpy node that waits for the same subscriber, then publishes
-Float64 from a wall timer at the same rate with the same QoS (the floor of
-any rclpy timer publisher on this machine). Printed: each run, then the
+Float64 from a wall timer at the same rate with the same QoS for the same
+time (the floor of any rclpy timer publisher on this machine). Printed: each run, then the
 ratio of the p99 errors (profile / baseline; 1 means the manoeuvre costs the
 timer nothing). The machine is shared: the load average is printed too.
 """
@@ -34,27 +34,34 @@ from nodetools import PYTHON, Collector, NodeProcess, RosHarness  # noqa: E402
 
 _TIMER_NODE = """
 import sys
+import time
 import rclpy
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64
-rate, count = float(sys.argv[1]), int(sys.argv[2])
+rate, seconds = float(sys.argv[1]), float(sys.argv[2])
 rclpy.init()
 node = Node('timer_baseline')
 pub = node.create_publisher(Float64, 'engine/torque', QoSProfile(
     depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL))
-sent = [0]
+t_first = []
 def tick():
-    pub.publish(Float64(data=float(sent[0])))
-    sent[0] += 1
+    # as torque_profile: a message per timer call until `seconds` (and half a period) have passed
+    now = time.monotonic()
+    if now - t_first[0] > seconds + 0.5 / rate:
+        raise SystemExit
+    pub.publish(Float64(data=now - t_first[0]))
 def start():
-    if pub.get_subscription_count() and not sent[0]:   # as torque_profile: once matched
+    if pub.get_subscription_count() and not t_first:   # as torque_profile: once matched
         starter.cancel()
+        t_first.append(time.monotonic())
         tick()
         node.create_timer(1.0 / rate, tick)
 starter = node.create_timer(0.02, start)
-while sent[0] < count:
-    rclpy.spin_once(node, timeout_sec=0.1)
+try:
+    rclpy.spin(node)
+except SystemExit:
+    pass
 """
 
 
@@ -100,7 +107,7 @@ def main(argv=None) -> int:
         return node.proc
 
     def baseline():
-        return subprocess.Popen([PYTHON, '-c', _TIMER_NODE, str(args.rate), str(count)])
+        return subprocess.Popen([PYTHON, '-c', _TIMER_NODE, str(args.rate), str(args.seconds)])
     runs = {'baseline (bare rclpy timer node)': [], 'torque_profile': []}
     with RosHarness('profile_bench_probe') as ros:
         for k in range(args.rounds):
