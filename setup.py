@@ -42,8 +42,15 @@ setup(
         'ros-jazzy-common-interfaces',
         'ros-jazzy-rmw-fastrtps-cpp',
     ],
-    extras_require={'test': ['pytest>=7', 'colcon-common-extensions', 'psutil',  # psutil: bench/
-                            'websockets', 'fmpy>=0.3.20']},  # websockets: the Foxglove test; fmpy: the FMU's
+    extras_require={'test': [
+        'pytest>=7',
+        'pytest-timeout>=2.1',      # a hung test fails with a traceback (setup.cfg: the limit)
+        'colcon-common-extensions',
+        'psutil',                   # test/conftest.py: processes left behind; bench/
+        'websockets',               # the Foxglove test
+        'fmpy>=0.3.20',             # runs the FMU
+        'rosbags>=0.10',            # an independent rosbag2 reader cross-checks the recording
+    ]},
     zip_safe=True,
     maintainer='truck_drivetrain developers',
     maintainer_email='dev@truck-drivetrain.invalid',

@@ -20,6 +20,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import psutil
 import pytest
 
 from nodetools import PYTHON, NodeProcess, RosHarness
@@ -212,10 +213,33 @@ def test_every_parameter_a_launch_file_or_the_hil_command_sets_is_declared_by_th
 
 
 # ---------------------------------------------------------------------- running the set
+def _kill_with_its_nodes(pid: int) -> None:
+    """SIGKILL to `hil` and every node it started: they run in sessions of their own, so killing
+    `hil` (or its process group) alone would leave them running."""
+    try:
+        family = [psutil.Process(pid), *psutil.Process(pid).children(recursive=True)]
+    except psutil.NoSuchProcess:   # it has just ended (and stopped its nodes)
+        return
+    for p in family:
+        try:
+            p.kill()
+        except psutil.NoSuchProcess:
+            pass
+    psutil.wait_procs(family, timeout=10)
+
+
 def _hil(tmp_path, *args, timeout=180):
-    return subprocess.run([PYTHON, '-m', 'truck_drivetrain', 'hil', *args], capture_output=True,
-                          text=True, cwd=tmp_path, timeout=timeout,
-                          env={**os.environ, 'PYTHONUNBUFFERED': '1'})
+    proc = subprocess.Popen([PYTHON, '-m', 'truck_drivetrain', 'hil', *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, cwd=tmp_path,
+                            env={**os.environ, 'PYTHONUNBUFFERED': '1'})
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        _kill_with_its_nodes(proc.pid)
+        out, err = proc.communicate()
+        raise AssertionError(f'truck-drivetrain hil {" ".join(args)}: still running after {timeout} s '
+                             f'(killed with its nodes)\n{(out + err)[-4000:]}') from None
+    return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
 
 
 def _offline(controller: bool):
@@ -310,15 +334,25 @@ sys.exit(service.run())
 '''
 
 
+def _launch_ros_missing() -> str | None:
+    """Why ``launch``/``launch_ros`` do not import here (None if they do), asked in a child: the
+    test process does not load them."""
+    have = subprocess.run([PYTHON, '-c', 'import launch, launch_ros.actions'], capture_output=True,
+                          text=True, timeout=60)
+    if have.returncode == 0:
+        return None
+    return (have.stderr.strip().splitlines() or ['no error text'])[-1]
+
+
+_NO_LAUNCH_ROS = _launch_ros_missing()
+
+
+@pytest.mark.skipif(_NO_LAUNCH_ROS is not None, reason=(
+    'launch_ros does not import here (it is not on PyPI; a Jazzy install has it): the launch files '
+    'are checked from their syntax, against the running nodes and through `truck-drivetrain hil` '
+    f'only, not run by launch: {_NO_LAUNCH_ROS}'))
 def test_hil_launch_file_runs_for_real_where_launch_ros_imports(tmp_path):
     """What ``ros2 launch truck_drivetrain hil.launch.py ...`` does, from a colcon install space."""
-    have = subprocess.run([PYTHON, '-c', 'import launch, launch_ros.actions'], capture_output=True,
-                          text=True)
-    if have.returncode != 0:
-        pytest.skip('launch_ros does not import here (it is not on PyPI; a Jazzy install has it), so '
-                    'the launch files were checked from their syntax and against the running '
-                    'nodes only: '
-                    + (have.stderr.strip().splitlines() or ['no error text'])[-1])
     from test_colcon import colcon_command
     from truck_drivetrain.recording import read_signal
     venv = Path(PYTHON).parent.parent

@@ -17,6 +17,7 @@ import time
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
+import psutil
 import pytest
 
 from nodetools import PYTHON, RosHarness
@@ -149,6 +150,31 @@ def _message_class(type_name: str):
     return getattr(importlib.import_module(f'{package}.msg'), name)
 
 
+def _stop_set(proc: subprocess.Popen, timeout: float = 60.0) -> int:
+    """SIGINT to `hil` (it stops its nodes); if it hangs, SIGKILL to it and to every node it started.
+
+    Its nodes run in sessions of their own: killing `hil` or its process group alone would leave
+    them running, so they are collected before `hil` dies and waited for.
+    """
+    proc.send_signal(signal.SIGINT)
+    try:
+        return proc.wait(timeout)
+    except subprocess.TimeoutExpired:
+        pass
+    try:
+        family = [psutil.Process(proc.pid), *psutil.Process(proc.pid).children(recursive=True)]
+    except psutil.NoSuchProcess:   # it ended just now
+        family = []
+    for p in family:
+        try:
+            p.kill()
+        except psutil.NoSuchProcess:
+            pass
+    _, alive = psutil.wait_procs(family, timeout=10)
+    assert not alive, f'still running after SIGKILL: {alive}'
+    return proc.wait()
+
+
 @pytest.fixture(scope='module')
 def live(tmp_path_factory):
     """The HIL set running (realtime, until stopped): the latest message on every layout topic."""
@@ -176,12 +202,7 @@ def live(tmp_path_factory):
             latest = {t: c.snapshot()[-1] for t, c in collectors.items() if len(c)}
             joint_names = list(latest['/drivetrain/joint_states'].name) if ok else []
     finally:
-        proc.send_signal(signal.SIGINT)
-        try:
-            rc = proc.wait(60)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            rc = proc.wait()
+        rc = _stop_set(proc)
         log.seek(0)
         output = log.read()
         log.close()
