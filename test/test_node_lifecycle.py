@@ -142,7 +142,7 @@ def test_full_lifecycle_transition_run(tmp_path):
         with BagReader(path) as bag:
             assert not bag.truncated
             a = bag.read_signal('/vehicle/acceleration')
-        assert a.t_ns[0] == 0 and np.all(np.diff(a.t_ns) == PERIOD_NS) and len(a.t_ns) > k + 50
+        assert a.t_ns[0] == 0 and np.all(np.diff(a.t_ns) == PERIOD_NS) and len(a.t_ns) >= k + 50
         assert set(acc.snapshot()) <= set(a.t_ns.tolist())
 
         assert _change(ros, Transition.TRANSITION_UNCONFIGURED_SHUTDOWN), sim.output

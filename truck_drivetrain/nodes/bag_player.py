@@ -22,8 +22,9 @@ acknowledge them, so no message is overwritten unsent. With ``wait_for_subscribe
 played topic has a subscriber (or after ``subscriber_timeout`` s, with a
 warning), so the first commands are not lost to discovery; ``start_delay``
 waits a further fixed time. At the end the node waits until subscribers have
-acknowledged everything (at most 5 s) and exits 0. A bad parameter or bag is
-one logged line and exit code 2.
+acknowledged everything (at most 5 s) and exits 0; SIGINT or SIGTERM ends the
+playback at once (a standing /clock too) and exits 0. A bad parameter or bag
+is one logged line and exit code 2.
 
 With ``foxglove_port`` > 0 the played topics are also served on a Foxglove
 WebSocket server (truck_drivetrain.nodes.foxglove_live, as the simulator's
