@@ -348,3 +348,18 @@ def pytest_timeout_cancel_timer(item):
     timer = getattr(item, '_timeout_backstop', None)
     if timer is not None:
         timer.cancel()
+
+
+def pytest_sessionstart(session):
+    """Compile the package's stepping loops into numba's on-disk cache before any test runs.
+
+    A fresh clone has no cache: the first node a test starts would compile the hybrid engine's
+    kernel itself (half a minute quiet, minutes on a loaded machine) inside its start-up wait.
+    Here it happens once, outside every test's timeout; the nodes then load it from the cache.
+    """
+    import numpy as np
+    from truck_drivetrain import DrivetrainModel, Params
+    from truck_drivetrain.plant import Plant
+    plant = Plant(DrivetrainModel(Params(backlash=0.01), 'series'), 1e-3)
+    plant.reset(plant.equilibrium(150.0), 150.0)
+    plant.run(np.full(10, 150.0), 10)
