@@ -24,7 +24,7 @@ from truck_drivetrain.recording import BagReader, Recorder
 PERIOD_NS = 10_000_000
 T0_NS = 10_000_000_000       # the first /clock: playback starts there
 DISCOVERY_S = 20.0
-STARTUP_S = 60.0             # a process importing rclpy, numpy and mcap on a loaded 2-core machine
+STARTUP_S = 180.0   # a node's process starting on a loaded machine (a changed source recompiles its loops)
 
 
 def command_bag(path, n=200, period_ns=PERIOD_NS, first=150.0):

@@ -25,7 +25,7 @@ from truck_drivetrain.msgdefs import full_definition  # noqa: E402
 from truck_drivetrain.recording import BagReader, Recorder  # noqa: E402
 
 DISCOVERY_S = 20.0
-STARTUP_S = 60.0   # a node's process starting on a loaded 2-core machine
+STARTUP_S = 180.0   # a node's process starting on a loaded machine (a changed source recompiles its loops)
 
 
 def started(node: NodeProcess, line: str) -> NodeProcess:

@@ -22,18 +22,73 @@ from truck_drivetrain.recording import BagReader
 NODE = '/truck_drivetrain_sim'
 PERIOD_NS = 10_000_000
 DISCOVERY_S = 20.0
-STARTUP_S = 60.0   # the node's process starting and its services discovered, on a loaded machine
+STARTUP_S = 180.0   # the node's process starting on a loaded machine (a changed source recompiles its loops)
 WAIT_S = 20.0
 
 
-def _state(ros) -> int:
-    return ros.call(GetState, f'{NODE}/get_state').current_state.id
+#: Where each transition ends (shutdown: the process exits).
+_GOAL = {Transition.TRANSITION_CONFIGURE: State.PRIMARY_STATE_INACTIVE,
+         Transition.TRANSITION_ACTIVATE: State.PRIMARY_STATE_ACTIVE,
+         Transition.TRANSITION_DEACTIVATE: State.PRIMARY_STATE_INACTIVE,
+         Transition.TRANSITION_CLEANUP: State.PRIMARY_STATE_UNCONFIGURED,
+         Transition.TRANSITION_UNCONFIGURED_SHUTDOWN: State.PRIMARY_STATE_FINALIZED,
+         Transition.TRANSITION_INACTIVE_SHUTDOWN: State.PRIMARY_STATE_FINALIZED}
 
 
-def _change(ros, transition_id: int) -> bool:
-    req = ChangeState.Request()
-    req.transition.id = transition_id
-    return ros.call(ChangeState, f'{NODE}/change_state', req, timeout=15).success
+class Lifecycle:
+    """The node's ~/get_state and ~/change_state, one client each for the whole test.
+
+    Fast DDS sends a service's answer only once the server has matched the client's reader
+    for it, waiting 100 ms for that, so on a loaded machine a new client's first answer can
+    be lost (a client per call, as RosHarness.call makes, risks it every time); once a client
+    has had an answer its reader is matched for good. So get_state (harmless to repeat) is
+    asked again until answered, and a change_state left unanswered is settled by the state
+    the node reaches. A transition is never asked for twice: rclpy's lifecycle node answers a
+    transition that is not valid in its state with an exception in its executor, not a reply.
+    """
+
+    def __init__(self, ros, sim):
+        self.ros, self.sim = ros, sim
+        self.get = ros.node.create_client(GetState, f'{NODE}/get_state')
+        self.set = ros.node.create_client(ChangeState, f'{NODE}/change_state')
+        assert self.get.wait_for_service(timeout_sec=STARTUP_S), sim.output
+        assert self.set.wait_for_service(timeout_sec=DISCOVERY_S), sim.output
+
+    def _ask(self, client, request, timeout: float):
+        future = client.call_async(request)
+        if self.ros.wait_until(future.done, timeout, 0.005):
+            return future.result()
+        client.remove_pending_request(future)
+        return None
+
+    def state(self) -> int:
+        deadline = time.monotonic() + WAIT_S
+        while time.monotonic() < deadline:
+            if not self.sim.alive():
+                return State.PRIMARY_STATE_FINALIZED
+            res = self._ask(self.get, GetState.Request(), 2.0)
+            if res is not None:
+                return res.current_state.id
+        raise TimeoutError(f'{NODE}/get_state: no answer within {WAIT_S:g} s; {self.sim.output[-2000:]}')
+
+    def change(self, transition_id: int) -> bool:
+        """True if the transition was made, False if the node refused it (its answer, or, that
+        lost, its state unchanged WAIT_S later)."""
+        start, goal = self.state(), _GOAL[transition_id]
+        req = ChangeState.Request()
+        req.transition.id = transition_id
+        res = self._ask(self.set, req, 3.0)
+        if res is not None:
+            return res.success
+        deadline = time.monotonic() + WAIT_S
+        while time.monotonic() < deadline:
+            if self.state() == goal:
+                return True
+            self.ros.wait_until(lambda: False, 0.1)
+        if self.state() == start:
+            return False
+        raise TimeoutError(f'{NODE}/change_state {transition_id}: no answer, state {self.state()}; '
+                           f'{self.sim.output[-2000:]}')
 
 
 def _sim_values(msg: DiagnosticArray) -> dict:
@@ -85,29 +140,27 @@ def test_full_lifecycle_transition_run(tmp_path):
             RosHarness('lifecycle_manager') as ros:
         acc = ros.subscribe('/vehicle/acceleration', AccelStamped, keep=stamp_ns, qos=1000)
         diag = ros.subscribe('/diagnostics', DiagnosticArray, keep=_sim_values)
-        client = ros.node.create_client(GetState, f'{NODE}/get_state')
-        assert client.wait_for_service(timeout_sec=STARTUP_S), sim.output
-        ros.node.destroy_client(client)
-        assert _state(ros) == State.PRIMARY_STATE_UNCONFIGURED
+        lc = Lifecycle(ros, sim)
+        assert lc.state() == State.PRIMARY_STATE_UNCONFIGURED
         assert not path.exists()          # nothing is built before configure
 
-        assert _change(ros, Transition.TRANSITION_CONFIGURE), sim.output
-        assert _state(ros) == State.PRIMARY_STATE_INACTIVE
+        assert lc.change(Transition.TRANSITION_CONFIGURE), sim.output
+        assert lc.state() == State.PRIMARY_STATE_INACTIVE
         assert path.exists()              # the recording is opened at configure
         size_configured = path.stat().st_size
         ros.wait_for_publishers('/vehicle/acceleration', timeout=DISCOVERY_S)
         # inactive: no step yet (waits for what must not happen; a correct node cannot fail it)
         assert not acc.wait_for(1, timeout=1.0)
 
-        assert _change(ros, Transition.TRANSITION_ACTIVATE), sim.output
-        assert _state(ros) == State.PRIMARY_STATE_ACTIVE
+        assert lc.change(Transition.TRANSITION_ACTIVATE), sim.output
+        assert lc.state() == State.PRIMARY_STATE_ACTIVE
         assert acc.wait_for(100, timeout=WAIT_S), sim.output
         # grows while active: chunks reach the file as it runs (one a second of writing)
         assert ros.wait_until(lambda: len(_recorded_ticks(path)) > 0, WAIT_S, 0.2), sim.output[-2000:]
         assert path.stat().st_size > size_configured
 
-        assert _change(ros, Transition.TRANSITION_DEACTIVATE), sim.output
-        assert _state(ros) == State.PRIMARY_STATE_INACTIVE
+        assert lc.change(Transition.TRANSITION_DEACTIVATE), sim.output
+        assert lc.state() == State.PRIMARY_STATE_INACTIVE
         d = _stood_still(ros, diag)
         k = int(d['publish_ticks'])       # ticks 0 .. k-1, then the pause
         # every tick written (3 messages each, no command sent), then the idle writer closes the
@@ -127,13 +180,13 @@ def test_full_lifecycle_transition_run(tmp_path):
         assert max(acc.snapshot()) == (k - 1) * PERIOD_NS
 
         # active again: resumes where it stopped, the stamps run on without a gap
-        assert _change(ros, Transition.TRANSITION_ACTIVATE), sim.output
+        assert lc.change(Transition.TRANSITION_ACTIVATE), sim.output
         assert acc.wait_for(50, timeout=WAIT_S, start=received), sim.output
         assert min(acc.snapshot()[received:]) >= k * PERIOD_NS
-        assert _change(ros, Transition.TRANSITION_DEACTIVATE), sim.output
+        assert lc.change(Transition.TRANSITION_DEACTIVATE), sim.output
 
-        assert _change(ros, Transition.TRANSITION_CLEANUP), sim.output
-        assert _state(ros) == State.PRIMARY_STATE_UNCONFIGURED
+        assert lc.change(Transition.TRANSITION_CLEANUP), sim.output
+        assert lc.state() == State.PRIMARY_STATE_UNCONFIGURED
         assert ros.wait_until(lambda: ros.node.count_publishers('/vehicle/acceleration') == 0, DISCOVERY_S)
         # a valid, closed MCAP (footer and summary written) after cleanup
         with open(path, 'rb') as f:
@@ -145,7 +198,7 @@ def test_full_lifecycle_transition_run(tmp_path):
         assert a.t_ns[0] == 0 and np.all(np.diff(a.t_ns) == PERIOD_NS) and len(a.t_ns) >= k + 50
         assert set(acc.snapshot()) <= set(a.t_ns.tolist())
 
-        assert _change(ros, Transition.TRANSITION_UNCONFIGURED_SHUTDOWN), sim.output
+        assert lc.change(Transition.TRANSITION_UNCONFIGURED_SHUTDOWN), sim.output
         assert sim.wait_exit(15) == 0, sim.output
     assert 'shut down: finalized' in sim.output
 
@@ -155,12 +208,10 @@ def test_configure_with_bad_parameters_fails_and_stays_unconfigured(tmp_path):
     existing.write_bytes(b'')
     with NodeProcess('simulator_managed', params={'record_path': str(existing)}) as sim, \
             RosHarness('lifecycle_manager_bad') as ros:
-        client = ros.node.create_client(GetState, f'{NODE}/get_state')
-        assert client.wait_for_service(timeout_sec=STARTUP_S), sim.output
-        ros.node.destroy_client(client)
-        assert not _change(ros, Transition.TRANSITION_CONFIGURE)
-        assert _state(ros) == State.PRIMARY_STATE_UNCONFIGURED
-        assert _change(ros, Transition.TRANSITION_UNCONFIGURED_SHUTDOWN)
+        lc = Lifecycle(ros, sim)
+        assert not lc.change(Transition.TRANSITION_CONFIGURE)
+        assert lc.state() == State.PRIMARY_STATE_UNCONFIGURED
+        assert lc.change(Transition.TRANSITION_UNCONFIGURED_SHUTDOWN)
         assert sim.wait_exit(15) == 0, sim.output
     assert 'configure failed' in sim.output and 'already exists' in sim.output
 
@@ -170,22 +221,20 @@ def test_configure_again_after_cleanup_records_a_new_file(tmp_path):
     runs.mkdir()
     params = {'clock_mode': 'fast', 'record_path': str(runs) + '/', 'duration': 0.5}
     with NodeProcess('simulator_managed', params=params) as sim, RosHarness('lifecycle_again') as ros:
-        client = ros.node.create_client(GetState, f'{NODE}/get_state')
-        assert client.wait_for_service(timeout_sec=STARTUP_S), sim.output
-        ros.node.destroy_client(client)
+        lc = Lifecycle(ros, sim)
         named_at = None
         for n in (1, 2):
             if named_at is not None:   # the files are named to the second: the next one
                 assert ros.wait_until(lambda: int(time.time()) > named_at, 5)
-            assert _change(ros, Transition.TRANSITION_CONFIGURE), sim.output
+            assert lc.change(Transition.TRANSITION_CONFIGURE), sim.output
             named_at = int(time.time())
             assert len(list(runs.glob('*.mcap'))) == n
-            assert _change(ros, Transition.TRANSITION_ACTIVATE), sim.output
+            assert lc.change(Transition.TRANSITION_ACTIVATE), sim.output
             assert ros.wait_until(lambda: 'loop stopped at t = 0.500 s: duration 0.5 s reached'
                                   in sim.output.split('configured:')[-1], 20), sim.output
-            assert _change(ros, Transition.TRANSITION_DEACTIVATE), sim.output
-            assert _change(ros, Transition.TRANSITION_CLEANUP), sim.output
-        assert _change(ros, Transition.TRANSITION_UNCONFIGURED_SHUTDOWN)
+            assert lc.change(Transition.TRANSITION_DEACTIVATE), sim.output
+            assert lc.change(Transition.TRANSITION_CLEANUP), sim.output
+        assert lc.change(Transition.TRANSITION_UNCONFIGURED_SHUTDOWN)
         assert sim.wait_exit(15) == 0, sim.output
     files = sorted(runs.glob('*.mcap'))
     assert len(files) == 2

@@ -20,6 +20,8 @@ from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import AccelStamped
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64
+from rcl_interfaces.srv import DescribeParameters, GetParameters, SetParameters
+from rclpy.parameter import Parameter, parameter_value_to_python
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from std_srvs.srv import SetBool, Trigger
 
@@ -29,10 +31,11 @@ from truck_drivetrain.model import DrivetrainModel
 from truck_drivetrain.params import Params
 from truck_drivetrain.recording import BagReader
 
+NODE = '/truck_drivetrain_sim'
 RATE = 100.0
 PERIOD_NS = 10_000_000
 DISCOVERY_S = 20.0
-STARTUP_S = 60.0   # the node's process starting (imports, compiled loops) on a loaded machine
+STARTUP_S = 180.0   # the node's process starting on a loaded machine (a changed source recompiles its loops)
 WAIT_S = 20.0   # for anything the node is to do: generous, a loaded machine may be slow
 
 
@@ -64,6 +67,43 @@ class Sim:
         self.ros.wait_for_subscribers(self.torque, timeout=DISCOVERY_S)
         self.ros.wait_for_subscribers(self.throttle, timeout=DISCOVERY_S)
         assert self.acc.wait_for(5, timeout=DISCOVERY_S), self.proc.output
+        self._clients = {}
+        # ~/step is not to be repeated: its client has its first answer now (refused, running)
+        assert not self.call(Trigger, f'{NODE}/step').success
+
+    def call(self, srv_type, name, request=None, once=False):
+        """Call a service through one client per service for the module.
+
+        Fast DDS sends a service's answer only once the server has matched the client's
+        reader for it, waiting 100 ms for that: a new client's first answer can be lost on a
+        loaded machine, later ones cannot. So a request is sent again until answered (every
+        request here is harmless to repeat but ~/step while paused: ``once``).
+        """
+        client = self._clients.get(name)
+        if client is None:
+            client = self._clients[name] = self.ros.node.create_client(srv_type, name)
+        assert client.wait_for_service(timeout_sec=DISCOVERY_S), f'{name} not available'
+        deadline = time.monotonic() + WAIT_S
+        while True:
+            future = client.call_async(request if request is not None else srv_type.Request())
+            left = deadline - time.monotonic()
+            if self.ros.wait_until(future.done, left if once else min(3.0, left), 0.005):
+                return future.result()
+            client.remove_pending_request(future)
+            assert not once and time.monotonic() < deadline, f'{name}: no answer within {WAIT_S:g} s'
+
+    def set_parameters(self, values: dict) -> list:
+        req = SetParameters.Request(parameters=[Parameter(k, value=v).to_parameter_msg() for k, v in values.items()])
+        return self.call(SetParameters, f'{NODE}/set_parameters', req).results
+
+    def get_parameters(self, names) -> dict:
+        res = self.call(GetParameters, f'{NODE}/get_parameters', GetParameters.Request(names=list(names)))
+        return {n: parameter_value_to_python(v) for n, v in zip(names, res.values)}
+
+    def describe_parameters(self, names) -> dict:
+        res = self.call(DescribeParameters, f'{NODE}/describe_parameters',
+                        DescribeParameters.Request(names=list(names)))
+        return dict(zip(names, res.descriptors))
 
     def send(self, value, topic='torque'):
         (self.torque if topic == 'torque' else self.throttle).publish(Float64(data=float(value)))
@@ -276,27 +316,27 @@ def test_a_burst_of_10000_commands_is_counted_and_does_not_stop_the_states(sim):
 
 
 def test_pause_step_and_resume_keep_the_stamps_contiguous(sim):
-    assert sim.ros.call(SetBool, '/truck_drivetrain_sim/pause', SetBool.Request(data=True)).success
+    assert sim.call(SetBool, f'{NODE}/pause', SetBool.Request(data=True)).success
     d = sim.stood_still()
     k = int(d['publish_ticks'])                     # ticks 0 .. k-1 published, then the pause
     assert d['paused'] == 'true' and d['sim_time_s'] == f'{k * PERIOD_NS / 1e9:.6f}'
     assert sim.acc.wait_for(where=lambda a: a[0] == (k - 1) * PERIOD_NS, timeout=WAIT_S)
     n_paused = len(sim.acc)
     assert sim.acc.last()[0] == (k - 1) * PERIOD_NS  # paused: nothing after it
-    res = sim.ros.call(Trigger, '/truck_drivetrain_sim/step')
+    res = sim.call(Trigger, f'{NODE}/step', once=True)
     assert res.success and res.message == f'advanced to t = {(k + 1) * PERIOD_NS / 1e9:.6f} s', res.message
     assert sim.acc.wait_for(where=lambda a: a[0] == k * PERIOD_NS, timeout=WAIT_S)
     # exactly one period: the loop stands still again one tick on, and nothing else came
     assert int(sim.stood_still()['publish_ticks']) == k + 1
     assert len(sim.acc) == n_paused + 1 and sim.acc.last()[0] == k * PERIOD_NS
-    assert sim.ros.call(SetBool, '/truck_drivetrain_sim/pause', SetBool.Request(data=False)).success
+    assert sim.call(SetBool, f'{NODE}/pause', SetBool.Request(data=False)).success
     assert sim.acc.wait_for(20, start=n_paused + 1, timeout=WAIT_S)
     stamps = [a[0] for a in sim.acc.snapshot()[n_paused - 5:]]
     assert np.all(np.diff(stamps) > 0) and stamps[6] > k * PERIOD_NS
     # no jump over the pause: the recorded ticks run on one period apart
     assert np.all(np.diff(sim.recording(stamps[-1])['t']) == PERIOD_NS)
     # ~/step is refused while running in realtime
-    res = sim.ros.call(Trigger, '/truck_drivetrain_sim/step')
+    res = sim.call(Trigger, f'{NODE}/step')
     assert not res.success and 'lockstep' in res.message
 
 
@@ -309,7 +349,7 @@ def test_reset_returns_to_the_initial_equilibrium(sim):
     # away from the equilibrium first, so that coming back to it is the reset's doing
     assert sim.js.wait_for(where=lambda j: not at_rest(j), start=len(sim.js), timeout=WAIT_S)
     n0 = len(sim.js)
-    assert sim.ros.call(Trigger, '/truck_drivetrain_sim/reset').success
+    assert sim.call(Trigger, f'{NODE}/reset').success   # twice, were an answer lost: the same
     assert sim.js.wait_for(where=at_rest, start=n0, timeout=WAIT_S), sim.proc.output[-2000:]
     after = sim.js.snapshot()[n0:]
     first = next(k for k, j in enumerate(after) if at_rest(j))
@@ -321,28 +361,27 @@ def test_reset_returns_to_the_initial_equilibrium(sim):
 
 
 def test_parameters_are_described_and_validated(sim):
-    node = '/truck_drivetrain_sim'
-    desc = sim.ros.describe_parameters(node, ['c_s', 'step', 'I_z', 'publish_rate', 'eta_u'])
+    desc = sim.describe_parameters(['c_s', 'step', 'I_z', 'publish_rate', 'eta_u'])
     assert '[N·m/rad]' in desc['c_s'].description and not desc['c_s'].read_only
     assert desc['c_s'].floating_point_range[0].from_value == 0.0
     assert desc['step'].read_only and '[s]' in desc['step'].description
     assert desc['I_z'].read_only
     assert desc['eta_u'].floating_point_range[0].to_value == 1.0
     # read-only at run time
-    r = sim.ros.set_parameters(node, {'step': 0.002})[0]
+    r = sim.set_parameters({'step': 0.002})[0]
     assert not r.successful and 'read-only' in r.reason
     # invalid values refused with the reason; the old value stays
-    r = sim.ros.set_parameters(node, {'c_s': -5.0})[0]
+    r = sim.set_parameters({'c_s': -5.0})[0]
     assert not r.successful and 'c_s' in r.reason
-    r = sim.ros.set_parameters(node, {'c_s': 0.0})[0]
+    r = sim.set_parameters({'c_s': 0.0})[0]
     assert not r.successful and "'c_s' = 0.0" in r.reason and '> 0' in r.reason
-    r = sim.ros.set_parameters(node, {'torque_limits': [900.0, 100.0]})[0]
+    r = sim.set_parameters({'torque_limits': [900.0, 100.0]})[0]
     assert not r.successful and 'low <= high' in r.reason
     # an integer is taken as the number it is
-    r = sim.ros.set_parameters(node, {'c_s': 14300})[0]
+    r = sim.set_parameters({'c_s': 14300})[0]
     assert r.successful, r.reason
-    assert sim.ros.get_parameters(node, ['c_s', 'c_d'])['c_s'] == 14300.0
-    assert math.isinf(sim.ros.get_parameters(node, ['c_d'])['c_d'])   # .inf from config/truck.yaml
+    assert sim.get_parameters(['c_s', 'c_d'])['c_s'] == 14300.0
+    assert math.isinf(sim.get_parameters(['c_d'])['c_d'])   # .inf from config/truck.yaml
 
 
 def test_diagnostics_report_real_time_and_lateness(sim):
