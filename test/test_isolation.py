@@ -121,7 +121,12 @@ def test_a_process_left_behind_fails_its_test_and_is_killed(tmp_path):
     assert run.returncode == 1, out
     errors = sorted(line.split()[1] for line in out.splitlines() if line.startswith('ERROR '))
     assert errors == ['test_leak.py::test_leaks', 'test_leak.py::test_leaks_a_grandchild_whose_parent_is_gone'], out
-    assert out.count('this test left 1 process(es) running 5 s after it ended (killed now)') == 2, out
+    # one teardown error each, saying why (pytest's short summary repeats it in full where CI is set)
+    assert out.count('ERROR at teardown of') == 2, out
+    for name in ('test_leaks', 'test_leaks_a_grandchild_whose_parent_is_gone'):
+        section = out.split(f'ERROR at teardown of {name} ', 1)[1]
+        assert section.split('\n', 1)[1].startswith(
+            'this test left 1 process(es) running 5 s after it ended (killed now)'), out
     assert '# leaked' in out and '# orphan' in out and '# server' not in out and '# ending' not in out
     assert '7 passed, 2 errors' in out, out   # the test passed, its teardown failed
     assert not [p for p in conftest.psutil.process_iter(['cmdline'])
