@@ -159,11 +159,14 @@ def run_node(factory: Callable, argv=None, prog: str = '', *,
             signal.signal(s, h)
         if executor is not None:
             executor.shutdown(timeout_sec=1.0)
+        if spinner is not None:
+            # rclpy's Executor.shutdown does not wait for the callback under way (its check
+            # is inverted); the spinning thread ends after it: e.g. after sending the answer
+            # of the shutdown transition that ended this node (destroyed first, it was lost)
+            spinner.join(5.0)
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
-        if spinner is not None:
-            spinner.join(1.0)
     if code is None:
         code = getattr(node, 'exit_code', 0)
     return int(code or 0)
