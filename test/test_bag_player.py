@@ -125,8 +125,8 @@ def test_on_the_wall_clock_it_plays_everything_in_order_and_nothing_ahead_of_its
     bag = command_bag(tmp_path / 'cmds.mcap')
     with RosHarness('probe_wall') as ros:
         got = subscribe_commands(ros)
+        t_start = time.time_ns()   # before the player's process: its playback starts later
         with player(bag, rate=2.0) as pl:
-            t_start = time.time_ns()   # the player's start of playback comes after this
             assert pl.wait_exit(STARTUP_S + DISCOVERY_S + 10) == 0, pl.output
         assert got.wait_for(200, timeout=DISCOVERY_S), f'{len(got)} of 200; {pl.output[-2000:]}'
     values, src = zip(*got.snapshot())
