@@ -48,13 +48,13 @@ def test_fast_mode_runs_50x_real_time_and_publishes_a_consistent_clock(tmp_path)
     # /clock: strictly increasing, on the publish grid
     ticks = np.array(clock.snapshot())
     assert len(ticks) > 100 and np.all(np.diff(ticks) > 0) and np.all(ticks % PERIOD_NS == 0)
-    # A use_sim_time node's clock stays with the stamps it receives, give or take
-    # its own queues: a Python subscriber cannot take 2 x 10,000 messages/s, so it
-    # runs with full queues (acceleration depth 100) behind the clock's best-effort
-    # depth-1 subscription. In wall time that is milliseconds; at 100x, seconds of
-    # simulation. Bound: 0.1 s of wall time.
+    # A use_sim_time node's clock is never behind a state it receives by more than one
+    # period (/clock t_k goes out just after the state of t_k). How far ahead it runs is
+    # the follower's own backlog: a Python subscriber cannot take 2 x 10,000 messages/s,
+    # so its acceleration queue lags the best-effort depth-1 /clock by whatever the
+    # machine lets it fall behind (0.4 s of wall time seen under a load of 10): no bound.
     lag = np.array([now - st for st, now in seen if now > 0]) / 1e9
-    assert len(lag) > 1000 and np.all(np.abs(lag) / rtf <= 0.1), (lag.min(), lag.max(), rtf)
+    assert len(lag) > 1000 and np.all(lag >= -PERIOD_NS / 1e9 - 1e-12), (lag.min(), lag.max(), rtf)
     follower_clock = np.array([now for _, now in seen if now > 0])
     assert np.all(np.diff(follower_clock) >= 0) and np.all(follower_clock % PERIOD_NS == 0)
     # the recording holds every tick, and what was received is what was recorded
