@@ -1,7 +1,6 @@
 """Starting and stopping the simulator: the three ways in, bad parameters, signals, SIGKILL."""
 import signal
 import subprocess
-import time
 from pathlib import Path
 
 import numpy as np
@@ -10,7 +9,7 @@ from geometry_msgs.msg import AccelStamped
 from mcap.reader import make_reader
 from std_msgs.msg import Float64
 
-from nodetools import PYTHON, RosHarness, SimulatorProcess, ros_args
+from nodetools import PYTHON, Collector, RosHarness, SimulatorProcess, ros_args, stamp_ns, wait_for_match
 from truck_drivetrain.recording import BagReader
 
 BIN = Path(PYTHON).parent
@@ -38,13 +37,12 @@ def running_sim(tmp_path, **params):
 
 
 @pytest.mark.parametrize('sig', [signal.SIGINT, signal.SIGTERM])
-def test_a_signal_stops_it_within_2_s_with_exit_0_and_a_complete_file(tmp_path, sig):
+def test_a_signal_stops_it_with_exit_0_and_a_complete_file(tmp_path, sig):
+    # how fast it exits is bench/bench_realtime.py's to say; here: it does, by itself, cleanly
+    # (stop() kills it after 10 s, and a killed node does not exit 0)
     sim, path = running_sim(tmp_path)
-    t0 = time.monotonic()
     rc = sim.stop(sig, timeout=10)
-    took = time.monotonic() - t0
     assert rc == 0, sim.output
-    assert took < 2.0, f'{signal.Signals(sig).name}: {took:.2f} s to exit'
     assert complete_mcap(path)
     with BagReader(path) as bag:
         assert not bag.truncated
@@ -54,22 +52,23 @@ def test_a_signal_stops_it_within_2_s_with_exit_0_and_a_complete_file(tmp_path, 
     assert f'stopped: signal {signal.Signals(sig).name}' in sim.output
 
 
-def test_sigint_stops_lockstep_waiting_for_a_command_within_2_s(tmp_path):
+def test_sigint_stops_lockstep_waiting_for_a_command(tmp_path):
     """The lockstep loop waits on the command subscriptions (and a guard condition): a signal
     ends that wait at once, the ticks taken so far are in a complete file."""
     path = tmp_path / 'lockstep.mcap'
     sim = SimulatorProcess(params={'clock_mode': 'lockstep', 'record_path': str(path)}).start()
     with RosHarness('lockstep_driver') as ros:
         sim.wait_ready(ros)
+        acc = Collector(stamp_ns)
+        wait_for_match(ros.node.create_subscription(AccelStamped, '/vehicle/acceleration', acc, 100))
         torque = ros.publisher('/engine/torque', Float64, 10)
-        ros.wait_for_subscribers(torque)
+        wait_for_match(torque)
         for k in range(5):
             torque.publish(Float64(data=150.0 + k))
-        time.sleep(1.0)     # five ticks, then nothing: the loop waits
-    t0 = time.monotonic()
+        # five ticks taken (the state of t_5 published), then nothing: the loop waits
+        assert ros.wait_until(lambda: 50_000_000 in acc.snapshot(), timeout=20), sim.output
     rc = sim.stop(signal.SIGINT, timeout=10)
-    took = time.monotonic() - t0
-    assert rc == 0 and took < 2.0, (took, sim.output)
+    assert rc == 0, sim.output
     assert complete_mcap(path)
     with BagReader(path) as bag:
         assert list(bag.read_signal('/engine/torque').values) == [150.0, 151.0, 152.0, 153.0, 154.0]
@@ -80,10 +79,10 @@ def test_sigkill_after_5_s_leaves_at_least_4_s_readable(tmp_path):
     path = tmp_path / 'killed.mcap'
     sim = SimulatorProcess(params={'record_path': str(path)}).start()
     with RosHarness('killer') as ros:
-        acc = ros.subscribe('/vehicle/acceleration', AccelStamped)
+        acc = ros.subscribe('/vehicle/acceleration', AccelStamped, keep=stamp_ns)
         sim.wait_ready(ros)
-        assert acc.wait_for(1, timeout=10)
-        time.sleep(5.0)
+        # 5 s simulated (what the recording then holds depends on the simulation, not the load)
+        assert ros.wait_until(lambda: any(t >= 5_000_000_000 for t in acc.snapshot()), timeout=120), sim.output
     assert sim.kill() == -signal.SIGKILL
     assert not complete_mcap(path)
     with BagReader(path) as bag:
