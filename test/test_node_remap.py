@@ -1,7 +1,7 @@
 """A remapped simulator records its topics under the names it really publishes and listens on."""
 from std_msgs.msg import Float64
 
-from nodetools import RosHarness, SimulatorProcess
+from nodetools import RosHarness, SimulatorProcess, wait_for_match
 from truck_drivetrain.recording import BagReader
 
 
@@ -10,11 +10,16 @@ def test_remapped_topics_are_recorded_where_they_are_published(tmp_path):
     remaps = {'vehicle/acceleration': '/truck/accel', 'engine/torque': '/ecu/torque_cmd'}
     with RosHarness('remap_probe') as ros:
         pub = ros.publisher('/ecu/torque_cmd', Float64, 10)
-        with SimulatorProcess(params={'clock_mode': 'realtime', 'duration': 3.0, 'record_path': str(path)},
+        applied = ros.subscribe('/engine/torque_applied', Float64, keep=lambda m: m.data)
+        # open-ended: it runs until the command is seen applied (events, not a 3 s window that a
+        # slow start and discovery can use up), then a signal ends it with a complete file
+        with SimulatorProcess(params={'clock_mode': 'realtime', 'record_path': str(path)},
                               remaps=remaps) as sim:
-            ros.wait_for_subscribers(pub, timeout=20)
+            sim.wait_ready(ros, timeout=180)
+            wait_for_match(pub)
             pub.publish(Float64(data=825.0))
-            assert sim.wait_exit(30) == 0, sim.output[-3000:]
+            assert ros.wait_until(lambda: 825.0 in applied.snapshot(), timeout=20), sim.output[-3000:]
+            assert sim.stop() == 0, sim.output[-3000:]
     with BagReader(path) as bag:
         topics = set(bag.topics)
         assert {'/truck/accel', '/ecu/torque_cmd', '/drivetrain/joint_states',
