@@ -73,13 +73,14 @@ class SimulationResult(Block):
 
 def _initial_state(model: DrivetrainModel, run: Run) -> np.ndarray:
     if run.initial_state is not None:
-        return _given_state(model, run)
+        return given_state(model, run)
     if run.start_at_rest:
         return np.zeros(2 * model.n)
     return model.equilibrium(run.start_torque(model.params), run.initial_speed)
 
 
-def _given_state(model: DrivetrainModel, run: Run) -> np.ndarray:
+def given_state(model: DrivetrainModel, run: Run) -> np.ndarray:
+    """The run's ``initial_state`` as x0 (2n,), refused (ParameterError) if its length is not the model's."""
     x0 = np.array(run.initial_state, float)
     if x0.shape != (2 * model.n,):
         raise ParameterError(f'initial_state has {x0.size} values; expected {2 * model.n}: the angles (rad) '
@@ -101,7 +102,7 @@ def _prepare(run: Run, params: Params | None, model: DrivetrainModel | None):
         from .sensors import Sensors
         Sensors(model.params, run.rate)
     if run.initial_state is not None:
-        _given_state(model, run)
+        given_state(model, run)
     if uses_hybrid(model):
         # switching elements (friction clutches, several dead zones): the hybrid engine, exact per mode
         if run.adaptive or run.integrator != 'exact':
@@ -194,7 +195,7 @@ def _plant_blocks(run: Run, model: DrivetrainModel, plant: Plant, block_records:
     m0 = run.start_torque(model.params)
     z0 = np.zeros(plant.nz) if run.start_at_rest else plant.equilibrium(m0, run.initial_speed)
     if run.initial_state is not None:
-        z0[:2 * model.n] = _given_state(model, run)
+        z0[:2 * model.n] = given_state(model, run)
     plant.reset(z0, m0)
     spr, n_rec = run.steps_per_record, run.n_records
     for r0 in range(0, n_rec, block_records):

@@ -34,6 +34,7 @@ from .params import SPEC_BY_NAME, ParameterError, Params
 from .plant import Plant, uses_plant
 from .realtime import stamp_ns
 from .run import Run
+from .simulation import given_state
 
 __all__ = ['CLOCK_MODES', 'NODE_NAMES', 'NodeConfig', 'Candidate', 'Stepper']
 
@@ -268,11 +269,7 @@ class Stepper:
             n2 = 2 * self.model.n
             z = np.zeros(engine.nz)
             if self.run.initial_state is not None:
-                x0 = np.asarray(self.run.initial_state, float)
-                if x0.shape != (n2,):
-                    raise ParameterError(f'initial_state has {x0.size} values; expected {n2}: the angles (rad) '
-                                         f"then the speeds (rad/s) of {', '.join(self.model.joints)}")
-                z[:n2] = x0
+                z[:n2] = given_state(self.model, self.run)
             elif not self.run.start_at_rest:
                 z[:n2] = self.model.equilibrium(self.initial_torque, self.run.initial_speed)
             if engine.lag:
