@@ -3,6 +3,7 @@ import csv
 import json
 import math
 import random
+import signal
 import subprocess
 import sys
 import time
@@ -304,21 +305,23 @@ def _summary_qos():
 def test_analyser_node_writes_the_report_and_latches_a_summary_for_a_late_subscriber(paper_bag, tmp_path):
     from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 
-    from nodetools import NodeProcess, RosHarness
+    from nodetools import DISCOVERY_TIMEOUT_S, NodeProcess, RosHarness
     out = tmp_path / 'node_report'
+    # The node lingers far longer than the test needs: the test stops it once the summary is
+    # received, so a slow discovery cannot outlast the linger.
     with NodeProcess('analyser', params={'bag_path': str(paper_bag), 'out_dir': str(out),
-                                         'linger': 8.0}) as node:
-        deadline = time.monotonic() + 60
+                                         'linger': 600.0}) as node:
+        deadline = time.monotonic() + 120
         while not (out / 'report.json').exists() and time.monotonic() < deadline and node.alive():
             time.sleep(0.1)
         assert (out / 'report.json').exists(), node.output[-3000:]
-        time.sleep(0.5)
         # Subscribing only now, after the node has published: transient-local delivers it.
         with RosHarness('probe_analyser') as ros:
             got = ros.subscribe('/analysis/summary', DiagnosticArray, _summary_qos())
-            assert got.wait_for(1, timeout=10), node.output[-3000:]
+            assert got.wait_for(1, timeout=DISCOVERY_TIMEOUT_S), node.output[-3000:]
             st = got.last().status[0]
-        assert node.wait_exit(30) == 0, node.output[-3000:]
+        assert node.alive(), 'the node lingers until stopped'
+        assert node.stop(signal.SIGINT, timeout=30) == 0, node.output[-3000:]
     kv = {v.key: v.value for v in st.values}
     rep = json.loads((out / 'report.json').read_text())
     assert st.level == DiagnosticStatus.OK
@@ -333,12 +336,13 @@ def test_analyser_node_writes_the_report_and_latches_a_summary_for_a_late_subscr
 def test_analyser_node_with_a_missing_bag_publishes_an_error_and_exits_2(tmp_path):
     from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 
-    from nodetools import NodeProcess, RosHarness
+    from nodetools import DISCOVERY_TIMEOUT_S, NodeProcess, RosHarness
     with RosHarness('probe_analyser_bad') as ros:
         got = ros.subscribe('/analysis/summary', DiagnosticArray, _summary_qos())
-        with NodeProcess('analyser', params={'bag_path': str(tmp_path / 'nope.mcap'), 'linger': 3.0}) as node:
-            assert got.wait_for(1, timeout=30), node.output[-3000:]
-            assert node.wait_exit(30) == 2
+        with NodeProcess('analyser', params={'bag_path': str(tmp_path / 'nope.mcap'), 'linger': 600.0}) as node:
+            assert got.wait_for(1, timeout=DISCOVERY_TIMEOUT_S + 30), node.output[-3000:]
+            # the verdict stands when the linger is cut short
+            assert node.stop(signal.SIGINT, timeout=30) == 2, node.output[-3000:]
     st = got.last().status[0]
     assert st.level == DiagnosticStatus.ERROR and 'not found' in st.message
     assert 'Traceback' not in node.output
