@@ -14,7 +14,7 @@ from rclpy.qos import QoSProfile
 from rosgraph_msgs.msg import Clock
 from std_srvs.srv import SetBool
 
-from nodetools import RosHarness, SimulatorProcess, stamp_ns
+from nodetools import DISCOVERY_TIMEOUT_S, STARTUP_TIMEOUT_S as STARTUP_S, RosHarness, SimulatorProcess, stamp_ns
 from truck_drivetrain.recording import BagReader
 
 PERIOD_NS = 10_000_000
@@ -29,8 +29,14 @@ def test_late_use_sim_time_node_gets_clock_from_zero(tmp_path):
     sim = SimulatorProcess(params={'clock_mode': 'fast', 'duration': 2.0, 'wait_for_subscribers': 1,
                                    'record_path': str(path)}).start()
     try:
-        # Long enough for the whole run to be over, were it not held.
-        time.sleep(3.0)
+        # The node says it holds; a run it did not hold would be over in a fraction of the
+        # time the log line and the next diagnostics take.
+        with RosHarness('gate_probe') as probe:
+            diag = probe.subscribe('/diagnostics', DiagnosticArray, keep=_diag)
+            assert RosHarness.wait_until(lambda: 'waiting for 1 subscriber(s)' in sim.output, timeout=STARTUP_S), \
+                sim.output
+            assert diag.wait_for(2, timeout=DISCOVERY_TIMEOUT_S), sim.output
+            assert diag.last()['sim_time_s'] == '0.000000' and diag.last()['publish_ticks'] == '0', diag.last()
         assert sim.alive(), sim.output
         with RosHarness('late_follower', use_sim_time=True) as ros:
             clock = ros.subscribe('/clock', Clock, keep=lambda m: stamp_ns(m.clock), qos=QoSProfile(depth=1000))
