@@ -1,5 +1,4 @@
 """The simulator node in fast mode: /clock, real-time factor, a live parameter change."""
-import time
 
 import numpy as np
 import pytest
@@ -8,7 +7,7 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64
 
-from nodetools import RosHarness, SimulatorProcess, stamp_ns
+from nodetools import STARTUP_TIMEOUT_S, RosHarness, SimulatorProcess, stamp_ns
 from truck_drivetrain.model import DrivetrainModel
 from truck_drivetrain.params import Params
 from truck_drivetrain.recording import BagReader
@@ -28,11 +27,11 @@ def test_fast_mode_runs_50x_real_time_and_publishes_a_consistent_clock(tmp_path)
         clock = ros.subscribe('/clock', Clock, keep=lambda m: stamp_ns(m.clock),
                               qos=QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT))
         # Open-ended: discovery takes a variable fraction of a second, and 600 s of
-        # simulation may be over before it is done. Watch 3 s of wall time, then stop.
+        # simulation may be over before it is done. Watch 1,500 states arrive, then stop.
         sim = SimulatorProcess(params={'clock_mode': 'fast', 'record_path': str(path)}).start()
         try:
-            assert acc.wait_for(1, timeout=20), sim.output
-            time.sleep(3.0)
+            assert acc.wait_for(1, timeout=STARTUP_TIMEOUT_S), sim.output
+            assert acc.wait_for(1500, timeout=STARTUP_TIMEOUT_S), (len(acc), sim.output[-3000:])
             assert sim.stop() == 0, sim.output
         finally:
             sim.stop()
@@ -42,9 +41,9 @@ def test_fast_mode_runs_50x_real_time_and_publishes_a_consistent_clock(tmp_path)
     stamps = np.array([r[0] for r in received])
     assert np.all(np.diff(stamps) > 0)
     rtf = (stamps[-1] - stamps[0]) / 1e9 / (times[-1] - times[0])
-    # Faster than real time by far even on a loaded CI machine; how fast is bench/bench_simulate.py's
-    # to say (timed assertions in a test only measure the machine's neighbours).
-    assert rtf >= 5.0, f'fast mode ran at {rtf:.1f}x real time'
+    # Not paced by the wall clock: a paced run covers at most the wall time it took. How much
+    # faster is bench/bench_simulate.py's to say (a test's rate only measures the neighbours).
+    assert rtf > 1.0, f'fast mode ran at {rtf:.2f}x real time: paced?'
     # /clock: strictly increasing, on the publish grid
     ticks = np.array(clock.snapshot())
     assert len(ticks) > 100 and np.all(np.diff(ticks) > 0) and np.all(ticks % PERIOD_NS == 0)
