@@ -65,6 +65,13 @@ from rclpy.qos import QoSProfile
 __all__ = ['ros_args', 'format_param', 'NodeProcess', 'SimulatorProcess', 'RosHarness', 'Collector',
            'stamp_ns', 'PYTHON']
 
+#: How long a wait on DDS discovery may take here (a participant's periodic announcement can
+#: be missed, and under load the next one, seconds later, is what pairs two endpoints).
+DISCOVERY_TIMEOUT_S = 20.0
+#: How long a node's process may take to come up: on a loaded machine a start that compiles
+#: kernels (a changed source invalidates numba's cache) takes a minute or more.
+STARTUP_TIMEOUT_S = 180.0
+
 #: The interpreter the tests run under (the venv's): children use the same.
 PYTHON = sys.executable
 SIM_NODE = 'truck_drivetrain_sim'
@@ -354,6 +361,7 @@ class RosHarness:
         rclpy.init(context=self.context)
         overrides = [Parameter('use_sim_time', Parameter.Type.BOOL, use_sim_time)]
         self.node = Node(name, context=self.context, parameter_overrides=overrides)
+        self._clients: dict = {}
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
         self._thread = threading.Thread(target=self._spin, name=f'{name}-spin', daemon=True)
@@ -377,13 +385,13 @@ class RosHarness:
         """A publisher on ``topic`` (wait for its subscribers with :meth:`wait_for_subscribers`)."""
         return self.node.create_publisher(msg_type, topic, qos)
 
-    def wait_for_subscribers(self, publisher, count: int = 1, timeout: float = 10.0) -> None:
+    def wait_for_subscribers(self, publisher, count: int = 1, timeout: float = DISCOVERY_TIMEOUT_S) -> None:
         """Wait until ``publisher`` is matched with ``count`` subscriptions (TimeoutError if not)."""
         if not self.wait_until(lambda: publisher.get_subscription_count() >= count, timeout):
             raise TimeoutError(f'{publisher.topic_name}: {publisher.get_subscription_count()} '
                                f'subscriber(s) after {timeout:g} s; expected {count}')
 
-    def wait_for_publishers(self, topic: str, count: int = 1, timeout: float = 10.0) -> None:
+    def wait_for_publishers(self, topic: str, count: int = 1, timeout: float = DISCOVERY_TIMEOUT_S) -> None:
         """Wait until ``count`` publishers of ``topic`` are known (TimeoutError if not)."""
         if not self.wait_until(lambda: self.node.count_publishers(topic) >= count, timeout):
             raise TimeoutError(f'{topic}: {self.node.count_publishers(topic)} publisher(s) after '
@@ -401,29 +409,34 @@ class RosHarness:
             time.sleep(interval)
 
     # -- services and parameters -------------------------------------------------------------
-    def call(self, srv_type, name: str, request=None, timeout: float = 10.0):
-        """Call a service and return its response (TimeoutError naming the service if none)."""
-        client = self.node.create_client(srv_type, name)
-        try:
-            if not client.wait_for_service(timeout_sec=timeout):
-                raise TimeoutError(f'service {name} not available after {timeout:g} s')
-            future = client.call_async(request if request is not None else srv_type.Request())
-            done = threading.Event()
-            future.add_done_callback(lambda _: done.set())
-            if not done.wait(timeout):
-                raise TimeoutError(f'service {name} did not answer within {timeout:g} s')
-            return future.result()
-        finally:
-            self.node.destroy_client(client)
+    def call(self, srv_type, name: str, request=None, timeout: float = DISCOVERY_TIMEOUT_S):
+        """Call a service and return its response (TimeoutError naming the service if none).
 
-    def set_parameters(self, node_name: str, values: Mapping[str, Any], timeout: float = 10.0):
+        One client per service, kept for the harness's life: a fresh client's request can be
+        answered before the server has matched the client's reply reader, and that answer is
+        lost (Fast DDS); a kept client is matched from its second call on.
+        """
+        key = (srv_type, name)
+        client = self._clients.get(key)
+        if client is None:
+            client = self._clients[key] = self.node.create_client(srv_type, name)
+        if not client.wait_for_service(timeout_sec=timeout):
+            raise TimeoutError(f'service {name} not available after {timeout:g} s')
+        future = client.call_async(request if request is not None else srv_type.Request())
+        done = threading.Event()
+        future.add_done_callback(lambda _: done.set())
+        if not done.wait(timeout):
+            raise TimeoutError(f'service {name} did not answer within {timeout:g} s')
+        return future.result()
+
+    def set_parameters(self, node_name: str, values: Mapping[str, Any], timeout: float = DISCOVERY_TIMEOUT_S):
         """Set parameters of another node; returns its SetParametersResult list (one per value)."""
         from rcl_interfaces.srv import SetParameters
         req = SetParameters.Request()
         req.parameters = [Parameter(k, value=v).to_parameter_msg() for k, v in values.items()]
         return self.call(SetParameters, f'{node_name}/set_parameters', req, timeout).results
 
-    def get_parameters(self, node_name: str, names: Iterable[str], timeout: float = 10.0) -> dict:
+    def get_parameters(self, node_name: str, names: Iterable[str], timeout: float = DISCOVERY_TIMEOUT_S) -> dict:
         """Values of another node's parameters, by name (Python values)."""
         from rcl_interfaces.srv import GetParameters
         names = list(names)
@@ -432,7 +445,7 @@ class RosHarness:
         from rclpy.parameter import parameter_value_to_python
         return {n: parameter_value_to_python(v) for n, v in zip(names, res.values)}
 
-    def describe_parameters(self, node_name: str, names: Iterable[str], timeout: float = 10.0) -> dict:
+    def describe_parameters(self, node_name: str, names: Iterable[str], timeout: float = DISCOVERY_TIMEOUT_S) -> dict:
         """ParameterDescriptors of another node's parameters, by name."""
         from rcl_interfaces.srv import DescribeParameters
         names = list(names)
@@ -456,12 +469,6 @@ class RosHarness:
 
 
 # -- loops that start on a matched graph ---------------------------------------------------------
-#: How long a wait on DDS discovery may take here (a participant's periodic announcement can
-#: be missed, and under load the next one, seconds later, is what pairs two endpoints).
-DISCOVERY_TIMEOUT_S = 20.0
-#: How long a node's process may take to come up: on a loaded machine a start that compiles
-#: kernels (a changed source invalidates numba's cache) takes a minute or more.
-STARTUP_TIMEOUT_S = 180.0
 
 
 def wait_for_match(endpoint, count: int = 1, timeout: float = DISCOVERY_TIMEOUT_S) -> None:
