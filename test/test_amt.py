@@ -1,0 +1,337 @@
+"""The AMT controller (truck_drivetrain.amt): settings, launch, the shift sequence, the strategy.
+
+The plant here is a test's own lumped one (engine inertia, a Coulomb clutch,
+the vehicle as one inertia at the wheel, a gearbox that releases below a
+torque and engages after a synchronising time): enough to close the loop
+on the sequence's events; the real plant's tests are the plant's.
+"""
+import inspect
+import math
+import re
+
+import pytest
+
+from truck_drivetrain import amt
+from truck_drivetrain.amt import RPM, Amt, AmtError, AmtSensors, AmtSettings
+
+DT = 0.01   # the simulator's default publish period, s
+
+
+class LumpedTruck:
+    """Engine J_e, clutch (capacity C·u, kinetic = static), vehicle J_v at the wheel, gearbox.
+
+    The gearbox releases a gear once |torque through it| < release, then
+    reports 0 for ``sync_s`` and engages the requested gear with the input
+    shaft at synchronous speed (the synchroniser's work is not modelled).
+    """
+
+    def __init__(self, settings, gear=1, v=0.0, engine_rpm=0.0, resistance_nm=600.0, release=50.0,
+                 sync_s=0.25, lag=0.05, engage=True):
+        self.s = settings
+        self.J_e, self.J_v, self.C = 3.73, 18895.0 * 0.5 ** 2, 1300.0
+        self.w_w, self.w_e = v / 0.5, engine_rpm * RPM
+        self.engaged, self.requested = gear, gear
+        self.u = 1.0 if v > 0 else 0.0
+        self.res, self.release, self.sync_s, self.lag = resistance_nm, release, sync_s, lag
+        self.engage = engage
+        self._sync_left = 0.0
+        self.slip = 0.0
+        self.clutch_energy = 0.0
+
+    def step(self, cmd, dt=DT, sub=10):
+        if cmd.gear != self.requested:
+            self.requested = cmd.gear
+        h = dt / sub
+        for _ in range(sub):
+            self.u += h / self.lag * (cmd.clutch - self.u)
+            cap = self.u * self.C
+            M = cmd.engine_torque
+            res = math.copysign(self.res, self.w_w) if abs(self.w_w) > 1e-3 else min(self.res, 0.0)
+            if self.engaged:
+                R = self.s.total_ratio(self.engaged)
+                w_in = self.w_w * R
+                slip = self.w_e - w_in
+                J = self.J_e + self.J_v / R ** 2
+                # locked if the torque that holds it is within the capacity
+                a_lock = (M - res / R) / J
+                t_hold = M - self.J_e * a_lock
+                if abs(slip) < 1e-2 and abs(t_hold) <= cap:
+                    self.w_e += h * a_lock
+                    self.w_w = self.w_e / R
+                    t_gb = t_hold
+                    self.slip = 0.0
+                else:
+                    tc = cap * (1 if slip > 0 else -1) if abs(slip) >= 1e-2 else t_hold
+                    tc = max(-cap, min(cap, tc))
+                    self.w_e += h * (M - tc) / self.J_e
+                    self.w_w += h * (tc * R - (res if self.w_w > 1e-3 or tc * R > res else 0.0)) / self.J_v
+                    self.w_w = max(self.w_w, 0.0)
+                    self.clutch_energy += abs(tc * slip) * h
+                    t_gb = tc
+                    self.slip = slip
+                if self.requested != self.engaged and abs(t_gb) < self.release:
+                    self.engaged = 0
+                    self._sync_left = self.sync_s
+            else:
+                self.w_e += h * M / self.J_e          # the clutch drives nothing in neutral
+                self.w_w += h * (-res) / self.J_v if self.w_w > 1e-3 else 0.0
+                self._sync_left -= h
+                if self.requested and self._sync_left <= 0 and self.engage:
+                    self.engaged = self.requested
+            self.w_e = max(self.w_e, 0.0)
+
+    def sensors(self, pedal):
+        return AmtSensors(self.w_e, self.w_w, pedal, self.engaged)
+
+
+def drive(pedal_of_t, T, settings=None, **truck):
+    s = settings or AmtSettings()
+    c, p = Amt(s), LumpedTruck(s, **truck)
+    log = []
+    for k in range(int(round(T / DT))):
+        t = k * DT
+        pedal = pedal_of_t(t, p)
+        cmd = c.step(t, p.sensors(pedal))
+        log.append((t, cmd, p.w_e, p.w_w, p.engaged, p.slip))
+        p.step(cmd)
+    return c, p, log
+
+
+# ---------------------------------------------------------------------------- settings
+@pytest.mark.parametrize('kw, words', [
+    ({'ratios': ()}, 'ratios is empty'),
+    ({'ratios': (3.0, 0.0)}, 'gear 2 has ratio 0.0'),
+    ({'ratios': (3.0, 3.5)}, 'not below gear 1'),
+    ({'start_gear': 13}, 'start_gear = 13'),
+    ({'ramp_down_s': -0.1}, 'ramp_down_s = -0.1 [s]'),
+    ({'clutch_open_s': math.nan}, 'clutch_open_s = nan [s]'),
+    ({'shift_timeout_s': 0.0}, 'shift_timeout_s = 0.0 [s]; expected > 0'),
+    ({'upshift_rpm': 1100.0}, 'band between the shift points'),
+    ({'hysteresis_rpm': 260.0}, 'the step from gear 2 to 3'),
+    ({'launch_pedal': 1.5}, 'launch_pedal = 1.5'),
+    ({'stop_rpm': 950.0}, 'stop_rpm'),
+    ({'torque_zero_nm': 900.0}, 'torque_zero_nm'),
+    ({'clutchless': 1}, 'clutchless = 1'),
+    ({'final_drive': 0.0}, 'final_drive = 0.0'),
+])
+def test_a_bad_setting_is_refused_naming_it(kw, words):
+    with pytest.raises(AmtError, match=re.escape(words)):
+        AmtSettings(**kw)
+
+
+def test_every_setting_has_a_unit_and_a_description():
+    assert set(amt.settings_fields()) == set(amt.SETTING_UNITS)
+    assert all(unit and text for unit, text in amt.SETTING_UNITS.values())
+
+
+def test_settings_from_the_plants_stage_tables():
+    s = AmtSettings.from_stages([1.27, 1.0], [2.7, 2.7], [4.35, 4.35], 2.0, upshift_rpm=1600.0)
+    assert s.ratios == pytest.approx((1.27 * 2.7 * 4.35, 2.7 * 4.35))
+    assert s.total_ratio(2) == pytest.approx(2.7 * 4.35 * 2.0)
+    with pytest.raises(AmtError, match='lengths 2, 1, 2'):
+        AmtSettings.from_stages([1.27, 1.0], [2.7], [4.35, 4.35], 2.0)
+
+
+def test_every_public_function_and_method_documents_its_parameters():
+    for mod in (amt,):
+        for name in mod.__all__:
+            obj = getattr(mod, name)
+            members = [obj] if inspect.isfunction(obj) else \
+                [m for k, m in vars(obj).items() if inspect.isfunction(m) and not k.startswith('_')] \
+                if inspect.isclass(obj) else []
+            for f in members:
+                doc = inspect.getdoc(f) or ''
+                lost = [p for p in inspect.signature(f).parameters if p not in ('self', 'cls', 'kwargs')
+                        and not re.search(rf'\b{p}\b', doc)]
+                assert not lost, f'{name}.{f.__name__}: {lost}'
+
+
+# ---------------------------------------------------------------------------- bad input
+def test_bad_sensor_values_and_time_going_back_are_refused():
+    c = Amt()
+    with pytest.raises(AmtError, match='pedal = nan'):
+        c.step(0.0, AmtSensors(60.0, 0.0, math.nan, 1))
+    c.step(0.0, AmtSensors(60.0, 0.0, 0.0, 1))
+    with pytest.raises(AmtError, match='time went back from 0.0 s to -0.01 s'):
+        c.step(-0.01, AmtSensors(60.0, 0.0, 0.0, 1))
+    with pytest.raises(AmtError, match='gear engaged 13'):
+        c.step(0.01, AmtSensors(60.0, 0.0, 0.0, 13))
+    with pytest.raises(AmtError, match='engine_speed = inf'):
+        c.step(0.01, AmtSensors(math.inf, 0.0, 0.0, 1))
+    c.reset()
+    assert c.step(-1.0, AmtSensors(60.0, 0.0, 0.0, 1)).phase == 'idle'
+
+
+def test_the_pedal_is_clamped_to_0_1():
+    c = Amt()
+    s = c.settings
+    w_w = 1200 * RPM / s.total_ratio(8)
+    cmd = c.step(0.0, AmtSensors(w_w * s.total_ratio(8), w_w, 1.7, 8))   # moving: drive
+    assert cmd.phase == 'drive' and cmd.engine_torque == 825.0
+
+
+# ---------------------------------------------------------------------------- launch
+def test_launch_slips_the_clutch_at_the_held_engine_speed_until_it_locks():
+    s = AmtSettings()
+    c, p, log = drive(lambda t, p: 0.0 if t < 1.0 else 0.6, 12.0, s, engine_rpm=600.0)
+    phases = [cmd.phase for _, cmd, *_ in log]
+    first = {ph: phases.index(ph) for ph in ('idle', 'launch', 'lock', 'drive')}
+    assert first['idle'] < first['launch'] < first['lock'] < first['drive']
+    # idle: the clutch open, the governor at idle speed
+    i_l = first['launch']
+    assert all(cmd.clutch == 0.0 for _, cmd, *_ in log[:i_l])
+    assert log[i_l - 1][2] / RPM == pytest.approx(600.0, abs=20.0)
+    # slipping, the engine held at launch_rpm once the law has settled (after 1 s)
+    slipping = [(t, we, slip) for t, cmd, we, ww, ge, slip in log[i_l:first['lock']] if t > log[i_l][0] + 1.0]
+    assert slipping and all(sl > 0 for _, _, sl in slipping)
+    assert all(abs(we / RPM - 1000.0) < 60.0 for _, we, _ in slipping)
+    # then locked: slip zero, the engine turns with the wheels at gear 1's ratio, until the first upshift
+    driving = [row for row in log[first['drive']:] if row[1].phase == 'drive' and row[4] == 1]
+    assert len(driving) > 10
+    for t, cmd, we, ww, ge, slip in driving[1:]:
+        assert cmd.clutch == 1.0 and slip == 0.0
+        assert we == pytest.approx(ww * s.total_ratio(1), rel=1e-9)
+    ev = c.events[0]
+    assert ev.kind == 'launch' and ev.t_end is not None and 'lock' in ev.phases
+    assert p.clutch_energy > 0
+
+
+def test_a_launch_abandoned_returns_to_idle_and_says_so():
+    c, p, log = drive(lambda t, p: 0.5 if 1.0 <= t < 1.5 else 0.0, 3.0, engine_rpm=600.0)
+    assert log[-1][1].phase == 'idle' and log[-1][1].clutch == 0.0
+    assert any('launch abandoned' in f for f in c.faults)
+
+
+# ---------------------------------------------------------------------------- shifts
+def _shifts(c):
+    return [e for e in c.events if e.kind in ('upshift', 'downshift')]
+
+
+def test_full_pedal_upshifts_through_the_sequence_with_at_least_the_interval_between():
+    s = AmtSettings()
+    c, p, log = drive(lambda t, p: 1.0, 60.0, s, engine_rpm=600.0, resistance_nm=300.0)
+    ups = _shifts(c)
+    assert len(ups) >= 4 and all(e.kind == 'upshift' for e in ups)
+    assert [e.to_gear for e in ups] == list(range(2, 2 + len(ups)))
+    for e in ups:
+        assert list(e.phases) == ['ramp_down', 'open', 'select', 'close', 'ramp_up']
+        assert e.t_end is not None and not e.faults
+    for a, b in zip(ups, ups[1:]):
+        assert b.t_start - a.t_end >= s.min_shift_interval_s - 1e-9
+    # within a shift: torque at zero while the clutch is open, gear requested only after the ramp
+    for t, cmd, *_ in log:
+        if cmd.phase in ('open', 'close'):
+            assert cmd.engine_torque == s.torque_zero_nm
+        if cmd.phase == 'open':
+            assert cmd.clutch == 0.0
+    for e in ups:
+        at_ramp = [cmd for t, cmd, *_ in log if t == e.t_start][0]
+        assert at_ramp.gear == e.to_gear      # requested at the decision (the plant waits for the torque)
+        # the shift points: the decision above upshift_rpm on the (filtered) wheel speed
+        w_w = [ww for t, cmd, we, ww, *_ in log if t == e.t_start][0]
+        assert w_w * s.total_ratio(e.from_gear) / RPM > s.upshift_rpm - 30.0
+
+
+def test_the_torque_interruption_is_ramp_down_open_select_close_ramp_up():
+    s = AmtSettings(ramp_down_s=0.2, clutch_open_s=0.1, clutch_close_s=0.3, ramp_up_s=0.4)
+    c, p, log = drive(lambda t, p: 1.0, 30.0, s, engine_rpm=600.0, resistance_nm=300.0)
+    e = _shifts(c)[0]
+    ph = e.phases
+    assert ph['open'] - ph['ramp_down'] == pytest.approx(0.2, abs=DT + 1e-9)
+    assert ph['select'] - ph['open'] == pytest.approx(0.1, abs=DT + 1e-9)
+    assert ph['ramp_up'] - ph['close'] == pytest.approx(0.3, abs=DT + 1e-9)
+    assert e.t_end - ph['ramp_up'] == pytest.approx(0.4, abs=DT + 1e-9)
+    # the ramps are linear from the driver's torque to zero and back
+    ramp = [(t, cmd.engine_torque) for t, cmd, *_ in log if cmd.phase == 'ramp_down' and e.t_start <= t]
+    t0 = ramp[0][0]
+    assert all(M == pytest.approx(825.0 * (1 - (t - t0) / 0.2)) for t, M in ramp[:5])
+
+
+def test_a_clutchless_shift_keeps_the_clutch_closed_at_zero_torque():
+    s = AmtSettings(clutchless=True)
+    c, p, log = drive(lambda t, p: 1.0, 40.0, s, engine_rpm=600.0, resistance_nm=300.0)
+    ups = _shifts(c)
+    assert len(ups) >= 3
+    for e in ups:
+        assert list(e.phases) == ['ramp_down', 'select', 'ramp_up']
+    t0 = ups[0].t_start
+    assert all(cmd.clutch == 1.0 for t, cmd, *_ in log if t >= t0)
+
+
+def test_a_shift_under_load_waits_and_says_so_once():
+    s = AmtSettings(shift_timeout_s=1.0)
+    # a gearbox that never engages the new gear: the AMT waits, reports once, holds the clutch open
+    c, p, log = drive(lambda t, p: 1.0, 30.0, s, engine_rpm=600.0, resistance_nm=300.0, engage=False)
+    ups = _shifts(c)
+    assert len(ups) == 1 and ups[0].t_end is None
+    assert len(c.faults) == 1 and 'not engaged 1 s after' in c.faults[0] and 'still waiting' in c.faults[0]
+    assert log[-1][1].phase == 'select' and log[-1][1].clutch == 0.0
+
+
+def test_without_gear_feedback_it_never_shifts():
+    s = AmtSettings()
+    c = Amt(s)
+    for k in range(2000):
+        cmd = c.step(k * DT, AmtSensors(2000 * RPM, 2000 * RPM / s.total_ratio(1), 1.0, None))
+    assert cmd.gear == 1 and cmd.phase == 'drive' and not _shifts(c)
+
+
+def _hover(centre_rpm, gear, T=30.0, amp=15.0, period=0.7, s=None):
+    """Wheel speed hovering ±amp rpm (engine, in ``gear``) about a shift point; an ideal gearbox."""
+    s = s or AmtSettings()
+    c = Amt(s)
+    engaged, req, t_req = gear, gear, 0.0
+    gears = []
+    for k in range(int(T / DT)):
+        t = k * DT
+        n = centre_rpm + amp * math.sin(2 * math.pi * t / period)
+        w_w = n * RPM / s.total_ratio(gear)
+        ratio = s.total_ratio(engaged) if engaged else s.total_ratio(req)
+        cmd = c.step(t, AmtSensors(w_w * ratio, w_w, 0.5, engaged))
+        if cmd.gear != req:
+            req, t_req, engaged = cmd.gear, t, 0
+        if engaged == 0 and t - t_req > 0.3:
+            engaged = req
+        gears.append(engaged)
+    return c, gears
+
+
+@pytest.mark.parametrize('point', ['upshift', 'downshift'])
+def test_a_speed_hovering_at_a_shift_point_shifts_once_and_does_not_hunt(point):
+    s = AmtSettings()
+    if point == 'upshift':
+        c, gears = _hover(s.upshift_rpm, 6, s=s)
+        expected = 7
+    else:
+        c, gears = _hover(s.downshift_rpm, 6, s=s)
+        expected = 5
+    shifts = _shifts(c)
+    assert len(shifts) == 1 and shifts[0].to_gear == expected and gears[-1] == expected
+
+
+def test_hunting_is_what_the_hysteresis_prevents():
+    # The same hover with a ratio step that lands the new gear inside the opposite band is refused
+    with pytest.raises(AmtError, match='the step from gear'):
+        AmtSettings(ratios=(2.0, 1.2), upshift_rpm=1500.0, downshift_rpm=1000.0, hysteresis_rpm=100.0,
+                    launch_rpm=1000.0)
+
+
+def test_slowing_down_shifts_down_then_opens_the_clutch_and_selects_the_start_gear():
+    s = AmtSettings()
+    # cruising in gear 8 at 1200 rpm, pedal off, a strong resistance (a brake)
+    w_w = 1200 * RPM / s.total_ratio(8)
+    c, p, log = drive(lambda t, p: 0.0, 40.0, s, gear=8, v=w_w * 0.5, engine_rpm=1200.0,
+                      resistance_nm=6000.0)
+    downs = _shifts(c)
+    assert downs and all(e.kind == 'downshift' for e in downs)
+    assert [e.to_gear for e in downs] == list(range(7, 7 - len(downs), -1))
+    last = log[-1][1]
+    assert last.phase == 'idle' and last.clutch == 0.0 and last.gear == s.start_gear
+    assert p.w_w == pytest.approx(0.0, abs=1e-9)
+
+
+def test_the_commands_are_the_same_twice_to_the_bit():
+    runs = [drive(lambda t, p: min(1.0, 0.1 * t), 25.0, engine_rpm=600.0)[2] for _ in range(2)]
+    a = [(cmd.engine_torque, cmd.clutch, cmd.gear, cmd.phase) for _, cmd, *_ in runs[0]]
+    b = [(cmd.engine_torque, cmd.clutch, cmd.gear, cmd.phase) for _, cmd, *_ in runs[1]]
+    assert a == b
