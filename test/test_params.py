@@ -121,5 +121,5 @@ def test_replace_validates():
 
 
 def test_M_emin_above_M_emax_is_refused():
-    with pytest.raises(ParameterError, match='M_emin = 900.0 is above M_emax = 825.0'):
+    with pytest.raises(ParameterError, match='M_emin = 900 is above M_emax = 825'):
         Params(M_emin=900.0)

@@ -19,7 +19,10 @@ import yaml
 from .errors import TruckDrivetrainError
 
 __all__ = ['Params', 'ParamSpec', 'PARAM_SPECS', 'PLANT_SPECS', 'ALL_SPECS', 'RUN_KEYS', 'ParameterError',
-           'load_params', 'validate_value', 'check_engine_map', 'whole_multiple', 'split_plant', 'PLANT_KEYS']
+           'load_params', 'validate_value', 'check_engine_map', 'whole_multiple', 'split_plant', 'PLANT_KEYS',
+           'Range', 'Kind', 'KINDS', 'check_spec_value', 'NodeParameter', 'node_parameter', 'node_parameters',
+           'coerce', 'check_relations', 'check_driveline', 'DRIVELINE_SPECS', 'c_u', 'DERIVED_SPECS', 'RUNNERS', 'runner_specs', 'runner_parameters',
+           'runner_spec', 'check_runner_value']
 
 
 class ParameterError(TruckDrivetrainError, ValueError):
@@ -27,16 +30,73 @@ class ParameterError(TruckDrivetrainError, ValueError):
 
 
 @dataclass(frozen=True)
+class Range:
+    """The allowed values lo .. hi of a parameter, each end included or not (inf: no bound)."""
+
+    lo: float
+    hi: float
+    lo_included: bool = True
+    hi_included: bool = True
+
+    def __contains__(self, v) -> bool:
+        return ((v >= self.lo if self.lo_included else v > self.lo)
+                and (v <= self.hi if self.hi_included else v < self.hi))
+
+    @property
+    def closed(self) -> tuple[float, float]:
+        """(lo, hi) with both ends in: the form a ROS range takes (a ROS range is closed)."""
+        return self.lo, self.hi
+
+    @property
+    def inclusive_bounds(self) -> tuple[float | None, float | None]:
+        """(min, max) of the ends that are included and finite, None for the others (FMI's min/max)."""
+        return (self.lo if self.lo_included and math.isfinite(self.lo) else None,
+                self.hi if self.hi_included and math.isfinite(self.hi) else None)
+
+
+@dataclass(frozen=True)
+class Kind:
+    """One kind of parameter: its value's type, its allowed range and what a value outside is told."""
+
+    type: str                    # 'double', 'double_array', 'integer' or 'bool'
+    range: Range | None = None   # None: any finite value (any whole number, any list of finite numbers)
+    rule: str = ''               # the refusal, formatted with kind, article ('a'/'an') and unit
+
+
+_INF = math.inf
+_ABOVE_0 = Range(0.0, _INF, False, False)
+_FROM_0 = Range(0.0, _INF, True, False)
+_GT0 = '{article} {kind} must be > 0 ({unit})'
+#: Every kind of parameter, the one place its rules are written (validation, the node's
+#: descriptors and the FMU's min/max are generated from it).
+KINDS: dict[str, Kind] = {
+    'inertia': Kind('double', _ABOVE_0, _GT0), 'stiffness': Kind('double', _ABOVE_0, _GT0),
+    'ratio': Kind('double', _ABOVE_0, _GT0), 'radius': Kind('double', _ABOVE_0, _GT0),
+    'mass': Kind('double', _ABOVE_0, _GT0), 'positive': Kind('double', _ABOVE_0, _GT0),
+    'damping': Kind('double', _FROM_0, 'must be >= 0 ({unit})'),
+    'nonneg': Kind('double', _FROM_0, 'must be >= 0 ({unit})'),
+    'fraction': Kind('double', Range(0.0, 1.0, False, True), 'must lie in (0, 1]'),
+    'angle': Kind('double', Range(-math.pi / 2, math.pi / 2, False, False),
+                  'a road angle must lie in (-pi/2, pi/2) rad'),
+    'any': Kind('double'),
+    'list': Kind('double_array'),
+    'count': Kind('integer', _FROM_0, 'expected a whole number >= 0 ({unit}; 0 = off)'),
+    'int': Kind('integer'),
+    'bool': Kind('bool'),
+}
+
+
+@dataclass(frozen=True)
 class ParamSpec:
     """What one parameter is: its default, unit, meaning and allowed range.
 
-    ``kind`` drives validation: 'inertia', 'stiffness', 'ratio', 'radius',
-    'mass' and 'positive' must be > 0; 'damping' and 'nonneg' must be >= 0;
-    'angle' and 'any' must be finite; 'fraction' must lie in (0, 1].
-    ``runtime`` marks stiffness and damping values the node may change
-    while running. The HIL plant's parameters (:data:`PLANT_SPECS`) add
-    'list' (a list of finite numbers), 'count' (an int >= 0), 'int' and
-    'bool'.
+    ``kind`` (a key of :data:`KINDS`) drives validation: 'inertia',
+    'stiffness', 'ratio', 'radius', 'mass' and 'positive' must be > 0;
+    'damping' and 'nonneg' must be >= 0; 'angle' and 'any' must be finite;
+    'fraction' must lie in (0, 1]; 'list' is a list of finite numbers,
+    'count' an int >= 0, 'int' an int and 'bool' a bool. A spec whose
+    default is .inf (the rigid shaft c_d) may be .inf. ``runtime`` marks the
+    values the node may change while running.
     """
 
     name: str
@@ -45,6 +105,19 @@ class ParamSpec:
     description: str
     kind: str
     runtime: bool = False
+    #: The offline runners beyond the node that take this parameter ('sweep', 'fmu'). The truck's
+    #: own (PARAM_SPECS) go to every runner whatever this says; a plant's or an element's name them.
+    runners: tuple = ()
+
+    @property
+    def type(self) -> str:
+        """The value's type: 'double', 'double_array', 'integer' or 'bool' (KINDS)."""
+        return KINDS[self.kind].type
+
+    @property
+    def range(self) -> 'Range | None':
+        """The allowed interval of the value (KINDS), None where any finite value goes."""
+        return KINDS[self.kind].range
 
 
 _S = ParamSpec
@@ -106,31 +179,56 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
 #: The HIL plant (shared/MODEL.md "The HIL plant"; `series` only): every one off by default.
 PLANT_SPECS: tuple[ParamSpec, ...] = (
     _S('backlash', 0.0, 'rad', 'total free play 2α of the driveline, at the half shafts (0 = none)',
-       'nonneg', True),
-    _S('engine_lag', 0.0, 's', 'engine torque first-order time constant τ_e (0 = none)', 'nonneg', True),
+       'nonneg', True, ('sweep', 'fmu')),
+    _S('engine_lag', 0.0, 's', 'engine torque first-order time constant τ_e (0 = none)', 'nonneg', True,
+       ('sweep', 'fmu')),
     _S('engine_delay', 0.0, 's', 'engine torque transport delay T_d, a whole number of steps (0 = none)',
-       'nonneg'),
+       'nonneg', False, ('fmu',)),
     _S('engine_speed_rpm', (), 'rpm', 'engine map: flywheel speeds, strictly increasing ([] = no map)',
        'list', True),
     _S('engine_full_load_nm', (), 'N·m', 'engine map: full-load torque at each speed', 'list', True),
     _S('engine_drag_nm', (), 'N·m', 'engine map: drag (closed-throttle) torque at each speed, <= full load',
        'list', True),
-    _S('wheel_speed_teeth', 0, 'teeth/rev', 'toothed-wheel sensor on the wheel (0 = the true speed)', 'count'),
+    _S('wheel_speed_teeth', 0, 'teeth/rev', 'toothed-wheel sensor on the wheel (0 = the true speed)', 'count',
+       False, ('sweep',)),
     _S('engine_speed_teeth', 0, 'teeth/rev', 'toothed-wheel sensor on the flywheel (0 = the true speed)',
-       'count'),
+       'count', False, ('sweep',)),
     _S('sensor_noise_rad_s', 0.0, 'rad/s', 'std of white noise on each measured speed', 'nonneg'),
     _S('accel_noise', 0.0, 'm/s²', 'std of white noise on the measured acceleration', 'nonneg'),
     _S('seed', 0, '-', 'seed of the sensor noise generator', 'int'),
     _S('sensor_delay', 0.0, 's', 'sensor delay, a whole number of publish periods', 'nonneg'),
     _S('sensors', False, '-', 'publish and record sensors/speeds and sensors/acceleration', 'bool'),
 )
+
+#: The clutch and the gearbox (shared/MODEL.md "The clutch and the gearbox"; `series` only): off by default.
+DRIVELINE_SPECS: tuple[ParamSpec, ...] = (
+    _S('clutch_torque_nm', 0.0, 'N·m', 'friction clutch capacity (kinetic, at full engagement; 0 = none, '
+       'a rigid connection)', 'nonneg'),
+    _S('clutch_disc_inertia', 0.1, 'kg·m²', "the clutch disc's friction ring (a coordinate of its own when "
+       'clutch_torque_nm > 0)', 'inertia'),
+    _S('clutch_peak', 1.25, '-', 'static over kinetic friction of the clutch (>= 1)', 'positive'),
+    _S('clutch_mu_slope', 0.0, '1/(rad/s)', 'slip dependence of the clutch friction, '
+       'φ = max(0, 1 + slope·|Δω|) (< 0: judder)', 'any'),
+    _S('clutch_lag', 0.05, 's', 'clutch actuator first-order time constant (0 = none)', 'nonneg'),
+    _S('gearbox_i1', (), '-', 'splitter ratio (gears 3-4) of each forward gear, gear 1 first '
+       '([] = the fixed i1)', 'list'),
+    _S('gearbox_i2', (), '-', 'main box ratio (gears 5-6) of each forward gear ([] = the fixed i2)', 'list'),
+    _S('gearbox_i3', (), '-', 'range ratio (gears 7-8) of each forward gear ([] = the fixed i3)', 'list'),
+    _S('gear', 1, '-', 'the gear engaged at the start, 0 (neutral) ... n (1 without tables)', 'count'),
+    _S('shift_release_torque', 50.0, 'N·m', 'a changing stage disengages once the torque at its input is '
+       'below this', 'positive'),
+    _S('sync_torque_nm', 400.0, 'N·m', 'synchroniser capacity, at the stage input', 'positive'),
+    _S('sync_tolerance', 0.5, 'rad/s', "a stage engages once its slip (at its input) is within this",
+       'positive'),
+)
 del _S
 
 #: Every parameter of Params: the truck's (PARAM_SPECS) and the plant's (PLANT_SPECS).
-ALL_SPECS: tuple[ParamSpec, ...] = PARAM_SPECS + PLANT_SPECS
+ALL_SPECS: tuple[ParamSpec, ...] = PARAM_SPECS + PLANT_SPECS + DRIVELINE_SPECS
 SPEC_BY_NAME: dict[str, ParamSpec] = {s.name: s for s in ALL_SPECS}
 #: Names of the plant parameters (optional in a params file: an older file stays valid).
-PLANT_KEYS = frozenset(s.name for s in PLANT_SPECS)
+PLANT_KEYS = frozenset(s.name for s in PLANT_SPECS + DRIVELINE_SPECS)
+_TRUCK_NAMES = frozenset(s.name for s in PARAM_SPECS)
 
 #: Keys of a params file that configure a run, not the truck; Params ignores them.
 RUN_KEYS = frozenset({
@@ -139,8 +237,63 @@ RUN_KEYS = frozenset({
     'start_at_rest', 'initial_speed',
 })
 
-_POSITIVE = {'inertia', 'stiffness', 'ratio', 'radius', 'mass', 'positive'}
+# -- the node's parameters, as plain data (the node makes its rclpy descriptors of them; no rclpy here)
 
+@dataclass(frozen=True)
+class NodeParameter:
+    """How a node declares one parameter: plain data its node turns into a ParameterDescriptor."""
+
+    name: str
+    type: str                  # 'double', 'double_array', 'integer', 'bool' or 'string'
+    default: Any
+    description: str           # with the unit
+    read_only: bool
+    range: tuple | None = None  # (lo, hi), both included (a ROS range is closed)
+    constraints: str = ''
+    dynamic_typing: bool = False   # a list: rclpy would type its empty default as a byte array
+
+
+RUNTIME_TEXT = 'changeable at run time; the model is rebuilt between steps'
+READ_ONLY_TEXT = 'read-only: restart the node to change it'
+
+
+def node_parameter(spec: ParamSpec) -> NodeParameter:
+    """The node's declaration of the parameter ``spec``.
+
+    The truck's (PARAM_SPECS) carry their kind's range. The others are left
+    to :func:`validate_value` alone: rclpy checks a range before any callback
+    and its refusal names no unit, where ours does.
+    """
+    kind = KINDS[spec.kind]
+    rng = kind.range.closed if kind.range is not None and spec.name in _TRUCK_NAMES else None
+    text = RUNTIME_TEXT if spec.runtime else READ_ONLY_TEXT
+    is_list = kind.type == 'double_array'
+    return NodeParameter(spec.name, kind.type, list(spec.default) if is_list else spec.default,
+                         f'{spec.description} [{spec.unit}]', not spec.runtime, rng,
+                         ('a list of numbers; ' if is_list else '') + text, dynamic_typing=is_list)
+
+
+def node_parameters() -> dict[str, NodeParameter]:
+    """The node's declaration of every parameter of Params (ALL_SPECS), by name."""
+    return {s.name: node_parameter(s) for s in ALL_SPECS}
+
+
+def coerce(declared: str, given: str, value):
+    """(type, value) a parameter declared ``declared`` takes for ``value`` given as ``given``, or None.
+
+    Types as :attr:`NodeParameter.type`, and 'integer_array', 'byte_array',
+    'not_set' for what was given: a whole number for a double (``-p
+    c_s:=20000``, ``ros2 param set``) is the number it is, and so is an
+    integer list for a double list; an empty list in a params file, which rcl
+    reads as "not set" or bytes, is an empty double list. None: leave it as given.
+    """
+    if declared == 'double' and given == 'integer':
+        return 'double', float(value)
+    if declared == 'double_array' and given == 'integer_array':
+        return 'double_array', [float(v) for v in value]
+    if declared == 'double_array' and given in ('not_set', 'byte_array') and not len(value or ()):
+        return 'double_array', []
+    return None
 
 def validate_value(name: str, value: Any) -> float:
     """Check one parameter value and return it as a float.
@@ -152,47 +305,48 @@ def validate_value(name: str, value: Any) -> float:
     if spec is None:
         raise ParameterError(
             f"unknown parameter '{name}'; known parameters: {', '.join(SPEC_BY_NAME)}")
-    if spec.kind in ('list', 'count', 'int', 'bool'):
-        return _validate_plant(spec, value)
+    return check_spec_value(spec, value)
+
+
+def check_spec_value(spec: ParamSpec, value: Any):
+    """``value`` checked against ``spec`` (its kind's rules, :data:`KINDS`), as the kind's type."""
+    name, kind = spec.name, KINDS[spec.kind]
+    if kind.type != 'double':
+        return _validate_other(spec, kind, value)
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ParameterError(
             f"parameter '{name}' = {value!r} is not a number; expected a number in {spec.unit}")
     v = float(value)
     if math.isnan(v):
         raise ParameterError(f"parameter '{name}' = nan; expected a number in {spec.unit}")
-    infinite_ok = name == 'c_d'
+    infinite_ok = spec.default == _INF
     if math.isinf(v) and not (infinite_ok and v > 0):
         raise ParameterError(
             f"parameter '{name}' = {v}; expected a finite number in {spec.unit}"
             + (' (or .inf for rigid)' if infinite_ok else ''))
-    if spec.kind in _POSITIVE and not v > 0:
-        raise ParameterError(
-            f"parameter '{name}' = {v!r}; {'an' if spec.kind[0] in 'aeiou' else 'a'} {spec.kind} "
-            f"must be > 0 ({spec.unit})")
-    if spec.kind in ('damping', 'nonneg') and v < 0:
-        raise ParameterError(f"parameter '{name}' = {v!r}; must be >= 0 ({spec.unit})")
-    if spec.kind == 'fraction' and not 0 < v <= 1:
-        raise ParameterError(f"parameter '{name}' = {v!r}; must lie in (0, 1]")
-    if spec.kind == 'angle' and not abs(v) < math.pi / 2:
-        raise ParameterError(f"parameter '{name}' = {v!r}; a road angle must lie in (-pi/2, pi/2) rad")
+    if kind.range is not None and not (math.isinf(v) or v in kind.range):
+        raise ParameterError(f"parameter '{name}' = {v!r}; " + _rule(spec, kind))
     return v
 
 
-def _validate_plant(spec: ParamSpec, value: Any):
+def _rule(spec: ParamSpec, kind: Kind) -> str:
+    return kind.rule.format(kind=spec.kind, article='an' if spec.kind[0] in 'aeiou' else 'a', unit=spec.unit)
+
+
+def _validate_other(spec: ParamSpec, kind: Kind, value: Any):
     name = spec.name
-    if spec.kind == 'bool':
+    if kind.type == 'bool':
         if not isinstance(value, bool):
             raise ParameterError(f"parameter '{name}' = {value!r}; expected true or false")
         return value
-    if spec.kind in ('count', 'int'):
+    if kind.type == 'integer':
         if isinstance(value, float) and value.is_integer():
             value = int(value)
         if isinstance(value, bool) or not isinstance(value, int):
             raise ParameterError(f"parameter '{name}' = {value!r}; expected a whole number "
-                                 f"({'>= 0, ' if spec.kind == 'count' else ''}{spec.unit})")
-        if spec.kind == 'count' and value < 0:
-            raise ParameterError(f"parameter '{name}' = {value!r}; expected a whole number >= 0 "
-                                 f'({spec.unit}; 0 = off)')
+                                 f"({'>= 0, ' if kind.range is not None else ''}{spec.unit})")
+        if kind.range is not None and value not in kind.range:
+            raise ParameterError(f"parameter '{name}' = {value!r}; " + _rule(spec, kind))
         return int(value)
     if isinstance(value, (str, bytes)) or not hasattr(value, '__iter__'):
         raise ParameterError(f"parameter '{name}' = {value!r}; expected a list of numbers ({spec.unit})")
@@ -224,6 +378,109 @@ def check_engine_map(rpm, full, drag) -> None:
         if d > f:
             raise ParameterError(f'engine_drag_nm = {d:g} N·m at {n:g} rpm is above engine_full_load_nm = '
                                  f'{f:g} N·m; expected drag <= full load')
+
+
+def check_relations(values: Mapping[str, Any]) -> None:
+    """The checks between parameters, each written once: M_emin <= M_emax and the engine map.
+
+    ``values`` is one parameter set (name -> value), or a sweep's: a column
+    (P,) for each swept parameter and one value for the others; the error
+    then names the first variant that breaks a check. Raises ParameterError.
+    """
+    import numpy as np
+    lo, hi = values['M_emin'], values['M_emax']
+    P = max((np.shape(lo) or (0,))[0], (np.shape(hi) or (0,))[0]) if np.ndim(lo) or np.ndim(hi) else 0
+    bad = np.flatnonzero(np.broadcast_to(np.asarray(lo) > np.asarray(hi), (max(P, 1),)))
+    if bad.size:
+        k = int(bad[0])
+        where = f'variant {k}: ' if P else ''
+        raise ParameterError(f'{where}M_emin = {np.broadcast_to(lo, (max(P, 1),))[k]:g} is above M_emax = '
+                             f'{np.broadcast_to(hi, (max(P, 1),))[k]:g}; expected M_emin <= M_emax')
+    check_engine_map(values.get('engine_speed_rpm', ()), values.get('engine_full_load_nm', ()),
+                     values.get('engine_drag_nm', ()))
+    check_driveline(values)
+
+
+def check_driveline(values: Mapping[str, Any]) -> None:
+    """Refuse a clutch or gearbox that cannot be built (ParameterError naming the value).
+
+    The three ratio tables of one length n (or all empty), each ratio > 0,
+    the start gear within 0 ... n (1 without tables), clutch_peak >= 1.
+    """
+    peak = values.get('clutch_peak', 1.25)
+    if not (isinstance(peak, (int, float)) and peak >= 1.0):
+        raise ParameterError(f'clutch_peak = {peak!r}; expected static over kinetic friction >= 1')
+    tables = {k: tuple(values.get(k, ())) for k in ('gearbox_i1', 'gearbox_i2', 'gearbox_i3')}
+    lens = {len(t) for t in tables.values()}
+    if len(lens) > 1:
+        raise ParameterError('gearbox ratio tables of unequal length ('
+                             + ', '.join(f'{k}: {len(t)}' for k, t in tables.items())
+                             + '); expected three lists of one length n, one ratio per forward gear '
+                               '(or all empty: the fixed i1, i2, i3)')
+    for k, t in tables.items():
+        for g, r in enumerate(t, start=1):
+            if not r > 0:
+                raise ParameterError(f'{k} = {list(t)!r}: gear {g} has ratio {r:g}; expected every ratio > 0')
+    n = lens.pop()
+    gear = values.get('gear', 1)
+    if n == 0 and gear != 1:
+        raise ParameterError(f'gear = {gear!r} without gearbox tables; expected 1 (the fixed i1, i2, i3), '
+                             'or give gearbox_i1, gearbox_i2, gearbox_i3')
+    if n and not 0 <= gear <= n:
+        raise ParameterError(f'gear = {gear!r} is out of range; expected 0 (neutral) ... {n} '
+                             f'(the tables have {n} gears)')
+
+
+def c_u(values: Mapping[str, Any]):
+    """Drive shaft + tyre in series, 1/c_u = 1/c_o + 1/c_t (eq 9), N·m/rad, the one place it is derived.
+
+    ``values`` name -> value (floats, arrays of a sweep's variants or the
+    complex values of a complex step alike); a 'c_u' entry overrides eq 9.
+    """
+    if 'c_u' in values:
+        return values['c_u']
+    return 1.0 / (1.0 / values['c_o'] + 1.0 / values['c_t'])
+
+
+#: Derived values a sensitivity or a sweep may address directly (each then overrides its derivation).
+DERIVED_SPECS: tuple[ParamSpec, ...] = (
+    ParamSpec('c_u', None, 'N·m/rad', 'drive shaft and tyre in series (eq 9); set directly, it overrides '
+              'c_o and c_t', 'stiffness'),
+)
+#: The runners that study parameters offline, and whether they address DERIVED_SPECS.
+RUNNERS = {'sensitivity': True, 'sweep': True, 'fmu': False}
+
+
+def runner_specs(runner: str) -> tuple[ParamSpec, ...]:
+    """The parameters ``runner`` (a key of :data:`RUNNERS`) takes, in table order.
+
+    The truck's own (PARAM_SPECS) every one, the derived ones (c_u) where
+    the runner addresses them, and each other spec that names the runner
+    in its ``runners``.
+    """
+    if runner not in RUNNERS:
+        raise ParameterError(f"runner '{runner}'; expected one of {', '.join(RUNNERS)}")
+    return (PARAM_SPECS + (DERIVED_SPECS if RUNNERS[runner] else ())
+            + tuple(s for s in ALL_SPECS if s.name not in _TRUCK_NAMES and runner in s.runners))
+
+
+def runner_parameters(runner: str) -> tuple[str, ...]:
+    """The names of the parameters ``runner`` takes (:func:`runner_specs`)."""
+    return tuple(s.name for s in runner_specs(runner))
+
+
+def runner_spec(runner: str, name: str) -> ParamSpec:
+    """The spec of parameter ``name`` that ``runner`` takes; ParameterError listing its known ones if none."""
+    spec = next((s for s in runner_specs(runner) if s.name == name), None)
+    if spec is None:
+        raise ParameterError(f"unknown parameter '{name}'; known parameters: "
+                             f"{', '.join(runner_parameters(runner))}")
+    return spec
+
+
+def check_runner_value(runner: str, name: str, value: Any):
+    """``value`` of parameter ``name`` checked as Params checks it, for ``runner`` (unknown: ParameterError)."""
+    return check_spec_value(runner_spec(runner, name), value)
 
 
 def split_plant(values: Mapping[str, Any]) -> tuple[dict, dict]:
@@ -269,91 +526,22 @@ def whole_multiple(name: str, value: float, period: float, what: str) -> int:
     return int(n)
 
 
-@dataclass(frozen=True)
-class Params:
-    """The truck's parameters (SI). Field names are the paper's symbols.
+_FIELD_TYPES = {'double': float, 'double_array': tuple, 'integer': int, 'bool': bool}
 
-    Build with ``Params()`` for the defaults, :meth:`from_mapping`, or
-    :func:`load_params` for a YAML file; change with :meth:`replace`.
-    """
 
-    c_s: float = 14300.0
-    c_d: float = math.inf
-    c1: float = 500000.0
-    c2: float = 693000.0
-    c3: float = 500000.0
-    c_t: float = 3200000.0
-    c_o: float = 250000.0
-    c34: float = 5000.0
-    c56: float = 5000.0
-    c78: float = 5000.0
-    c910: float = 5000.0
-    k34: float = 6000.0
-    k56: float = 6000.0
-    k78: float = 7000.0
-    k910: float = 7000.0
-    I_z: float = 3.73
-    I_t: float = 18.5
-    I3: float = 2.5
-    I4: float = 4.0
-    I5: float = 4.0
-    I6: float = 2.5
-    I7: float = 2.5
-    I8: float = 4.0
-    I9: float = 2.5
-    I10: float = 2.5
-    i1: float = 4.5
-    i2: float = 4.5
-    i3: float = 3.0
-    i4: float = 2.0
-    r4: float = 0.15
-    r6: float = 0.3
-    r8: float = 0.15
-    r10: float = 0.3
-    r_d: float = 0.5
-    m: float = 18895.0
-    M_emin: float = 150.0
-    M_emax: float = 825.0
-    eta_u: float = 0.88
-    f: float = 0.01
-    g: float = 9.81
-    KA: float = 0.75
-    alpha: float = 0.0
-    k_mesh: float = 4.0e8
-    zeta_mesh: float = 0.05
-    v_eps: float = 0.01
-    k_s: float = 0.0
-    k1: float = 0.0
-    k2: float = 0.0
-    k3: float = 0.0
-    k_u: float = 0.0
-    # -- the HIL plant (PLANT_SPECS; `series` only, all off by default) --
-    backlash: float = 0.0
-    engine_lag: float = 0.0
-    engine_delay: float = 0.0
-    engine_speed_rpm: tuple = ()
-    engine_full_load_nm: tuple = ()
-    engine_drag_nm: tuple = ()
-    wheel_speed_teeth: int = 0
-    engine_speed_teeth: int = 0
-    sensor_noise_rad_s: float = 0.0
-    accel_noise: float = 0.0
-    seed: int = 0
-    sensor_delay: float = 0.0
-    sensors: bool = False
+class _ParamsMethods:
+    # What Params does; its fields are generated from the spec table below the class.
 
     def __post_init__(self):
         for fld in dataclasses.fields(self):
             object.__setattr__(self, fld.name, validate_value(fld.name, getattr(self, fld.name)))
-        if self.M_emin > self.M_emax:
-            raise ParameterError(
-                f'M_emin = {self.M_emin} is above M_emax = {self.M_emax}; expected M_emin <= M_emax')
-        check_engine_map(self.engine_speed_rpm, self.engine_full_load_nm, self.engine_drag_nm)
+        check_relations(self.__dict__)
 
     @property
     def plant_changes(self) -> dict[str, Any]:
         """The plant parameters that differ from their defaults (empty: the plain linear model)."""
-        return {s.name: getattr(self, s.name) for s in PLANT_SPECS if getattr(self, s.name) != s.default}
+        return {s.name: getattr(self, s.name) for s in PLANT_SPECS + DRIVELINE_SPECS
+                if getattr(self, s.name) != s.default}
 
     @property
     def has_engine_map(self) -> bool:
@@ -363,7 +551,7 @@ class Params:
     @property
     def c_u(self) -> float:
         """Equivalent drive shaft + tyre stiffness, 1/c_u = 1/c_o + 1/c_t (eq 9), N·m/rad."""
-        return 1.0 / (1.0 / self.c_o + 1.0 / self.c_t)
+        return c_u({'c_o': self.c_o, 'c_t': self.c_t})
 
     @property
     def c_sd(self) -> float:
@@ -424,6 +612,18 @@ class Params:
         except ParameterError as exc:
             raise ParameterError(f'{source}: {exc}') from None
 
+
+
+#: The truck's parameters (SI), one field per spec of ALL_SPECS (name, type, default: the table's).
+Params = dataclasses.make_dataclass(
+    'Params', [(s.name, _FIELD_TYPES[s.type], dataclasses.field(default=s.default)) for s in ALL_SPECS],
+    bases=(_ParamsMethods,), frozen=True,
+    namespace={'__module__': __name__, '__doc__': """The truck's parameters (SI). Field names are the paper's symbols.
+
+    One field per spec of :data:`ALL_SPECS`, its default the table's.
+    Build with ``Params()`` for the defaults, :meth:`from_mapping`, or
+    :func:`load_params` for a YAML file; change with :meth:`replace`.
+    """})
 
 def read_params_yaml(path: str | Path) -> dict[str, Any]:
     """The ``ros__parameters`` of a ROS 2 params file, merged over its node entries.

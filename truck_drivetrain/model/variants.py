@@ -118,9 +118,8 @@ def c_u(v: Mapping[str, Any]):
 
     A 'c_u' entry of ``v`` overrides eq 9.
     """
-    if 'c_u' in v:
-        return v['c_u']
-    return 1.0 / (1.0 / v['c_o'] + 1.0 / v['c_t'])
+    from ..params import c_u as derived   # eq 9 is written once, there
+    return derived(v)
 
 
 def c_sd(v: Mapping[str, Any]):

@@ -43,7 +43,6 @@ import gc
 import math
 import os
 import signal
-import struct
 import sys
 import threading
 import time
@@ -55,7 +54,6 @@ import numpy as np
 import rclpy
 import rclpy.exceptions
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from geometry_msgs.msg import AccelStamped
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterEvent, SetParametersResult
 from rclpy.callback_groups import CallbackGroup
 from rclpy.duration import Duration
@@ -68,22 +66,21 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rclpy.qos_overriding_options import QoSOverridingOptions, QoSPolicyKind
 from rclpy.serialization import serialize_message
 from rclpy.subscription import Subscription
-from rosgraph_msgs.msg import Clock
-from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64
 from std_srvs.srv import SetBool, Trigger
 
 from ..command_input import THROTTLE, TORQUE, CommandGate, validate_torque_limits
 from ..integrators import UnstableStepError
-from ..packets import Packet, joint_state_packet
-from ..params import PARAM_SPECS, PLANT_KEYS, SPEC_BY_NAME, ParameterError, Params, validate_value
+from ..params import PARAM_SPECS, SPEC_BY_NAME, NodeParameter, ParameterError, Params, coerce, node_parameters, validate_value
 from ..ratelimit import RateLimitedLog
 from ..realtime import DEFAULT_RT_PRIORITY, DEFAULT_SPIN_NS, set_timer_slack
 from ..record_queue import RecordQueue
+from ..node_engine import OUTPUTS, Engine, Output, OutputSet, emitter, message_class
 from ..stepper import NodeConfig, Stepper
+from .. import transport as tp
 from . import rclpy_adapter
 from ._main import run_node
-from ._plant_io import PlantOutputs, declare_plant_parameters, plant_values
+from ._plant_io import plant_values
 from .rt_loop import RtLoopHost, loop_arrangement
 
 __all__ = ['NODE_NAME', 'SimulatorNode', 'main', 'RUN_PARAMETERS']
@@ -151,53 +148,31 @@ START_PARAMETERS = {
 QOS_OVERRIDES = QoSOverridingOptions(policy_kinds=(
     QoSPolicyKind.HISTORY, QoSPolicyKind.DEPTH, QoSPolicyKind.RELIABILITY, QoSPolicyKind.DURABILITY))
 
-_KIND_RANGE = {
-    'inertia': (0.0, _INF), 'stiffness': (0.0, _INF), 'ratio': (0.0, _INF), 'radius': (0.0, _INF),
-    'mass': (0.0, _INF), 'positive': (0.0, _INF), 'damping': (0.0, _INF), 'nonneg': (0.0, _INF),
-    'fraction': (0.0, 1.0), 'angle': (-math.pi / 2, math.pi / 2),
-}
+def _run_parameter(name, default, description, read_only, rng, constraints) -> NodeParameter:
+    # RUN_PARAMETERS/START_PARAMETERS entries as the plain data the model's come as (params.py)
+    kind = {str: 'string', bool: 'bool', float: 'double', int: 'integer', list: 'double_array'}[type(default)]
+    # rclpy types an empty list default as bytes: initial_state's [] needs dynamic typing
+    return NodeParameter(name, kind, default, description, read_only, rng, constraints,
+                         dynamic_typing=kind == 'double_array' and not default)
 
 
-def _model_descriptor(spec) -> ParameterDescriptor:
-    d = ParameterDescriptor(
-        name=spec.name, type=Parameter.Type.DOUBLE.value,
-        description=f'{spec.description} [{spec.unit}]',
-        read_only=not spec.runtime,
-        additional_constraints=('changeable at run time; the model is rebuilt between steps'
-                                if spec.runtime else 'read-only: restart the node to change it'))
-    rng = _KIND_RANGE.get(spec.kind)
-    if rng is not None:
-        d.floating_point_range = [FloatingPointRange(from_value=rng[0], to_value=rng[1], step=0.0)]
-    return d
+def _descriptor(d: NodeParameter) -> ParameterDescriptor:
+    """The rclpy descriptor of a parameter's plain data (params.NodeParameter)."""
+    out = ParameterDescriptor(
+        name=d.name, type=Parameter.Type.NOT_SET.value if d.dynamic_typing else Parameter.Type[d.type.upper()].value,
+        description=d.description, read_only=d.read_only, additional_constraints=d.constraints,
+        dynamic_typing=d.dynamic_typing)
+    if d.range is not None and d.type == 'double':
+        out.floating_point_range = [FloatingPointRange(from_value=d.range[0], to_value=d.range[1], step=0.0)]
+    elif d.range is not None and d.type == 'integer':
+        out.integer_range = [IntegerRange(from_value=d.range[0], to_value=d.range[1], step=1)]
+    return out
 
 
-def _run_descriptor(name, default, description, read_only, rng, constraints) -> ParameterDescriptor:
-    kind = {str: Parameter.Type.STRING, bool: Parameter.Type.BOOL, float: Parameter.Type.DOUBLE,
-            list: Parameter.Type.DOUBLE_ARRAY}[type(default)]
-    d = ParameterDescriptor(name=name, type=kind.value, description=description, read_only=read_only,
-                            additional_constraints=constraints)
-    if rng is not None:
-        d.floating_point_range = [FloatingPointRange(from_value=rng[0], to_value=rng[1], step=0.0)]
-    return d
-
-
-def _start_descriptor(name, default, description, rng) -> ParameterDescriptor:
-    kind = {str: Parameter.Type.STRING, bool: Parameter.Type.BOOL, int: Parameter.Type.INTEGER}[type(default)]
-    d = ParameterDescriptor(name=name, type=kind.value, description=description, read_only=True)
-    if rng is not None:
-        d.integer_range = [IntegerRange(from_value=rng[0], to_value=rng[1], step=1)]
-    return d
-
-
-_LE_DOUBLE, _BE_DOUBLE = struct.Struct('<d'), struct.Struct('>d')
-
-
-def _float64(data: bytes) -> float:
-    """std_msgs/Float64.data from its serialised CDR bytes (4-byte encapsulation, then the double)."""
-    if len(data) < 12:
-        return math.nan   # malformed: counted as a rejected (non-finite) command
-    # Encapsulation byte 1: 0x01 (or 0x03) little-endian CDR, 0x00 (or 0x02) big-endian.
-    return (_LE_DOUBLE if data[1] & 1 else _BE_DOUBLE).unpack_from(data, 4)[0]
+def _coerced(p: Parameter, d: NodeParameter) -> Parameter:
+    """``p`` as the parameter ``d`` is declared (params.coerce): an integer for a double, and so on."""
+    c = coerce(d.type, p.type_.name.lower(), p.value)
+    return p if c is None else Parameter(p.name, Parameter.Type[c[0].upper()], c[1])
 
 
 class _OwnThread(CallbackGroup):
@@ -302,9 +277,9 @@ class SimulatorNode(Node):
         self.stop_reason = ''
         self.exit_code = 0
         self._start_paused = bool(self.get_parameter('start_paused').value)
-        self._paused = self._start_paused
+        self._paused_rt = self._start_paused   # realtime: as last asked (the loop's own says when)
+        self._waiters = tp.Waiters()
         self._wait_for = int(self.get_parameter('wait_for_subscribers').value)
-        self._published_stamp = 0
         self._started_wall_ns = 0
         self._wall_at_t0 = ''
         self._diag_next = time.monotonic()
@@ -327,6 +302,8 @@ class SimulatorNode(Node):
         self.records = None
         if self.record_path is not None:
             self._open_recording()
+        self.outputs = OutputSet(self.stepper, self.mode, serialize_message, FRAME_ID, self._sinks_for)
+        self.engine = self._make_engine() if self.mode != 'realtime' else None
 
     def _teardown(self) -> None:
         """Destroy what :meth:`_build` made (after :meth:`close`): back to unconfigured."""
@@ -341,46 +318,34 @@ class SimulatorNode(Node):
         if getattr(self, '_rt', None) is not None:   # a loop never started (configure, cleanup) ends now
             self._rt.discard()
             self._rt = None
-        self.stepper = None
+        self.stepper = self.engine = None
         self.records = None
 
     # ------------------------------------------------------------------ parameters
     def _declare_parameters(self) -> None:
-        # A `-p c_s:=20000` override arrives as an integer; the parameters are
-        # doubles. Take it as the number it is rather than refuse it.
+        # Every declaration from plain data: the model's and the plant's from params.py (node_parameters),
+        # the run's from RUN_PARAMETERS/START_PARAMETERS. An override is first taken as the type declared
+        # (`-p c_s:=20000` arrives as an integer) and the model's are checked for our reason, before rclpy's.
         overrides = rclpy_adapter.parameter_overrides(self)
-        double_names = {s.name for s in PARAM_SPECS} | {
-            n for n, spec in RUN_PARAMETERS.items() if isinstance(spec[0], float) or spec[0] is None}
+        self._schema = node_parameters()
         for name in list(overrides):
-            p = overrides[name]
-            if name in double_names and p.type_ == Parameter.Type.INTEGER:
-                overrides[name] = Parameter(name, Parameter.Type.DOUBLE, float(p.value))
-            elif name == 'torque_limits' and p.type_ == Parameter.Type.INTEGER_ARRAY:
-                overrides[name] = Parameter(name, Parameter.Type.DOUBLE_ARRAY, [float(v) for v in p.value])
-        for name, p in overrides.items():
-            if name in SPEC_BY_NAME and name not in PLANT_KEYS:
-                validate_value(name, p.value)   # our reason, before rclpy's range check
-        for spec in PARAM_SPECS:
-            self._declare(spec.name, float(spec.default), _model_descriptor(spec))
-        declare_plant_parameters(self, overrides)   # the HIL plant's (lists, integers, bools too)
+            if name in self._schema:
+                overrides[name] = p = _coerced(overrides[name], self._schema[name])
+                validate_value(name, p.value)
+        for d in list(self._schema.values()):
+            self._declare(d)
         M_emin = self.get_parameter('M_emin').value
         M_emax = self.get_parameter('M_emax').value
-        for name, (default, *rest) in RUN_PARAMETERS.items():
-            if name == 'initial_torque':
-                default = float(M_emin)
-            elif name == 'torque_limits':
-                default = [0.0, float(M_emax)]
-            elif name == 'initial_state':
-                p = overrides.get(name)
-                if p is not None and p.type_ == Parameter.Type.INTEGER_ARRAY:
-                    overrides[name] = Parameter(name, Parameter.Type.DOUBLE_ARRAY, [float(v) for v in p.value])
-                d = _run_descriptor(name, [0.0], *rest)
-                d.type, d.dynamic_typing = Parameter.Type.NOT_SET.value, True  # rclpy types [] as bytes
-                self._declare(name, [], d)
-                continue
-            self._declare(name, default, _run_descriptor(name, default, *rest))
-        for name, (default, text, rng) in START_PARAMETERS.items():
-            self._declare(name, default, _start_descriptor(name, default, text, rng))
+        defaults = {'initial_torque': float(M_emin), 'torque_limits': [0.0, float(M_emax)]}
+        run = [_run_parameter(name, defaults.get(name, default), *rest)
+               for name, (default, *rest) in RUN_PARAMETERS.items()]
+        run += [_run_parameter(name, default, text, True, rng, '')
+                for name, (default, text, rng) in START_PARAMETERS.items()]
+        for d in run:
+            self._schema[d.name] = d
+            if d.name in overrides:
+                overrides[d.name] = _coerced(overrides[d.name], d)
+            self._declare(d)
         # rclpy ignores overrides nobody declares: a typo in a params file would
         # silently leave the default in place. Say which (a warning: a `/**` file
         # may carry other nodes' parameters too).
@@ -390,21 +355,20 @@ class SimulatorNode(Node):
                 f"ignoring parameter(s) this node does not have: {', '.join(unknown)} "
                 f'(see `simulator --help` for its parameters)')
 
-    def _declare(self, name, default, descriptor) -> None:
+    def _declare(self, d: NodeParameter) -> None:
+        descriptor = _descriptor(d)
         try:
-            self.declare_parameter(name, default, descriptor)
+            self.declare_parameter(d.name, d.default, descriptor)
         except rclpy.exceptions.InvalidParameterTypeException as exc:
-            raise ParameterError(f"parameter '{name}': {exc}; expected "
-                                 f'{Parameter.Type(descriptor.type).name.lower()}') from None
+            raise ParameterError(f"parameter '{d.name}': {exc}; expected {d.type}") from None
         except rclpy.exceptions.InvalidParameterValueException as exc:
-            rng = descriptor.floating_point_range or descriptor.integer_range
-            if rng:
-                value = rclpy_adapter.parameter_overrides(self).get(name)
+            if d.range is not None:
+                value = rclpy_adapter.parameter_overrides(self).get(d.name)
                 value = value.value if value is not None else '?'
                 raise ParameterError(
-                    f"parameter '{name}' = {value!r} is outside [{rng[0].from_value:g}, "
-                    f"{rng[0].to_value:g}]; {descriptor.description}") from None
-            raise ParameterError(f"parameter '{name}': {exc}") from None
+                    f"parameter '{d.name}' = {value!r} is outside [{d.range[0]:g}, "
+                    f"{d.range[1]:g}]; {d.description}") from None
+            raise ParameterError(f"parameter '{d.name}': {exc}") from None
 
     def _read_parameters(self) -> tuple[Params, NodeConfig]:
         values = {s.name: self.get_parameter(s.name).value for s in PARAM_SPECS}
@@ -429,16 +393,8 @@ class SimulatorNode(Node):
         return [float(x) for x in v]
 
     def _coerce_numbers(self, parameters):
-        # Run-time sets: `ros2 param set ... c_s 20000` sends an integer.
-        out = []
-        for p in parameters:
-            if (p.type_ == Parameter.Type.INTEGER and self.has_parameter(p.name)
-                    and self.describe_parameter(p.name).type == Parameter.Type.DOUBLE.value):
-                p = Parameter(p.name, Parameter.Type.DOUBLE, float(p.value))
-            elif (p.name == 'torque_limits' and p.type_ == Parameter.Type.INTEGER_ARRAY):
-                p = Parameter(p.name, Parameter.Type.DOUBLE_ARRAY, [float(v) for v in p.value])
-            out.append(p)
-        return out
+        # Run-time sets as declared: `ros2 param set ... c_s 20000` sends an integer.
+        return [_coerced(p, self._schema[p.name]) if p.name in self._schema else p for p in parameters]
 
     def _on_set_parameters(self, parameters) -> SetParametersResult:
         changes = {}
@@ -468,60 +424,77 @@ class SimulatorNode(Node):
             return
         for p in parameters:
             if p.name == 'torque_limits':
-                self.gate.configure(torque_limits=tuple(p.value))
-                if self._rt is not None:
-                    self._rt.send('gate', {'torque_limits': tuple(p.value)})
+                self._request(tp.GateSettings({'torque_limits': tuple(p.value)}))
             elif p.name == 'command_timeout':
-                self.gate.configure(command_timeout=p.value)
-                if self._rt is not None:
-                    self._rt.send('gate', {'command_timeout': p.value})
+                self._request(tp.GateSettings({'command_timeout': p.value}))
             elif p.name == 'initial_torque':
-                self._request('initial_torque', float(p.value))
+                self._request(tp.InitialTorque(float(p.value)))
         if cand is not None:
             self._live_params = cand.params
-            self._request('params', cand)
+            self._request(tp.NewModel(0, cand.key, cand, dict(cand.changes)))
             self.get_logger().info(
                 'model rebuilt (' + ', '.join(f'{k} = {v:g}' for k, v in cand.changes.items())
                 + '); it takes effect at the next publish instant')
 
     # ------------------------------------------------------------------ interfaces
-    def _make_interfaces(self) -> None:
+    def _state_qos(self) -> QoSProfile:
+        # A fresh profile each: rclpy applies qos_overrides.* to the profile in place.
         if self.mode == 'lockstep':
             # The state a lockstep controller acts on is the latest one: a late
             # joiner (TRANSIENT_LOCAL) gets exactly it, never an older one.
-            state_qos = lambda: QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,  # noqa: E731
-                                           reliability=ReliabilityPolicy.RELIABLE,
-                                           durability=DurabilityPolicy.TRANSIENT_LOCAL)
-        else:
-            state_qos = lambda: QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,  # noqa: E731
-                                           reliability=ReliabilityPolicy.RELIABLE,
-                                           durability=DurabilityPolicy.VOLATILE)
-        # Without the default QoS-event handlers: each is a waitable the executor
-        # walks on every wake-up (about 30 µs each), and a publisher's only
-        # event, a subscriber asking for more than it offers, is the subscriber's to report.
-        quiet = PublisherEventCallbacks(use_default_callbacks=False)
-        ents = self._entities
+            return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                          durability=DurabilityPolicy.VOLATILE)
 
-        def pub(msg_type, name, qos, overridable=False):
-            # A fresh profile each: rclpy applies qos_overrides.* to the profile in place.
-            p = self.create_publisher(msg_type, name, qos, event_callbacks=quiet,
-                                      qos_overriding_options=QOS_OVERRIDES if overridable else None)
-            ents.append(p)
-            return p
-        self.pub_joints = pub(JointState, 'drivetrain/joint_states', state_qos(), True)
-        self.pub_accel = pub(AccelStamped, 'vehicle/acceleration', state_qos(), True)
-        self.pub_torque = pub(Float64, 'engine/torque_applied', state_qos(), True)
+    def _publisher(self, o: Output) -> Publisher:
+        """The publisher of output ``o`` (node_engine.OUTPUTS), made the first time it is asked for."""
+        pub = self._pubs.get(o.key)
+        if pub is None:
+            if o.qos == 'clock':
+                # /clock: depth 1 (only the latest time matters). Reliable, so that reliable
+                # subscribers match too; rclpy's TimeSource and rclcpp's ClockQoS subscribe
+                # best effort, which costs a reliable writer nothing extra (measured).
+                qos, overrides = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                                            reliability=ReliabilityPolicy.RELIABLE), None
+            else:
+                qos, overrides = self._state_qos(), QOS_OVERRIDES
+            # Without the default QoS-event handlers: each is a waitable the executor
+            # walks on every wake-up (about 30 µs each), and a publisher's only
+            # event, a subscriber asking for more than it offers, is the subscriber's to report.
+            pub = self.create_publisher(message_class(o.type_name), o.topic, qos,
+                                        event_callbacks=PublisherEventCallbacks(use_default_callbacks=False),
+                                        qos_overriding_options=overrides)
+            self._entities.append(pub)
+            self._pubs[o.key] = pub
+        return pub
+
+    def _sinks_for(self, o: Output) -> list:
+        """Where output ``o``'s bytes go from this process: its publisher, the recording, Foxglove."""
+        sinks = []
+        if not (self.mode == 'realtime' and o.in_loop):   # realtime: the loop publishes those on time
+            publish = self._publisher(o).publish
+            sinks.append(lambda data, stamp: publish(data))
+            if o.recorded == 'bytes' and self.records is not None:
+                rec, topic, type_name = self.records, o.topic, o.type_name
+                sinks.append(lambda data, stamp: rec.put_serialized(topic, type_name, stamp, data))
+        if self.live is not None:   # the very bytes published, to the Foxglove clients
+            sinks.append(self._live_channel(o).log)
+        return sinks
+
+    def _make_interfaces(self) -> None:
+        ents = self._entities
+        self._pubs = {}
+        for o in OUTPUTS:   # the rest (a dead zone a parameter change makes) when first published
+            if o.active(self.stepper, self.mode):
+                self._publisher(o)
+        self.pub_joints, self.pub_accel, self.pub_torque = (
+            self._pubs[k] for k in ('joint_states', 'acceleration', 'torque_applied'))
+        self.pub_clock = self._pubs.get('clock')
         self.qos = self.pub_accel.qos_profile   # as offered, overrides applied
-        # the HIL plant's drivetrain/backlash and sensors/* (truck_drivetrain.nodes._plant_io)
-        self._plant_out = PlantOutputs(self, self.stepper, None, FRAME_ID,
-                                       lambda t, name, _q: pub(t, name, state_qos(), True))
-        # /clock: depth 1 (only the latest time matters). Reliable, so that reliable
-        # subscribers match too; rclpy's TimeSource and rclcpp's ClockQoS subscribe
-        # best effort, which costs a reliable writer nothing extra (measured).
-        clock_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
-                               reliability=ReliabilityPolicy.RELIABLE)
-        self.pub_clock = pub(Clock, '/clock', clock_qos) if self.mode != 'realtime' else None
-        self.pub_diag = pub(DiagnosticArray, '/diagnostics', QoSProfile(depth=10))
+        self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', QoSProfile(depth=10),
+                                              event_callbacks=PublisherEventCallbacks(use_default_callbacks=False))
+        ents.append(self.pub_diag)
         # Commands: reliable and KEEP_ALL, so a burst that cannot be taken at once
         # slows the sender down (DDS flow control) instead of losing commands. A
         # best-effort publisher does not match a reliable subscription: publish
@@ -576,19 +549,18 @@ class SimulatorNode(Node):
         ents.append(self.create_service(SetBool, '~/pause', self._srv_pause))
         ents.append(self.create_service(Trigger, '~/step', self._srv_step))
 
-        # The state messages are published as bytes patched into serialised
-        # templates (truck_drivetrain.packets): 4 µs a message instead of 19.
-        self._pk_joints, self._off_q, self._off_qd = joint_state_packet(
-            JointState, serialize_message, self.stepper.joints, FRAME_ID)
-        acc = AccelStamped()
-        acc.header.frame_id = FRAME_ID
-        self._pk_accel = Packet(AccelStamped, serialize_message(acc), 'header.stamp')
-        self._off_a = self._pk_accel.offset('accel.linear.x')
-        self._pk_torque = Packet(Float64, serialize_message(Float64()))
-        self._off_tq = self._pk_torque.offset('data')
-        self._pk_clock = Packet(Clock, serialize_message(Clock()), 'clock')
-        self._last_torque = math.nan
-        self.messages_published = 0   # state messages (joint_states, acceleration, torque_applied)
+    def _make_engine(self) -> Engine:
+        """fast, lockstep: the engine this node's loop thread runs (realtime: nodes/rt_loop.py's)."""
+        eng = Engine(self.stepper, self.gate, self.outputs, self.mode, self.n_ticks, self._log, self._emit_log,
+                     paused=self._start_paused)
+        eng.before_tick = self._take_inputs if self._input_subs else None
+        rec = self.records
+        if rec is not None:
+            eng.record_row = rec.put_state
+            eng.on_model = lambda req, stamp, t0, dur: rec.put_message(
+                '/parameter_events', self._parameter_event(req.changes, stamp), stamp)
+        eng.on_stepped = self._waiters.done
+        return eng
 
     def _open_recording(self) -> None:
         from ..recording import Recorder  # pulls in the MCAP writer only when recording
@@ -599,9 +571,8 @@ class SimulatorNode(Node):
                 'initial_torque': repr(self.stepper.initial_torque),
                 'start_at_rest': str(run.start_at_rest).lower(),
                 'initial_speed': repr(run.initial_speed)}
-        offered = {key: _offered_qos(p.qos_profile) for key, p in (
-            ('joint_states', self.pub_joints), ('acceleration', self.pub_accel),
-            ('torque_applied', self.pub_torque))}
+        rows = [o.key for o in OUTPUTS if o.recorded == 'row']
+        offered = {key: _offered_qos(self._pubs[key].qos_profile) for key in rows}
         if len({tuple(sorted(q.items())) for q in offered.values()}) > 1:
             # Recorder takes one profile for the three state channels.
             self.get_logger().warning(
@@ -610,14 +581,13 @@ class SimulatorNode(Node):
         # the names the publishers really use, so a remapped topic is recorded where it is published
         rec = Recorder(str(self.record_path), self.stepper.joints, namespace=self.get_namespace(),
                        frame_id=FRAME_ID, qos=offered['acceleration'], metadata=meta,
-                       topics={'joint_states': self.pub_joints.topic_name,
-                               'acceleration': self.pub_accel.topic_name,
-                               'torque_applied': self.pub_torque.topic_name})
+                       topics={key: self._pubs[key].topic_name for key in rows})
         self.records = RecordQueue(rec, self.stepper.n)
 
     def _start_live(self) -> None:
         """The Foxglove WebSocket server (foxglove_port > 0): every published topic, live."""
         self.live = None
+        self._live = {}
         port = int(self.get_parameter('foxglove_port').value)
         if port <= 0:
             return
@@ -626,13 +596,17 @@ class SimulatorNode(Node):
         # Normal scheduling: in realtime the loop has a process of its own (nodes/rt_loop.py).
         self.live = LiveServer(host, port, name=self.get_fully_qualified_name())
         # The channels of the recording: same topic names, schemas and CDR bytes.
-        self._live_joints = self.live.channel(self.pub_joints.topic_name, 'sensor_msgs/msg/JointState')
-        self._live_accel = self.live.channel(self.pub_accel.topic_name, 'geometry_msgs/msg/AccelStamped')
-        self._live_torque = self.live.channel(self.pub_torque.topic_name, 'std_msgs/msg/Float64')
+        for o in OUTPUTS:
+            if o.key in self._pubs:
+                self._live_channel(o)
         self._live_diag = self.live.channel(self.pub_diag.topic_name, 'diagnostic_msgs/msg/DiagnosticArray')
-        self._live_clock = (self.live.channel(self.pub_clock.topic_name, 'rosgraph_msgs/msg/Clock')
-                            if self.pub_clock is not None else None)
         self.get_logger().info(f'Foxglove WebSocket server at ws://{host}:{self.live.port}')
+
+    def _live_channel(self, o: Output):
+        ch = self._live.get(o.key)
+        if ch is None:
+            ch = self._live[o.key] = self.live.channel(self._pubs[o.key].topic_name, o.type_name)
+        return ch
 
     # ------------------------------------------------------------------ callbacks
     def _sim_now_ns(self) -> int:
@@ -644,7 +618,7 @@ class SimulatorNode(Node):
         if self._rt is not None:   # the realtime loop thread takes it from here
             self._rt.on_raw_command(0 if topic == TORQUE else 1, data, info)
             return
-        self._on_command(topic, _float64(data))
+        self._on_command(topic, tp.float64_of(data))
 
     def _take_pending(self, topic: str) -> None:
         """Take every command waiting on ``topic`` (up to a bound; rclpy_adapter.take_raw)."""
@@ -653,7 +627,7 @@ class SimulatorNode(Node):
             taken = rclpy_adapter.take_raw(sub, Float64)
             if taken is None:
                 return
-            self._on_command(topic, _float64(taken[0]))
+            self._on_command(topic, tp.float64_of(taken[0]))
 
     def _listen_commands(self) -> None:
         """The command thread: wait on the two subscriptions (GIL released), take all.
@@ -680,19 +654,17 @@ class SimulatorNode(Node):
     def _queue_input(self, name: str, data: bytes) -> None:
         # the executor's path (rclpy's public API only): the loop applies them before its next tick
         with self._cond:
-            self._input_queue.append((name, _float64(data)))
+            self._input_queue.append((name, tp.float64_of(data)))
 
-    def _take_inputs(self) -> None:
+    def _take_inputs(self, t_ns: int = 0) -> None:
         """Apply every input command waiting, in arrival order per input (the loop thread, before a tick)."""
-        if not self._input_subs:
-            return
         if self._listener_group is not None:
             for name, sub in self._input_subs.items():
                 for _ in range(_DRAIN_MAX):
                     taken = rclpy_adapter.take_raw(sub, Float64)
                     if taken is None:
                         break
-                    self._apply_input(name, _float64(taken[0]))
+                    self._apply_input(name, tp.float64_of(taken[0]))
         with self._cond:
             queued, self._input_queue = self._input_queue, []
         for name, value in queued:
@@ -709,9 +681,9 @@ class SimulatorNode(Node):
     def _on_command(self, topic: str, value: float) -> None:
         payload = self._received(topic, value)
         if self.mode == 'lockstep':
-            self._request('command', payload)
+            self._request(tp.Command(*payload))
             return
-        self._report(self.gate.offer(*payload))
+        self.engine.offer(*payload)
 
     def _received(self, topic: str, value: float) -> tuple:
         """Record a command as received (the name it came on, remaps included); (topic, value, stamp)."""
@@ -720,36 +692,40 @@ class SimulatorNode(Node):
             self.records.put_command(self._subs[topic].topic_name, stamp, value)
         return topic, value, stamp
 
-    def _report(self, verdict) -> None:
-        if verdict.outcome == 'rejected':
-            self._log.log('rejected', 'warn', f'command rejected: {verdict.reason}')
-        elif verdict.outcome == 'clamped':
-            self._log.log('clamped', 'warn', f'command clamped: {verdict.reason}')
-
-    def _request(self, kind: str, payload=None, done: threading.Event | None = None) -> None:
+    def _request(self, req) -> None:
+        """A request (truck_drivetrain.transport) to the loop, applied between two ticks."""
         if self._rt is not None:   # realtime: the loop's own process or thread applies it
-            if kind == 'params':
-                self._rt.apply_parameters(payload)
-            elif kind == 'pause':
-                self._paused = bool(payload)
-                self._rt.send(kind, payload)
-            else:
-                self._rt.send(kind, payload)
+            if isinstance(req, tp.NewModel):
+                self._rt.apply_parameters(req)
+                return
+            if isinstance(req, tp.Pause):
+                self._paused_rt = req.paused
+            self._rt.send(req)
             return
         with self._cond:
-            self._requests.append((kind, payload, done))
+            self._requests.append(req)
             self._cond.notify_all()
         self._wake_loop()
 
+    @property
+    def _paused(self) -> bool:
+        eng = getattr(self, 'engine', None)
+        return eng.paused if eng is not None else self._paused_rt
+
+    @property
+    def messages_published(self) -> int:
+        """State messages published (joint_states, acceleration, torque_applied)."""
+        return self.outputs.published
+
     def _srv_reset(self, request, response):
-        self._request('reset')
+        self._request(tp.Reset())
         response.success = True
         response.message = (f'reset to the equilibrium at {self.gate.initial:g} N·m; it takes effect '
                             'at the next publish instant (the clock runs on)')
         return response
 
     def _srv_pause(self, request, response):
-        self._request('pause', bool(request.data))
+        self._request(tp.Pause(bool(request.data)))
         response.success = True
         response.message = 'paused' if request.data else 'running'
         return response
@@ -762,88 +738,27 @@ class SimulatorNode(Node):
             return response
         if self._rt is not None:
             stamp = self._rt.step(5.0)
-            response.success = stamp is not None
-            response.message = (f'advanced to t = {stamp / 1e9:.6f} s' if stamp is not None
-                                else 'the simulation did not advance within 5 s')
-            return response
-        done = threading.Event()
-        self._request('step', None, done)
-        if done.wait(5.0) and getattr(done, 'stamp', None) is not None:
-            response.success = True
-            response.message = f'advanced to t = {done.stamp / 1e9:.6f} s'
         else:
-            response.success = False
-            response.message = getattr(done, 'error', 'the simulation did not advance within 5 s')
+            rid = self._waiters.new()
+            self._request(tp.Step(rid))
+            stamp = self._waiters.wait(rid, 5.0)
+        response.success = stamp is not None
+        response.message = (f'advanced to t = {stamp / 1e9:.6f} s' if stamp is not None
+                            else 'the simulation did not advance within 5 s')
         return response
 
     def _emit_log(self, level: str, text: str) -> None:
-        logger = self.get_logger()
-        if level == 'info':   # one call site per severity: rclpy refuses a site that changes it
-            logger.info(text)
-        elif level == 'warn':
-            logger.warning(text)
-        else:
-            logger.error(text)
+        emitter(self.get_logger())(level, text)
 
-    # ------------------------------------------------------------------ publishing
-    def _publish_observation(self, t_ns: int, x: np.ndarray, a: float) -> None:
-        self._publish_state(t_ns, x, a)
-        self._publish_after_state(t_ns, x, a)
+    def _rows(self, stamps, q, qd, acc, tq) -> None:
+        """realtime: every output this process makes (the HIL plant's topics, Foxglove) of the loop's rows.
 
-    def _publish_state(self, t_ns: int, x: np.ndarray, a: float) -> None:
-        """joint_states and acceleration of state x at t_ns (what a closed loop waits for)."""
-        n = self.stepper.n
-        js = self._pk_joints.stamp(t_ns)
-        js.put_doubles(self._off_q, x[:n])
-        js.put_doubles(self._off_qd, x[n:])
-        jb = js.bytes()
-        self.pub_joints.publish(jb)
-        acc = self._pk_accel.stamp(t_ns)
-        acc.put_double(self._off_a, a)
-        ab = acc.bytes()
-        self.pub_accel.publish(ab)
-        if self.live is not None:   # the very bytes published, to the Foxglove clients
-            self._live_joints.log(jb, t_ns)
-            self._live_accel.log(ab, t_ns)
-        self._published_stamp = t_ns
-        self.messages_published += 2
-
-    def _publish_after_state(self, t_ns: int, x: np.ndarray, a: float) -> None:
-        """/clock at t_ns and the HIL plant's topics of state x (after the state: DDS keeps no
-        order across topics, and a closed loop waits for the state)."""
-        if self.pub_clock is not None:
-            clock = self._pk_clock.stamp(t_ns).bytes()
-            self.pub_clock.publish(clock)
-            if self.live is not None:
-                self._live_clock.log(clock, t_ns)
-        if self._plant_out.active:
-            self._plant_out.publish(t_ns, x, a, self.records)
-
-    def _plant_rows(self, stamps, q, qd, acc, tq) -> None:
-        """realtime: the plant's topics for each row the loop published (state x_k, a_k at t_k)."""
-        for t, qk, qdk, a in zip(stamps.tolist(), q, qd, acc.tolist()):
-            self._plant_out.publish(t, np.concatenate([qk, qdk]), a, self.records)
-
-    def _live_states(self, stamps, q, qd, acc, tq) -> None:
-        """realtime: the rows the loop published, as the same bytes, to the Foxglove clients."""
+        The same numbers as the other clock modes, stamped with their measurement
+        time, published a few ms after the loop published the state.
+        """
+        emit = self.outputs.emit_row
         for t, qk, qdk, a, m in zip(stamps.tolist(), q, qd, acc.tolist(), tq.tolist()):
-            js = self._pk_joints.stamp(t)
-            js.put_doubles(self._off_q, qk)
-            js.put_doubles(self._off_qd, qdk)
-            self._live_joints.log(js.bytes(), t)
-            self._pk_accel.stamp(t).put_double(self._off_a, a)
-            self._live_accel.log(self._pk_accel.bytes(), t)
-            self._pk_torque.put_double(self._off_tq, m)
-            self._live_torque.log(self._pk_torque.bytes(), t)
-
-    def _publish_applied(self, M_e: float, t_ns: int | None = None) -> None:
-        self._pk_torque.put_double(self._off_tq, M_e)
-        tb = self._pk_torque.bytes()
-        self.pub_torque.publish(tb)
-        if self.live is not None:
-            self._live_torque.log(tb, self.stepper.stamp_ns if t_ns is None else t_ns)
-        self._last_torque = M_e
-        self.messages_published += 1
+            emit(t, np.concatenate([qk, qdk]), a, m)
 
     # ------------------------------------------------------------------ the loop
     def _rt_priority_setting(self) -> int:
@@ -877,8 +792,7 @@ class SimulatorNode(Node):
         """Hand stepping, commands and publishing to the real-time loop (nodes/rt_loop.py)."""
         arrangement = self._rt.arrangement
         st, gate = self.stepper, self.gate
-        state_pubs = {'joint_states': self.pub_joints, 'acceleration': self.pub_accel,
-                      'torque_applied': self.pub_torque}
+        state_pubs = {o.key: self._pubs[o.key] for o in OUTPUTS if o.in_loop and o.key in self._pubs}
         # The names and QoS as this node resolved them (namespace, remaps, QoS overrides).
         topics = {key: (e.topic_name, rclpy_adapter.qos_to_dict(e.qos_profile))
                   for key, e in state_pubs.items()}
@@ -903,24 +817,16 @@ class SimulatorNode(Node):
         if arrangement == 'process':
             # The loop's own node publishes and listens; this one must not (a second
             # publisher per topic, and KEEP_ALL commands nobody takes would hold the sender up).
-            for pub in state_pubs.values():
+            for key, pub in state_pubs.items():
                 self.destroy_publisher(pub)
+                del self._pubs[key]
             self.pub_joints = self.pub_accel = self.pub_torque = None
         else:
             parts = {'node': self, 'subs': list(cmd_subs.values()), 'pubs': state_pubs}
         if self.records is not None:
             self.records.on_write = self._rt.note
-        hooks = []
-        if self.live is not None:   # the Foxglove clients get the loop's rows from here
-            hooks.append(self._live_states)
-        if self._plant_out.active:
-            # The HIL plant's own topics (drivetrain/backlash, sensors/*) are made here from the
-            # rows the loop hands back, in order: the same numbers as the other clock modes, stamped
-            # with their measurement time, published a few ms after the loop published the state.
-            hooks.append(self._plant_rows)
-        if hooks:
-            self._rt.on_states = hooks[0] if len(hooks) == 1 else (
-                lambda *rows: [h(*rows) for h in hooks])
+        if self.live is not None or any(not o.in_loop and o.active(st, self.mode) for o in OUTPUTS):
+            self._rt.on_states = self._rows
         self._rt.start(spec, self.records, self._parameter_event,
                        (topics['torque_cmd'][0], topics['throttle_cmd'][0]), parts,
                        on_finished=self._rt_finished, logger=self._emit_log)
@@ -937,7 +843,7 @@ class SimulatorNode(Node):
             self.stop_reason = reason
         self._stop.set()
         if self._rt is not None and not self._rt.finished.is_set():
-            self._rt.send('stop', reason)
+            self._rt.send(tp.Stop(reason))
         with self._cond:
             self._cond.notify_all()
         self._wake_loop()
@@ -995,8 +901,7 @@ class SimulatorNode(Node):
         # matched in the same discovery exchange but not at the same instant: wait
         # (at most 1 s) until each publisher is matched with every subscription the
         # graph knows of on its topic, so the first /clock reaches them too.
-        pubs = [p for p in (self.pub_clock, self.pub_joints, self.pub_accel, self.pub_torque)
-                if p is not None]
+        pubs = list(self._pubs.values())
         deadline = time.monotonic() + 1.0
         while not self._stop.is_set() and time.monotonic() < deadline:
             if all(p.get_subscription_count() >= self.count_subscribers(p.topic_name) for p in pubs):
@@ -1016,8 +921,8 @@ class SimulatorNode(Node):
         Best-effort readers (rclpy's /clock TimeSource) cannot acknowledge.
         """
         deadline = time.monotonic() + timeout_s
-        for p in (self.pub_clock, self.pub_accel, self.pub_joints, self.pub_torque):
-            if p is not None and not self._stop.is_set():
+        for p in list(self._pubs.values()):
+            if not self._stop.is_set():
                 left = max(0.0, deadline - time.monotonic())
                 p.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9)))
 
@@ -1028,70 +933,12 @@ class SimulatorNode(Node):
             raise RuntimeError(f'recording to {self.record_path} failed: {self.records.error}')
         return self._stop.is_set()
 
-    def _command_at(self, t: int) -> float:
-        """The torque to apply from stamp t (ns), saying once when the command timed out."""
-        M_e, timed_out = self.gate.current(t)
-        if timed_out:
-            self.get_logger().warning(
-                f'no command for {self.gate.command_timeout:g} s (simulation time): engine torque '
-                f'back to M_emin = {self.gate.M_emin:g} N·m until the next command')
-        return M_e
-
-    def _tick(self) -> None:
-        """Publish and record tick k (state x_k, a_k, M_e_k), then advance to x_{k+1}."""
-        st = self.stepper
-        t = st.stamp_ns
-        self._take_inputs()
-        M_e = self._command_at(t)
-        a = st.acceleration(M_e)
-        self._publish_observation(t, st.x, a)
-        u = self.gate.throttle         # read by an engine map (the HIL plant)
-        M_d = st.torque_applied(M_e, u)   # delivered (the HIL plant's engine); M_e for the ideal one
-        self._publish_applied(M_d)
-        x_k = st.x
-        st.advance(M_e, u)
-        if self.records is not None:   # a_k as recorded: with a hybrid engine, the one of tick k's modes
-            if st.engine is not None:
-                self.records.put_state(t, st.recorded_state(x_k), st.recorded_acceleration(M_e, x_k), M_d)
-            else:
-                self.records.put_state(t, x_k, a, M_d)
-
-    def _handle(self, kind, payload, done) -> bool:
-        """Apply one request between ticks; True if it asks for a tick (lockstep/paused step)."""
-        st = self.stepper
-        if kind == 'params':
-            st.apply(payload)
-            if self.records is not None:
-                self.records.put_message('/parameter_events', self._parameter_event(payload),
-                                         st.stamp_ns)
-        elif kind == 'reset':
-            st.reset()
-            self.gate.reset(now_ns=st.stamp_ns)
-            self.get_logger().info(f'reset to the equilibrium at {st.initial_torque:g} N·m at '
-                                   f't = {st.stamp_ns / 1e9:.3f} s')
-        elif kind == 'initial_torque':
-            # Used by the next ~/reset; the running simulation is not disturbed.
-            st.initial_torque = payload
-            self.gate.initial = payload
-        elif kind == 'pause':
-            if payload != self._paused:
-                self._paused = payload
-                self.get_logger().info(('paused' if payload else 'resumed')
-                                       + f' at t = {st.stamp_ns / 1e9:.3f} s')
-        elif kind == 'command':
-            topic, value, stamp = payload
-            self._report(self.gate.offer(topic, value, stamp))
-            return not self._paused
-        elif kind == 'step':
-            return True
-        return False
-
-    def _parameter_event(self, cand, stamp_ns: int | None = None) -> ParameterEvent:
+    def _parameter_event(self, changes: dict, stamp_ns: int) -> ParameterEvent:
         ev = ParameterEvent()
-        _stamp(ev.stamp, self.stepper.stamp_ns if stamp_ns is None else stamp_ns)
+        _stamp(ev.stamp, stamp_ns)
         ev.node = self.get_fully_qualified_name()
         ev.changed_parameters = [Parameter(k, Parameter.Type.DOUBLE, float(v)).to_parameter_msg()
-                                 for k, v in cand.changes.items()]
+                                 for k, v in changes.items()]
         return ev
 
     def _take_requests(self):
@@ -1099,16 +946,6 @@ class SimulatorNode(Node):
             items = list(self._requests)
             self._requests.clear()
         return items
-
-    def _step_now(self, done) -> None:
-        """One tick outside the schedule (~/step); tells the service caller where it got to."""
-        try:
-            self._tick()
-            if done is not None:
-                done.stamp = self.stepper.stamp_ns
-        finally:
-            if done is not None:
-                done.set()
 
     def _loop_realtime(self) -> None:
         """realtime: the loop is nodes/rt_loop.py's; this thread publishes /diagnostics."""
@@ -1121,10 +958,10 @@ class SimulatorNode(Node):
 
     def _serve_requests(self) -> bool:
         """Apply queued requests between ticks; True while paused (after waiting a little)."""
-        for kind, payload, done in self._take_requests():
-            if self._handle(kind, payload, done) and kind == 'step':
-                self._step_now(done)
-        if not self._paused:
+        eng = self.engine
+        for req in self._take_requests():
+            eng.handle(req)
+        if not eng.paused:
             return False
         with self._cond:
             if not self._requests and not self._stop.is_set():
@@ -1133,12 +970,12 @@ class SimulatorNode(Node):
         return True
 
     def _loop_fast(self) -> None:
-        st = self.stepper
+        st, eng = self.stepper, self.engine
         first = self._wait_for > 0
         while not self._done():
             if self._serve_requests():
                 continue
-            self._tick()
+            eng.tick()
             if first:
                 first = False
                 self._await_acks()
@@ -1148,8 +985,8 @@ class SimulatorNode(Node):
                 self._diagnostics()
 
     def _loop_lockstep(self) -> None:
-        st = self.stepper
-        self._publish_observation(st.stamp_ns, st.x, st.acceleration(self.gate.torque))
+        eng = self.engine
+        eng.observe()
         if self._wait_for > 0:
             self._await_acks()
         ws = None
@@ -1163,7 +1000,8 @@ class SimulatorNode(Node):
                 items = self._take_requests()
                 if not items:
                     self._clock_again()
-                self._serve_lockstep(items)
+                for req in items:
+                    eng.handle(req)
             else:
                 try:
                     ready = ws.wait(100_000_000)   # 0.1 s: how long a stop may wait
@@ -1172,15 +1010,15 @@ class SimulatorNode(Node):
                 items = self._take_requests()   # services, parameters: first come
                 if not ready and not items:
                     self._clock_again()
-                self._serve_lockstep(items)
+                for req in items:
+                    eng.handle(req)
                 for topic, sub in self._subs.items():
                     # One command each, taken and ticked here: the closed loop's path has no
                     # hand-over; if more are waiting, the next wait returns at once.
                     if sub in ready:
                         taken = rclpy_adapter.take_raw(sub, Float64)
                         if taken is not None:
-                            self._serve_lockstep(
-                                (('command', self._received(topic, _float64(taken[0])), None),))
+                            eng.handle(tp.Command(*self._received(topic, tp.float64_of(taken[0]))))
             self._diagnostics()
             if self.records is not None and self.records.backlog > self.records.max_rows:
                 self.records.wait_for_room()
@@ -1193,49 +1031,7 @@ class SimulatorNode(Node):
         reader is volatile) would never see that time and never answer. The
         same time again moves no clock and fires no timer twice.
         """
-        if self.pub_clock is not None:
-            self.pub_clock.publish(self._pk_clock.stamp(self._published_stamp).bytes())
-
-    def _serve_lockstep(self, items) -> None:
-        st = self.stepper
-        for kind, payload, done in items:
-            try:
-                tick = self._handle(kind, payload, done)
-                if kind == 'reset':
-                    self._publish_observation(st.stamp_ns, st.x, st.acceleration(self.gate.torque))
-                if tick:
-                    self._tick_lockstep()
-            finally:
-                if done is not None:
-                    done.stamp = st.stamp_ns
-                    done.set()
-
-    def _tick_lockstep(self) -> None:
-        """Tick k on a trigger: M_e_k applied and recorded, then x_{k+1} published for the controller.
-
-        The state x_k and a_k were published when the loop arrived at t_k;
-        a_k does not depend on M_e_k (the engine torque acts on the flywheel,
-        the acceleration is the wheel's: D_a[0] = 0), so the recorded a_k is
-        the one the controller saw. The controller waits for x_{k+1}: it goes
-        out first; the record of tick k, /clock and the torque applied after.
-        """
-        st = self.stepper
-        t, x_k = st.stamp_ns, st.x    # advance() makes a new x; x_k stays as it was
-        self._take_inputs()
-        M_e = self._command_at(t)
-        u = self.gate.throttle            # read by an engine map (the HIL plant)
-        M_d = st.torque_applied(M_e, u)   # delivered (the HIL plant's engine); M_e for the ideal one
-        st.advance(M_e, u)
-        more = self.n_ticks is None or st.k < self.n_ticks
-        if more:
-            # The torque held from t_k (a timeout is applied, and said, when t_{k+1} is ticked).
-            a_next = st.acceleration(self.gate.torque)
-            self._publish_state(st.stamp_ns, st.x, a_next)
-        if self.records is not None:
-            self.records.put_state(t, st.recorded_state(x_k), st.recorded_acceleration(M_e, x_k), M_d)
-        if more:
-            self._publish_after_state(st.stamp_ns, st.x, a_next)
-        self._publish_applied(M_d, t)
+        self.outputs.emit_one('clock', self.outputs.stamp)
 
     # ------------------------------------------------------------------ diagnostics
     def _diagnostics(self) -> None:
@@ -1255,7 +1051,8 @@ class SimulatorNode(Node):
         ``final``: the last one, sent on the way out, says 'stopped: <reason>'.
         """
         st, gate = self.stepper, self.gate
-        k, published, last_torque = st.k, self.messages_published, self._last_torque
+        k, published = st.k, self.messages_published
+        last_torque = self.engine.applied if self.engine is not None else math.nan
         if self._rt is not None:   # the loop's counters, as its last status said
             gate = self._rt.gate_view()
             status = self._rt.status
