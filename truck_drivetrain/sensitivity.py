@@ -52,7 +52,8 @@ import numpy as np
 from .discretize import zoh
 from .model import System
 from .model.elements import njit as _njit, q11_dual_lanes
-from .params import PARAM_SPECS, PLANT_KEYS, SPEC_BY_NAME, ParameterError, Params, split_plant, validate_value
+from .params import (PLANT_KEYS, ParameterError, Params, check_relations, check_runner_value, runner_parameters,
+                     runner_spec, split_plant)
 from .run import Run
 
 __all__ = ['SensitivityResult', 'Table2Row', 'TABLE2', 'TABLE2_COLUMNS', 'COMPLEX_STEP',
@@ -66,25 +67,18 @@ COMPLEX_STEP = 1e-30
 #: Lanes per call of the compiled loop: enough to vectorise, few enough to stay in L1/L2 cache.
 LANES = 64
 
-#: The equivalent drive shaft + tyre stiffness of eq 9, addressable directly.
-_C_U_UNIT = 'N·m/rad'
-
-
 # ----------------------------------------------------------------------------------------------
 # Parameters: names, units, values
 # ----------------------------------------------------------------------------------------------
 
 def known_parameters() -> tuple[str, ...]:
-    """Every parameter a sensitivity or sweep can address: Table 1's names and ``c_u``."""
-    return tuple(s.name for s in PARAM_SPECS) + ('c_u',)
+    """Every parameter a sensitivity can address: Table 1's names and ``c_u`` (params.runner_parameters)."""
+    return runner_parameters('sensitivity')
 
 
 def parameter_unit(name: str) -> str:
-    """SI unit of the parameter ``name`` (as params.PARAM_SPECS states it; 'N·m/rad' for c_u)."""
-    if name == 'c_u':
-        return _C_U_UNIT
-    _check_name(name)
-    return SPEC_BY_NAME[name].unit.replace(' (as printed)', '')
+    """SI unit of the parameter ``name`` as the spec table states it (a sweep's columns' too)."""
+    return runner_spec('sweep', name).unit.replace(' (as printed)', '')
 
 
 # (m/s²) divided by the parameter's unit, simplified (N = kg·m/s²).
@@ -115,8 +109,7 @@ def sensitivity_unit(name: str) -> str:
 
 
 def _check_name(name: str) -> None:
-    if name != 'c_u' and name not in SPEC_BY_NAME:
-        raise ParameterError(f"unknown parameter '{name}'; known parameters: {', '.join(known_parameters())}")
+    runner_spec('sensitivity', name)
 
 
 def check_value(name: str, value) -> float:
@@ -124,16 +117,7 @@ def check_value(name: str, value) -> float:
 
     As params.validate_value; c_u must be finite and > 0. Raises ParameterError.
     """
-    _check_name(name)
-    if name == 'c_u':
-        try:
-            v = float(value)
-        except (TypeError, ValueError):
-            raise ParameterError(f"parameter 'c_u' = {value!r} is not a number; expected N·m/rad") from None
-        if not (math.isfinite(v) and v > 0):
-            raise ParameterError(f"parameter 'c_u' = {v!r}; a stiffness must be finite and > 0 (N·m/rad)")
-        return v
-    return validate_value(name, value)
+    return check_runner_value('sensitivity', name, value)
 
 
 def variant_values(params: Params | Mapping[str, float], overrides: Mapping[str, float] | None = None
@@ -152,9 +136,7 @@ def variant_values(params: Params | Mapping[str, float], overrides: Mapping[str,
         return values
     for k, v in overrides.items():
         values[k] = check_value(k, v)
-    if values['M_emin'] > values['M_emax']:
-        raise ParameterError(f"M_emin = {values['M_emin']:g} is above M_emax = {values['M_emax']:g}; "
-                             'expected M_emin <= M_emax')
+    check_relations(values)
     return values
 
 

@@ -43,28 +43,22 @@ import numpy as np
 from .discretize import zoh
 from .model import DrivetrainModel, System
 from .model.elements import njit as _njit, q11_lanes
-from .params import ParameterError, Params, split_plant, validate_value
+from .params import ParameterError, Params, c_u, check_relations, check_runner_value, runner_parameters, split_plant
 from .run import Run
-from .sensitivity import (check_value as _check_linear, known_parameters as _known_linear,
-                          parameter_unit, simulate_sensitivity,
+from .sensitivity import (known_parameters as _known_linear, parameter_unit, simulate_sensitivity,
                           single_threaded_blas)
-
-#: The HIL plant's parameters a sweep takes as columns (each set then runs through
-#: truck_drivetrain.plant.Plant, one by one: the modal and batched dense loops are linear).
-SWEEPABLE_PLANT = ('backlash', 'engine_lag', 'wheel_speed_teeth', 'engine_speed_teeth')
 
 
 def known_parameters() -> tuple[str, ...]:
-    """The sweepable parameters: the linear model's (sensitivity.known_parameters) and SWEEPABLE_PLANT."""
-    return _known_linear() + SWEEPABLE_PLANT
+    """The sweepable parameters (params.runner_parameters('sweep')): the linear model's and c_u, and
+    the plant's that a sweep takes as columns (each set of those then runs through
+    truck_drivetrain.plant.Plant, one by one: the modal and batched dense loops are linear)."""
+    return runner_parameters('sweep')
 
 
 def check_value(name: str, value) -> float:
-    """One swept value checked as Params checks it."""
-    if name in SWEEPABLE_PLANT:
-        return float(validate_value(name, int(value) if name.endswith('_teeth') and float(value).is_integer()
-                                    else value))
-    return _check_linear(name, value)
+    """One swept value checked as Params checks it (a column is floats: a whole count is the int it is)."""
+    return float(check_runner_value('sweep', name, value))
 
 
 __all__ = ['OUTPUT_COLUMNS', 'OUTPUT_UNITS', 'MODAL_LANES', 'parse_grid', 'parse_range', 'design',
@@ -211,15 +205,7 @@ def design(grid: Sequence[tuple[str, np.ndarray]] = (), ranges: Sequence[tuple[s
         cols[name] = np.repeat(col, n_r)
     for name, col in r_cols.items():
         cols[name] = np.tile(col, n_g)
-    params = params or Params()
-    # the one constraint between parameters
-    lo_e = cols.get('M_emin', np.full(1, params.M_emin))
-    hi_e = cols.get('M_emax', np.full(1, params.M_emax))
-    bad = np.flatnonzero(np.broadcast_to(lo_e > hi_e, (n_g * n_r,)))
-    if bad.size:
-        k = int(bad[0])
-        raise ParameterError(f'variant {k}: M_emin = {np.broadcast_to(lo_e, (n_g * n_r,))[k]:g} is above '
-                             f'M_emax = {np.broadcast_to(hi_e, (n_g * n_r,))[k]:g}; expected M_emin <= M_emax')
+    check_relations({**(params or Params()).as_dict(), **cols})
     return cols
 
 
@@ -812,9 +798,9 @@ def _check_plant(columns: Mapping[str, np.ndarray], base: Mapping[str, object], 
     if not split_plant({**base, **columns})[1]:
         return
     probe = dict(base)
-    for k, c in columns.items():
-        probe[k] = (int(np.max(c)) if k.endswith('_teeth') else float(np.max(c))) if k in SWEEPABLE_PLANT \
-            else float(c[0])
+    linear = _known_linear()
+    for k, c in columns.items():   # a plant column's largest value (a whole count is taken as the int it is)
+        probe[k] = float(c[0]) if k in linear else float(np.max(c))
     try:
         DrivetrainModel(Params.from_mapping(probe), variant)
     except ValueError as exc:
@@ -832,10 +818,7 @@ def _simulate_plant(values: Mapping[str, object], linear: Mapping[str, object], 
     rec = np.empty((R, P))
     for p in range(P):
         one = {k: (col[p] if isinstance(col, np.ndarray) and col.ndim else col) for k, col in values.items()}
-        for k in ('wheel_speed_teeth', 'engine_speed_teeth', 'seed'):
-            if k in one:
-                one[k] = int(one[k])
-        params = Params.from_mapping(one)
+        params = Params.from_mapping(one)   # a whole float for a count is the int it is
         model = DrivetrainModel(params, variant)
         plant = Plant(model, h)
         profile = scenario.torque_input(params)
@@ -926,8 +909,7 @@ def mode_summary(lam: np.ndarray, V: np.ndarray, M: np.ndarray) -> np.ndarray:
 def _with_parameter(values: Mapping[str, float], name: str) -> Mapping[str, float]:
     # c_u by eq 9 when it is not set directly, so that it can be differentiated by
     if name == 'c_u' and 'c_u' not in values:
-        values = dict(values)
-        values['c_u'] = 1.0 / (1.0 / values['c_o'] + 1.0 / values['c_t'])
+        values = dict(values, c_u=c_u(values))
     return values
 
 
@@ -964,13 +946,7 @@ def check_columns(columns: Mapping[str, np.ndarray], base: Mapping[str, float]) 
                         raise ParameterError(f'variant {k}: {exc}') from None
                 raise
         cols[name] = arr
-    lo = cols.get('M_emin', base['M_emin'])
-    hi = cols.get('M_emax', base['M_emax'])
-    bad = np.flatnonzero(np.broadcast_to(np.asarray(lo) > np.asarray(hi), (P or 1,)))
-    if bad.size:
-        k = int(bad[0])
-        raise ParameterError(f'variant {k}: M_emin = {np.broadcast_to(lo, (P,))[k]:g} is above '
-                             f'M_emax = {np.broadcast_to(hi, (P,))[k]:g}; expected M_emin <= M_emax')
+    check_relations({**base, **cols})
     return cols
 
 
