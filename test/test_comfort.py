@@ -1,6 +1,7 @@
 """ISO 2631-1 Wd weighting and comfort metrics (truck_drivetrain.comfort), and the `comfort` command."""
 import json
 import math
+import re
 import subprocess
 import sys
 
@@ -222,3 +223,145 @@ def test_comfort_command_bad_input_is_one_line_and_exit_2(series_run, args, expe
 def test_comfort_command_missing_file(tmp_path):
     r = _cli(tmp_path / 'none.mcap')
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
+
+
+# ---------------------------------------------------------------------------- shift comfort
+# One hand-made 2 -> 3 upshift at 100 Hz whose every metric is known by construction:
+#   request at 2.0 s; gear 2 out at 2.3 s, neutral, gear 3 in at 2.8 s; clutch slipping 30 rad/s
+#   with 200 N·m from 2.8 to 3.0 s, locked after (energy 30·200·0.2 = 1200 J);
+#   drive torque 500 N·m, linear to 0 over 2.0-2.2 s, 0 to 3.0 s, linear to 500 over 3.0-3.4 s
+#   (below 250 N·m from 2.1 to 3.2 s: 1.1 s, depth 1);
+#   wheels at 10 rad/s, ratios 10 and 8: engine 100 rad/s, up to 110 at 2.5 s (a flare of 10),
+#   down to 80 at 2.8 s;
+#   acceleration 0.5, linear to 0 over 2.0-2.2 s (jerk 2.5), 0, linear to 0.5 over 3.0-3.1 s (jerk 5);
+#   the play open 2.2-2.6 s, closing at 0.8 rad/s; another closing at 8 s, outside the shift.
+def _hand_shift():
+    t = np.round(np.arange(0, 1000) * 0.01, 10)
+    ramp = lambda t0, t1: np.clip((t - t0) / (t1 - t0), 0.0, 1.0)  # noqa: E731
+    req = np.where(t < 2.0, 2, 3)
+    gear = np.where(t < 2.3, 2, np.where(t < 2.8, 0, 3))
+    slip = np.where((t >= 2.8) & (t < 3.0), 30.0, 0.0)
+    tc = np.where((t >= 2.8) & (t < 3.0), 200.0, 0.0)
+    torque = 500.0 * (1 - ramp(2.0, 2.2)) + 500.0 * ramp(3.0, 3.4) * (t >= 3.0)
+    w_w = np.full(t.size, 10.0)
+    w_e = np.interp(t, [0, 2.3, 2.5, 2.8, 10], [100, 100, 110, 80, 80])
+    a = 0.5 * (1 - ramp(2.0, 2.2)) + 0.5 * ramp(3.0, 3.1) * (t >= 3.0)
+    popen = np.where(((t >= 2.2) & (t < 2.6)) | ((t >= 7.5) & (t < 8.0)), 1.0, 0.0)
+    pspeed = np.where(np.isclose(t, 2.6), 0.8, np.where(np.isclose(t, 8.0), 3.0, 0.1))
+    return dict(t=t, gear=gear, engine_speed=w_e, wheel_speed=w_w, acceleration=a, requested=req,
+                clutch_slip=slip, clutch_torque=tc, drive_torque=torque, play_open=popen, play_speed=pspeed)
+
+
+def test_a_hand_made_shift_has_its_known_metrics():
+    rows = comfort.shift_metrics(**_hand_shift(), ratios={2: 10.0, 3: 8.0}, post_s=1.0)
+    assert len(rows) == 1
+    r = rows[0]
+    assert set(r) == set(comfort.SHIFT_KEYS)
+    assert (r['kind'], r['from_gear'], r['to_gear'], r['complete']) == ('upshift', 2, 3, True)
+    assert r['t_start'] == pytest.approx(2.0) and r['t_engaged'] == pytest.approx(2.8)
+    assert r['t_end'] == pytest.approx(3.0) and r['shift_time_s'] == pytest.approx(1.0)
+    assert r['torque_before_nm'] == pytest.approx(500.0) and r['torque_min_nm'] == 0.0
+    assert r['interruption_s'] == pytest.approx(1.1, abs=1e-9)
+    assert r['interruption_depth'] == pytest.approx(1.0)
+    assert r['peak_jerk'] == pytest.approx(5.0)
+    assert r['engine_flare_rad_s'] == pytest.approx(10.0)
+    assert r['clunk_count'] == 1 and r['clunk_speed_rad_s'] == pytest.approx(0.8)
+    assert r['clutch_energy_j'] == pytest.approx(1200.0)
+
+
+def test_the_ratios_estimated_from_the_record_give_the_same_flare():
+    rows = comfort.shift_metrics(**_hand_shift(), post_s=1.0)
+    assert rows[0]['engine_flare_rad_s'] == pytest.approx(10.0)
+
+
+def test_without_requests_a_shift_starts_where_the_gear_goes_out():
+    sig = _hand_shift()
+    del sig['requested']
+    r = comfort.shift_metrics(**sig, post_s=1.0)[0]
+    assert r['t_start'] == pytest.approx(2.3) and r['shift_time_s'] == pytest.approx(0.7)
+    assert (r['kind'], r['from_gear'], r['to_gear']) == ('upshift', 2, 3)
+
+
+def test_the_shift_vdv_is_that_of_the_weighted_acceleration_over_the_shift():
+    # A 4 Hz sine through the shift: VDV = A·|Wd(4 Hz)|·(3T/8)^¼ over T s of whole cycles
+    sig = _hand_shift()
+    t = sig['t']
+    sig['acceleration'] = 0.3 * np.sin(2 * np.pi * 4.0 * t)
+    r = comfort.shift_metrics(**sig, ratios={2: 10.0, 3: 8.0}, post_s=1.0)[0]
+    T = 2.0 + 0.01        # 2.0 s to 4.0 s, both ends in
+    expected = 0.3 * abs(wd_response(4.0)) * (3 * T / 8) ** 0.25
+    assert r['vdv'] == pytest.approx(expected, rel=0.03)
+    assert r['peak_jerk'] == pytest.approx(0.3 * 2 * np.pi * 4.0, rel=0.02)
+
+
+def test_a_coasting_shift_has_no_interruption_depth():
+    sig = _hand_shift()
+    sig['drive_torque'] = np.full(sig['t'].size, -50.0)
+    r = comfort.shift_metrics(**sig, ratios={2: 10.0, 3: 8.0})[0]
+    assert math.isnan(r['interruption_depth']) and math.isnan(r['interruption_s'])
+    assert r['torque_before_nm'] == -50.0
+
+
+def test_a_hand_made_launch_has_its_known_metrics():
+    # at rest in gear 1; the clutch takes 400 N·m at 1.0 s with the engine at 100 rad/s, the slip
+    # falls linearly from 100 to 0 rad/s over 1.0-3.0 s (energy 400·100·2/2 = 40 kJ, held samples)
+    t = np.round(np.arange(0, 600) * 0.01, 10)
+    gear = np.ones(t.size, int)
+    slip = np.where(t < 1.0, 100.0, np.clip(100.0 * (3.0 - t) / 2.0, 0.0, None))
+    tc = np.where((t >= 1.0) & (t < 3.0), 400.0, 50.0 * (t >= 3.0))
+    w_e = np.where(t < 2.0, 100.0, np.interp(t, [2.0, 2.5, 3.0, 6.0], [100.0, 104.0, 100.0, 120.0]))
+    w_w = (w_e - slip) / 30.0
+    a = np.gradient(w_w, t) * 0.5
+    r = comfort.shift_metrics(t, gear, w_e, w_w, a, clutch_slip=slip, clutch_torque=tc)
+    assert len(r) == 1
+    r = r[0]
+    assert (r['kind'], r['from_gear'], r['to_gear'], r['complete']) == ('launch', 0, 1, True)
+    assert r['t_start'] == pytest.approx(1.0) and r['t_end'] == pytest.approx(2.99)
+    held = np.sum(400.0 * np.abs(slip[100:299]) * 0.01)
+    assert r['clutch_energy_j'] == pytest.approx(held) and r['clutch_energy_j'] == pytest.approx(40000, rel=0.01)
+    assert r['engine_flare_rad_s'] == pytest.approx(104.0 - w_e[299])
+    assert math.isnan(r['interruption_s']) and math.isnan(r['clunk_speed_rad_s'])
+
+
+def test_a_shift_the_record_ends_in_is_reported_incomplete():
+    sig = {k: v[:260] for k, v in _hand_shift().items()}
+    r = comfort.shift_metrics(**sig)[0]
+    assert r['complete'] is False and math.isnan(r['t_end']) and math.isnan(r['shift_time_s'])
+
+
+@pytest.mark.parametrize('change, words', [
+    (dict(gear=np.zeros(5)), 'gear has 5 samples for 1000 time stamps'),
+    (dict(acceleration=np.full(1000, np.nan)), 'acceleration: sample 0 is nan'),
+    (dict(play_speed=None), 'play_open and play_speed come together'),
+    (dict(interruption_level=1.5), 'interruption_level = 1.5'),
+    (dict(t=np.zeros(1000)), 't does not increase at sample 1'),
+])
+def test_bad_shift_records_are_refused(change, words):
+    sig = _hand_shift()
+    sig.update(change)
+    with pytest.raises(ComfortError, match=re.escape(words)):
+        comfort.shift_metrics(**sig)
+
+
+def test_the_shift_table_prints_and_writes(tmp_path):
+    rows = comfort.shift_metrics(**_hand_shift(), ratios={2: 10.0, 3: 8.0})
+    text = comfort.shift_table_text(rows)
+    assert 'upshift' in text and 'clutch J' in text and '1200' in text
+    comfort.write_shift_table(tmp_path / 's.csv', rows)
+    lines = (tmp_path / 's.csv').read_text().splitlines()
+    assert lines[0].split(',') == list(comfort.SHIFT_KEYS) and len(lines) == 2
+
+
+def test_the_shift_figure_has_gear_speed_slip_acceleration_and_jerk(tmp_path):
+    from truck_drivetrain import plots
+    sig = _hand_shift()
+    rows = comfort.shift_metrics(**sig, ratios={2: 10.0, 3: 8.0})
+    fig = plots.shift_figure(sig['t'], sig['gear'], sig['engine_speed'], sig['acceleration'],
+                             clutch_slip=sig['clutch_slip'], requested=sig['requested'], events=rows)
+    labels = [ax.get_ylabel() for ax in fig.axes]
+    assert labels == ['gear', 'engine speed (rpm)', 'clutch slip (rad/s)', 'acceleration (m/s²)',
+                      'jerk (m/s³)']
+    fig.savefig(tmp_path / 'shifts.png')
+    assert (tmp_path / 'shifts.png').stat().st_size > 0
+    spans = [p for p in fig.axes[0].patches]
+    assert len(spans) == len(rows)              # each shift shaded

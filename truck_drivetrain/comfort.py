@@ -44,6 +44,11 @@ steady state for the first sample (as if the acceleration had held that
 value forever), so a truck already accelerating when the record starts does
 not ring the 0.4 Hz high-pass.
 
+Shift comfort (:func:`shift_metrics`): per gear shift and per launch of a
+recorded drive, the shift time, the torque interruption (time and depth),
+peak jerk, VDV over the shift, engine flare, the driveline clunk and the
+clutch energy dissipated; see that function for the definitions.
+
 :class:`ComfortMeter` does all of this block by block, carrying the filter
 state, the last τ of squared values and the last sample between blocks:
 its results equal those of whole-array processing (``scipy.signal.sosfilt``)
@@ -61,7 +66,8 @@ import scipy.signal
 from .errors import TruckDrivetrainError
 
 __all__ = ['WD', 'Weighting', 'ComfortError', 'wd_response', 'wd_sos', 'ComfortMeter',
-           'metrics', 'resample_uniform', 'METRIC_KEYS', 'BILINEAR_MIN_RATE', 'MIN_RATE']
+           'metrics', 'resample_uniform', 'METRIC_KEYS', 'BILINEAR_MIN_RATE', 'MIN_RATE',
+           'SHIFT_KEYS', 'shift_metrics', 'shift_table_text', 'write_shift_table']
 
 #: Keys of the dict :func:`metrics` and :meth:`ComfortMeter.metrics` return (SI values).
 METRIC_KEYS = ('a_w', 'vdv', 'mtvv', 'crest_factor', 'peak_jerk', 'rms_jerk')
@@ -421,3 +427,316 @@ def metrics(t, a, *, window: tuple[float, float] | None = None, fs: float | None
         meter.update(a_u[:i0], accumulate=False)
     meter.update(a_u[i0:i1])
     return meter.metrics()
+
+
+# ---------------------------------------------------------------------------- shift comfort
+#: Keys of each row :func:`shift_metrics` returns (SI; NaN where a metric does not apply).
+SHIFT_KEYS = ('kind', 'from_gear', 'to_gear', 't_start', 't_engaged', 't_end', 'complete',
+              'shift_time_s', 'torque_before_nm', 'torque_min_nm', 'interruption_s', 'interruption_depth',
+              'peak_jerk', 'vdv', 'engine_flare_rad_s', 'clunk_count', 'clunk_speed_rad_s',
+              'clutch_energy_j')
+
+
+def _column(name, x, n, allow_none=True):
+    if x is None:
+        if allow_none:
+            return None
+        raise ComfortError(f'{name} is missing; expected an array of {n} samples')
+    a = np.asarray(x, dtype=float).ravel()
+    if a.size != n:
+        raise ComfortError(f'{name} has {a.size} samples for {n} time stamps; expected one per stamp')
+    bad = np.flatnonzero(~np.isfinite(a))
+    if bad.size:
+        raise ComfortError(f'{name}: sample {int(bad[0])} is {a[bad[0]]}; expected finite values')
+    return a
+
+
+def _held_integral(t, p, i0, i1):
+    """∫ p dt over samples i0 … i1−1, each held until the next stamp (the plant's zero-order hold)."""
+    if i1 <= i0:
+        return 0.0
+    dt = np.diff(t[i0:i1 + 1]) if i1 < t.size else np.diff(np.append(t[i0:i1], t[i1 - 1]))
+    return float(np.sum(p[i0:i0 + dt.size] * dt))
+
+
+def _crossings(t, y, thr, i0, i1):
+    """Interpolated time of the first fall below ``thr`` and of the last rise back, in samples i0 … i1−1."""
+    below = np.flatnonzero(y[i0:i1] < thr)
+    if below.size == 0:
+        return None
+    a, b = i0 + int(below[0]), i0 + int(below[-1])
+
+    def cross(j, k):   # between samples j and k, y crosses thr
+        if y[k] == y[j]:
+            return t[k]
+        return t[j] + (thr - y[j]) / (y[k] - y[j]) * (t[k] - t[j])
+    t_down = cross(a - 1, a) if a > i0 else t[a]
+    t_up = cross(b, b + 1) if b + 1 < i1 else t[b]
+    return t_down, t_up
+
+
+def _estimated_ratios(gear, w_e, w_w, slip, min_speed):
+    out = {}
+    locked = np.ones(gear.size, bool) if slip is None else np.abs(slip) < 0.5
+    for g in np.unique(gear[gear > 0]):
+        m = (gear == g) & locked & (np.abs(w_w) > min_speed)
+        if m.any():
+            out[int(g)] = float(np.median(w_e[m] / w_w[m]))
+    return out
+
+
+def shift_metrics(t, gear, engine_speed, wheel_speed, acceleration, *, requested=None, clutch_slip=None,
+                  clutch_torque=None, drive_torque=None, play_open=None, play_speed=None, ratios=None,
+                  pre_s: float = 0.5, post_s: float = 2.0, slip_tol: float = 0.5,
+                  interruption_level: float = 0.5, rest_speed: float = 0.1) -> list[dict]:
+    """Per-shift and per-launch comfort of a recorded drive: one dict per event (keys :data:`SHIFT_KEYS`).
+
+    Parameters
+    ----------
+    t : array_like
+        Time stamps, s, strictly increasing and uniform enough for the Wd filter (VDV).
+    gear : array_like
+        The gear engaged (``drivetrain/gearbox`` joint ``gear``; 0 while in neutral or changing).
+    engine_speed, wheel_speed : array_like
+        rad/s.
+    acceleration : array_like
+        The vehicle's longitudinal acceleration, m/s².
+    requested : array_like, optional
+        The gear requested (joint ``requested``); a shift starts where it changes. Without it a
+        shift starts where the engaged gear drops to 0.
+    clutch_slip : array_like, optional
+        Clutch slip q1' − q2', rad/s (``drivetrain/clutch`` velocity). Needed for launches (a
+        launch is found from the slip) and for a shift's end (the clutch locked again).
+    clutch_torque : array_like, optional
+        Torque the clutch transmits, N·m (its effort): the clutch energy is ∫|T·slip| dt; it is
+        also the torque whose interruption is measured unless ``drive_torque`` is given.
+    drive_torque : array_like, optional
+        The torque whose interruption is measured (e.g. ``engine/torque_applied``), N·m.
+    play_open : array_like, optional
+        1 while the driveline's play is open (``drivetrain/backlash`` joint ``play_open``).
+    play_speed : array_like, optional
+        The play's twist rate θ', rad/s (``drivetrain/backlash`` joint ``half_shafts`` velocity):
+        the clunk is |θ'| at the sample where the play closes.
+    ratios : dict or sequence, optional
+        ω_e/ω_w of each gear (gear → ratio, or gear 1's first); default: estimated from the
+        record, the median of ω_e/ω_w while that gear is engaged with the clutch locked.
+    pre_s : float
+        Time before a shift's start that gives the torque before it, s.
+    post_s : float
+        Time after a shift's end that its jerk, VDV and clunk still count (the shuffle), s.
+    slip_tol : float
+        |slip| below which the clutch counts as locked, rad/s.
+    interruption_level : float
+        The interruption lasts while the torque is below this fraction of the torque before.
+    rest_speed : float
+        Wheel speed below which the truck is at rest, rad/s (the start of a launch).
+
+    Returns
+    -------
+    list of dict
+        In time order. ``kind`` 'upshift', 'downshift' or 'launch'; ``from_gear`` (0 for a
+        launch), ``to_gear``; ``t_start`` (the request, or the launch's first clutch torque), ``t_engaged``
+        (the new gear in), ``t_end`` (engaged and the clutch locked), s; ``complete`` False if
+        the record ends first (then the end metrics are NaN);
+        ``shift_time_s`` = t_end − t_start;
+        ``torque_before_nm`` the mean torque over ``pre_s`` before the start, ``torque_min_nm`` its
+        least value from the start to ``post_s`` after the end; ``interruption_s`` the time from
+        its interpolated fall below ``interruption_level``·torque_before to its last rise back
+        (for linear ramps at 0.5: half of each ramp plus the gap), ``interruption_depth`` =
+        1 − torque_min/torque_before (1: no torque left; NaN when the torque before is <= 0, a
+        coasting shift, and for launches);
+        ``peak_jerk`` max |Δa/Δt| (backward difference, m/s³) and ``vdv`` the Wd-weighted VDV
+        (m/s^1.75, the filter run from the record's start) from the start to ``post_s`` after the
+        end; ``engine_flare_rad_s`` the most the engine runs above both gears' synchronous speeds
+        ω_w·ratio (a launch: above its speed at lock); ``clunk_count`` and ``clunk_speed_rad_s``
+        the play closings in that span and the largest |θ'| at one (NaN without the backlash
+        arrays); ``clutch_energy_j`` ∫|T·slip| dt from the start to the end (each sample held
+        to the next stamp), J (NaN without clutch arrays).
+
+    Raises
+    ------
+    ComfortError
+        Arrays of unequal length, non-finite samples, time that does not increase.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> t = np.arange(0, 6, 0.01)
+    >>> gear = np.where(t < 2.3, 2, np.where(t < 2.8, 0, 3))
+    >>> req = np.where(t < 2.0, 2, 3)
+    >>> w_w = np.full(t.size, 10.0)
+    >>> rows = shift_metrics(t, gear, w_w * np.where(t < 2.8, 10.0, 8.0), w_w, np.zeros(t.size),
+    ...                      requested=req)
+    >>> rows[0]['kind'], rows[0]['from_gear'], rows[0]['to_gear'], round(rows[0]['shift_time_s'], 2)
+    ('upshift', 2, 3, 0.8)
+    """
+    t = np.asarray(t, dtype=float).ravel()
+    n = t.size
+    if n < 2:
+        raise ComfortError(f'{n} sample(s); expected at least 2 for shift metrics')
+    t = _column('t', t, n, False)
+    if np.any(np.diff(t) <= 0):
+        k = int(np.flatnonzero(np.diff(t) <= 0)[0])
+        raise ComfortError(f't does not increase at sample {k + 1} ({t[k]!r} s then {t[k + 1]!r} s); '
+                           'expected strictly increasing time stamps')
+    gear = np.rint(_column('gear', gear, n, False)).astype(int)
+    w_e = _column('engine_speed', engine_speed, n, False)
+    w_w = _column('wheel_speed', wheel_speed, n, False)
+    a = _column('acceleration', acceleration, n, False)
+    req = None if requested is None else np.rint(_column('requested', requested, n)).astype(int)
+    slip = _column('clutch_slip', clutch_slip, n)
+    tc = _column('clutch_torque', clutch_torque, n)
+    torque = _column('drive_torque', drive_torque, n)
+    if torque is None:
+        torque = tc
+    popen = _column('play_open', play_open, n)
+    pspeed = _column('play_speed', play_speed, n)
+    if (popen is None) != (pspeed is None):
+        raise ComfortError('play_open and play_speed come together (the backlash topic); expected both '
+                           'or neither')
+    for name, v in (('pre_s', pre_s), ('post_s', post_s), ('slip_tol', slip_tol),
+                    ('rest_speed', rest_speed)):
+        if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+            raise ComfortError(f'{name} = {v!r}; expected a finite number >= 0')
+    if not (isinstance(interruption_level, (int, float)) and 0 < interruption_level < 1):
+        raise ComfortError(f'interruption_level = {interruption_level!r}; expected within (0, 1)')
+    if ratios is None:
+        ratio = _estimated_ratios(gear, w_e, w_w, slip, 1.0)
+    elif isinstance(ratios, dict):
+        ratio = {int(k): float(v) for k, v in ratios.items()}
+    else:
+        ratio = {g: float(r) for g, r in enumerate(ratios, 1)}
+    locked = None if slip is None else np.abs(slip) < slip_tol
+
+    events = []   # (kind, from, to, i_start, i_engaged or None)
+    # Shifts: the request changes from one forward gear to another (or, without requests, the gear
+    # engaged goes g -> 0 -> g').
+    if req is not None:
+        ch = np.flatnonzero(np.diff(req) != 0) + 1
+        for i in ch:
+            g0, g1 = int(req[i - 1]), int(req[i])
+            if g0 > 0 and g1 > 0 and gear[i - 1] == g0:
+                later = np.flatnonzero(gear[i:] == g1)
+                events.append(('upshift' if g1 > g0 else 'downshift', g0, g1, int(i),
+                               int(i + later[0]) if later.size else None))
+    else:
+        k = 1
+        while k < n:
+            if gear[k] == 0 and gear[k - 1] > 0:
+                back = np.flatnonzero(gear[k:] > 0)
+                j = int(k + back[0]) if back.size else None
+                g0, g1 = int(gear[k - 1]), (int(gear[j]) if j is not None else 0)
+                if j is None or g1 != g0:
+                    events.append(('upshift' if g1 > g0 or j is None else 'downshift', g0, g1, k, j))
+                k = n if j is None else j
+            k += 1
+    # Launches: from rest, the clutch slipping with a gear in, until it locks. The start: the
+    # first clutch torque at rest (with clutch_torque), else the wheels' first turn while it slips.
+    if slip is not None:
+        k = 1
+        while k < n:
+            if tc is not None:
+                starts = abs(w_w[k]) < rest_speed and abs(tc[k]) > 1.0 and abs(tc[k - 1]) <= 1.0
+            else:
+                starts = abs(w_w[k - 1]) < rest_speed <= abs(w_w[k])
+            if starts and gear[k] > 0 and not locked[k]:
+                lock = np.flatnonzero(locked[k:] & (np.abs(w_w[k:]) >= rest_speed))
+                j = int(k + lock[0]) if lock.size else None
+                events.append(('launch', 0, int(gear[k]), k, j))
+                k = n if j is None else j
+            k += 1
+    events.sort(key=lambda e: e[3])
+
+    rows = []
+    dtj = np.diff(a) / np.diff(t)
+    for kind, g0, g1, i0, ie in events:
+        if ie is None:
+            i_end = None
+        elif locked is None or kind == 'launch':
+            i_end = ie
+        else:
+            after = np.flatnonzero(locked[ie:])
+            i_end = int(ie + after[0]) if after.size else None
+        complete = i_end is not None
+        row = dict.fromkeys(SHIFT_KEYS, math.nan)
+        row.update(kind=kind, from_gear=g0, to_gear=g1, t_start=float(t[i0]),
+                   t_engaged=float(t[ie]) if ie is not None else math.nan, complete=complete,
+                   clunk_count=0 if popen is not None else math.nan)
+        if not complete:
+            row['t_end'] = math.nan
+            rows.append(row)
+            continue
+        row['t_end'] = float(t[i_end])
+        row['shift_time_s'] = float(t[i_end] - t[i0])
+        j_post = int(np.searchsorted(t, t[i_end] + post_s, side='right'))
+        j_pre = int(np.searchsorted(t, t[i0] - pre_s, side='left'))
+        # jerk: the backward differences of samples i0+1 … j_post−1
+        if j_post - 1 > i0:
+            row['peak_jerk'] = float(np.max(np.abs(dtj[i0:j_post - 1])))
+        try:
+            row['vdv'] = metrics(t, a, window=(float(t[i0]), float(t[j_post - 1]) + 1e-9))['vdv']
+        except ComfortError:
+            row['vdv'] = math.nan   # a record too coarse or too short for Wd
+        if kind == 'launch':
+            row['engine_flare_rad_s'] = float(max(0.0, np.max(w_e[i0:i_end + 1]) - w_e[i_end]))
+        elif g0 in ratio and g1 in ratio:
+            sync = np.maximum(w_w * ratio[g0], w_w * ratio[g1])
+            row['engine_flare_rad_s'] = float(max(0.0, np.max(w_e[i0:i_end + 1] - sync[i0:i_end + 1])))
+        if torque is not None and kind != 'launch':
+            before = float(np.mean(torque[j_pre:i0])) if i0 > j_pre else float(torque[i0])
+            row['torque_before_nm'] = before
+            row['torque_min_nm'] = float(np.min(torque[i0:j_post]))
+            if before > 0:
+                row['interruption_depth'] = 1.0 - row['torque_min_nm'] / before
+                cr = _crossings(t, torque, interruption_level * before, i0, j_post)
+                row['interruption_s'] = 0.0 if cr is None else float(cr[1] - cr[0])
+        if popen is not None:
+            closes = np.flatnonzero((popen[i0:j_post - 1] > 0.5) & (popen[i0 + 1:j_post] <= 0.5)) + i0 + 1
+            row['clunk_count'] = int(closes.size)
+            row['clunk_speed_rad_s'] = float(np.max(np.abs(pspeed[closes]))) if closes.size else 0.0
+        if tc is not None and slip is not None:
+            row['clutch_energy_j'] = _held_integral(t, np.abs(tc * slip), i0, i_end)
+        rows.append(row)
+    return rows
+
+
+def shift_table_text(rows) -> str:
+    """A fixed-width text table of :func:`shift_metrics` rows (times s, torque N·m, J), for a report.
+
+    Parameters
+    ----------
+    rows : list of dict
+        What :func:`shift_metrics` returned.
+    """
+    cols = [('kind', 'kind', '{}'), ('from_gear', 'from', '{}'), ('to_gear', 'to', '{}'),
+            ('t_start', 't s', '{:.2f}'), ('shift_time_s', 'shift s', '{:.3f}'),
+            ('interruption_s', 'gap s', '{:.3f}'), ('interruption_depth', 'depth', '{:.2f}'),
+            ('peak_jerk', 'jerk m/s³', '{:.2f}'), ('vdv', 'VDV', '{:.4f}'),
+            ('engine_flare_rad_s', 'flare rad/s', '{:.1f}'), ('clunk_count', 'clunks', '{}'),
+            ('clutch_energy_j', 'clutch J', '{:.0f}')]
+
+    def cell(v, fmt):
+        if isinstance(v, float) and math.isnan(v):
+            return '-'
+        return fmt.format(v)
+    table = [[h for _, h, _ in cols]] + [[cell(r[k], f) for k, _, f in cols] for r in rows]
+    widths = [max(len(line[c]) for line in table) for c in range(len(cols))]
+    return '\n'.join('  '.join(x.rjust(w) for x, w in zip(line, widths)) for line in table)
+
+
+def write_shift_table(path, rows) -> None:
+    """Write :func:`shift_metrics` rows as CSV (columns :data:`SHIFT_KEYS`, NaN as empty cells).
+
+    Parameters
+    ----------
+    path : str or Path
+        The file.
+    rows : list of dict
+        What :func:`shift_metrics` returned.
+    """
+    import csv
+    with open(path, 'w', newline='') as fh:
+        w = csv.writer(fh)
+        w.writerow(SHIFT_KEYS)
+        for r in rows:
+            w.writerow(['' if isinstance(r[k], float) and math.isnan(r[k]) else r[k] for k in SHIFT_KEYS])

@@ -25,7 +25,7 @@ from .spectra import SpectralEstimate
 
 __all__ = ['Channel', 'FIGURES', 'time_histories', 'coherence', 'input_spectrum',
            'output_spectrum', 'cross_spectrum', 'transfer_function', 'paper_figures', 'save',
-           'envelope']
+           'envelope', 'shift_figure']
 
 #: Figure number -> file stem, in the paper's order.
 FIGURES = {7: 'fig07_time_histories', 8: 'fig08_coherence', 9: 'fig09_input_spectrum',
@@ -511,3 +511,63 @@ def save(figures: dict[int, Figure], out_dir, formats=('png',), dpi: int = 130) 
             fig.savefig(path, dpi=dpi, format=fmt)
             paths[number].append(str(path))
     return paths
+
+
+def shift_figure(t, gear, engine_speed, acceleration, *, clutch_slip=None, requested=None, events=(),
+                 title: str = 'Gear shifts and launches') -> Figure:
+    """Gear, engine speed, clutch slip, acceleration and jerk against time, each event shaded.
+
+    Parameters
+    ----------
+    t : array_like
+        Time, s.
+    gear : array_like
+        Gear engaged (0 in neutral or while changing).
+    engine_speed : array_like
+        rad/s (drawn in rpm).
+    acceleration : array_like
+        m/s²; the jerk is its backward difference, m/s³ (as :mod:`truck_drivetrain.comfort`).
+    clutch_slip : array_like, optional
+        rad/s; without it that axis says so.
+    requested : array_like, optional
+        The gear requested, drawn dashed over the gear engaged.
+    events : sequence of dict
+        Rows of :func:`truck_drivetrain.comfort.shift_metrics`: each span from ``t_start`` to
+        ``t_end`` is shaded (upshifts blue, downshifts orange, launches green).
+    title : str
+        The figure's title.
+    """
+    t = np.asarray(t, dtype=float)
+    a = np.asarray(acceleration, dtype=float)
+    jerk = np.concatenate([[0.0], np.diff(a) / np.diff(t)]) if t.size > 1 else np.zeros_like(a)
+    fig, axes = _figure(title, rows=5, heights=[1.0, 1.2, 1.0, 1.2, 1.0])
+    fig.set_figheight(10.0)
+    ax_g, ax_n, ax_s, ax_a, ax_j = axes
+    ax_g.step(t, np.asarray(gear), where='post', color=_C_IN, linewidth=1.3, label='engaged')
+    if requested is not None:
+        ax_g.step(t, np.asarray(requested), where='post', color=_C_OUT, linewidth=1.0, linestyle='--',
+                  label='requested')
+        ax_g.legend(loc='upper left', fontsize=8, frameon=False)
+    ax_g.set_ylabel('gear')
+    ax_n.plot(*envelope(t, np.asarray(engine_speed, dtype=float) * 60.0 / (2 * math.pi)), color=_C_X,
+              linewidth=1.0)
+    ax_n.set_ylabel('engine speed (rpm)')
+    if clutch_slip is not None:
+        ax_s.plot(*envelope(t, np.asarray(clutch_slip, dtype=float)), color=_C_H, linewidth=1.0)
+    else:
+        _note(ax_s, 'no clutch slip recorded')
+    ax_s.set_ylabel('clutch slip (rad/s)')
+    ax_a.plot(*envelope(t, a), color=_C_OUT, linewidth=1.0)
+    ax_a.set_ylabel('acceleration (m/s²)')
+    ax_j.plot(*envelope(t, jerk), color=_C_MODEL, linewidth=0.8)
+    ax_j.set_ylabel('jerk (m/s³)')
+    ax_j.set_xlabel('time (s)')
+    colours = {'upshift': '#93c5fd', 'downshift': '#fdba74', 'launch': '#86efac'}
+    for ev in events:
+        t0, t1 = ev.get('t_start'), ev.get('t_end')
+        if t0 is None or t1 is None or not (math.isfinite(t0) and math.isfinite(t1)):
+            continue
+        for i, ax in enumerate(axes):
+            ax.axvspan(t0, t1, color=colours.get(ev.get('kind'), '#d4d4d4'), alpha=0.35, linewidth=0,
+                       label=None)
+    return fig
