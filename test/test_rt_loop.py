@@ -18,7 +18,7 @@ from std_msgs.msg import Float64
 
 from nodetools import STARTUP_TIMEOUT_S, RosHarness, SimulatorProcess, lockstep_controller, stamp_ns
 from truck_drivetrain.nodes import rclpy_adapter
-from truck_drivetrain.nodes.rt_loop import COMMAND, STATE, Ring
+from truck_drivetrain.transport import COMMAND, STATE, Ring
 from truck_drivetrain.realtime import LatenessHistogram
 from truck_drivetrain.recording import BagReader
 

@@ -22,7 +22,8 @@ Units: SI (rad, rad/s, N·m, m/s², s); stamps in integer ns.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from collections import OrderedDict
+from dataclasses import dataclass, field, fields
 from typing import Any, Mapping
 
 import numpy as np
@@ -36,7 +37,10 @@ from .realtime import stamp_ns
 from .run import Run
 from .simulation import given_state
 
-__all__ = ['CLOCK_MODES', 'NODE_NAMES', 'NodeConfig', 'Candidate', 'Stepper']
+__all__ = ['CLOCK_MODES', 'NODE_NAMES', 'NodeConfig', 'Candidate', 'Stepper', 'params_key', 'ModelCache',
+           'MODEL_CACHE']
+
+MODEL_CACHE = 8   #: parameter sets kept built (a change back to one of them builds nothing)
 
 CLOCK_MODES = ('realtime', 'fast', 'lockstep')
 
@@ -114,6 +118,36 @@ class Candidate:
     model: DrivetrainModel
     integrator: Integrator | HybridEngine
     changes: Mapping[str, float] = field(default_factory=dict)  #: what differs from before
+    key: tuple = ()   #: the parameter set it was built for (:func:`params_key`)
+
+
+def params_key(params: Params) -> tuple:
+    """A hashable name of a parameter set: equal for parameter sets that build the same model."""
+    return tuple((f.name, tuple(v) if isinstance(v, (list, tuple)) else v)
+                 for f in fields(params) for v in (getattr(params, f.name),))
+
+
+class ModelCache:
+    """Built models (Candidates, or anything) by parameter set key, the last ``size`` used."""
+
+    def __init__(self, size: int = MODEL_CACHE):
+        self.size = int(size)
+        self._items: OrderedDict = OrderedDict()
+
+    def get(self, key):
+        item = self._items.get(key)
+        if item is not None:
+            self._items.move_to_end(key)
+        return item
+
+    def put(self, key, item) -> None:
+        self._items[key] = item
+        self._items.move_to_end(key)
+        while len(self._items) > self.size:
+            self._items.popitem(last=False)
+
+    def __contains__(self, key) -> bool:
+        return key in self._items
 
 
 def _build(params: Params, variant: str, method: str, step: float) -> tuple[DrivetrainModel, Integrator | HybridEngine]:
@@ -170,6 +204,7 @@ class Stepper:
         self._torque_buf = np.empty(self.spr)
         self._record_buf = np.empty((1, 2 * self.model.n))
         self.k = 0
+        self.models = ModelCache()   # candidates built (parameter changes), by parameter set
         self._last_request = self.initial_torque
         #: The switching elements' inputs (a clutch's u, 0..1), by name, held until set again.
         self.input_names = self.engine.inputs if self.engine is not None else ()
@@ -355,13 +390,20 @@ class Stepper:
 
         Raises ParameterError (bad value, unknown name) or UnstableStepError
         (the integrator's step would be unstable for the changed model), each
-        naming the parameter, the value and what was expected.
+        naming the parameter, the value and what was expected. A parameter set
+        built before (one of the last :data:`MODEL_CACHE`) is not built again:
+        its model and integrator are taken again (:meth:`apply` resets the
+        integrator's state).
         """
         base = base or self.params
         for name in changes:
             if name not in SPEC_BY_NAME:
                 raise ParameterError(f"'{name}' is not a model parameter")
         params = base.replace(**dict(changes))
+        key = params_key(params)
+        built = self.models.get(key)
+        if built is not None:
+            return Candidate(params, built.model, built.integrator, dict(changes), key)
         desc = ', '.join(f'{k} = {v!r}' for k, v in changes.items())
         try:
             model, integ = _build(params, self.run.model, self.run.integrator, self.run.step)
@@ -369,7 +411,9 @@ class Stepper:
             raise UnstableStepError(f'{desc} refused: {exc}') from None
         except (ValueError, np.linalg.LinAlgError) as exc:
             raise ParameterError(f'{desc} refused: {exc}') from None
-        return Candidate(params, model, integ, dict(changes))
+        cand = Candidate(params, model, integ, dict(changes), key)
+        self.models.put(key, cand)
+        return cand
 
     def apply(self, cand: Candidate) -> None:
         """Swap in a validated model between ticks; the state carries over (same coordinates)."""

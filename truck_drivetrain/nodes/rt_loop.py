@@ -51,7 +51,6 @@ import gc
 import math
 import mmap
 import os
-import pickle
 import platform
 import resource
 import select
@@ -66,15 +65,17 @@ from multiprocessing.connection import Connection
 
 import numpy as np
 
+from .. import transport as tp
 from ..command_input import THROTTLE, TORQUE, CommandCounters, CommandGate
 from ..errors import TruckDrivetrainError
 from ..ratelimit import RateLimitedLog
 from ..realtime import (DEFAULT_SPIN_NS, DeadlineSchedule, LatenessHistogram, normal_priority,
                         lock_memory, set_timer_slack, try_realtime_priority)
+from ..stepper import ModelCache
+from ..transport import COMMAND, GC, PARAMS, STATE, Ring
 from . import rclpy_adapter
 
-__all__ = ['Ring', 'RtLoop', 'RtLoopHost', 'loop_arrangement', 'STATE', 'COMMAND', 'PARAMS', 'GC',
-           'ARRANGEMENT_ENV', 'CPUS_ENV']
+__all__ = ['RtLoop', 'RtLoopHost', 'loop_arrangement', 'ARRANGEMENT_ENV', 'CPUS_ENV']
 
 
 class LoopSettingError(TruckDrivetrainError, ValueError):
@@ -84,13 +85,6 @@ ARRANGEMENT_ENV = 'TRUCK_DRIVETRAIN_RT_LOOP'
 CPUS_ENV = 'TRUCK_DRIVETRAIN_RT_CPUS'
 DDS_PRIORITY_ENV = 'TRUCK_DRIVETRAIN_RT_DDS_PRIORITY'
 
-# Ring row kinds. Integer columns: kind, stamp_ns, a, b, c, d; float columns: values.
-STATE = 0     # a = lateness ns, b = wake time (monotonic ns), c = the previous tick's work ns,
-#               d = involuntary context switches of the loop since the previous tick;
-#               values = x (2n), acceleration, torque
-COMMAND = 1   # a = topic index (0 torque, 1 throttle), b = reception (monotonic ns); values[0] = value
-PARAMS = 2    # a = request id, b = start of the change (monotonic ns); values[0] = its duration ns
-GC = 3        # a = generation, b = start (monotonic ns); values[0] = duration ns
 _TOPICS = (TORQUE, THROTTLE)
 _DIAG_STATUS_S = 0.1    # the loop sends its counters this often
 
@@ -138,95 +132,6 @@ def _cpus_setting() -> set[int] | None:
     return cpus
 
 
-# ---------------------------------------------------------------------------------------- the ring
-class Ring:
-    """Single-producer single-consumer ring of fixed-width rows on a shared buffer.
-
-    Layout: 8 int64 header words (``[0]`` rows written, ``[1]`` rows read),
-    then ``capacity`` rows of 6 int64 and ``width`` float64. The producer
-    writes a row, then advances the write count; the consumer copies rows
-    up to the write count, then advances the read count. Each side writes
-    only its own count, so no lock is needed; on x86-64 stores become
-    visible in program order (total store order), which is why
-    :func:`process_possible` asks for it.
-    """
-
-    def __init__(self, buf, capacity: int, width: int):
-        self.capacity, self.width = int(capacity), int(width)
-        self.header = np.ndarray((8,), np.int64, buf, 0)
-        off = 64
-        self.ints = np.ndarray((self.capacity, 6), np.int64, buf, off)
-        off += self.capacity * 48
-        self.floats = np.ndarray((self.capacity, self.width), np.float64, buf, off)
-        self._written = int(self.header[0])
-        self._pending: deque = deque()   # rows that found the ring full, in order
-
-    @staticmethod
-    def nbytes(capacity: int, width: int) -> int:
-        return 64 + int(capacity) * (48 + 8 * int(width))
-
-    # producer
-    def put(self, kind: int, stamp: int, a: int, b: int, values=None, extra=(), c: int = 0,
-            d: int = 0) -> None:
-        """Append one row (``values`` array, then the ``extra`` floats); never blocks, never drops.
-
-        A full ring (the host stalled) keeps rows in a local queue, written
-        first once there is room again.
-        """
-        if self._pending and not self._flush_pending():
-            self._pending.append((kind, stamp, a, b, None if values is None else np.array(values), extra, c, d))
-            return
-        if not self._write(kind, stamp, a, b, values, extra, c, d):
-            self._pending.append((kind, stamp, a, b, None if values is None else np.array(values), extra, c, d))
-
-    def _write(self, kind, stamp, a, b, values, extra, c=0, d=0) -> bool:
-        w = self._written
-        if w - int(self.header[1]) >= self.capacity:
-            return False
-        i = w % self.capacity
-        self.ints[i] = (kind, stamp, a, b, c, d)
-        j = 0
-        if values is not None:
-            j = len(values)
-            self.floats[i, :j] = values
-        for v in extra:
-            self.floats[i, j] = v
-            j += 1
-        self._written = w + 1
-        self.header[0] = w + 1     # after the row: the consumer never sees half a row
-        return True
-
-    def _flush_pending(self) -> bool:
-        while self._pending:
-            if not self._write(*self._pending[0]):
-                return False
-            self._pending.popleft()
-        return True
-
-    def flush(self) -> bool:
-        """Try to write the locally queued rows; True if none is left."""
-        return self._flush_pending()
-
-    @property
-    def pending(self) -> int:
-        return len(self._pending)
-
-    # consumer
-    def take(self) -> tuple[np.ndarray, np.ndarray] | None:
-        """Copies of every row written and not yet taken (ints, floats), or None."""
-        w, r = int(self.header[0]), int(self.header[1])
-        if w == r:
-            return None
-        idx = np.arange(r, w) % self.capacity
-        ints, floats = self.ints[idx], self.floats[idx]   # fancy indexing copies
-        self.header[1] = w
-        return ints, floats
-
-    @property
-    def backlog(self) -> int:
-        return int(self.header[0]) - int(self.header[1])
-
-
 # ---------------------------------------------------------------------------------------- the loop
 class _Intake:
     """Commands from the two subscriptions into ``on_command(topic_index, value, received_ns)``.
@@ -262,7 +167,6 @@ class _Intake:
             yield q.popleft()
 
 
-
 def _publisher_count(sub) -> int:
     import rclpy.exceptions
     from rclpy.impl.implementation_singleton import rclpy_implementation as impl
@@ -280,60 +184,41 @@ def _preemptions() -> int:
         return 0
 
 
-def _float64(data: bytes) -> float:
-    """std_msgs/Float64.data from its CDR bytes (little or big endian); NaN if malformed."""
-    if len(data) < 12:
-        return math.nan
-    return float(np.frombuffer(data, '<f8' if data[1] & 1 else '>f8', 1, 4)[0])
-
-
 class RtLoop:
-    """Tick on time: take commands, publish x_k, a_k, M_e_k, hand the row over, advance.
+    """The engine's ticks on time: wait for the deadline, take commands, tick, hand the row over.
 
     Parameters
     ----------
-    stepper : Stepper
-    gate : CommandGate
-    publish : callable
-        ``publish(t_ns, x, a, M_e)``: send tick k's three state messages.
+    engine : truck_drivetrain.node_engine.Engine
+        The tick, the request handler and the outputs (the same as the other clock modes).
     intake : _Intake
     ring : Ring
     conn : multiprocessing.connection.Connection
-        Requests in, replies and status out.
-    n_ticks : int or None
-        Stop by itself after this many ticks (``duration``).
-    logger : callable
-        ``logger(level, text)``.
-    paused : bool
-        Start paused (``start_paused``).
+        Requests in (truck_drivetrain.transport), replies and status out.
     """
 
-    def __init__(self, stepper, gate: CommandGate, publish, intake: _Intake, ring: Ring, conn,
-                 n_ticks=None, logger=None, paused=False, spin_ns=DEFAULT_SPIN_NS, scheduling=''):
-        self.st, self.gate, self.publish, self.intake = stepper, gate, publish, intake
-        self.ring, self.conn, self.n_ticks = ring, conn, n_ticks
-        self.emit = logger or (lambda level, text: None)
-        self.log = RateLimitedLog(self.emit, 1.0)
-        self.paused = bool(paused)
+    def __init__(self, engine, intake: _Intake, ring: Ring, conn, spin_ns=DEFAULT_SPIN_NS, scheduling=''):
+        self.eng, self.st, self.gate = engine, engine.st, engine.gate
+        self.intake, self.ring, self.conn = intake, ring, conn
         self.spin_ns = int(spin_ns)
         self.scheduling = scheduling
-        self.sched = DeadlineSchedule(stepper.rate)
-        self.stop_reason = ''
-        self._stop = False
-        self.published_stamp = -1
-        self.published = 0
-        self.applied = math.nan
+        self.sched = DeadlineSchedule(self.st.rate)
         self.wall_minus_mono = 0
         self.wall_at_t0 = ''
         self._gc_started = 0
         self._gc_events: deque = deque()
         self._held: deque = deque()
+        self._late = self._woke = 0   # of the scheduled tick at hand (0: a ~/step)
         self._work_ns = 0
         self._switches = _preemptions()
-        self._fds = [conn.fileno()]   # commands that arrived after the deadline of the tick at hand
+        self._fds = [conn.fileno()]
         self._status_next = 0.0
         self._log_next = 0.0
-        self._n = stepper.n
+        engine.before_tick = self._release_held
+        engine.record_row = self._row
+        engine.on_model = lambda req, stamp, t0, dur: ring.put(PARAMS, stamp, req.rid, t0, None, (float(dur),))
+        engine.on_stepped = lambda rid, stamp: conn.send(tp.Stepped(rid, stamp))
+        engine.on_resume = self._resume
 
     # -- garbage collection is an event the host hears about -----------------------------
     def _on_gc(self, phase, info) -> None:
@@ -347,68 +232,61 @@ class RtLoop:
     def run(self) -> tuple[str, int]:
         """Run until stopped; returns (why it stopped, exit code)."""
         code = 0
+        eng, st = self.eng, self.st
         gc.callbacks.append(self._on_gc)
         try:
             set_timer_slack(1000)
             self._anchor(time.monotonic_ns() + 20_000_000)
             self._send_status()
-            while not self._stop:
-                if self.n_ticks is not None and self.st.k >= self.n_ticks:
-                    self._stop, self.stop_reason = True, f'duration {self.st.k / self.st.rate:g} s reached'
+            while not eng.stopping:
+                if not eng.more:
+                    eng.stopping, eng.stop_reason = True, f'duration {st.k / st.rate:g} s reached'
                     break
-                if self.paused:
+                if eng.paused:
                     self._take_commands()
                     self._between_ticks(wait=0.02)
                     continue
-                st = self.st
                 woke = self._wait(self.sched.deadline(st.k))
-                if self._stop:
+                if eng.stopping:
                     break
                 if woke is None:   # paused while waiting
                     continue
-                late = self.sched.mark(st.k, woke)
+                self._late, self._woke = self.sched.mark(st.k, woke), woke
                 self._take_commands()
-                self._tick(late, woke)
+                eng.tick()
+                self._late = self._woke = 0
                 self._work_ns = time.monotonic_ns() - woke
                 self._between_ticks()
         except (EOFError, OSError, BrokenPipeError):
-            self._stop, self.stop_reason = True, self.stop_reason or 'the simulator node went away'
+            eng.stopping, eng.stop_reason = True, eng.stop_reason or 'the simulator node went away'
         except Exception as exc:  # noqa: BLE001 - the host logs it and stops with exit code 1
             code = 1
-            self.stop_reason = f'error: {type(exc).__name__}: {exc}'
-            self.emit('error', f'simulation stopped: {type(exc).__name__}: {exc}')
+            eng.stop_reason = f'error: {type(exc).__name__}: {exc}'
+            eng.emit('error', f'simulation stopped: {type(exc).__name__}: {exc}')
         finally:
             gc.callbacks.remove(self._on_gc)
-            self.log.flush()
-        return self.stop_reason or 'stopped', code
+            eng.log.flush()
+        return eng.stop_reason or 'stopped', code
 
     def _anchor(self, anchor_ns: int) -> None:
         self.sched.start(anchor_ns)
         self.wall_minus_mono = time.time_ns() - time.monotonic_ns()
         self.wall_at_t0 = f'{(self.wall_minus_mono + anchor_ns) / 1e9:.6f}'
 
-    def _tick(self, late: int = 0, woke: int = 0) -> None:
-        st = self.st
-        t = st.stamp_ns
+    def _resume(self) -> None:
+        # Resume where the clock stopped: tick k is due now, nothing is owed.
+        self._anchor(time.monotonic_ns() - self.st.stamp_ns)
+
+    def _release_held(self, t: int) -> None:
         held = self._held
         while held and held[0][2] <= t:
-            self._offer(*held.popleft())
-        M_e, timed_out = self.gate.current(t)
-        if timed_out:
-            self.emit('warn', f'no command for {self.gate.command_timeout:g} s (simulation time): engine '
-                      f'torque back to M_emin = {self.gate.M_emin:g} N·m until the next command')
-        u = self.gate.throttle            # read by an engine map (the HIL plant)
-        M_d = st.torque_applied(M_e, u)   # delivered (the HIL plant's engine); M_e for the ideal one
-        a = st.acceleration(M_e)          # as the node's other loops (SimulatorNode._tick)
-        x = st.x
-        self.publish(t, x, a, M_d)
-        self.published_stamp = t
-        self.published += 3
-        self.applied = M_d
+            index, value, stamp = held.popleft()
+            self.eng.offer(_TOPICS[index], value, stamp)
+
+    def _row(self, t: int, x, a: float, M_d: float) -> None:
         switches = _preemptions()
-        self.ring.put(STATE, t, late, woke, x, (a, M_d), self._work_ns, switches - self._switches)
+        self.ring.put(STATE, t, self._late, self._woke, x, (a, M_d), self._work_ns, switches - self._switches)
         self._switches = switches
-        st.advance(M_e, u)
 
     def _wait(self, deadline_ns: int) -> int | None:
         """Wait for tick k's deadline; returns the wake time (ns), None if paused meanwhile.
@@ -419,8 +297,8 @@ class RtLoop:
         (its wake-up costs ~0.2 ms). The last ``spin_ns`` are spun: the
         kernel wakes a sleeper tens of µs late.
         """
-        spin, ex, fds = self.spin_ns, self.intake.executor, self._fds
-        while not self._stop:
+        spin, ex, fds, eng = self.spin_ns, self.intake.executor, self._fds, self.eng
+        while not eng.stopping:
             left = deadline_ns - time.monotonic_ns() - spin
             if left <= 0:
                 break
@@ -431,7 +309,7 @@ class RtLoop:
             elif left > 300_000:
                 if select.select(fds, (), (), min(left - 200_000, 50_000_000) / 1e9)[0]:
                     self._requests()   # a request now acts from this tick on
-                    if self.paused:
+                    if eng.paused:
                         return None
             else:
                 time.sleep(left / 1e9)
@@ -441,36 +319,34 @@ class RtLoop:
                 return now
 
     def _requests(self) -> None:
-        conn = self.conn
-        while not self._stop and conn.poll():
-            self._handle(conn.recv())
+        conn, eng = self.conn, self.eng
+        while not eng.stopping and conn.poll():
+            req = conn.recv()
+            if type(req) is tp.Commands:
+                self._take_commands(req.items)
+            else:
+                eng.handle(req)
 
     def _take_commands(self, items=None) -> None:
         """Commands waiting on the loop's subscriptions (or ``items`` the node took before it ran)."""
+        eng, st = self.eng, self.st
         for index, data, received_wall, _key in (self.intake.drain() if items is None else items):
-            value = _float64(data)
+            value = tp.float64_of(data)
             now = time.monotonic_ns()
             # Stamp: the simulation time at which the middleware received it (never
             # before the last published state; while paused, the state it acts on).
-            if self.paused:
-                stamp = self.st.stamp_ns
+            if eng.paused:
+                stamp = st.stamp_ns
             else:
                 mono = received_wall - self.wall_minus_mono if received_wall > 0 else now
-                stamp = max(self.published_stamp, min(mono, now) - self.sched.anchor_ns, 0)
+                stamp = max(eng.out.stamp, min(mono, now) - self.sched.anchor_ns, 0)
             self.ring.put(COMMAND, stamp, index, now, None, (value,))
-            if stamp > self.st.stamp_ns or self._held:
+            if stamp > st.stamp_ns or self._held:
                 # It came after tick k's deadline (the tick woke late): it acts from the
                 # next tick on, never on a state stamped before it arrived.
                 self._held.append((index, value, stamp))
             else:
-                self._offer(index, value, stamp)
-
-    def _offer(self, index: int, value: float, stamp: int) -> None:
-        verdict = self.gate.offer(_TOPICS[index], value, stamp)
-        if verdict.outcome == 'rejected':
-            self.log.log('rejected', 'warn', f'command rejected: {verdict.reason}')
-        elif verdict.outcome == 'clamped':
-            self.log.log('clamped', 'warn', f'command clamped: {verdict.reason}')
+                eng.offer(_TOPICS[index], value, stamp)
 
     def _between_ticks(self, wait: float = 0.0) -> None:
         """Requests, GC events, status: after the tick's messages are out."""
@@ -486,59 +362,20 @@ class RtLoop:
             self._send_status()
             if now >= self._log_next:
                 self._log_next = now + 1.0
-                self.log.flush()
+                self.eng.log.flush()
 
     def _send_status(self) -> None:
         self._status_next = time.monotonic() + _DIAG_STATUS_S
-        g = self.gate
+        g, eng = self.gate, self.eng
         c = g.snapshot()
-        self.conn.send(('status', {
-            'k': self.st.k, 'stamp_ns': self.st.stamp_ns, 'published': self.published,
-            'applied': self.applied, 'mono_ns': time.monotonic_ns(),
+        self.conn.send(tp.Status({
+            'k': self.st.k, 'stamp_ns': self.st.stamp_ns, 'published': eng.out.published,
+            'applied': eng.applied, 'mono_ns': time.monotonic_ns(),
             'counters': vars(c), 'torque': g.torque, 'timed_out': g.timed_out,
-            'last_command_ns': g._last_ns, 'paused': self.paused, 'wall_time_at_t0': self.wall_at_t0,
+            'last_command_ns': g._last_ns, 'paused': eng.paused, 'wall_time_at_t0': self.wall_at_t0,
             'scheduling': self.scheduling, 'overruns': self.sched.overruns,
             'ring_pending': self.ring.pending,
             'sub_publishers': [_publisher_count(sub) for sub in self.intake.subs]}))
-
-    def _handle(self, req) -> None:
-        kind = req[0]
-        st = self.st
-        if kind == 'params':
-            _, rid, blob = req
-            t0 = time.monotonic_ns()
-            st.apply(pickle.loads(blob))
-            self.ring.put(PARAMS, st.stamp_ns, rid, t0, None, (float(time.monotonic_ns() - t0),))
-        elif kind == 'reset':
-            st.reset()
-            self.gate.reset(now_ns=st.stamp_ns)
-            self.emit('info', f'reset to the equilibrium at {st.initial_torque:g} N·m at '
-                      f't = {st.stamp_ns / 1e9:.3f} s')
-        elif kind == 'initial_torque':
-            st.initial_torque = req[1]
-            self.gate.initial = req[1]
-        elif kind == 'gate':
-            self.gate.configure(**req[1])
-        elif kind == 'pause':
-            flag = bool(req[1])
-            if flag != self.paused:
-                self.paused = flag
-                self.emit('info', ('paused' if flag else 'resumed') + f' at t = {st.stamp_ns / 1e9:.3f} s')
-                if not flag:
-                    # Resume where the clock stopped: tick k is due now, nothing is owed.
-                    self._anchor(time.monotonic_ns() - st.stamp_ns)
-        elif kind == 'step':
-            _, rid = req
-            if self.n_ticks is None or st.k < self.n_ticks:
-                self._tick()
-            self.conn.send(('stepped', rid, st.stamp_ns))
-        elif kind == 'commands':
-            self._take_commands(req[1])
-        elif kind == 'stop':
-            self._stop = True
-            self.stop_reason = self.stop_reason or req[1]
-        else:  # pragma: no cover - a programming error in the host
-            raise ValueError(f'unknown request {kind!r}')
 
 
 # ---------------------------------------------------------------------------------------- child side
@@ -554,27 +391,13 @@ def _apply_scheduling(priority: int, cpus) -> str:
     return ', '.join([text, *parts])
 
 
-def _emitter(logger):
-    """``emit(level, text)`` onto an rclpy logger (one call site per severity, as rclpy requires)."""
-    def emit(level: str, text: str) -> None:
-        if level == 'info':
-            logger.info(text)
-        elif level == 'warn':
-            logger.warning(text)
-        else:
-            logger.error(text)
-    return emit
-
-
 def _build_and_run(spec: dict, conn, ring: Ring, in_thread: bool, node=None, subs=None, pubs=None,
                    executor=None, intake_ref=None) -> tuple[str, int]:
-    """Build the loop's side (node, publishers, subscriptions, stepper) and run it."""
+    """Build the loop's side (node, publishers, subscriptions, engine) and run it."""
     from rclpy.serialization import serialize_message
-    from geometry_msgs.msg import AccelStamped
-    from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64
 
-    from ..packets import Packet, joint_state_packet
+    from ..node_engine import OUTPUT_BY_KEY, Engine, OutputSet, emitter, message_class
     from ..stepper import Stepper
 
     st = Stepper(spec['params'], spec['config'])
@@ -602,10 +425,10 @@ def _build_and_run(spec: dict, conn, ring: Ring, in_thread: bool, node=None, sub
                     enable_rosout=True)
         t = spec['topics']
         quiet = PublisherEventCallbacks(use_default_callbacks=False)
-        pubs = {key: node.create_publisher(cls, t[key][0], rclpy_adapter.qos_from_dict(t[key][1]),
-                                           event_callbacks=quiet)
-                for key, cls in (('joint_states', JointState), ('acceleration', AccelStamped),
-                                 ('torque_applied', Float64))}
+        # the node's outputs the loop publishes on time (node_engine.Output.in_loop), as the node resolved them
+        pubs = {key: node.create_publisher(message_class(OUTPUT_BY_KEY[key].type_name), name,
+                                           rclpy_adapter.qos_from_dict(qos), event_callbacks=quiet)
+                for key, (name, qos) in t.items() if key in OUTPUT_BY_KEY}
         public = rclpy_adapter.public_only()
         subs = []
         intake_ref = []
@@ -623,27 +446,14 @@ def _build_and_run(spec: dict, conn, ring: Ring, in_thread: bool, node=None, sub
     else:
         intake = _Intake(subs, Float64, None)   # executor path: the node's own executor feeds it
         intake_ref.append(intake)
-    emit = _emitter(node.get_logger())
+    emit = emitter(node.get_logger())
 
-    pk_js, off_q, off_qd = joint_state_packet(JointState, serialize_message, st.joints, spec['frame_id'])
-    acc = AccelStamped()
-    acc.header.frame_id = spec['frame_id']
-    pk_acc = Packet(AccelStamped, serialize_message(acc), 'header.stamp')
-    off_a = pk_acc.offset('accel.linear.x')
-    pk_tq = Packet(Float64, serialize_message(Float64()))
-    off_tq = pk_tq.offset('data')
-    p_js, p_acc, p_tq = pubs['joint_states'], pubs['acceleration'], pubs['torque_applied']
-    n = st.n
-
-    def publish(t_ns, x, a, M_e):
-        js = pk_js.stamp(t_ns)
-        js.put_doubles(off_q, x[:n])
-        js.put_doubles(off_qd, x[n:])
-        p_js.publish(js.bytes())
-        pk_acc.stamp(t_ns).put_double(off_a, a)
-        p_acc.publish(pk_acc.bytes())
-        pk_tq.put_double(off_tq, M_e)
-        p_tq.publish(pk_tq.bytes())
+    def sinks_for(o):
+        pub = pubs.get(o.key) if o.in_loop else None
+        return [] if pub is None else [lambda data, stamp, publish=pub.publish: publish(data)]
+    outputs = OutputSet(st, 'realtime', serialize_message, spec['frame_id'], sinks_for)
+    engine = Engine(st, gate, outputs, 'realtime', spec['n_ticks'], RateLimitedLog(emit, 1.0), emit,
+                    paused=spec['paused'])
 
     scheduling = _apply_scheduling(spec['rt_priority'], spec['cpus'])
     if owned:
@@ -653,30 +463,30 @@ def _build_and_run(spec: dict, conn, ring: Ring, in_thread: bool, node=None, sub
             scheduling += ', ' + lock_memory()[1]   # its own process: the node's memory is not locked
     where = f'thread of pid {os.getpid()}' if in_thread else f'process pid {os.getpid()}'
     scheduling = f'{where}, {scheduling}, commands: {intake.how if intake.take_path else "executor (public API)"}'
-    loop = RtLoop(st, gate, publish, intake, ring, conn, n_ticks=spec['n_ticks'],
-                  logger=emit, paused=spec['paused'],
-                  spin_ns=spec['spin_ns'], scheduling=scheduling)
+    loop = RtLoop(engine, intake, ring, conn, spin_ns=spec['spin_ns'], scheduling=scheduling)
     emit('info', f'real-time loop: {scheduling}')
     if not in_thread:
         # Everything built so far lives as long as the process: frozen, the
         # collector never walks it again (a full collection of it took 45 ms).
         gc.collect()
         gc.freeze()
-    conn.send(('ready', scheduling))
+    conn.send(tp.Ready(scheduling))
     try:
         reason, code = loop.run()
     finally:
         if in_thread:
             normal_priority()
     if owned:
+        import rclpy.exceptions
         from rclpy.duration import Duration
+        from rclpy.impl.implementation_singleton import rclpy_implementation as impl
         for p in pubs.values():   # reliable subscribers get the last states before we go
             try:
                 p.wait_for_all_acked(Duration(nanoseconds=100_000_000))
-            except Exception:  # noqa: BLE001 - shutting down
+            except (rclpy.exceptions.InvalidHandle, impl.RCLError):   # shutting down: nobody to wait for
                 pass
     try:
-        conn.send(('finished', reason, code, loop.published, st.k))
+        conn.send(tp.Finished(reason, code, outputs.published, st.k))
     except OSError:
         pass
     if owned:
@@ -699,7 +509,7 @@ def _child_main(argv) -> int:
     fd = int(argv[1])
     # While the node still sets itself up: the imports (rclpy, the compiled model) take seconds.
     import rclpy  # noqa: F401
-    from .. import stepper  # noqa: F401
+    from .. import node_engine, stepper  # noqa: F401
     from ..integrators import Integrator  # noqa: F401
     try:
         spec = conn.recv()
@@ -711,8 +521,7 @@ def _child_main(argv) -> int:
         _, code = _build_and_run(spec, conn, ring, in_thread=False)
     except Exception as exc:  # noqa: BLE001 - said to the host, which stops with it
         try:
-            conn.send(('finished', f'error: the real-time loop could not start: {type(exc).__name__}: {exc}',
-                       1, 0, 0))
+            conn.send(tp.Finished(f'error: the real-time loop could not start: {type(exc).__name__}: {exc}', 1))
         except OSError:
             pass
         code = 1
@@ -755,9 +564,10 @@ class RtLoopHost:
         self.longest_with = 'nothing yet'
         self._longest_loop = (0, 0)       # the previous tick's work ns, preemptions
         self._events: deque = deque(maxlen=512)   # (start ns, end ns, what) of recent happenings
-        self._candidates: dict = {}
+        self._changes: dict = {}          # request id -> the parameters set (for /parameter_events)
+        self._loop_models = ModelCache()  # the keys of the models the loop holds, in its order
         self._next_id = 0
-        self._steps: dict = {}
+        self._waiters = tp.Waiters()
         self._send_lock = threading.Lock()
         self._ready = threading.Event()
         self._proc = None
@@ -809,7 +619,7 @@ class RtLoopHost:
         config, gate settings, topics with QoS, frame id, node name and
         namespace, domain id, priority, CPUs, start paused, n_ticks.
         ``records``: the RecordQueue rows and commands go to (or None);
-        ``parameter_event(candidate, stamp_ns)``: the message recorded on
+        ``parameter_event(changes, stamp_ns)``: the message recorded on
         /parameter_events when a change took effect; ``command_topics``: the
         names the commands are recorded under; ``thread_parts``: for
         'thread', the node, publishers and subscriptions to use;
@@ -853,15 +663,15 @@ class RtLoopHost:
             _build_and_run(self.spec, conn, self.ring, in_thread=True, node=parts['node'],
                            subs=parts['subs'], pubs=parts['pubs'], intake_ref=self._intake_ref)
         except Exception as exc:  # noqa: BLE001 - said to the host
-            conn.send(('finished', f'error: {type(exc).__name__}: {exc}', 1, 0, 0))
+            conn.send(tp.Finished(f'error: {type(exc).__name__}: {exc}', 1))
 
     def on_raw_command(self, index: int, data: bytes, info=None) -> None:
         """Public API only: the node's executor hands in a command from its own subscriptions."""
         if self._intake_ref:      # thread: the loop's intake takes it
             self._intake_ref[0].on_raw(index, data, info)
 
-    def send(self, *req) -> None:
-        """A request to the loop (applied between two ticks)."""
+    def send(self, req) -> None:
+        """A request (truck_drivetrain.transport) to the loop, applied between two ticks."""
         with self._send_lock:
             if self._early is not None:
                 self._early.append(req)
@@ -871,27 +681,30 @@ class RtLoopHost:
             except OSError:
                 pass   # the loop is gone; finished says why
 
-    def apply_parameters(self, cand) -> None:
-        """Hand a validated, built model to the loop; recorded when it takes effect."""
-        self._next_id += 1
-        rid = self._next_id
-        self._candidates[rid] = cand
-        self.send('params', rid, pickle.dumps(cand, protocol=pickle.HIGHEST_PROTOCOL))
+    def apply_parameters(self, req: tp.NewModel) -> None:
+        """Hand a validated, built model to the loop; recorded when it takes effect.
+
+        A parameter set the loop holds already goes by its key alone: the loop
+        unpickles nothing and builds nothing (bench_realtime's process-load
+        alternates two values of c_s every 100 ms).
+        """
+        with self._send_lock:
+            self._next_id += 1
+            rid = self._next_id
+            self._changes[rid] = dict(req.changes or {})
+            known = req.key in self._loop_models
+            self._loop_models.put(req.key, True)   # as the loop's own cache does, in the same order
+        self.send(tp.NewModel(rid, req.key, None if known else req.candidate))
 
     def step(self, timeout: float = 5.0) -> int | None:
         """One tick while paused; the stamp it advanced to, or None."""
-        self._next_id += 1
-        rid = self._next_id
-        done = threading.Event()
-        self._steps[rid] = [done, None]
-        self.send('step', rid)
-        ok = done.wait(timeout)
-        stamp = self._steps.pop(rid)[1]
-        return stamp if ok else None
+        rid = self._waiters.new()
+        self.send(tp.Step(rid))
+        return self._waiters.wait(rid, timeout)
 
     def stop(self, reason: str, timeout: float = 1.5) -> None:
         """Ask the loop to stop; wait for it and for its last rows to be handed over."""
-        self.send('stop', reason)
+        self.send(tp.Stop(reason))
         self.finished.wait(timeout)
         if self._proc is not None:
             try:
@@ -926,25 +739,21 @@ class RtLoopHost:
             self._finish(f'error: recording the real-time loop failed: {type(exc).__name__}: {exc}', 1)
 
     def _reply(self, msg) -> None:
-        kind = msg[0]
-        if kind == 'status':
-            self.status = msg[1]
-            self.scheduling = msg[1].get('scheduling', self.scheduling)
-        elif kind == 'ready':
-            self.scheduling = msg[1]
+        kind = type(msg)
+        if kind is tp.Status:
+            self.status = msg.values
+            self.scheduling = msg.values.get('scheduling', self.scheduling)
+        elif kind is tp.Ready:
+            self.scheduling = msg.scheduling
             self._ready.set()
-        elif kind == 'stepped':
-            entry = self._steps.get(msg[1])
-            if entry is not None:
-                self._drain()   # the stepped row first, so the caller sees it recorded
-                entry[1] = msg[2]
-                entry[0].set()
-        elif kind == 'finished':
-            _, reason, code, published, k = msg
+        elif kind is tp.Stepped:
+            self._drain()   # the stepped row first, so the caller sees it recorded
+            self._waiters.done(msg.rid, msg.stamp)
+        elif kind is tp.Finished:
             self._drain()
-            self.published_final = published
-            self.status = {**self.status, 'published': published, 'k': k}
-            self._finish(reason, code)
+            self.published_final = msg.published
+            self.status = {**self.status, 'published': msg.published, 'k': msg.k}
+            self._finish(msg.reason, msg.code)
 
     def _finish(self, reason: str, code: int) -> None:
         if not self.stop_reason:
@@ -985,11 +794,11 @@ class RtLoopHost:
                 if rec is not None:
                     rec.put_command(self.command_topics[int(row[2])], int(row[1]), float(vals[0]))
             elif kind == PARAMS:
-                cand = self._candidates.pop(int(row[2]), None)
+                changes = self._changes.pop(int(row[2]), None)
                 start, dur = int(row[3]), int(vals[0])
                 self._events.append((start, start + dur, f'parameter change ({dur / 1e6:.2f} ms to apply)'))
-                if rec is not None and cand is not None:
-                    rec.put_message('/parameter_events', self.parameter_event(cand, int(row[1])), int(row[1]))
+                if rec is not None and changes is not None:
+                    rec.put_message('/parameter_events', self.parameter_event(changes, int(row[1])), int(row[1]))
             elif kind == GC:
                 start, dur = int(row[3]), int(vals[0])
                 self._events.append((start, start + dur, f'garbage collection in the loop (generation '

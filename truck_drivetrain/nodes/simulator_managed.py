@@ -38,6 +38,7 @@ from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackRet
 from ._main import run_node
 
 from ._main import BAD_NODE_INPUT
+from .. import transport as tp
 from ..realtime import normal_priority, try_realtime_priority
 from .simulator import NODE_NAME, SimulatorNode, _help_text
 
@@ -91,12 +92,12 @@ class ManagedSimulatorNode(SimulatorNode, LifecycleNode):
             self._loop_started = True
             self.start()   # start_paused still holds this first start
         else:
-            self._request('pause', False)
+            self._request(tp.Pause(False))
         self.get_logger().info('active: the loop runs')
         return TransitionCallbackReturn.SUCCESS
 
     def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
-        self._request('pause', True)
+        self._request(tp.Pause(True))
         # The pause is applied between ticks: return once it is, so that nothing is
         # published or recorded after "inactive" is reported.
         deadline = time.monotonic() + _PAUSE_TIMEOUT_S
