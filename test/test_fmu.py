@@ -23,7 +23,7 @@ from truck_drivetrain.cli import main  # noqa: E402
 from truck_drivetrain.fmu import build_fmu, fmi_unit  # noqa: E402
 from truck_drivetrain.integrators import Integrator  # noqa: E402
 from truck_drivetrain.model import DrivetrainModel  # noqa: E402
-from truck_drivetrain.params import PARAM_SPECS, Params  # noqa: E402
+from truck_drivetrain.params import PARAM_SPECS, Params, runner_specs  # noqa: E402
 from truck_drivetrain.manoeuvres import paper as paper_pulse  # noqa: E402
 from truck_drivetrain.simulation import simulate  # noqa: E402
 
@@ -33,6 +33,10 @@ C_S_CHANGED = 20000.0  # N·m/rad, a stiffer clutch through start_values
 #: The HIL plant through start_values: 0.01 rad of play, a 0.1 s engine lag and 0.02 s delay
 PLANT = {'backlash': 0.01, 'engine_lag': 0.1, 'engine_delay': 0.02}
 RETUNE_AT = 650        # record (6.5 s, during the pulse) from which the retuned c_s acts
+#: Modelica's CoupledClutches (examples/coupled_clutches.py), a variant of the user's own, by import path
+EXAMPLES = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), 'examples')
+CLUTCHES = 'coupled_clutches:COUPLED_CLUTCHES'
+CLUTCH_INPUTS = ('clutch1', 'clutch2', 'clutch3')
 
 # The FMU runs of the tests, in a child process. Inputs are fmpy signals
 # (M_e steps at the paper's instants); each job stores its outputs or its error.
@@ -63,7 +67,10 @@ RUNNER = textwrap.dedent('''
                 fmu.setupExperiment(startTime=0.0)
                 fmu.enterInitializationMode()
                 torque = job['torque']
+                inputs = job.get('inputs', {})   # the switching elements' inputs, step by step
                 fmu.setReal([vr['M_e']], [torque[0]])
+                for key, column in inputs.items():
+                    fmu.setReal([vr[key]], [column[0]])
                 fmu.exitInitializationMode()
                 refs = [vr[n] for n in OUT]
                 rows = [fmu.getReal(refs)]
@@ -73,6 +80,8 @@ RUNNER = textwrap.dedent('''
                     if retune and k - 1 == retune[0]:
                         fmu.setReal([vr[retune[1]]], [retune[2]])
                     fmu.setReal([vr['M_e']], [torque[k - 1]])
+                    for key, column in inputs.items():
+                        fmu.setReal([vr[key]], [column[k - 1]])
                     fmu.doStep(currentCommunicationPoint=(k - 1) * h, communicationStepSize=h)
                     rows.append(fmu.getReal(refs))
                 fmu.terminate()
@@ -186,7 +195,23 @@ def fmus(tmp_path_factory):
     folder = tmp_path_factory.mktemp('fmu')
     paper = build_fmu(folder / 'TRUCK.fmu')
     series = build_fmu(folder / 'TRUCK_series.fmu', variant='series')
-    return {'paper': paper, 'series': series, 'folder': folder}
+    sys.path.insert(0, EXAMPLES)   # the variant's module, importable here as in the FMU's children
+    try:
+        clutches = build_fmu(folder / 'CLUTCHES.fmu', variant=CLUTCHES)
+    finally:
+        sys.path.remove(EXAMPLES)
+    return {'paper': paper, 'series': series, 'clutches': clutches, 'folder': folder}
+
+
+def _clutch_reference():
+    """simulate's run of the coupled clutches from the equilibrium (the FMU's start), and its inputs."""
+    sys.path.insert(0, EXAMPLES)
+    try:
+        import coupled_clutches as cc
+    finally:
+        sys.path.remove(EXAMPLES)
+    run = cc.run().replace(initial_state=None)
+    return simulate(run), run.element_inputs(CLUTCH_INPUTS)
 
 
 @pytest.fixture(scope='module')
@@ -197,7 +222,8 @@ def runs(fmus):
     tip_in = ([0.0, TIP_IN_AT, TIP_IN_AT, TIP_IN_DURATION], [p.M_emin, p.M_emin, p.M_emax, p.M_emax])
     throttle = ([0.0, 5.0, 5.0, 8.0, 8.0, 40.96], [0.0, 0.0, 1.0, 1.0, 0.0, 0.0])
     ref_torque = simulate(duration=40.96).torque
-    paper, series = str(fmus['paper']), str(fmus['series'])
+    paper, series, clutches = str(fmus['paper']), str(fmus['series']), str(fmus['clutches'])
+    clutch_ref, clutch_u = _clutch_reference()
     jobs = [
         {'name': 'paper', 'fmu': paper, 'stop': 40.96, 'interval': 0.01, 'input': [*pulse, 'M_e']},
         {'name': 'series', 'fmu': series, 'stop': TIP_IN_DURATION, 'interval': 0.01,
@@ -220,6 +246,11 @@ def runs(fmus):
          'start_values': {'integrator': 'rk4', 'step': 0.002}},
         {'name': 'bad_param', 'fmu': paper, 'stop': 0.1, 'interval': 0.01,
          'start_values': {'c_s': -1.0}},
+        {'name': 'clutches', 'fmu': clutches, 'exact_loop': True, 'interval': 0.001,
+         'torque': clutch_ref.torque.tolist(),
+         'inputs': {n: clutch_u[k, :len(clutch_ref.torque)].tolist() for k, n in enumerate(CLUTCH_INPUTS)}},
+        {'name': 'clutches_rk4', 'fmu': clutches, 'stop': 0.1, 'interval': 0.001,
+         'start_values': {'integrator': 'rk4'}},
     ]
     folder = fmus['folder']
     (folder / 'runner.py').write_text(RUNNER)
@@ -229,7 +260,9 @@ def runs(fmus):
         # the FMU's binary then names its job); the test below runs many in one process.
         (folder / 'job.json').write_text(json.dumps([job]))
         proc = subprocess.run([sys.executable, str(folder / 'runner.py'), str(folder / 'job.json'),
-                               str(folder / 'out.npz')], capture_output=True, text=True, timeout=300)
+                               str(folder / 'out.npz')], capture_output=True, text=True, timeout=300,
+                              env={**os.environ, 'PYTHONPATH': os.pathsep.join(
+                                  filter(None, [EXAMPLES, os.environ.get('PYTHONPATH')]))})
         assert proc.returncode == 0, f"fmpy child for {job['name']} failed ({proc.returncode}):\n" \
                                      f'{proc.stdout[-500:]}\n{proc.stderr[-3000:]}'
         with np.load(folder / 'out.npz') as z:
@@ -346,8 +379,22 @@ def test_a_tunable_parameter_set_between_steps_acts_from_the_next_step_on(runs):
     assert np.max(np.abs(runs[('retune', 'a')] - ref.acceleration)) > 1e-2 * np.max(np.abs(ref.acceleration))
 
 
+def test_a_variant_with_friction_clutches_takes_their_inputs_as_fmi_inputs_and_runs_as_simulate(runs, fmus):
+    from fmpy import read_model_description
+    md = read_model_description(str(fmus['clutches']))
+    assert {v.name for v in md.modelVariables if v.causality == 'input'} == {'M_e', 'throttle', *CLUTCH_INPUTS}
+    _no_error(runs, 'clutches')
+    ref, _ = _clutch_reference()
+    # the engine's steps, one communication step each, with the inputs held: simulate's to the bit
+    assert np.array_equal(runs[('clutches', 'engine_speed')], ref.states[:, 4])   # J1
+    assert np.array_equal(runs[('clutches', 'wheel_speed')], ref.states[:, 7])    # J4
+    assert np.array_equal(runs[('clutches', 'wheel_angle')], ref.states[:, 3])
+    assert np.ptp(ref.states[:, 7]) > 0.1 and len(ref.engine.events) > 2   # a run with mode changes
+
+
 @pytest.mark.parametrize('job, expected', [
     ('bad_model', "parameter model = 'bogus'; expected one of paper, series"),
+    ('clutches_rk4', "integrator = 'rk4' with switching elements (friction clutch 'clutch1'"),
     ('bad_step', 'communication step = 0.0015 s is not a whole number of internal steps of 0.001 s'),
     ('unstable', "integrator 'rk4' with step 0.002 s is unstable for the 'series' model"),
     ('bad_param', "parameter 'c_s' = -1.0; a stiffness must be > 0"),
@@ -411,6 +458,9 @@ def test_model_description_passes_fmpys_checks_and_declares_every_parameter(fmus
     by_name = {v.name: v for v in md.modelVariables}
     scalar = [s for s in PARAM_SPECS if isinstance(s.default, (bool, int, float))]  # FMI 2.0 has no lists
     assert len(scalar) >= 50
+    # the plant's that name the FMU in the spec table too, with their kind's inclusive bounds
+    assert {'backlash', 'engine_lag', 'engine_delay'} <= {s.name for s in runner_specs('fmu')} <= set(by_name)
+    assert float(by_name['backlash'].min) == 0.0 and by_name['eta_u'].max == '1' and by_name['c_s'].min is None
     for spec in scalar:
         v = by_name[spec.name]
         assert (v.causality, v.variability) == ('parameter', 'tunable'), spec.name

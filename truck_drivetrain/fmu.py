@@ -44,9 +44,11 @@ from pythonfmu.enums import Fmi2Initial, Fmi2Status
 
 from . import __version__
 from .errors import TruckDrivetrainError
+from .hybrid import HybridEngine, uses_hybrid
 from .integrators import METHODS, Integrator
 from .model import VARIANTS, DrivetrainModel
-from .params import PARAM_SPECS, PLANT_SPECS, Params
+from .model.variants import get as get_variant
+from .params import Params, runner_specs
 from .plant import Plant, uses_plant
 
 __all__ = ['TruckDrivetrain', 'FmuError', 'build_fmu', 'fmi_unit', 'hold_namespace', 'MODEL_IDENTIFIER',
@@ -79,7 +81,8 @@ OUTPUTS = {
 }
 #: name -> (unit, description) of the run settings (fixed parameters).
 RUN_PARAMETERS = {
-    'model': ('', f"model variant: {' or '.join(VARIANTS)} (docs/model.md)"),
+    'model': ('', f"model variant: {' or '.join(VARIANTS)} (docs/model.md), or an import path "
+                  "'package.module:NAME' of a Variant the running Python can import"),
     'integrator': ('', f"integrator: {', '.join(METHODS)}"),
     'step': ('s', 'internal fixed step h; every communication step must be a whole number of them'),
     'use_throttle': ('', 'true: the throttle input drives the engine, false: the M_e input does'),
@@ -121,24 +124,34 @@ def fmi_unit(unit: str) -> tuple[str | None, dict[str, int] | None]:
     return name, {k: v for k, v in exps.items() if v}
 
 
-def _param_range(kind: str) -> tuple[float | None, float | None]:
-    # Inclusive FMI bounds where params.py's rule is inclusive; strict ones (> 0) are checked at run time.
-    if kind in ('damping', 'nonneg'):
-        return 0.0, None
-    if kind == 'fraction':
-        return None, 1.0
-    return None, None
-
-
-#: The HIL plant's parameters the FMU carries: the driveline's and the engine's (the engine map's
-#: lists have no FMI 2.0 scalar; the sensors belong to the node's topics, not to the FMU's outputs).
-PLANT_PARAMETERS = ('backlash', 'engine_lag', 'engine_delay')
+def _param_range(spec) -> tuple[float | None, float | None]:
+    # Inclusive FMI bounds where the kind's rule is inclusive; strict ones (> 0) are checked at run time.
+    return spec.range.inclusive_bounds if spec.range is not None else (None, None)
 
 
 def _model_param_specs():
-    """The parameters an FMI scalar can carry: PARAM_SPECS, and the plant's PLANT_PARAMETERS."""
-    return ([s for s in PARAM_SPECS if isinstance(s.default, (bool, int, float))]
-            + [s for s in PLANT_SPECS if s.name in PLANT_PARAMETERS])
+    """The parameters the FMU carries (params.runner_specs('fmu'): the truck's, and the plant's that
+    name the FMU); an FMI 2.0 scalar each, so no list (the engine map)."""
+    return [s for s in runner_specs('fmu') if s.type != 'double_array']
+
+
+#: A switching element's input as an FMI input: (unit, description).
+ELEMENT_INPUT = ('-', "input of the switching element '{name}' (a friction clutch's normal force as a fraction "
+                      'of its largest; <= 0 opens it), held over each communication step; 1 unless set')
+
+
+def element_inputs(variant: str, params: Params, step: float) -> tuple[str, ...]:
+    """The inputs of the switching elements of ``variant`` (a clutch's u, by name), FMI inputs of the FMU.
+
+    ``params`` the truck, ``step`` the internal step (s). Empty for a
+    variant without switching elements, and for one that cannot be built
+    (the FMU then refuses it at initialisation, saying why).
+    """
+    try:
+        model = DrivetrainModel(params, variant)
+        return HybridEngine(model, step).inputs if uses_hybrid(model) else ()
+    except ValueError:
+        return ()
 
 
 # -- the slave ---------------------------------------------------------------------------------
@@ -180,12 +193,14 @@ class TruckDrivetrain(Fmi2Slave):
         }
         for spec in _model_param_specs():
             self._values[spec.name] = getattr(base, spec.name)
-        self._inputs = {'M_e': float(base.M_emin), 'throttle': 0.0}
+        #: the switching elements' inputs, FMI inputs beside M_e and throttle (1: as simulate without one)
+        self._element_inputs = element_inputs(self._values['model'], base, self._values['step'])
+        self._inputs = {'M_e': float(base.M_emin), 'throttle': 0.0, **{n: 1.0 for n in self._element_inputs}}
         self._outputs = {name: 0.0 for name in OUTPUTS}
         self._initialized = False
         self._dirty = True           # a model parameter changed since the model was built
         self._model: DrivetrainModel | None = None
-        self._integrator: Integrator | Plant | None = None
+        self._integrator: Integrator | Plant | HybridEngine | None = None
         self._x: np.ndarray | None = None
         self._k = 0                  # internal steps since the start time
         self._t0 = 0.0
@@ -202,7 +217,14 @@ class TruckDrivetrain(Fmi2Slave):
 
     # -- variables ---------------------------------------------------------------------------
     def _register(self):
-        for name, (_, desc, _, _) in INPUTS.items():
+        taken = {*INPUTS, *OUTPUTS, *RUN_PARAMETERS, *(s.name for s in _model_param_specs())}
+        clash = [n for n in self._element_inputs if n in taken]
+        if clash:
+            raise FmuError(f"the switching element input(s) {', '.join(clash)} of model = "
+                           f"{self._values['model']!r} have the name of another FMU variable; rename the element")
+        described = {**{n: d for n, (_, d, _, _) in INPUTS.items()},
+                     **{n: ELEMENT_INPUT[1].format(name=n) for n in self._element_inputs}}
+        for name, desc in described.items():
             self.register_variable(Real(name, causality=Fmi2Causality.input,
                                         variability=Fmi2Variability.continuous, description=desc,
                                         getter=lambda n=name: self._inputs[n],
@@ -219,8 +241,7 @@ class TruckDrivetrain(Fmi2Slave):
                                         getter=lambda n=name: self._values[n],
                                         setter=lambda v, n=name: self._set_fixed(n, v)))
         for spec in _model_param_specs():
-            kind = Boolean if isinstance(spec.default, bool) else (
-                Integer if isinstance(spec.default, int) else Real)
+            kind = {'bool': Boolean, 'integer': Integer}.get(spec.type, Real)
             unit = f' [{spec.unit}]' if spec.unit not in ('', '-') else ''
             self.register_variable(kind(spec.name, causality=Fmi2Causality.parameter,
                                         variability=Fmi2Variability.tunable,
@@ -250,8 +271,11 @@ class TruckDrivetrain(Fmi2Slave):
     def _build(self):
         """(Re)build model and integrator from the current parameters; raise FmuError if refused."""
         v = self._values
-        if v['model'] not in VARIANTS:
-            raise FmuError(f"parameter model = {v['model']!r}; expected one of {', '.join(VARIANTS)}")
+        try:
+            get_variant(v['model'])
+        except ValueError as exc:
+            raise FmuError(f"parameter model = {v['model']!r}; expected one of {', '.join(VARIANTS)} or an "
+                           f"import path 'package.module:NAME' ({exc})") from None
         if v['integrator'] not in METHODS:
             raise FmuError(f"parameter integrator = {v['integrator']!r}; expected one of "
                            f"{', '.join(METHODS)}")
@@ -261,14 +285,39 @@ class TruckDrivetrain(Fmi2Slave):
         try:
             params = self._params()
             model = DrivetrainModel(params, v['model'])
-            # the HIL plant (backlash, engine lag and delay) steps as simulate steps it; else the
-            # Integrator, which refuses an unstable explicit step
-            integ = Plant(model, h, v['integrator']) if uses_plant(model) else Integrator(model, v['integrator'], h)
-        except ValueError as exc:        # ParameterError, UnstableStepError
+            # switching elements (friction clutches) and the HIL plant (backlash, engine lag and delay)
+            # step as simulate steps them; else the Integrator, which refuses an unstable explicit step
+            if uses_hybrid(model):
+                integ = self._hybrid(model, h)
+            elif uses_plant(model):
+                integ = Plant(model, h, v['integrator'])
+            else:
+                integ = Integrator(model, v['integrator'], h)
+        except ValueError as exc:        # ParameterError, UnstableStepError, HybridError
             raise FmuError(str(exc)) from None
         if not np.all(np.isfinite(model.A)):
             raise FmuError('the parameters give a model with non-finite coefficients')
         self._model, self._integrator, self._dirty = model, integ, False
+
+    def _hybrid(self, model: DrivetrainModel, h: float) -> HybridEngine:
+        # the hybrid engine, as simulate runs switching elements: exact per mode, inputs as the FMU has them
+        if self._values['integrator'] != 'exact':
+            raise FmuError(f"integrator = {self._values['integrator']!r} with switching elements "
+                           f"({' and '.join(model.nonlinear)}); they run 'exact' (each mode's exact steps)")
+        engine = HybridEngine(model, h)
+        if engine.inputs != self._element_inputs:
+            raise FmuError(f"model = {self._values['model']!r} reads the inputs ({', '.join(engine.inputs)}), "
+                           f"but the FMU was built with ({', '.join(self._element_inputs) or 'none'}); build "
+                           'the FMU for this model')
+        return engine
+
+    def _element_values(self) -> np.ndarray:
+        """The switching elements' inputs now, in the engine's order; refused if one is not finite."""
+        u = np.array([self._inputs[n] for n in self._element_inputs], float)
+        bad = [n for n, x in zip(self._element_inputs, u) if not math.isfinite(x)]
+        if bad:
+            raise FmuError(f'input {bad[0]} = {self._inputs[bad[0]]!r}; expected a finite number')
+        return u
 
     def _torque(self) -> float:
         """The engine torque the inputs ask for, N·m."""
@@ -291,11 +340,15 @@ class TruckDrivetrain(Fmi2Slave):
     def _applied(self, m_e: float) -> float:
         """The torque on the flywheel over the next step, N·m: the plant's delivered one, else M_e."""
         integ = self._integrator
-        return integ.delivered(m_e) if isinstance(integ, Plant) else m_e
+        return integ.delivered(m_e) if isinstance(integ, HybridEngine) else m_e
 
     def _update_outputs(self, m_e: float):
         model, x = self._model, self._x[:2 * self._model.n]
-        self._outputs['a'] = float(model.acceleration(x, m_e))
+        if isinstance(self._integrator, HybridEngine) and not isinstance(self._integrator, Plant):
+            # the clutches' torques enter a: the engine's own, in its present modes
+            self._outputs['a'] = self._integrator.preview_acceleration(m_e, self._element_values())
+        else:
+            self._outputs['a'] = float(model.acceleration(x, m_e))
         self._outputs['wheel_angle'] = float(x[model.wheel])
         self._outputs['wheel_speed'] = float(x[model.n + model.wheel])
         self._outputs['engine_speed'] = float(x[model.n + model.flywheel])
@@ -315,6 +368,15 @@ class TruckDrivetrain(Fmi2Slave):
                 # the play closed on the side M_e pushes, the delay line full of it (as simulate starts)
                 self._x = self._integrator.equilibrium(m_e, self._values['initial_speed'])
                 self._integrator.reset(self._x, m_e)
+            elif isinstance(self._integrator, HybridEngine):
+                # the equilibrium simulate starts from, each element's mode from it and its input now
+                engine = self._integrator
+                z0 = np.zeros(engine.nz)
+                z0[:2 * self._model.n] = self._model.equilibrium(m_e, self._values['initial_speed'])
+                if engine.lag:
+                    z0[2 * self._model.n] = m_e
+                engine.reset(z0, m_e, self._element_values())
+                self._x = engine.z.copy()
             else:
                 self._x = self._model.equilibrium(m_e, self._values['initial_speed'])
         except ValueError as exc:
@@ -345,6 +407,10 @@ class TruckDrivetrain(Fmi2Slave):
                 f'{h * max(1, round(step_size / h)):g} s, or rebuild the FMU with a --step that divides it')
         if self._dirty:
             old = self._integrator
+            if isinstance(old, HybridEngine) and not isinstance(old, Plant):
+                raise FmuError('a tunable parameter changed after initialisation of a model with switching '
+                               f"elements ({' and '.join(self._model.nonlinear)}): their modes cannot carry "
+                               'over to a rebuilt model; set it before initialisation')
             self._build()   # a tunable parameter changed: the state carries over
             new = self._integrator
             if isinstance(old, Plant) != isinstance(new, Plant) or isinstance(old, Plant) and (
@@ -360,6 +426,9 @@ class TruckDrivetrain(Fmi2Slave):
         integ = self._integrator
         if isinstance(integ, Plant):
             integ.run(np.full(n, m_e), n)      # the plant's compiled loop, as simulate runs it
+            x = integ.z.copy()
+        elif isinstance(integ, HybridEngine):
+            integ.run(np.full(n, m_e), n, np.repeat(self._element_values()[:, None], n, axis=1))
             x = integ.z.copy()
         else:
             # The compiled loop of `simulate`: one record of n steps with the torque held.
@@ -557,7 +626,7 @@ def _variable_attributes() -> dict[str, dict]:
     for name, (unit, _) in {**OUTPUTS, **RUN_PARAMETERS}.items():
         attrs[name] = {'unit': unit}
     for spec in _model_param_specs():
-        lo, hi = _param_range(spec.kind)
+        lo, hi = _param_range(spec)
         attrs[spec.name] = {'unit': spec.unit, 'min': lo, 'max': hi}
     return attrs
 
