@@ -304,3 +304,15 @@ def test_docstring_examples_run():
     for mod in (sens, sweep):
         result = doctest.testmod(mod, optionflags=doctest.ELLIPSIS)
         assert result.failed == 0 and result.attempted > 0
+
+
+def test_a_sensitivity_through_a_friction_clutch_is_refused_in_one_line():
+    # the clutch comes of the parameters given (a variant of the user's own), not of Table 1's
+    from test_sweep import _maybe_clutch_variant
+    run = Run(model=_maybe_clutch_variant(), duration=0.5)
+    linear = sens.sensitivity('c_s', [100.0], run=run)
+    assert np.all(np.isfinite(linear.sensitivity))
+    with pytest.raises(ParameterError) as exc:
+        sens.sensitivity('c_s', [100.0], params=Params(clutch_torque_nm=5.0), run=run)
+    msg = str(exc.value)
+    assert msg.startswith("a sensitivity of a model with friction clutch 'c' is not implemented") and '\n' not in msg

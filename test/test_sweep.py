@@ -370,3 +370,31 @@ def test_cli_sweep_bad_input_is_one_line_and_exit_2(capsys, tmp_path, argv, frag
     assert code == 2
     assert e.count('\n') == 1 and fragment in e
     assert not (tmp_path / 'x.csv').exists()
+
+
+def _maybe_clutch_variant():
+    # a variant of the user's own with a friction clutch only when clutch_torque_nm > 0 (a spring
+    # otherwise): Table 1's defaults build it linear, so only the parameters given make the clutch
+    from truck_drivetrain.model import Layout, Resistance, Variant
+    from truck_drivetrain.model.elements import friction_clutch, spring
+
+    def build(v):
+        cap = v.get('clutch_torque_nm', 0.0)
+        link = (friction_clutch('c', {'a': -1.0, 'c': 1.0}, capacity=cap) if cap > 0
+                else spring('link', {'a': -1.0, 'c': 1.0}, 50.0))
+        return Layout([1.0, 2.0, 0.5], [spring('shaft', {'a': -1.0, 'b': 1.0}, v['c_s']), link],
+                      Resistance(0.0, 0.0, 0.0, 1.0, 1.0, 1.0), [1.0, 1.0, 1.0], 1.0)
+    return Variant('maybe_clutch', ('a', 'b', 'c'), build, rolls=True, engine='a', wheel='b')
+
+
+def test_a_sweep_of_a_variant_with_a_friction_clutch_is_refused_in_one_line_before_any_batch():
+    run = Run(model=_maybe_clutch_variant(), duration=0.5)
+    cols = {'c_s': np.array([90.0, 110.0])}
+    linear = sweep.run_sweep(cols, run=run, progress=False)      # without the clutch: the linear sweep
+    assert np.all(np.isfinite(linear['rms_a_mps2']))
+    for call in (lambda: sweep.run_sweep(cols, params=Params(clutch_torque_nm=5.0), run=run, progress=False),
+                 lambda: sweep.run_batch(cols, base=Params(clutch_torque_nm=5.0).as_dict(), run=run)):
+        with pytest.raises(ParameterError) as exc:
+            call()
+        msg = str(exc.value)
+        assert msg.startswith("a sweep of a model with friction clutch 'c' is not implemented") and '\n' not in msg

@@ -57,7 +57,7 @@ from .params import (PLANT_KEYS, ParameterError, Params, check_relations, check_
 from .run import Run
 
 __all__ = ['SensitivityResult', 'Table2Row', 'TABLE2', 'TABLE2_COLUMNS', 'COMPLEX_STEP',
-           'known_parameters', 'parameter_unit', 'sensitivity_unit', 'variant_values',
+           'known_parameters', 'parameter_unit', 'sensitivity_unit', 'variant_values', 'refuse_switching',
            'check_value', 'parameter_grid', 'default_range', 'simulate_sensitivity', 'single_threaded_blas', 'sensitivity', 'table2', 'table2_grid',
            'write_table2', 'table2_markdown', 'plot_sensitivity']
 
@@ -106,6 +106,23 @@ def sensitivity_unit(name: str) -> str:
     ('rad/(N·s²)', 'rad/(N·s³)')
     """
     return _SENS_UNITS[parameter_unit(name)]
+
+
+def refuse_switching(system: System, by: str) -> None:
+    """Refuse, in one line naming them, the switching elements ``by`` ('a sensitivity', 'a sweep') does not step.
+
+    ``system`` is the model's :class:`~truck_drivetrain.model.System`.
+    Those are friction clutches, and every dead zone beyond the HIL plant's
+    one (truck_drivetrain.plant steps one, with its contact changes
+    located). Raises ParameterError.
+    """
+    extra = [f"friction clutch '{el.name}'" for el, _ in system.clutches]
+    if len(system.dead_zones) > 1:
+        extra += [f"{len(system.dead_zones)} dead zones ({', '.join(el.name for el, _ in system.dead_zones)})"]
+    if extra:
+        raise ParameterError(f"{by} of a model with {' and '.join(extra)} is not implemented: those switch mode "
+                             'with the state (a clutch between stick, slip and free), which it does not step '
+                             'nor differentiate across; run the model with simulate')
 
 
 def _check_name(name: str) -> None:
@@ -366,6 +383,13 @@ def simulate_sensitivity(lanes: Sequence[tuple[Mapping[str, float], str | None]]
     scenario = _run_for(run, 'a sensitivity')
     variant = scenario.model
     lanes = list(lanes)
+    # the elements come of the truck's structure and of the plant's and driveline's values, not of Table 1's
+    seen = set()
+    for values, _ in lanes:
+        plant = repr(sorted(split_plant(values)[1].items()))
+        if plant not in seen:
+            seen.add(plant)
+            refuse_switching(System(variant, values), 'a sensitivity')
     if any(split_plant(values)[1] for values, _ in lanes):
         # the HIL plant: lane by lane through its exact steps (truck_drivetrain.plant), correct
         # through the engine lag and delay; a contact change of the backlash is refused there

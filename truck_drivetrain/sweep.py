@@ -45,7 +45,7 @@ from .model import DrivetrainModel, System
 from .model.elements import njit as _njit, q11_lanes
 from .params import ParameterError, Params, c_u, check_relations, check_runner_value, runner_parameters, split_plant
 from .run import Run
-from .sensitivity import (known_parameters as _known_linear, parameter_unit, simulate_sensitivity,
+from .sensitivity import (known_parameters as _known_linear, parameter_unit, refuse_switching, simulate_sensitivity,
                           single_threaded_blas)
 
 
@@ -793,18 +793,18 @@ def _simulate(values: Mapping[str, object], variant: str, scenario: Run, modal: 
     return {'records': rec, 'column': column, 'modal': in_modal, 'lam': lam, 'V': V, 'M': ss.M}
 
 
-def _check_plant(columns: Mapping[str, np.ndarray], base: Mapping[str, object], variant: str) -> None:
-    # a variant that refuses the plant (paper) says so before any batch runs
-    if not split_plant({**base, **columns})[1]:
-        return
+def _check_model(columns: Mapping[str, np.ndarray], base: Mapping[str, object], variant: str) -> None:
+    # before any batch runs: a variant that refuses the plant (paper) says so, and switching elements
+    # the sweep does not step (friction clutches; more than the plant's one dead zone) are refused
     probe = dict(base)
     linear = _known_linear()
     for k, c in columns.items():   # a plant column's largest value (a whole count is taken as the int it is)
         probe[k] = float(c[0]) if k in linear else float(np.max(c))
     try:
-        DrivetrainModel(Params.from_mapping(probe), variant)
+        model = DrivetrainModel(Params.from_mapping(probe), variant)
     except ValueError as exc:
         raise ParameterError(str(exc)) from None
+    refuse_switching(model.system, 'a sweep')
 
 
 def _simulate_plant(values: Mapping[str, object], linear: Mapping[str, object], variant: str,
@@ -978,6 +978,7 @@ def run_batch(columns: Mapping[str, np.ndarray], base: Mapping[str, float] | Non
     cols = check_columns(columns, base_values)
     if not cols or not len(next(iter(cols.values()))):
         raise ParameterError('no variants in the batch; expected at least one')
+    _check_model(cols, base_values, variant)
     values = dict(base_values)
     values.update(cols)
     with single_threaded_blas():
@@ -1104,7 +1105,7 @@ def run_sweep(columns: Mapping[str, np.ndarray], *, params: Params | None = None
     params = params or Params()
     base = params.as_dict()
     columns = check_columns(columns, base)     # bad input is refused before any batch starts
-    _check_plant(columns, base, run.model)
+    _check_model(columns, base, run.model)
     batches = _batches(columns, batch_size)
     P = sum(len(next(iter(b.values()))) for b in batches)
     bar = progress if isinstance(progress, TextProgress) else TextProgress(P, enabled=bool(progress))
