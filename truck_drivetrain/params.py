@@ -21,7 +21,8 @@ from .errors import TruckDrivetrainError
 __all__ = ['Params', 'ParamSpec', 'PARAM_SPECS', 'PLANT_SPECS', 'ALL_SPECS', 'RUN_KEYS', 'ParameterError',
            'load_params', 'validate_value', 'check_engine_map', 'whole_multiple', 'split_plant', 'PLANT_KEYS',
            'Range', 'Kind', 'KINDS', 'check_spec_value', 'NodeParameter', 'node_parameter', 'node_parameters',
-           'coerce', 'check_relations', 'check_driveline', 'DRIVELINE_SPECS', 'c_u', 'DERIVED_SPECS', 'RUNNERS', 'runner_specs', 'runner_parameters',
+           'coerce', 'check_relations', 'check_driveline', 'DRIVELINE_SPECS', 'c_u', 'DERIVED_SPECS', 'RUNNERS',
+           'runner_specs', 'runner_parameters',
            'runner_spec', 'check_runner_value']
 
 
@@ -179,9 +180,9 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
 #: The HIL plant (shared/MODEL.md "The HIL plant"; `series` only): every one off by default.
 PLANT_SPECS: tuple[ParamSpec, ...] = (
     _S('backlash', 0.0, 'rad', 'total free play 2α of the driveline, at the half shafts (0 = none)',
-       'nonneg', True, ('sweep', 'fmu')),
+       'nonneg', True, ('sweep', 'fmu', 'sensitivity')),
     _S('engine_lag', 0.0, 's', 'engine torque first-order time constant τ_e (0 = none)', 'nonneg', True,
-       ('sweep', 'fmu')),
+       ('sweep', 'fmu', 'sensitivity')),
     _S('engine_delay', 0.0, 's', 'engine torque transport delay T_d, a whole number of steps (0 = none)',
        'nonneg', False, ('fmu',)),
     _S('engine_speed_rpm', (), 'rpm', 'engine map: flywheel speeds, strictly increasing ([] = no map)',
@@ -404,8 +405,9 @@ def check_relations(values: Mapping[str, Any]) -> None:
 def check_driveline(values: Mapping[str, Any]) -> None:
     """Refuse a clutch or gearbox that cannot be built (ParameterError naming the value).
 
-    The three ratio tables of one length n (or all empty), each ratio > 0,
-    the start gear within 0 ... n (1 without tables), clutch_peak >= 1.
+    ``values``: name -> value of one parameter set. The three ratio tables
+    of one length n (or all empty), each ratio > 0, the start gear within
+    0 ... n (1 without tables), clutch_peak >= 1.
     """
     peak = values.get('clutch_peak', 1.25)
     if not (isinstance(peak, (int, float)) and peak >= 1.0):
