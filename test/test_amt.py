@@ -335,3 +335,113 @@ def test_the_commands_are_the_same_twice_to_the_bit():
     a = [(cmd.engine_torque, cmd.clutch, cmd.gear, cmd.phase) for _, cmd, *_ in runs[0]]
     b = [(cmd.engine_torque, cmd.clutch, cmd.gear, cmd.phase) for _, cmd, *_ in runs[1]]
     assert a == b
+
+
+# ---------------------------------------------------------------------------- the node, over DDS
+# What waits for the plant: the same loop with the simulator's drivetrain/gearbox and clutch
+# topics (a launch that locks, shifts through the gears) is the drive's end-to-end test, written
+# once the simulator publishes them (docs/drivetrain_control.md).
+import numpy as np  # noqa: E402
+from sensor_msgs.msg import JointState  # noqa: E402
+from std_msgs.msg import Float64, Int32  # noqa: E402
+
+from nodetools import (DISCOVERY_TIMEOUT_S, STARTUP_TIMEOUT_S, NodeProcess, RosHarness,  # noqa: E402
+                       SimulatorProcess)
+
+
+def _speeds(k, w_e, w_w):
+    m = JointState(name=['wheel', 'flywheel'], velocity=[w_w, w_e])
+    m.header.stamp.sec, m.header.stamp.nanosec = divmod(k * 10_000_000, 1_000_000_000)
+    return m
+
+
+def _gear_report(k, engaged, requested):
+    m = JointState(name=['gear', 'requested'], position=[float(engaged), float(requested)])
+    m.header.stamp.sec, m.header.stamp.nanosec = divmod(k * 10_000_000, 1_000_000_000)
+    return m
+
+
+def _scripted_inputs(n=400):
+    """Open-loop inputs through an upshift point of gear 6: speeds, pedal and gear reports."""
+    s = AmtSettings()
+    rows = []
+    for k in range(n):
+        rpm6 = 1300.0 + 2.0 * k                     # crosses 1500 rpm at k = 100
+        w_w = rpm6 * RPM / s.total_ratio(6)
+        engaged = 6 if k < 150 else (0 if k < 200 else 7)
+        w_e = w_w * s.total_ratio(engaged or 6)
+        rows.append((k, w_e, w_w, 0.4 + 0.001 * k, engaged, 6 if k < 120 else 7))
+    return rows
+
+
+def test_amt_controller_answers_each_sample_as_the_offline_amt_does_to_the_bit():
+    rows = _scripted_inputs()
+    offline = Amt(AmtSettings())
+    # the node's time is the stamp's sec + nanosec·1e-9: the same float here
+    stamp = lambda k: (lambda sn: sn[0] + sn[1] * 1e-9)(divmod(k * 10_000_000, 1_000_000_000))  # noqa: E731
+    expected = [offline.step(stamp(k), AmtSensors(w_e, w_w, p, g)) for k, w_e, w_w, p, g, _ in rows]
+    assert {'ramp_down', 'open', 'select', 'close'} <= {c.phase for c in expected}   # a shift in it
+    node = NodeProcess('amt_controller', params={'pair_inputs': True, 'gearbox_state': True}).start()
+    try:
+        with RosHarness('amt_probe') as ros:
+            torque = ros.subscribe('/engine/torque', Float64, 1000, keep=lambda m: m.data)
+            clutch = ros.subscribe('/clutch/command', Float64, 1000, keep=lambda m: m.data)
+            gear = ros.subscribe('/gearbox/command', Int32, 1000, keep=lambda m: m.data)
+            p_speeds = ros.publisher('/sensors/speeds', JointState, 1000)
+            p_pedal = ros.publisher('/driver/pedal', Float64, 1000)
+            p_gear = ros.publisher('/drivetrain/gearbox', JointState, 1000)
+            for p in (p_speeds, p_pedal, p_gear):
+                ros.wait_for_subscribers(p, timeout=STARTUP_TIMEOUT_S)
+            for k, w_e, w_w, pedal, engaged, requested in rows:
+                p_gear.publish(_gear_report(k, engaged, requested))
+                p_pedal.publish(Float64(data=pedal))
+                p_speeds.publish(_speeds(k, w_e, w_w))
+            assert torque.wait_for(len(rows), timeout=DISCOVERY_TIMEOUT_S + 30), (len(torque), node.output[-2000:])
+            assert clutch.wait_for(len(rows), timeout=DISCOVERY_TIMEOUT_S)
+            assert gear.wait_for(len(rows), timeout=DISCOVERY_TIMEOUT_S)
+            assert torque.snapshot() == [c.engine_torque for c in expected]
+            assert clutch.snapshot() == [c.clutch for c in expected]
+            assert gear.snapshot() == [c.gear for c in expected]
+    finally:
+        assert node.stop() == 0, node.output[-2000:]
+    assert 'select' in node.output and 'ramp_down' in node.output   # phase changes are logged
+
+
+@pytest.mark.parametrize('params, words', [
+    ({'upshift_rpm': 1100.0}, 'amt_controller: error: AMT settings downshift_rpm + hysteresis_rpm'),
+    ({'ramp_up_s': -1.0}, "amt_controller: error: AMT setting ramp_up_s = -1.0 [s]"),
+    ({'gearbox_i1': [1.27, 1.0], 'gearbox_i2': [2.7], 'gearbox_i3': [4.35, 4.35]},
+     'amt_controller: error: gearbox tables of lengths 2, 1, 2'),
+    ({'ratios': [3.0, 4.0]}, 'amt_controller: error: AMT setting ratios: gear 2 (4.0) is not below gear 1'),
+])
+def test_amt_controller_bad_parameters_exit_2_in_one_line(params, words):
+    node = NodeProcess('amt_controller', params=params).start()
+    assert node.wait_exit(timeout=STARTUP_TIMEOUT_S) == 2
+    assert node.output.strip().splitlines()[-1].startswith(words), node.output
+
+
+def _lockstep_loop(path):
+    """Today's simulator (no clutch, no gearbox) in lockstep with the driver and the AMT."""
+    remap = {'sensors/speeds': 'drivetrain/joint_states'}
+    sim = SimulatorProcess(params={'model': 'series', 'clock_mode': 'lockstep', 'duration': 3.0,
+                                   'record_path': str(path)})
+    nodes = [NodeProcess('driver', params={'pair_inputs': True, 'gearbox_state': False}, remaps=remap),
+             NodeProcess('amt_controller', params={'pair_inputs': True, 'gearbox_state': False},
+                         remaps=remap)]
+    for n in (*nodes, sim):
+        n.start()
+    try:
+        rc = sim.wait_exit(timeout=STARTUP_TIMEOUT_S + 120)
+    finally:
+        codes = [n.stop() for n in nodes] + [sim.stop()]
+    assert rc == 0 and codes == [0, 0, 0], '\n'.join(n.output[-1500:] for n in (*nodes, sim))
+    from truck_drivetrain.recording import read_signal
+    return read_signal(path, '/engine/torque'), read_signal(path, '/drivetrain/joint_states:velocity[flywheel]')
+
+
+def test_the_lockstep_loop_with_the_simulator_answers_every_tick_the_same_twice(tmp_path):
+    (cmd1, w1), (cmd2, w2) = _lockstep_loop(tmp_path / 'a.mcap'), _lockstep_loop(tmp_path / 'b.mcap')
+    assert len(cmd1.values) == 300                    # one command per tick, none lost
+    assert np.array_equal(cmd1.values, cmd2.values) and np.array_equal(w1.values, w2.values)
+    # idle at rest: the governor's torque, within the AMT's limits
+    assert np.all((cmd1.values >= 0.0) & (cmd1.values <= 825.0))

@@ -172,3 +172,66 @@ def test_the_pedal_moves_no_faster_than_pedal_rate():
 def test_the_commands_are_the_same_twice_to_the_bit():
     a, b = _follow(builtin_drive())[1], _follow(builtin_drive())[1]
     assert np.array_equal(a, b)
+
+
+# ---------------------------------------------------------------------------- the node, over DDS
+from sensor_msgs.msg import JointState  # noqa: E402
+from std_msgs.msg import Float64  # noqa: E402
+
+from nodetools import DISCOVERY_TIMEOUT_S, STARTUP_TIMEOUT_S, NodeProcess, RosHarness  # noqa: E402
+
+
+def _stamped(msg, k):
+    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(k * 10_000_000, 1_000_000_000)
+    return msg
+
+
+def _t(k):
+    sec, nsec = divmod(k * 10_000_000, 1_000_000_000)
+    return sec + nsec * 1e-9
+
+
+def test_driver_node_answers_each_sample_as_the_offline_driver_does_to_the_bit():
+    # 8 s of the built-in drive's launch, the wheel lagging the profile; a gear change 6.0-6.5 s
+    n = 800
+    prof = builtin_drive()
+    w = [max(0.0, prof.speed(_t(k)) - 0.3) / 0.5 for k in range(n)]
+    gears = [(0, 2) if 600 <= k < 650 else (1 if k < 600 else 2, 1 if k < 600 else 2) for k in range(n)]
+    offline = Driver(prof)
+    expected = [offline.step(_t(k), w[k], gears[k][0] == 0 and gears[k][1] != 0) for k in range(n)]
+    assert len({c.pedal for c in expected}) > 100
+    node = NodeProcess('driver', params={'pair_inputs': True}).start()
+    try:
+        with RosHarness('driver_probe') as ros:
+            pedal = ros.subscribe('/driver/pedal', Float64, 1000, keep=lambda m: m.data)
+            brake = ros.subscribe('/brake/command', Float64, 1000, keep=lambda m: m.data)
+            ref = ros.subscribe('/driver/speed_reference', Float64, 1000, keep=lambda m: m.data)
+            p_speeds = ros.publisher('/sensors/speeds', JointState, 1000)
+            p_gear = ros.publisher('/drivetrain/gearbox', JointState, 1000)
+            for p in (p_speeds, p_gear):
+                ros.wait_for_subscribers(p, timeout=STARTUP_TIMEOUT_S)
+            for k in range(n):
+                p_gear.publish(_stamped(JointState(name=['gear', 'requested'],
+                                                   position=[float(gears[k][0]), float(gears[k][1])]), k))
+                p_speeds.publish(_stamped(JointState(name=['flywheel', 'wheel'], velocity=[0.0, w[k]]), k))
+            assert pedal.wait_for(n, timeout=DISCOVERY_TIMEOUT_S + 30), (len(pedal), node.output[-2000:])
+            assert brake.wait_for(n, timeout=DISCOVERY_TIMEOUT_S) and ref.wait_for(n, timeout=DISCOVERY_TIMEOUT_S)
+            assert pedal.snapshot() == [c.pedal for c in expected]
+            assert brake.snapshot() == [c.brake for c in expected]
+            assert ref.snapshot() == [c.speed_ref for c in expected]
+    finally:
+        assert node.stop() == 0, node.output[-2000:]
+
+
+@pytest.mark.parametrize('params, words', [
+    ({'profile': '/nonexistent/drive.csv'}, 'driver: error: [Errno 2] No such file or directory'),
+    ({'kp': -1.0}, "driver: error: parameter 'kp': Invalid parameter value (-1.0)"),
+    ('bad_csv', "driver: error: "),
+])
+def test_driver_bad_input_exits_2_in_one_line(tmp_path, params, words):
+    if params == 'bad_csv':
+        bad = _csv(tmp_path, 'time_s,speed_mps\n0,0\n1,-3\n')
+        params, words = {'profile': str(bad)}, f'driver: error: speed profile in {bad}: speed_mps of row 2 is -3'
+    node = NodeProcess('driver', params=params).start()
+    assert node.wait_exit(timeout=STARTUP_TIMEOUT_S) == 2
+    assert node.output.strip().splitlines()[-1].startswith(words), node.output

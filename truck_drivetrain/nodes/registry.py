@@ -15,4 +15,6 @@ EXECUTABLES = {
     'torque_profile': 'truck_drivetrain.nodes.torque_profile:main',
     'comfort_controller': 'truck_drivetrain.nodes.comfort_controller:main',
     'comfort_monitor': 'truck_drivetrain.nodes.comfort_monitor:main',
+    'amt_controller': 'truck_drivetrain.nodes.amt_controller:main',
+    'driver': 'truck_drivetrain.nodes.driver:main',
 }
