@@ -41,7 +41,7 @@ import numpy as np
 from .discretize import zoh
 from .hybrid import LEVELS, HybridEngine
 from .model import DrivetrainModel
-from .params import ParameterError, whole_multiple
+from .params import ParameterError, c_u, whole_multiple
 
 __all__ = ['LEVELS', 'Plant', 'PlantBlock', 'uses_plant']
 
@@ -200,7 +200,7 @@ def plant_sensitivity(values, name: str, variant: str, scenario, initial_speed: 
                              'give the engine map lists as []')
     cv = dict(vals)   # only the parameter stepped is complex (c_d = inf stays the real rigid shaft)
     if name == 'c_u' and 'c_u' not in cv:
-        cv['c_u'] = 1.0 / (1.0 / vals['c_o'] + 1.0 / vals['c_t'])
+        cv['c_u'] = c_u(vals)
     if name not in cv:
         cv[name] = 0.0
     cv[name] = cv[name] + 1j * COMPLEX_STEP

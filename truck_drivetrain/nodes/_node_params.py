@@ -15,6 +15,7 @@ from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from ..errors import TruckDrivetrainError
+from ..params import coerce
 from . import rclpy_adapter
 
 __all__ = ['NodeInputError', 'declare', 'coerce_integers', 'subscribe_when_published']
@@ -29,13 +30,14 @@ class NodeInputError(TruckDrivetrainError, ValueError):
 
 def coerce_integers(node, parameters):
     """Integers given for double parameters become doubles (``-p rate:=100``, ``ros2 param set``)."""
-    out = []
-    for p in parameters:
-        if (p.type_ == Parameter.Type.INTEGER and node.has_parameter(p.name)
-                and node.describe_parameter(p.name).type == Parameter.Type.DOUBLE.value):
-            p = Parameter(p.name, Parameter.Type.DOUBLE, float(p.value))
-        out.append(p)
-    return out
+    return [as_declared(p, Parameter.Type(node.describe_parameter(p.name).type))
+            if node.has_parameter(p.name) else p for p in parameters]
+
+
+def as_declared(p: Parameter, declared: Parameter.Type) -> Parameter:
+    """``p`` as a parameter declared of type ``declared`` takes it (the rule: params.coerce)."""
+    c = coerce(declared.name.lower(), p.type_.name.lower(), p.value)
+    return p if c is None else Parameter(p.name, Parameter.Type[c[0].upper()], c[1])
 
 
 def declare(node, name: str, default, description: str, unit: str = '', *, read_only: bool = False,
@@ -44,9 +46,8 @@ def declare(node, name: str, default, description: str, unit: str = '', *, read_
     ptype = _TYPES[type(default)]
     # rclpy has no public reader of overrides before declaring: the adapter's (empty on the public path)
     overrides = rclpy_adapter.parameter_overrides(node)
-    p = overrides.get(name)
-    if p is not None and ptype == Parameter.Type.DOUBLE and p.type_ == Parameter.Type.INTEGER:
-        overrides[name] = Parameter(name, Parameter.Type.DOUBLE, float(p.value))
+    if name in overrides:
+        overrides[name] = as_declared(overrides[name], ptype)
     text = f'{description} [{unit}]' if unit else description
     if choices:
         text += f"; one of: {', '.join(choices)}"

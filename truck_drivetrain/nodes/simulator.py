@@ -71,7 +71,7 @@ from std_srvs.srv import SetBool, Trigger
 
 from ..command_input import THROTTLE, TORQUE, CommandGate, validate_torque_limits
 from ..integrators import UnstableStepError
-from ..params import PARAM_SPECS, SPEC_BY_NAME, NodeParameter, ParameterError, Params, coerce, node_parameters, validate_value
+from ..params import PARAM_SPECS, SPEC_BY_NAME, NodeParameter, ParameterError, Params, node_parameters, validate_value
 from ..ratelimit import RateLimitedLog
 from ..realtime import DEFAULT_RT_PRIORITY, DEFAULT_SPIN_NS, set_timer_slack
 from ..record_queue import RecordQueue
@@ -80,6 +80,7 @@ from ..stepper import NodeConfig, Stepper
 from .. import transport as tp
 from . import rclpy_adapter
 from ._main import run_node
+from ._node_params import as_declared
 from ._plant_io import plant_values
 from .rt_loop import RtLoopHost, loop_arrangement
 
@@ -171,8 +172,7 @@ def _descriptor(d: NodeParameter) -> ParameterDescriptor:
 
 def _coerced(p: Parameter, d: NodeParameter) -> Parameter:
     """``p`` as the parameter ``d`` is declared (params.coerce): an integer for a double, and so on."""
-    c = coerce(d.type, p.type_.name.lower(), p.value)
-    return p if c is None else Parameter(p.name, Parameter.Type[c[0].upper()], c[1])
+    return as_declared(p, Parameter.Type[d.type.upper()])
 
 
 class _OwnThread(CallbackGroup):
