@@ -365,3 +365,67 @@ def test_the_shift_figure_has_gear_speed_slip_acceleration_and_jerk(tmp_path):
     assert (tmp_path / 'shifts.png').stat().st_size > 0
     spans = [p for p in fig.axes[0].patches]
     assert len(spans) == len(rows)              # each shift shaded
+
+
+def test_comfort_monitor_reports_the_shift_table_of_what_it_received():
+    """Over DDS: the hand-made shift on the plant's topics; the monitor's table is shift_metrics of it."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    from geometry_msgs.msg import AccelStamped
+    from sensor_msgs.msg import JointState
+
+    from nodetools import DISCOVERY_TIMEOUT_S, STARTUP_TIMEOUT_S, NodeProcess, RosHarness
+
+    sig = _hand_shift()
+    n = sig['t'].size
+    stamps = [divmod(k * 10_000_000, 1_000_000_000) for k in range(n)]
+    t_node = np.array([sec * 1_000_000_000 + ns for sec, ns in stamps]) * 1e-9
+    expected = comfort.shift_metrics(**{**sig, 't': t_node, 'drive_torque': None})
+    assert len(expected) == 1 and expected[0]['complete']
+
+    def stamped(msg, k):
+        msg.header.stamp.sec, msg.header.stamp.nanosec = stamps[k]
+        return msg
+
+    node = NodeProcess('comfort_monitor', params={'period': 0.2, 'sample_rate': 100.0}).start()
+    try:
+        with RosHarness('shift_probe') as ros:
+            def shifts_status(arr):
+                st = [s for s in arr.status if s.name == 'comfort: shifts']
+                return {kv.key: kv.value for kv in st[0].values} if st else None
+            reports = ros.subscribe('/comfort', DiagnosticArray, 100, keep=shifts_status)
+            pubs = {name: ros.publisher(name, typ, 2000) for name, typ in (
+                ('/vehicle/acceleration', AccelStamped), ('/drivetrain/gearbox', JointState),
+                ('/drivetrain/joint_states', JointState), ('/drivetrain/clutch', JointState),
+                ('/drivetrain/backlash', JointState))}
+            for p in pubs.values():
+                ros.wait_for_subscribers(p, timeout=STARTUP_TIMEOUT_S)
+            for k in range(n):
+                a = AccelStamped()
+                a.accel.linear.x = float(sig['acceleration'][k])
+                pubs['/vehicle/acceleration'].publish(stamped(a, k))
+                pubs['/drivetrain/gearbox'].publish(stamped(JointState(
+                    name=['gear', 'requested'], position=[float(sig['gear'][k]), float(sig['requested'][k])]), k))
+                pubs['/drivetrain/joint_states'].publish(stamped(JointState(
+                    name=['flywheel', 'wheel'], velocity=[float(sig['engine_speed'][k]),
+                                                          float(sig['wheel_speed'][k])]), k))
+                pubs['/drivetrain/clutch'].publish(stamped(JointState(
+                    name=['clutch'], position=[1.0], velocity=[float(sig['clutch_slip'][k])],
+                    effort=[float(sig['clutch_torque'][k])]), k))
+                pubs['/drivetrain/backlash'].publish(stamped(JointState(
+                    name=['half_shafts', 'play_open'], position=[0.0, float(sig['play_open'][k])],
+                    velocity=[float(sig['play_speed'][k]), 0.0]), k))
+            assert reports.wait_for(1, timeout=DISCOVERY_TIMEOUT_S + 30,
+                                    where=lambda v: v is not None and v['samples'] == str(n)), node.output[-2000:]
+            got = next(v for v in reports.snapshot() if v is not None and v['samples'] == str(n))
+    finally:
+        assert node.stop() == 0, node.output[-2000:]
+    assert got['shifts'] == '1' and got['launches'] == '0'
+    for key in comfort.SHIFT_KEYS:
+        want, have = expected[0][key], got[f'event_0_{key}']
+        if isinstance(want, str) or isinstance(want, (bool, int)):
+            assert have == str(want), key
+        elif math.isnan(want):
+            assert have == 'nan', key
+        else:
+            assert float(have) == pytest.approx(want, rel=1e-8), key
+    assert float(got['clutch_energy_total_j']) == pytest.approx(1200.0)

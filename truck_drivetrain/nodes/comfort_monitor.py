@@ -28,6 +28,23 @@ strings as KeyValue requires):
 ``restarts``              times the stream went back in time (a new record)
 ========================  ====================================================
 
+Per shift and per launch (:func:`truck_drivetrain.comfort.shift_metrics`),
+once ``drivetrain/gearbox`` is published (a plant with a gearbox; with
+``shifts`` true, the default): a second DiagnosticStatus, name
+``comfort: shifts``, message ``N shifts, M launches``, values ``shifts``,
+``launches``, ``samples`` (the samples the table covers), ``peak_jerk_max`` (m/s³, over the events), ``shift_time_mean_s``,
+``clutch_energy_total_j`` and, for each event i (0, 1, … in time order),
+``event_<i>_<key>`` for every key of ``comfort.SHIFT_KEYS`` (NaN where a
+metric does not apply). The arrays are the samples whose stamps
+``vehicle/acceleration``, ``drivetrain/gearbox`` and
+``drivetrain/joint_states`` (``flywheel``, ``wheel`` velocities) share;
+``drivetrain/clutch`` (slip; its torque is the one whose interruption is
+measured) and ``drivetrain/backlash`` (the clunk) are used where they
+cover the same stamps (``engine/torque_applied`` carries no stamp to
+align). They are kept from the start (or the last ``~/reset``, or stamps
+going back) and the table is recomputed over them at each report, so its
+cost grows with the run: it is meant for drives of minutes.
+
 The header stamp is that of the latest acceleration sample. The sample rate
 is found from the stamps of the first messages (or set ``sample_rate``);
 missing samples (a dropped message) are filled by linear interpolation so
@@ -49,7 +66,9 @@ from rclpy.node import Node
 from rclpy.qos import QoSProfile
 from std_srvs.srv import Trigger
 
-from ..comfort import MIN_RATE, ComfortError, ComfortMeter
+from sensor_msgs.msg import JointState
+
+from ..comfort import MIN_RATE, SHIFT_KEYS, ComfortError, ComfortMeter, shift_metrics
 from ._main import run_node
 from ._node_params import NodeInputError, coerce_integers, declare, subscribe_when_published
 
@@ -57,6 +76,7 @@ __all__ = ['NODE_NAME', 'ComfortMonitorNode', 'main', 'annex_c_reaction']
 
 NODE_NAME = 'comfort_monitor'
 STATUS_NAME = 'comfort: ISO 2631-1 Wd (x, seated)'
+SHIFT_STATUS_NAME = 'comfort: shifts'
 _RATE_PROBE = 8    # messages whose stamps give the sample rate
 
 
@@ -91,7 +111,18 @@ class ComfortMonitorNode(Node):
         period = d('period', 1.0, 'publish period of comfort', 's', low=1e-3, read_only=True)
         process = d('process_period', 0.1, 'how often buffered samples are weighted', 's',
                     low=1e-3, read_only=True)
+        self.shifts = d('shifts', True, 'report per-shift and per-launch metrics once drivetrain/gearbox '
+                        'is published', read_only=True)
         self.add_pre_set_parameters_callback(lambda ps: coerce_integers(self, ps))
+        # stamp (ns) -> values, per topic, for the shift table
+        self._rec = {k: {} for k in ('acc', 'gear', 'speeds', 'clutch', 'backlash')}
+        self._shift_rows: list[dict] = []
+        if self.shifts:
+            self._shift_subs = [
+                subscribe_when_published(self, JointState, 'drivetrain/gearbox', self._on_gearbox, 1000),
+                subscribe_when_published(self, JointState, 'drivetrain/joint_states', self._on_states, 1000),
+                subscribe_when_published(self, JointState, 'drivetrain/clutch', self._on_clutch, 1000),
+                subscribe_when_published(self, JointState, 'drivetrain/backlash', self._on_backlash, 1000)]
         # A deep queue: samples are taken in blocks, none should be lost between them.
         self._sub = subscribe_when_published(self, AccelStamped, 'vehicle/acceleration',
                                              self._on_accel, 1000)
@@ -118,11 +149,101 @@ class ComfortMonitorNode(Node):
     def _on_accel(self, msg: AccelStamped):
         self._buf_t.append(msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec)
         self._buf_a.append(msg.accel.linear.x)
+        if self.shifts:
+            self._rec['acc'][self._buf_t[-1]] = msg.accel.linear.x
+
+    # ------------------------------------------------------------------ the shift table's inputs
+    @staticmethod
+    def _stamp(msg) -> int:
+        return msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+
+    @staticmethod
+    def _joint(msg, name: str, field: str):
+        try:
+            return float(getattr(msg, field)[list(msg.name).index(name)])
+        except (ValueError, IndexError):
+            return None
+
+    def _on_gearbox(self, msg: JointState):
+        gear, req = self._joint(msg, 'gear', 'position'), self._joint(msg, 'requested', 'position')
+        if gear is not None:
+            self._rec['gear'][self._stamp(msg)] = (gear, gear if req is None else req)
+
+    def _on_states(self, msg: JointState):
+        w_e, w_w = self._joint(msg, 'flywheel', 'velocity'), self._joint(msg, 'wheel', 'velocity')
+        if w_e is not None and w_w is not None:
+            self._rec['speeds'][self._stamp(msg)] = (w_e, w_w)
+
+    def _on_clutch(self, msg: JointState):
+        slip, torque = self._joint(msg, 'clutch', 'velocity'), self._joint(msg, 'clutch', 'effort')
+        if slip is not None and torque is not None:
+            self._rec['clutch'][self._stamp(msg)] = (slip, torque)
+
+    def _on_backlash(self, msg: JointState):
+        rate, open_ = self._joint(msg, 'half_shafts', 'velocity'), self._joint(msg, 'play_open', 'position')
+        if rate is not None and open_ is not None:
+            self._rec['backlash'][self._stamp(msg)] = (open_, rate)
+
+    def _shift_table(self) -> list[dict]:
+        """shift_metrics over the samples every needed topic has (see the module docstring)."""
+        rec = self._rec
+        self._aligned = 0
+        if not rec['gear']:
+            return []
+        stamps = sorted(set(rec['acc']) & set(rec['gear']) & set(rec['speeds']))
+        self._aligned = len(stamps)
+        if len(stamps) < 2:
+            return []
+        t = np.array(stamps, dtype=np.int64)
+        gear = np.array([rec['gear'][s] for s in stamps])
+        speeds = np.array([rec['speeds'][s] for s in stamps])
+        kw = {}
+        if all(s in rec['clutch'] for s in stamps):
+            c = np.array([rec['clutch'][s] for s in stamps])
+            kw.update(clutch_slip=c[:, 0], clutch_torque=c[:, 1])
+        if all(s in rec['backlash'] for s in stamps):
+            b = np.array([rec['backlash'][s] for s in stamps])
+            kw.update(play_open=b[:, 0], play_speed=b[:, 1])
+        try:
+            return shift_metrics(t * 1e-9, gear[:, 0], speeds[:, 0], speeds[:, 1],
+                                 np.array([rec['acc'][s] for s in stamps]), requested=gear[:, 1], **kw)
+        except ComfortError as exc:
+            self.get_logger().warning(f'no shift table: {exc}', throttle_duration_sec=10.0)
+            return []
+
+    def shift_status(self) -> DiagnosticStatus | None:
+        """The ``comfort: shifts`` DiagnosticStatus, or None before drivetrain/gearbox is heard."""
+        if not self.shifts or not self._rec['gear']:
+            return None
+        rows = self._shift_rows = self._shift_table()
+        aligned = self._aligned
+        n_shift = sum(r['kind'] != 'launch' for r in rows)
+        n_launch = len(rows) - n_shift
+        st = DiagnosticStatus(level=DiagnosticStatus.OK, name=SHIFT_STATUS_NAME, hardware_id='',
+                              message=f'{n_shift} shifts, {n_launch} launches')
+        done = [r for r in rows if r['complete']]
+        jerk = [r['peak_jerk'] for r in done if np.isfinite(r['peak_jerk'])]
+        times = [r['shift_time_s'] for r in done if r['kind'] != 'launch']
+        energy = [r['clutch_energy_j'] for r in done if np.isfinite(r['clutch_energy_j'])]
+        summary = dict(peak_jerk_max=max(jerk) if jerk else float('nan'),
+                       shift_time_mean_s=float(np.mean(times)) if times else float('nan'),
+                       clutch_energy_total_j=float(np.sum(energy)) if energy else float('nan'))
+        st.values = [KeyValue(key='shifts', value=str(n_shift)), KeyValue(key='launches', value=str(n_launch)),
+                     KeyValue(key='samples', value=str(aligned))]
+        st.values += [KeyValue(key=k, value=f'{v:.9g}') for k, v in summary.items()]
+        for i, r in enumerate(rows):
+            for k in SHIFT_KEYS:
+                v = r[k]
+                text = f'{v:.9g}' if isinstance(v, float) else str(v)
+                st.values.append(KeyValue(key=f'event_{i}_{k}', value=text))
+        return st
 
     def _srv_reset(self, request, response):
         self._process()
         if self.meter is not None:
             self.meter.reset_metrics()
+        for r in self._rec.values():
+            r.clear()
         response.success = True
         response.message = 'comfort metrics restarted (the filter keeps its state)'
         return response
@@ -169,6 +290,8 @@ class ComfortMonitorNode(Node):
                 self.restarts += 1
                 self.get_logger().info('acceleration stamps went back: a new record, metrics restarted')
                 self.meter.reset()
+                for r in self._rec.values():
+                    r.clear()
                 self._last_ns = None
                 t_ns, a = t_ns[k:], a[k:]
         self._feed(t_ns, a)
@@ -243,6 +366,9 @@ class ComfortMonitorNode(Node):
         else:
             arr.header.stamp = self.get_clock().now().to_msg()
         arr.status = [self.status()]
+        shifts = self.shift_status()
+        if shifts is not None:
+            arr.status.append(shifts)
         self.pub.publish(arr)
 
 
