@@ -123,3 +123,45 @@ def test_replace_validates():
 def test_M_emin_above_M_emax_is_refused():
     with pytest.raises(ParameterError, match='M_emin = 900 is above M_emax = 825'):
         Params(M_emin=900.0)
+
+
+def test_every_parameter_of_the_simulator_node_is_a_spec_or_a_run_key():
+    # a node's params file loads offline too (simulate --config): the node's own keys are ignored there
+    from truck_drivetrain.nodes.simulator import RUN_PARAMETERS, START_PARAMETERS
+    from truck_drivetrain.params import RUN_KEYS, node_parameters
+    assert set(RUN_PARAMETERS) | set(START_PARAMETERS) <= RUN_KEYS
+    assert set(node_parameters()) == {s.name for s in ALL_SPECS} and not RUN_KEYS & set(node_parameters())
+
+
+def test_the_schema_is_generated_from_the_spec_table():
+    from truck_drivetrain.params import (KINDS, check_relations, coerce, node_parameter, runner_parameters,
+                                         runner_specs)
+    import dataclasses
+    # Params: one field per spec, the table's default and its kind's type
+    fields = {f.name: f for f in dataclasses.fields(Params)}
+    assert list(fields) == [s.name for s in ALL_SPECS]
+    for s in ALL_SPECS:
+        assert fields[s.name].default == s.default and getattr(Params(), s.name) == s.default
+        assert s.kind in KINDS
+    # the node's declaration: type, unit, read-only, the truck's closed range
+    d = node_parameter(next(s for s in ALL_SPECS if s.name == 'eta_u'))
+    assert (d.type, d.range, d.read_only, d.description) == ('double', (0.0, 1.0), True,
+                                                             'overall transmission efficiency [-]')
+    assert node_parameter(next(s for s in ALL_SPECS if s.name == 'engine_speed_rpm')).dynamic_typing
+    # coercion: an integer for a double, integers for a double list, an empty list that rcl reads as bytes
+    assert coerce('double', 'integer', 20000) == ('double', 20000.0)
+    assert coerce('double_array', 'integer_array', [1, 2]) == ('double_array', [1.0, 2.0])
+    assert coerce('double_array', 'byte_array', b'') == ('double_array', [])
+    assert coerce('integer', 'integer', 3) is None and coerce('double', 'string', 'x') is None
+    # the runners' lists: the truck's to every one, c_u to the sensitivity and the sweep, the plant's by name
+    truck = [s.name for s in PARAM_SPECS]
+    assert runner_parameters('sensitivity') == tuple(truck) + ('c_u', 'backlash', 'engine_lag')
+    assert runner_parameters('sweep')[:len(truck) + 1] == tuple(truck) + ('c_u',)
+    assert 'wheel_speed_teeth' in runner_parameters('sweep') and 'engine_delay' not in runner_parameters('sweep')
+    assert [s.name for s in runner_specs('fmu')][len(truck):] == ['backlash', 'engine_lag', 'engine_delay']
+    with pytest.raises(ParameterError, match="runner 'bogus'"):
+        runner_specs('bogus')
+    # the cross-check, on one set and on a sweep's columns
+    import numpy as np
+    with pytest.raises(ParameterError, match='^variant 2: M_emin = 900 is above M_emax = 825'):
+        check_relations({**Params().as_dict(), 'M_emin': np.array([100.0, 200.0, 900.0])})

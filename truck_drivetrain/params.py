@@ -235,7 +235,9 @@ _TRUCK_NAMES = frozenset(s.name for s in PARAM_SPECS)
 RUN_KEYS = frozenset({
     'model', 'integrator', 'step', 'publish_rate', 'clock_mode', 'initial_torque',
     'command_timeout', 'torque_limits', 'record_path', 'duration', 'use_sim_time',
-    'start_at_rest', 'initial_speed',
+    'start_at_rest', 'initial_speed', 'initial_state',
+    # the node's start gating and live view
+    'start_paused', 'wait_for_subscribers', 'foxglove_port', 'foxglove_host',
 })
 
 # -- the node's parameters, as plain data (the node makes its rclpy descriptors of them; no rclpy here)
