@@ -365,3 +365,102 @@ def test_the_acceleration_has_no_direct_feedthrough_of_the_engine_torque(variant
     st = Stepper(Params(), Run(model=variant))
     assert st.model.D_a[0] == 0.0
     assert st.acceleration(150.0) == st.acceleration(825.0) == st.acceleration(-1e6)
+
+
+# -- the node's engine (node_engine, transport) ------------------------------------------------
+
+def _engine(mode, outputs=None, n_ticks=None):
+    """An Engine on the paper model whose sinks are lists: (key, stamp, bytes) in the order written."""
+    from truck_drivetrain.node_engine import OUTPUTS, Engine, OutputSet
+    written, rows = [], []
+    st = Stepper(Params(), Run(duration=0.0))
+    sinks = lambda o: [lambda data, stamp, key=o.key: written.append((key, stamp, data))]  # noqa: E731
+    out = OutputSet(st, mode, serialize_message, 'base_link', sinks, outputs or OUTPUTS)
+    gate = CommandGate(st.params.M_emin, st.params.M_emax, (0.0, st.params.M_emax), 0.0, st.initial_torque)
+    eng = Engine(st, gate, out, mode, n_ticks, RateLimitedLog(lambda level, text: None), None)
+    eng.record_row = lambda t, x, a, M: rows.append((t, np.array(x), a, M))
+    return eng, written, rows
+
+
+def test_a_tick_writes_the_state_then_clock_and_plant_then_the_torque_and_records_the_row():
+    from std_msgs.msg import Float64
+    eng, written, rows = _engine('fast')
+    eng.offer(TORQUE, 825.0, 0)
+    x0 = eng.st.x.copy()
+    eng.tick()
+    assert [w[0] for w in written] == ['joint_states', 'acceleration', 'clock', 'torque_applied']
+    assert all(stamp == 0 for _, stamp, _ in written) and eng.st.k == 1
+    assert deserialize_message(written[-1][2], Float64).data == 825.0 == eng.applied
+    (t, x, a, M), = rows
+    assert t == 0 and np.array_equal(x, x0) and M == 825.0 and a == eng.st.acceleration(825.0, x0)
+    assert eng.out.published == 3
+
+
+def test_a_lockstep_tick_publishes_the_next_state_first_and_the_run_ends_on_its_ticks():
+    from truck_drivetrain import transport as tp
+    eng, written, rows = _engine('lockstep', n_ticks=2)
+    eng.observe()
+    eng.handle(tp.Command(TORQUE, 500.0, 0))            # a trigger: tick 0 under 500 N·m
+    assert [(w[0], w[1]) for w in written] == [
+        ('joint_states', 0), ('acceleration', 0), ('clock', 0),
+        ('joint_states', 10 ** 7), ('acceleration', 10 ** 7), ('clock', 10 ** 7), ('torque_applied', 0)]
+    stepped = []
+    eng.on_stepped = lambda rid, stamp: stepped.append((rid, stamp))
+    eng.handle(tp.Step(7))                               # the last tick: no state after it
+    eng.handle(tp.Step(8))                               # past the end: answered, no tick
+    assert stepped == [(7, 2 * 10 ** 7), (8, 2 * 10 ** 7)] and [r[0] for r in rows] == [0, 10 ** 7]
+    assert [w[0] for w in written[7:]] == ['torque_applied']
+
+
+def test_an_output_is_one_entry_of_the_table():
+    # a topic of its own (the doc's example in docs/architecture.md): written with the others, in its place
+    from geometry_msgs.msg import Vector3Stamped
+    from truck_drivetrain.node_engine import AFTER, OUTPUTS, Output, _stamped
+
+    def twist(cls, serialize, st, frame_id):
+        pk = _stamped(cls, serialize, cls(), frame_id)
+        off = pk.offset('vector.x')
+
+        def write(r):
+            pk.stamp(r.t).put_double(off, float(r.x[1] - r.x[2]))
+            return ((r.t, pk.bytes()),)
+        return write
+    extra = Output('twist', 'drivetrain/twist', 'geometry_msgs/msg/Vector3Stamped', AFTER, twist)
+    eng, written, _ = _engine('fast', OUTPUTS + (extra,))
+    x0 = eng.st.x.copy()
+    eng.tick()
+    assert [w[0] for w in written] == ['joint_states', 'acceleration', 'clock', 'twist', 'torque_applied']
+    msg = deserialize_message(written[3][2], Vector3Stamped)
+    assert msg.vector.x == x0[1] - x0[2] and msg.header.frame_id == 'base_link'
+
+
+def test_requests_reset_pause_gate_and_a_model_by_its_key():
+    from truck_drivetrain import transport as tp
+    eng, written, _ = _engine('fast')
+    st, resumed, applied = eng.st, [], []
+    eng.on_resume = lambda: resumed.append(st.k)
+    eng.on_model = lambda req, stamp, t0, dur: applied.append((req.rid, stamp))
+    x0 = st.x.copy()
+    for _ in range(3):
+        eng.tick()
+    eng.handle(tp.Reset())
+    assert np.array_equal(st.x, x0) and st.k == 3
+    eng.handle(tp.Pause(True))
+    eng.handle(tp.Pause(True))
+    eng.handle(tp.Pause(False))
+    assert resumed == [3] and not eng.paused
+    eng.handle(tp.GateSettings({'torque_limits': (0.0, 400.0)}))
+    eng.offer(TORQUE, 900.0, st.stamp_ns)
+    assert eng.gate.torque == 400.0
+    a = st.candidate({'c_s': 20000.0})
+    b = st.candidate({'c_s': 14300.0})
+    assert st.candidate({'c_s': 20000.0}).integrator is a.integrator   # built once, taken from the cache
+    eng.handle(tp.NewModel(1, a.key, a))
+    eng.handle(tp.NewModel(2, b.key, b))
+    eng.handle(tp.NewModel(3, a.key))                   # the loop has it: the key alone
+    assert st.params.c_s == 20000.0 and st.integrator is a.integrator
+    assert applied == [(1, 3 * 10 ** 7), (2, 3 * 10 ** 7), (3, 3 * 10 ** 7)]
+    with pytest.raises(KeyError, match='no model for parameter set'):
+        eng.handle(tp.NewModel(4, ('unknown',)))
+    eng.handle(tp.Stop('done'))
+    assert eng.stopping and eng.stop_reason == 'done'

@@ -343,9 +343,8 @@ class Engine:
         self.log, self.emit = log, emit or (lambda level, text: None)
         self.paused = bool(paused)
         self.stopping, self.stop_reason = False, ''
-        self.models = ModelCache()
+        self.models = ModelCache()   # models sent before (a NewModel may name only its key)
         self.before_tick = self.record_row = self.on_model = self.on_stepped = self.on_resume = None
-        #: models sent before (a NewModel naming only its key): the loop's copy of the node's cache
         self.applied = math.nan   #: the torque applied last (N·m)
 
     # -- commands ----------------------------------------------------------------------
@@ -432,7 +431,7 @@ class Engine:
         if kind is tp.NewModel:
             t0 = time.monotonic_ns()
             cand = self.models.get(req.key) if req.candidate is None else req.candidate
-            if cand is None:  # pragma: no cover - the node sends a model the loop lacks
+            if cand is None:   # the node sent the key of a model this loop never had: its bug
                 raise KeyError(f'no model for parameter set {req.key!r}')
             self.models.put(req.key, cand)
             st.apply(cand)

@@ -1,7 +1,7 @@
-"""The simulator node's side of the HIL plant: its parameters and its extra topics.
+"""The simulator node's side of the HIL plant: its parameters.
 
 Kept out of nodes/simulator.py so that the node's own code only calls in:
-:func:`declare_plant_parameters`, :func:`plant_values` and :class:`PlantOutputs`.
+:func:`declare_plant_parameters` and :func:`plant_values`.
 
 Parameters (shared/INTERFACE.md "Additions"): the doubles as doubles, the
 teeth and the seed as integers, ``sensors`` as a bool, the engine map's lists
@@ -11,7 +11,7 @@ checked by :func:`truck_drivetrain.params.validate_value`, so a bad one is
 refused with the parameter, the value and what is allowed, at start and at a
 run-time change.
 
-Topics, every publish period: ``drivetrain/backlash`` (sensor_msgs/JointState,
+Its topics (truck_drivetrain.node_engine.OUTPUTS), every publish period: ``drivetrain/backlash`` (sensor_msgs/JointState,
 with backlash: joint ``half_shafts`` position θ rad, velocity θ' rad/s,
 effort the half-shaft torque N·m; joint ``play_open`` position 1.0 while the
 play is open), and with ``sensors`` true ``sensors/speeds`` (JointState,
@@ -20,15 +20,12 @@ joints ``wheel`` and ``flywheel``) and ``sensors/acceleration``
 """
 from __future__ import annotations
 
-import numpy as np
-from geometry_msgs.msg import AccelStamped
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.parameter import Parameter
-from sensor_msgs.msg import JointState
 
 from ..params import PLANT_SPECS, ParameterError, validate_value
 
-__all__ = ['declare_plant_parameters', 'plant_values', 'coerce_plant_parameter', 'PlantOutputs']
+__all__ = ['declare_plant_parameters', 'plant_values', 'coerce_plant_parameter']
 
 _SCALAR_TYPE = {'nonneg': Parameter.Type.DOUBLE, 'count': Parameter.Type.INTEGER,
                 'int': Parameter.Type.INTEGER, 'bool': Parameter.Type.BOOL}
@@ -87,79 +84,6 @@ def plant_change(p: Parameter):
     p = coerce_plant_parameter(p)
     value = list(p.value) if p.type_ == Parameter.Type.DOUBLE_ARRAY else p.value
     return p.name, validate_value(p.name, value)
-
-
-class PlantOutputs:
-    """Publishes (and records) drivetrain/backlash and sensors/* each tick; see the module docstring.
-
-    The messages are pre-serialised Packets (truck_drivetrain.packets): per
-    tick only the numbers are written, and the recording takes the same bytes.
-    """
-
-    def __init__(self, node, stepper, qos, frame_id: str, make_publisher):
-        from rclpy.serialization import serialize_message
-
-        from ..packets import Packet
-        self.node, self.stepper, self.frame_id = node, stepper, frame_id
-        self._make = lambda t, name: make_publisher(t, name, qos)
-
-        def packet(cls, msg):
-            if hasattr(msg, 'header'):
-                msg.header.frame_id = frame_id
-            return Packet(cls, serialize_message(msg), 'header.stamp')
-        two = [0.0, 0.0]
-        self._pk_bl = packet(JointState, JointState(name=['half_shafts', 'play_open'], position=two,
-                                                    velocity=two, effort=two))
-        self._off_bl = (self._pk_bl.offset('position', 2), self._pk_bl.offset('velocity', 2),
-                        self._pk_bl.offset('effort', 2))
-        self._pk_sp = packet(JointState, JointState(name=['wheel', 'flywheel'], position=two, velocity=two))
-        self._off_sp = (self._pk_sp.offset('position', 2), self._pk_sp.offset('velocity', 2))
-        self._pk_acc = packet(AccelStamped, AccelStamped())
-        self._off_acc = self._pk_acc.offset('accel.linear.x')
-        self.pub_backlash = None
-        self.pub_speeds = self.pub_accel = None
-        if stepper.sensors is not None:
-            self.pub_speeds = self._make(JointState, 'sensors/speeds')
-            self.pub_accel = self._make(AccelStamped, 'sensors/acceleration')
-
-    @property
-    def active(self) -> bool:
-        return self.stepper.sensors is not None or self.stepper.model.dead_zone is not None
-
-    def publish(self, t_ns: int, x: np.ndarray, a: float, records) -> None:
-        """Tick k's plant topics: state x_k and a_k at t_k = ``t_ns``; ``records`` a RecordQueue or None."""
-        st = self.stepper
-        m = st.model
-        n = m.n
-        if m.dead_zone is not None:
-            el, av = m.dead_zone
-            if self.pub_backlash is None:
-                self.pub_backlash = self._make(JointState, 'drivetrain/backlash')
-            theta = float(x[:n] @ av)
-            pk, (op, ov, oe) = self._pk_bl.stamp(t_ns), self._off_bl
-            pk.put_doubles(op, (theta, 1.0 if abs(theta) <= el.alpha else 0.0))
-            pk.put_doubles(ov, (float(x[n:] @ av), 0.0))
-            pk.put_doubles(oe, (-float(el.stiffness) * float(el.deflection(theta)), 0.0))
-            data = pk.bytes()
-            self.pub_backlash.publish(data)
-            if records is not None:
-                records.put_serialized('drivetrain/backlash', 'sensor_msgs/msg/JointState', t_ns, data)
-        if st.sensors is not None:
-            w, f = m.wheel, m.flywheel
-            meas = st.sensors.measure([t_ns], [x[w]], [x[f]], [x[n + w]], [x[n + f]], [a])
-            for i in range(len(meas)):
-                ts = int(meas.stamps_ns[i])
-                sp, (op, ov) = self._pk_sp.stamp(ts), self._off_sp
-                sp.put_doubles(op, (meas.wheel_angle[i], meas.engine_angle[i]))
-                sp.put_doubles(ov, (meas.wheel_speed[i], meas.engine_speed[i]))
-                acc = self._pk_acc.stamp(ts)
-                acc.put_double(self._off_acc, float(meas.acceleration[i]))
-                d_sp, d_acc = sp.bytes(), acc.bytes()
-                self.pub_speeds.publish(d_sp)
-                self.pub_accel.publish(d_acc)
-                if records is not None:
-                    records.put_serialized('sensors/speeds', 'sensor_msgs/msg/JointState', ts, d_sp)
-                    records.put_serialized('sensors/acceleration', 'geometry_msgs/msg/AccelStamped', ts, d_acc)
 
 
 def refuse(exc: Exception) -> ParameterError:

@@ -8,7 +8,9 @@ parameter change alone holds the GIL for 25-40 ms. So here the loop runs in
 a **process of its own** (``TRUCK_DRIVETRAIN_RT_LOOP=process``, the
 default), which owns exactly what must be on time:
 
-* the :class:`~truck_drivetrain.stepper.Stepper` and the
+* the :class:`~truck_drivetrain.node_engine.Engine` (the same tick,
+  request handler and outputs as the node's other clock modes) over its
+  :class:`~truck_drivetrain.stepper.Stepper` and
   :class:`~truck_drivetrain.command_input.CommandGate`;
 * the command subscriptions, taken without blocking at each tick
   (:mod:`.rclpy_adapter`; with rclpy's public API only, the loop's wait
@@ -20,13 +22,17 @@ Its node (``<name>_loop``, same namespace) is built with
 simulator node resolved (namespace, remaps and QoS overrides included),
 and has no services, parameters or timers. Everything else stays in the
 simulator node's process (:class:`RtLoopHost`): parameters (validated and
-built there, the ready model handed over pickled, 0.2 ms to load between
-two ticks), services, /diagnostics, the recording. The loop hands every
-row it publishes, every command as received and every event (parameter
-change applied, garbage collection) to the host through a single-producer
-single-consumer ring in shared memory (:class:`Ring`), in the order they
-happened; requests go the other way over a socket pair, polled between
-ticks. If the host dies (SIGKILL), the socket closes and the loop exits.
+built there; a new model handed over pickled, 0.2 ms to load between two
+ticks, one the loop held before by its key alone: the loop keeps the last
+8, a look-up and a state copy), services, /diagnostics, the recording, and
+the outputs the loop does not publish itself (the HIL plant's topics,
+Foxglove), made from its rows. The loop hands every row it publishes,
+every command as received and every event (parameter change applied,
+garbage collection) to the host through a single-producer single-consumer
+ring in shared memory (:class:`~truck_drivetrain.transport.Ring`), in the
+order they happened; typed requests (truck_drivetrain.transport) go the
+other way over a socket pair, polled between ticks. If the host dies
+(SIGKILL), the socket closes and the loop exits.
 
 ``TRUCK_DRIVETRAIN_RT_LOOP=thread`` runs the same :class:`RtLoop` in a
 thread of the node's process instead (the comparison in the benchmark, and
