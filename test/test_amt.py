@@ -132,6 +132,19 @@ def test_settings_from_the_plants_stage_tables():
         AmtSettings.from_stages([1.27, 1.0], [2.7], [4.35, 4.35], 2.0)
 
 
+def test_the_amt12_stage_tables_make_a_valid_12_speed_set():
+    # shared/MODEL.md: splitter {1.27, 1.0} x main {2.70, 1.63, 1.0} x range {4.35, 1.0}, gear 1 first
+    split = [1.27, 1.0] * 6
+    main = [2.7, 2.7, 1.63, 1.63, 1.0, 1.0] * 2
+    rng = [4.35] * 6 + [1.0] * 6
+    s = AmtSettings.from_stages(split, main, rng, 2.0)
+    totals = (14.94, 11.73, 9.04, 7.09, 5.54, 4.35, 3.44, 2.70, 2.08, 1.63, 1.27, 1.00)
+    assert s.gears == 12
+    assert all(abs(r / t - 1) < 0.005 for r, t in zip(s.ratios, totals))
+    for g in range(1, 12):   # every upshift lands inside the band the hysteresis leaves
+        assert s.upshift_rpm * s.ratios[g] / s.ratios[g - 1] >= s.downshift_rpm + s.hysteresis_rpm
+
+
 def test_every_public_function_and_method_documents_its_parameters():
     for mod in (amt,):
         for name in mod.__all__:
