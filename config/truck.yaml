@@ -67,3 +67,16 @@
     seed: 0                 # -; seed of the sensor noise generator
     sensor_delay: 0.0       # s; sensor delay, a whole number of publish periods
     sensors: false          # -; publish and record sensors/speeds and sensors/acceleration
+    # -- the clutch and the gearbox (shared/MODEL.md "The clutch and the gearbox"; 'series' only; off by default) --
+    clutch_torque_nm: 0.0   # N·m; friction clutch capacity (kinetic, at full engagement; 0 = none, a rigid connection)
+    clutch_disc_inertia: 0.1 # kg·m²; the clutch disc's friction ring (a coordinate of its own when clutch_torque_nm > 0)
+    clutch_peak: 1.25       # -; static over kinetic friction of the clutch (>= 1)
+    clutch_mu_slope: 0.0    # 1/(rad/s); slip dependence of the clutch friction, φ = max(0, 1 + slope·|Δω|) (< 0: judder)
+    clutch_lag: 0.05        # s; clutch actuator first-order time constant (0 = none)
+    gearbox_i1: []          # -; splitter ratio (gears 3-4) of each forward gear, gear 1 first ([] = the fixed i1)
+    gearbox_i2: []          # -; main box ratio (gears 5-6) of each forward gear ([] = the fixed i2)
+    gearbox_i3: []          # -; range ratio (gears 7-8) of each forward gear ([] = the fixed i3)
+    gear: 1                 # -; the gear engaged at the start, 0 (neutral) ... n (1 without tables)
+    shift_release_torque: 50.0 # N·m; a changing stage disengages once the torque at its input is below this
+    sync_torque_nm: 400.0   # N·m; synchroniser capacity, at the stage input
+    sync_tolerance: 0.5     # rad/s; a stage engages once its slip (at its input) is within this

@@ -53,6 +53,7 @@ Units: rad, rad/s, N·m, J, s.
 """
 from __future__ import annotations
 
+import math
 from collections import OrderedDict
 from dataclasses import dataclass
 
@@ -61,6 +62,7 @@ import numpy as np
 from .discretize import zoh
 from .errors import TruckDrivetrainError
 from .model import DrivetrainModel
+from .model.gearbox import NEUTRAL_STAGE
 from .model.elements import HAVE_NUMBA, contact_region, engine_map_limits, njit, q11
 
 if HAVE_NUMBA:   # the step's helpers inlined: a call passing a dozen arrays costs more than its body
@@ -86,8 +88,9 @@ class HybridError(TruckDrivetrainError, ValueError):
 
 
 def uses_hybrid(model: DrivetrainModel) -> bool:
-    """Whether ``model`` has friction clutches or more than one dead zone (the hybrid engine's own)."""
-    return bool(model.clutches) or len(model.dead_zones) > 1
+    """Whether ``model`` has friction clutches, more than one dead zone or a gearbox (the hybrid engine's own)."""
+    return (bool(model.clutches) or len(model.dead_zones) > 1
+            or getattr(model.system, 'gearbox', None) is not None)
 
 
 # -- the compiled kernel ----------------------------------------------------------------------
@@ -130,23 +133,31 @@ def _sdot(ix, cf, e, z, off):
 
 
 @_inline
-def _key(dz_reg, cl_mode):
+def _key(dz_reg, cl_mode, ms_on):
     key = 0
     D = dz_reg.shape[0]
+    C = cl_mode.shape[0]
     for d in range(D):
         if dz_reg[d] == 0:
             key |= 1 << d
-    for c in range(cl_mode.shape[0]):
+    for c in range(C):
         if cl_mode[c] == 0:
             key |= 1 << (D + c)
+    for m in range(ms_on.shape[0]):   # a gear mesh engaged (its bit set), commanded from outside
+        if ms_on[m] != 0:
+            key |= 1 << (D + C + m)
     return key
 
 
 @_inline
-def _inputs(u, m_in, q, dz_reg, dz_alpha, cl_mode, tmax, cl_a, tw, tf, tl, z, n):
+def _inputs(u, m_in, q, dz_reg, dz_alpha, cl_mode, tmax, cl_a, tw, tf, tl, z, n, ms_on, ms_off):
     # cl_a here is the (ix, cf) pair of the clutches' sparse slip combinations
-    # u = [M_in, Q11, s_d·α_d ..., f_c ...]; a sliding clutch's f = −s·T_max·φ(|Δω|) at the state z
+    # u = [M_in, Q11, s_d·α_d ..., f_c ..., δ0_m ...]; a sliding clutch's f = −s·T_max·φ(|Δω|) at the
+    # state z; an engaged mesh's spring acts on its deflection from δ0_m, the one it engaged at
     D = dz_reg.shape[0]
+    C = cl_mode.shape[0]
+    for m in range(ms_on.shape[0]):
+        u[2 + D + C + m] = ms_off[m] if ms_on[m] != 0 else 0.0
     u[0] = m_in
     u[1] = q
     for d in range(D):
@@ -210,7 +221,7 @@ def _log(ev_k, ev_f, ev_e, ev_old, ev_new, ev_n, k, frac, e, old, new):
 
 @njit
 def _resolve(z, u, slot_of, Lx, Lu, dz_reg, cl_mode, cand, tmax, cl_peak, m_in, q, dz_alpha, cl_a,
-             tw, tf, tl, n, need, ev_k, ev_f, ev_e, ev_old, ev_new, ev_n, k, frac):
+             tw, tf, tl, n, need, ev_k, ev_f, ev_e, ev_old, ev_new, ev_n, k, frac, ms_on, ms_off):
     """One consistent stuck set at state z: the candidates (cand) and today's stuck clutches, solved together.
 
     Returns the slot of the resolved modes, or _NEED with the missing key in need[0].
@@ -222,12 +233,12 @@ def _resolve(z, u, slot_of, Lx, Lu, dz_reg, cl_mode, cand, tmax, cl_peak, m_in, 
         if cand[c]:
             trial[c] = 0
     for _ in range(C + 1):
-        key = _key(dz_reg, trial)
+        key = _key(dz_reg, trial, ms_on)
         slot = slot_of[key]
         if slot < 0:
             need[0] = key
             return _NEED
-        _inputs(u, m_in, q, dz_reg, dz_alpha, trial, tmax, cl_a, tw, tf, tl, z, n)
+        _inputs(u, m_in, q, dz_reg, dz_alpha, trial, tmax, cl_a, tw, tf, tl, z, n, ms_on, ms_off)
         worst, ratio, lw = -1, 0.0, 0.0
         for c in range(C):
             if trial[c] == 0:
@@ -244,8 +255,8 @@ def _resolve(z, u, slot_of, Lx, Lu, dz_reg, cl_mode, cand, tmax, cl_peak, m_in, 
         if trial[c] != cl_mode[c]:
             _log(ev_k, ev_f, ev_e, ev_old, ev_new, ev_n, k, frac, D + c, cl_mode[c], trial[c])
             cl_mode[c] = trial[c]
-    _inputs(u, m_in, q, dz_reg, dz_alpha, cl_mode, tmax, cl_a, tw, tf, tl, z, n)
-    return slot_of[_key(dz_reg, cl_mode)]
+    _inputs(u, m_in, q, dz_reg, dz_alpha, cl_mode, tmax, cl_a, tw, tf, tl, z, n, ms_on, ms_off)
+    return slot_of[_key(dz_reg, cl_mode, ms_on)]
 
 
 @njit
@@ -294,16 +305,26 @@ def _run(Ad, Bd, Lx, Lu, Pj, arow, brow, slot_of, rc, n, lag, engine, wheel, Mdi
          dz_a, dz_alpha, dz_reg, cl_a, cl_cap, cl_peak, tw, tf, tl, cl_mode,
          table, has_map, M_lo, M_hi, cmd, thr, clin, delay, buf_cmd, buf_thr, head,
          z, spr, k0, k1, out_z, out_me, out_a, out_mode, out_tq, out_ev,
-         heat, work, ev_k, ev_f, ev_e, ev_old, ev_new, ev_n, need, complete):
+         heat, work, ev_k, ev_f, ev_e, ev_old, ev_new, ev_n, need, complete,
+         ms_on, ms_off, wt_w, wt_c, wt_thr, wt_on, hit, Wq, diss):
     """Advance steps k0 .. k1-1 (of this call's arrays); records at every spr-th step from the call's start.
 
     Returns the step reached: k1 when done, or the step to restart from after
-    the matrices of need[0] are added (the state is that step's start).
+    the matrices of need[0] are added (the state is that step's start), or,
+    with hit[0] = w + 1, the step after the one at whose end watch w held
+    (|wt_w[w]·z + wt_c[w]| < wt_thr[w], for the caller to act on: a gear
+    stage's release or engagement). With Wq (slots, levels, nz+nu, nz+nu) the
+    dissipation of the dampers, ∫ q'ᵀ C q' dt, is added to diss[0], exactly
+    for held inputs (a quadratic form in the sub-step's start and inputs).
     """
     nz = z.shape[0]
     D = dz_reg.shape[0]
     C = cl_mode.shape[0]
-    nu = 2 + D + C
+    nu = 2 + D + C + ms_on.shape[0]
+    W = wt_on.shape[0]
+    dis_on = Wq.shape[2] == nz + nu
+    diss_save = 0.0
+    xa = np.empty(nz + nu)
     L = Ad.shape[1] - 1
     N = 1 << L
     u = np.empty(nu)
@@ -326,6 +347,7 @@ def _run(Ad, Bd, Lx, Lu, Pj, arow, brow, slot_of, rc, n, lag, engine, wheel, Mdi
             cl_save[:] = cl_mode
             heat_save[:] = heat
             work_save[:] = work
+            diss_save = diss[0]
         r = k // spr
         s = k - r * spr
         if delay > 0:
@@ -353,15 +375,15 @@ def _run(Ad, Bd, Lx, Lu, Pj, arow, brow, slot_of, rc, n, lag, engine, wheel, Mdi
                 else:
                     _log(ev_k, ev_f, ev_e, ev_old, ev_new, ev_n, k, 0, D + c, FREE, new)
                     cl_mode[c] = new
-        slot = slot_of[_key(dz_reg, cl_mode)]
+        slot = slot_of[_key(dz_reg, cl_mode, ms_on)]
         if slot < 0 and not any_cand:
-            need[0] = _key(dz_reg, cl_mode)
+            need[0] = _key(dz_reg, cl_mode, ms_on)
             z[:] = z_save
             dz_reg[:] = dz_save
             cl_mode[:] = cl_save
             ev_n[0] = ev_save
             return k
-        _inputs(u, m_in, q, dz_reg, dz_alpha, cl_mode, tmax, cl_a, tw, tf, tl, z, n)
+        _inputs(u, m_in, q, dz_reg, dz_alpha, cl_mode, tmax, cl_a, tw, tf, tl, z, n, ms_on, ms_off)
         # a stuck clutch whose limit fell below its holding torque breaks away at the step's start
         if not any_cand and slot >= 0:
             for c in range(C):
@@ -370,7 +392,8 @@ def _run(Ad, Bd, Lx, Lu, Pj, arow, brow, slot_of, rc, n, lag, engine, wheel, Mdi
         if any_cand:
             was[:] = cl_mode
             slot = _resolve(z, u, slot_of, Lx, Lu, dz_reg, cl_mode, cand, tmax, cl_peak, m_in, q, dz_alpha,
-                            cl_a, tw, tf, tl, n, need, ev_k, ev_f, ev_e, ev_old, ev_new, ev_n, k, 0)
+                            cl_a, tw, tf, tl, n, need, ev_k, ev_f, ev_e, ev_old, ev_new, ev_n, k, 0,
+                            ms_on, ms_off)
             if slot < 0:
                 z[:] = z_save
                 dz_reg[:] = dz_save
@@ -378,7 +401,7 @@ def _run(Ad, Bd, Lx, Lu, Pj, arow, brow, slot_of, rc, n, lag, engine, wheel, Mdi
                 ev_n[0] = ev_save
                 return k
             _lock(z, Pj, slot, n, Mdiag, was, cl_mode, heat)
-            _inputs(u, m_in, q, dz_reg, dz_alpha, cl_mode, tmax, cl_a, tw, tf, tl, z, n)
+            _inputs(u, m_in, q, dz_reg, dz_alpha, cl_mode, tmax, cl_a, tw, tf, tl, z, n, ms_on, ms_off)
         if s == 0:
             for i in range(nz):
                 out_z[r, i] = z[i]
@@ -402,6 +425,18 @@ def _run(Ad, Bd, Lx, Lu, Pj, arow, brow, slot_of, rc, n, lag, engine, wheel, Mdi
                     break
                 lev += 1
             # energy over the sub-step, exact for inputs held over it
+            if dis_on:
+                for i in range(nz):
+                    xa[i] = z[i]
+                for j in range(nu):
+                    xa[nz + j] = u[j]
+                acc = 0.0
+                for i in range(nz + nu):
+                    row = 0.0
+                    for j in range(nz + nu):
+                        row += Wq[slot, lev, i, j] * xa[j]
+                    acc += xa[i] * row
+                diss[0] += acc
             work[0] += (z[2 * n] if lag else m_in) * (y[engine] - z[engine])
             work[1] += q * (y[wheel] - z[wheel])
             for c in range(C):
@@ -429,23 +464,24 @@ def _run(Ad, Bd, Lx, Lu, Pj, arow, brow, slot_of, rc, n, lag, engine, wheel, Mdi
                     any_cand = True
                 elif mo == 0:
                     any_cand = True         # a stuck clutch over its limit (the resolution finds which)
-            slot = slot_of[_key(dz_reg, cl_mode)]
+            slot = slot_of[_key(dz_reg, cl_mode, ms_on)]
             if any_cand or slot < 0:
                 was[:] = cl_mode
                 slot = _resolve(z, u, slot_of, Lx, Lu, dz_reg, cl_mode, cand, tmax, cl_peak, m_in, q,
                                 dz_alpha, cl_a, tw, tf, tl, n, need, ev_k, ev_f, ev_e, ev_old, ev_new, ev_n, k,
-                                frac)
+                                frac, ms_on, ms_off)
                 if slot < 0:
                     restart = True
                     break
                 _lock(z, Pj, slot, n, Mdiag, was, cl_mode, heat)
-            _inputs(u, m_in, q, dz_reg, dz_alpha, cl_mode, tmax, cl_a, tw, tf, tl, z, n)
+            _inputs(u, m_in, q, dz_reg, dz_alpha, cl_mode, tmax, cl_a, tw, tf, tl, z, n, ms_on, ms_off)
         if restart:
             z[:] = z_save
             dz_reg[:] = dz_save
             cl_mode[:] = cl_save
             heat[:] = heat_save
             work[:] = work_save
+            diss[0] = diss_save
             ev_n[0] = ev_save
             return k
         if delay > 0:   # the command enters the delay line once its step is done
@@ -454,16 +490,21 @@ def _run(Ad, Bd, Lx, Lu, Pj, arow, brow, slot_of, rc, n, lag, engine, wheel, Mdi
             head[0] = (h + 1) % delay
         if ev_n[0] != events_before:
             out_ev[r] += ev_n[0] - events_before
+        for w in range(W):   # a watched condition at the step's end: the caller acts between steps
+            if wt_on[w] != 0 and abs(_dot(wt_w[w], z, nz) + wt_c[w]) < wt_thr[w]:
+                hit[0] = w + 1
+                return k + 1
     return k1
 
 
 @njit
-def _preview(arow, brow, slot_of, rc, n, m_in, dz_reg, dz_alpha, cl_mode, tmax, cl_sp, tw, tf, tl, z):
-    slot = slot_of[_key(dz_reg, cl_mode)]
+def _preview(arow, brow, slot_of, rc, n, m_in, dz_reg, dz_alpha, cl_mode, tmax, cl_sp, tw, tf, tl, z, ms_on,
+             ms_off):
+    slot = slot_of[_key(dz_reg, cl_mode, ms_on)]
     if slot < 0:
         return np.nan
-    u = np.empty(2 + dz_reg.shape[0] + cl_mode.shape[0])
-    _inputs(u, m_in, q11(z, rc), dz_reg, dz_alpha, cl_mode, tmax, cl_sp, tw, tf, tl, z, n)
+    u = np.empty(2 + dz_reg.shape[0] + cl_mode.shape[0] + ms_on.shape[0])
+    _inputs(u, m_in, q11(z, rc), dz_reg, dz_alpha, cl_mode, tmax, cl_sp, tw, tf, tl, z, n, ms_on, ms_off)
     return _dot(arow[slot], z, z.shape[0]) + _dot(brow[slot], u, u.shape[0])
 
 
@@ -488,7 +529,19 @@ class HybridBlock:
     (R,) mode changes in each record period; clutch_modes (R, C) (±1, 0
     stuck, 2 free) and clutch_torque (R, C) N·m (the torque each clutch
     transmits to its driven side: the friction while sliding, the holding
-    torque while stuck).
+    torque while stuck), the model's clutches first, then the gearbox's
+    synchronisers.
+
+    The model's clutches' engagement u after their actuator lag, (R, C_model),
+    is ``clutch_input``. With a gearbox (else None): ``gear`` (R,) the gear
+    engaged (0 in neutral or while changing), ``gear_requested`` (R,), and per
+    stage (R, S) in :attr:`HybridEngine.stages` order: ``stage_engaged`` (1/0),
+    ``stage_ratio`` (the ratio engaged or being synchronised to; nan while
+    free), ``stage_slip`` (rad/s at the stage's input across that ratio, 0
+    while free), ``stage_torque`` (N·m at the stage's input through its mesh,
+    0 while disengaged), ``stage_mesh`` (the engaged mesh's index in
+    :attr:`HybridEngine.meshes`, −1 none) and ``stage_offset`` (its engagement
+    deflection δ0, m).
     """
 
     states: np.ndarray
@@ -497,16 +550,50 @@ class HybridBlock:
     events: np.ndarray
     clutch_modes: np.ndarray
     clutch_torque: np.ndarray
+    clutch_input: np.ndarray | None = None
+    gear: np.ndarray | None = None
+    gear_requested: np.ndarray | None = None
+    stage_engaged: np.ndarray | None = None
+    stage_ratio: np.ndarray | None = None
+    stage_slip: np.ndarray | None = None
+    stage_torque: np.ndarray | None = None
+    stage_mesh: np.ndarray | None = None
+    stage_offset: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
 class ModeEvent:
-    """A located mode change: at ``time`` s, element ``element`` went from mode ``old`` to ``new``."""
+    """A located mode change: at ``time`` s, element ``element`` went from mode ``old`` to ``new``.
+
+    Gearbox entries: element ``gear_requested`` (old and new requested gear),
+    ``gear`` (the gear engaged, 0 while changing) and a stage's name
+    (``splitter``, ``main``, ``range``: 1 engaged, 0 disengaged).
+    """
 
     time: float
     element: str
     old: int
     new: int
+
+
+@dataclass(frozen=True)
+class Mesh:
+    """One candidate gear mesh of a gearbox stage: ``ratio`` on the deflection a·q (m), k (N/m), b (N·s/m)."""
+
+    name: str
+    stage: int
+    ratio: float
+    a: np.ndarray
+    k: float
+    b: float
+    r_pinion: float
+    #: +1 or −1: the pinion's sense of rotation when the truck drives forward (drive torque positive)
+    sense: float = 1.0
+
+
+#: A gearbox stage's phases: engaged, waiting to release under load, waiting for the stages downstream
+#: of it, synchronising, free (neutral).
+ENGAGED, RELEASE, WAIT, SYNC, FREE_STAGE = 'engaged', 'release', 'wait', 'sync', 'free'
 
 
 class HybridEngine:
@@ -515,7 +602,7 @@ class HybridEngine:
     Parameters
     ----------
     model : DrivetrainModel
-        Any variant; its dead zones, friction clutches and engine dynamics are read from it.
+        Any variant; its dead zones, friction clutches, gearbox and engine dynamics are read from it.
     step : float
         The fixed step h, s (``engine_delay`` a whole number of it).
     levels : int
@@ -523,18 +610,28 @@ class HybridEngine:
     cache_slots : int
         Most mode combinations whose matrices are kept; with no more
         combinations than this, all are computed at construction.
+    dissipation : bool
+        Also book the dampers' dissipation ∫ q'ᵀ C q' dt (:attr:`damping_dissipation`),
+        exactly per held sub-step (costs about as much as the step itself).
 
     Attributes
     ----------
     nz : int
         Size of z: 2n, plus one with ``engine_lag`` (z[2n] = delivered M_e, N·m).
     inputs : tuple of str
-        The run inputs the clutches read (their u(t)), in clutch order.
+        The run inputs the model reads: its clutches' u(t), in clutch order,
+        then ``gear`` (the requested gear) with a gearbox.
+    input_defaults : tuple of float
+        Each input's value when none is given (1: a clutch engaged; the start gear).
     elements : tuple of str
-        Dead zones then clutches, the order of :attr:`events`' element indices.
+        Dead zones, clutches (the synchronisers last), then gear meshes: the
+        order of :attr:`events`' element indices and of the mode key's bits.
+    stages : tuple of str
+        The gearbox's stages (empty without one).
     """
 
-    def __init__(self, model: DrivetrainModel, step: float, levels: int = LEVELS, cache_slots: int = 64):
+    def __init__(self, model: DrivetrainModel, step: float, levels: int = LEVELS, cache_slots: int = 64,
+                 dissipation: bool = False):
         self.model, self.h = model, float(step)
         s = model.system
         n = model.n
@@ -543,20 +640,40 @@ class HybridEngine:
         self.delay_steps = whole_multiple('engine_delay', eng.delay, self.h, f'{self.h * 1e3:g} ms steps')
         self.lag = eng.lag > 0
         self.nz = 2 * n + (1 if self.lag else 0)
-        self.dead_zones, self.clutches = list(s.dead_zones), list(s.clutches)
-        D, C = len(self.dead_zones), len(self.clutches)
-        if D + C > MAX_ELEMENTS:
-            raise HybridError(f'{D + C} switching elements; the hybrid engine takes at most {MAX_ELEMENTS}')
+        self.gearbox = gb = getattr(s, 'gearbox', None)
+        self.dead_zones = list(s.dead_zones)
+        self.Cm = len(s.clutches)
+        meshes, syncs = self._gear_elements(model, gb)
+        self.clutches = list(s.clutches) + syncs
+        self.meshes = meshes
+        D, C, Mn = len(self.dead_zones), len(self.clutches), len(meshes)
+        if D + C + Mn > MAX_ELEMENTS:
+            raise HybridError(f'{D + C + Mn} switching elements; the hybrid engine takes at most {MAX_ELEMENTS}')
         if not np.all(np.isfinite(model.A)):
             raise ParameterError('the parameters give a model with non-finite coefficients')
-        self.D, self.C, self.nu = D, C, 2 + D + C
+        self.D, self.C, self.Mn, self.nu = D, C, Mn, 2 + D + C + Mn
         self.levels = int(levels)
-        self.elements = tuple(el.name for el, _ in self.dead_zones) + tuple(el.name for el, _ in self.clutches)
-        self.inputs = tuple(el.input_name for el, _ in self.clutches)
+        self.elements = (tuple(el.name for el, _ in self.dead_zones) + tuple(el.name for el, _ in self.clutches)
+                         + tuple(m.name for m in meshes))
+        model_inputs = tuple(el.input_name for el, _ in s.clutches)
+        self.stages = tuple(st.name for st in gb.stages) if gb is not None else ()
+        self.inputs = model_inputs + (('gear',) if gb is not None else ())
+        self.input_defaults = (1.0,) * self.Cm + ((float(gb.gear),) if gb is not None else ())
+        self.cl_lag = np.array([float(getattr(el, 'lag', 0.0)) for el, _ in s.clutches])
         M = np.real(model.M).astype(float)
         self.Mdiag = np.ascontiguousarray(np.diagonal(M))
         self.Minv = 1.0 / self.Mdiag
         self.K, self.Cd = np.real(model.K).astype(float), np.real(model.C).astype(float)
+        self.ms_a = np.array([m.a for m in meshes]).reshape(Mn, n)
+        self.ms_on0 = np.zeros(Mn, np.int64)
+        if gb is not None:   # the base matrices without any mesh; each mode adds the meshes it engages
+            for si in range(len(gb.stages)):
+                m = self._mesh_of(si, gb.ratio(si, gb.gear))
+                if m >= 0:
+                    self.ms_on0[m] = 1
+                    a = meshes[m].a
+                    self.K = self.K - meshes[m].k * np.outer(a, a)
+                    self.Cd = self.Cd - meshes[m].b * np.outer(a, a)
         self.F = np.real(model.F).astype(float)
         self.dz_a = np.ascontiguousarray(np.array([a for _, a in self.dead_zones]).reshape(D, n))
         self.dz_alpha = np.array([el.alpha for el, _ in self.dead_zones], float)
@@ -579,7 +696,7 @@ class HybridEngine:
         self.M_lo, self.M_hi = float(model.params.M_emin), float(model.params.M_emax)
         self.r_d = float(model.params.r_d)
         # the mode table: key -> slot; the slots' matrices
-        E = D + C
+        E = D + C + Mn
         self.n_keys = 1 << E
         self.slots = max(min(self.C + 2, self.n_keys), min(int(cache_slots), self.n_keys))
         L1 = self.levels + 1
@@ -591,6 +708,9 @@ class HybridEngine:
         self.Pj = np.zeros((self.slots, n, n))
         self.arow = np.zeros((self.slots, self.nz))
         self.brow = np.zeros((self.slots, self.nu))
+        self.dissipation = bool(dissipation)
+        na = self.nz + self.nu
+        self.Wq = np.zeros((self.slots, L1, na, na) if self.dissipation else (1, 1, 1, 1))
         self._lru: OrderedDict[int, int] = OrderedDict()
         self.exponentials = 0   #: mode combinations discretised so far (a loop's warm-up takes them all)
         if self.n_keys <= self.slots:
@@ -598,16 +718,61 @@ class HybridEngine:
                 self._add(key)
         else:
             self._add(0)
+        S = len(self.stages)
+        self.wt_w, self.wt_c = np.zeros((S, self.nz)), np.zeros(S)
+        self.wt_thr, self.wt_on = np.zeros(S), np.zeros(S, np.int64)
         self.z = None
+
+    # -- the gearbox's elements -----------------------------------------------------------------
+    @staticmethod
+    def _gear_elements(model, gb):
+        # each stage: one mesh and one synchroniser per distinct ratio of its table, in the same order
+        if gb is None:
+            return [], []
+        from .model.elements import FrictionClutch
+        ix = {j: k for k, j in enumerate(model.joints)}
+        J = np.real(np.diagonal(model.M))
+        rigid = np.real(model.rigid_mode)
+        meshes, syncs = [], []
+        for si, st in enumerate(gb.stages):
+            ip, idr = ix[st.pinion], ix[st.driven]
+            for r in st.choices:
+                rp = st.r_driven / r
+                a = np.zeros(model.n)
+                a[ip], a[idr] = rp, st.r_driven
+                # damping from zeta_mesh on the pair's equivalent mass, as the series layout's mesh
+                m_eq = 1.0 / (rp ** 2 / J[ip] + st.r_driven ** 2 / J[idr])
+                b = 2.0 * st.zeta * np.sqrt(st.k * m_eq)
+                meshes.append(Mesh(f'mesh_{st.name}_{r:g}', si, float(r), a, float(st.k), float(b), float(rp),
+                                   1.0 if rigid[ip] > 0 else -1.0))
+                el = FrictionClutch(f'sync_{st.name}_{r:g}', ((st.pinion, 1.0), (st.driven, float(r))),
+                                    float(gb.sync_torque), 1.0)
+                sa = np.zeros(model.n)
+                sa[ip], sa[idr] = 1.0, float(r)   # slip at the stage's input across ratio r, rad/s
+                syncs.append((el, sa))
+        return meshes, syncs
+
+    def _mesh_of(self, si: int, ratio) -> int:
+        # index of stage si's mesh of ratio ``ratio`` (-1 for None: the stage free)
+        if ratio is None:
+            return -1
+        for m, mesh in enumerate(self.meshes):
+            if mesh.stage == si and mesh.ratio == float(ratio):
+                return m
+        raise HybridError(f'no mesh of ratio {ratio:g} in stage {self.stages[si]}')  # pragma: no cover
 
     # -- one mode combination ---------------------------------------------------------------
     def mode_matrices(self, key: int):
-        """(A, B, Lx, Lu, Pj) of the mode combination ``key`` (bit d: dead zone d open; bit D+c: clutch c stuck).
+        """(A, B, Lx, Lu, Pj) of the mode combination ``key``.
 
+        Bit d: dead zone d open; bit D+c: clutch c stuck; bit D+C+m: gear mesh m engaged.
         x' = A z + B u; the stuck clutches' holding torques λ = Lx z + Lu u
         (rows of clutches not stuck are zero); Pj projects speeds onto the
         stuck constraints conserving momentum.
         """
+        return self._mode(key)[:5]
+
+    def _mode(self, key: int):
         n, n2, nz, nu, D, C = self.n, self.n2, self.nz, self.nu, self.D, self.C
         K, Cd = self.K.copy(), self.Cd.copy()
         Fg = np.zeros((n, nu))
@@ -622,6 +787,11 @@ class HybridEngine:
             Fg[:, 2 + d] = self.dz_k[d] * a
         for c in range(C):
             Fg[:, 2 + D + c] = self.cl_a[c]
+        for m, mesh in enumerate(self.meshes):
+            if key >> (D + C + m) & 1:   # engaged: k on the deflection from its engagement offset δ0
+                K = K + mesh.k * np.outer(mesh.a, mesh.a)
+                Cd = Cd + mesh.b * np.outer(mesh.a, mesh.a)
+                Fg[:, 2 + D + C + m] = mesh.k * mesh.a
         Fz = np.zeros((n, nz))
         Fz[:, :n], Fz[:, n:n2] = -K, -Cd
         if self.lag:
@@ -648,7 +818,7 @@ class HybridEngine:
         if self.lag:
             A[n2, n2] = -1.0 / self.lag_tau
             B[n2, 0] = 1.0 / self.lag_tau
-        return A, B, Lx, Lu, Pj
+        return A, B, Lx, Lu, Pj, Cd
 
     def _add(self, key: int) -> None:
         if key in self._lru:
@@ -659,9 +829,11 @@ class HybridEngine:
         else:   # least recently used out
             old, slot = self._lru.popitem(last=False)
             self.slot_of[old] = -1
-        A, B, Lx, Lu, Pj = self.mode_matrices(key)
+        A, B, Lx, Lu, Pj, Cd = self._mode(key)
         for lev in range(self.levels + 1):
             self.Ad[slot, lev], self.Bd[slot, lev] = zoh(A, B, self.h / 2 ** lev)
+        if self.dissipation:
+            self.Wq[slot] = self._dissipation_forms(A, B, Cd)
         self.Lx[slot], self.Lu[slot], self.Pj[slot] = Lx, Lu, Pj
         w = self.n + self.model.wheel
         self.arow[slot], self.brow[slot] = self.r_d * A[w], self.r_d * B[w]
@@ -669,9 +841,31 @@ class HybridEngine:
         self._lru[key] = slot
         self.exponentials += 1
 
+    def _dissipation_forms(self, A, B, Cd):
+        # ∫_0^τ x_a(t)ᵀ Q x_a(t) dt for x_a = [z, u], u held: x_aᵀ W x_a, W = F22ᵀ F12 of
+        # expm([[-A_aᵀ, Q], [0, A_a]]·τ) (Van Loan), Q the dampers on the speeds
+        import scipy.linalg
+        nz, nu, n, n2 = self.nz, self.nu, self.n, self.n2
+        na = nz + nu
+        Aa = np.zeros((na, na))
+        Aa[:nz, :nz], Aa[:nz, nz:] = A, B
+        Q = np.zeros((na, na))
+        Q[n:n2, n:n2] = Cd
+        big = np.zeros((2 * na, 2 * na))
+        big[:na, :na], big[:na, na:], big[na:, na:] = -Aa.T, Q, Aa
+        out = np.empty((self.levels + 1, na, na))
+        for lev in range(self.levels + 1):
+            e = scipy.linalg.expm(big * (self.h / 2 ** lev))
+            W = e[na:, na:].T @ e[:na, na:]
+            out[lev] = 0.5 * (W + W.T)
+        return out
+
     # -- the start ----------------------------------------------------------------------------
     def initial_modes(self, z: np.ndarray, inputs0) -> None:
-        """The modes at state z: each dead zone's region; a clutch free (u <= 0), sliding with its slip, or stuck."""
+        """The modes at state z: each dead zone's region; a clutch free (u <= 0), sliding with its slip, or stuck.
+
+        ``inputs0``: each clutch's u (the synchronisers' too; C values).
+        """
         n = self.n
         self.dz_reg = np.array([contact_region(float(self.dz_a[d] @ z[:n]), self.dz_alpha[d])
                                 for d in range(self.D)], np.int64)
@@ -682,7 +876,11 @@ class HybridEngine:
         self.cl_mode = np.array(modes, np.int64)
 
     def reset(self, z0, command0: float = 0.0, inputs0=None, throttle0: bool = False) -> None:
-        """Start at z0 (nz,) with the delay line full of command0 and the clutch inputs ``inputs0`` (C,)."""
+        """Start at z0 (nz,) with the delay line full of command0 and the inputs ``inputs0`` (:attr:`inputs`).
+
+        The gearbox starts in its start gear (the ``gear`` parameter); a
+        ``gear`` input that differs is a request the first step acts on.
+        """
         self.z = np.array(z0, float, copy=True)
         if self.z.shape != (self.nz,):
             raise HybridError(f'initial state of length {self.z.size}; expected {self.nz} '
@@ -691,18 +889,153 @@ class HybridEngine:
         self.buf_cmd = np.full(d, float(command0))
         self.buf_thr = np.full(d, 1.0 if throttle0 else 0.0)
         self.head = np.zeros(1, np.int64)
-        inputs0 = np.ones(self.C) if inputs0 is None else np.asarray(inputs0, float)
-        self.initial_modes(self.z, inputs0)
+        given = np.asarray(self.input_defaults if inputs0 is None else inputs0, float)
+        # the clutch actuators start where their command is (closed, 1, unless told otherwise)
+        self.lag_u = np.clip(given[:self.Cm], 0.0, 1.0) if self.Cm else np.zeros(0)
+        self.initial_modes(self.z, np.concatenate([given[:self.Cm], np.zeros(self.C - self.Cm)]))
         self.heat = np.zeros(self.C)
         self.work = np.zeros(2)
+        self.diss = np.zeros(1)
+        self.release_energy = 0.0
         self.k = 0
         self._events: list[ModeEvent] = []
+        self.log: list[str] = []   #: what the gearbox said (a shift waiting under load), in order
+        self.ms_on = self.ms_on0.copy()
+        self.ms_off = np.zeros(self.Mn)
+        self.sync_on = np.zeros(self.Mn, bool)
+        gb = self.gearbox
+        if gb is not None:
+            self.requested = self.engaged_gear = int(gb.gear)
+            self.st_mesh = [self._mesh_of(si, gb.ratio(si, gb.gear)) for si in range(len(gb.stages))]
+            self.st_target = list(self.st_mesh)
+            self.st_phase = [ENGAGED if m >= 0 else FREE_STAGE for m in self.st_mesh]
+            self.wt_on[:] = 0
+
+    # -- the gearbox between steps ----------------------------------------------------------------
+    def _t(self, k: int) -> float:
+        return (self.k + k) * self.h
+
+    def _event(self, k, element, old, new):
+        self._py_events.append(ModeEvent(self._t(k), element, int(old), int(new)))
+
+    def _watch(self, si: int) -> None:
+        # stage si's watched condition: its mesh torque below the release torque, or its slip within tolerance
+        n, gb = self.n, self.gearbox
+        w = self.wt_w[si]
+        w[:] = 0.0
+        self.wt_c[si] = 0.0
+        phase = self.st_phase[si]
+        if phase == RELEASE:
+            ms = self.meshes[self.st_mesh[si]]
+            w[:n] = ms.r_pinion * ms.k * ms.a
+            w[n:2 * n] = ms.r_pinion * ms.b * ms.a
+            self.wt_c[si] = -ms.r_pinion * ms.k * self.ms_off[self.st_mesh[si]]
+            self.wt_thr[si] = gb.release_torque
+        elif phase == SYNC:
+            w[n:2 * n] = self.cl_a[self.Cm + self.st_target[si]]
+            self.wt_thr[si] = gb.sync_tolerance
+        self.wt_on[si] = 1 if phase in (RELEASE, SYNC) else 0
+
+    def _watched(self, si: int) -> float:
+        return float(self.wt_w[si] @ self.z + self.wt_c[si])
+
+    def _request(self, g: int, k: int) -> None:
+        gb = self.gearbox
+        self._event(k, 'gear_requested', self.requested, g)
+        self.requested = g
+        for si in range(len(gb.stages)):
+            if g == 0 and si != NEUTRAL_STAGE:   # neutral frees the main stage and stops there
+                continue
+            self.st_target[si] = self._mesh_of(si, gb.ratio(si, g))
+        for si in range(len(gb.stages) - 1, -1, -1):   # from the output side: a stage waits for those after it
+            target = self.st_target[si]
+            if self.st_mesh[si] >= 0:
+                if self.st_mesh[si] == target:
+                    self.st_phase[si] = ENGAGED
+                    self._watch(si)
+                    continue
+                self.st_phase[si] = RELEASE
+                self._watch(si)
+                torque = self._watched(si)
+                if abs(torque) < gb.release_torque:
+                    self._disengage(si, k)
+                else:
+                    self.log.append(f't = {self._t(k):.4f} s: gear {g} requested; the {gb.stages[si].name} '
+                                    f'stage carries {torque:.0f} N·m (shift_release_torque {gb.release_torque:g} '
+                                    'N·m): it waits to disengage until the torque through it falls below')
+            else:
+                self._aim(si, k)
+        self._gear_state(k)
+
+    def _disengage(self, si: int, k: int) -> None:
+        m = self.st_mesh[si]
+        ms = self.meshes[m]
+        d = float(ms.a @ self.z[:self.n]) - self.ms_off[m]
+        self.release_energy += 0.5 * ms.k * d * d   # the little spring energy the release lets go
+        self.ms_on[m] = 0
+        self.st_mesh[si] = -1
+        self._event(k, self.stages[si], 1, 0)
+        self._aim(si, k)
+
+    def _aim(self, si: int, k: int) -> None:
+        # a disengaged stage: synchronise towards its target once every stage downstream of it is in
+        # its new ratio (its input side then carries only its own shafts, not what is upstream), or
+        # stay free (neutral)
+        target = self.st_target[si]
+        ready = all(self.st_mesh[j] == self.st_target[j] for j in range(si + 1, len(self.stages)))
+        for m, ms in enumerate(self.meshes):
+            if ms.stage == si:
+                self.sync_on[m] = m == target and ready
+        self.st_phase[si] = FREE_STAGE if target < 0 else (SYNC if ready else WAIT)
+        self._watch(si)
+        if self.st_phase[si] == SYNC and abs(self._watched(si)) < self.gearbox.sync_tolerance:
+            self._engage(si, k)
+
+    def _engage(self, si: int, k: int) -> None:
+        m = self.st_target[si]
+        self.ms_on[m] = 1
+        # a dog clutch engages where it stands: the deflection now is the spring's zero (no preload)
+        self.ms_off[m] = float(self.meshes[m].a @ self.z[:self.n])
+        self.sync_on[m] = False
+        self.st_mesh[si] = m
+        self.st_phase[si] = ENGAGED
+        self._watch(si)
+        self._event(k, self.stages[si], 0, 1)
+        self._gear_state(k)
+        for j in range(si - 1, -1, -1):   # the next stage upstream that waited for this one
+            if self.st_phase[j] == WAIT:
+                self._aim(j, k)
+                break
+
+    def _gear_state(self, k: int) -> None:
+        done = self.requested > 0 and all(self.st_mesh[si] == self.st_target[si] for si in range(len(self.stages)))
+        g = self.requested if done else 0
+        if g != self.engaged_gear:
+            self._event(k, 'gear', self.engaged_gear, g)
+            self.engaged_gear = g
+
+    def _on_watch(self, si: int, k: int) -> None:
+        if self.st_phase[si] == RELEASE:
+            self._disengage(si, k)
+        elif self.st_phase[si] == SYNC:
+            self._engage(si, k)
+
+    def _gear_requests(self, row: np.ndarray) -> np.ndarray:
+        n = self.gearbox.n_gears
+        bad = ~((row == np.round(row)) & (row >= 0) & (row <= n))
+        if np.any(bad):
+            k = int(np.flatnonzero(bad)[0])
+            raise HybridError(f'gear input {row[k]:g} at t = {self._t(k):g} s; expected a whole number 0 '
+                              f'(neutral) ... {n}')
+        return row.astype(np.int64)
 
     # -- stepping -----------------------------------------------------------------------------
     def run(self, commands, steps_per_record: int, inputs=None, throttle=None) -> HybridBlock:
         """Advance through ``commands`` (one per step: N·m, or throttle 0..1 where ``throttle`` is true).
 
-        ``inputs`` (C, steps): each clutch's u per step (default 1: engaged).
+        ``inputs`` (len(:attr:`inputs`), steps): each clutch's commanded u per
+        step (default 1: engaged; through its actuator lag), then the
+        requested gear (default: the start gear).
         Returns the records at the start of every ``steps_per_record``-th step.
         """
         cmd = np.ascontiguousarray(commands, dtype=float)
@@ -712,38 +1045,128 @@ class HybridEngine:
             raise HybridError(f'{N} steps is not a whole number of records of {spr}')
         thr = (np.zeros(N) if throttle is None
                else np.ascontiguousarray(np.broadcast_to(np.asarray(throttle, float), (N,))))
-        clin = (np.ones((self.C, N)) if inputs is None
-                else np.ascontiguousarray(np.broadcast_to(np.asarray(inputs, float), (self.C, N))))
-        if not (np.all(np.isfinite(cmd)) and np.all(np.isfinite(clin))):
+        NI = len(self.inputs)
+        given = (np.broadcast_to(np.asarray(self.input_defaults, float)[:, None], (NI, N)) if inputs is None
+                 else np.broadcast_to(np.asarray(inputs, float), (NI, N)))
+        if not (np.all(np.isfinite(cmd)) and np.all(np.isfinite(given))):
             raise HybridError('a non-finite engine command or clutch input; expected finite numbers')
+        clin = np.zeros((self.C, N))
+        for c in range(self.Cm):
+            clin[c] = self._actuate(c, given[c])
+        gb = self.gearbox
+        req = self._gear_requests(given[self.Cm]) if gb is not None else None
         R = N // spr
         out_z = np.empty((R, self.nz))
         out_me, out_a = np.empty(R), np.empty(R)
         out_ev = np.zeros(R, np.int64)
         out_mode = np.empty((R, self.C), np.int64)
         out_tq = np.empty((R, self.C))
+        S = len(self.stages)
+        rec = None
+        if gb is not None:
+            rec = {'gear': np.zeros(R, np.int64), 'gear_requested': np.zeros(R, np.int64),
+                   'stage_mesh': np.full((R, S), -1, np.int64), 'stage_ratio': np.full((R, S), np.nan),
+                   'stage_offset': np.zeros((R, S)), 'stage_target': np.full((R, S), -1, np.int64)}
         cap = 64 + 4 * N // spr
         ev = [np.empty(cap, np.int64) for _ in range(5)]
         ev_n = np.zeros(1, np.int64)
         need = np.zeros(1, np.int64)
+        hit = np.zeros(1, np.int64)
+        self._py_events = []
+        changes = np.flatnonzero(np.diff(req)) + 1 if req is not None else np.zeros(0, np.int64)
         k = 0
         while k < N:
+            if req is not None and req[k] != self.requested:
+                self._request(int(req[k]), k)
+            k_stop = int(changes[np.searchsorted(changes, k, side='right')]) if req is not None and \
+                np.searchsorted(changes, k, side='right') < len(changes) else N
+            for m in range(self.Mn):   # the synchronisers engaged from here on, as the stages ask
+                clin[self.Cm + m, k:] = 1.0 if self.sync_on[m] else 0.0
+            hit[0] = 0
+            k_from = k
             k = _run(self.Ad, self.Bd, self.Lx, self.Lu, self.Pj, self.arow, self.brow, self.slot_of, self.rc,
                      self.n, self.lag, self.model.flywheel, self.model.wheel, self.Mdiag,
                      self.dz_sp, self.dz_alpha, self.dz_reg, self.cl_sp, self.cl_cap, self.cl_peak,
                      self.tw, self.tf, self.tl, self.cl_mode, self.table, self.has_map, self.M_lo, self.M_hi,
                      cmd, thr, clin, self.delay_steps, self.buf_cmd, self.buf_thr, self.head,
-                     self.z, spr, k, N, out_z, out_me, out_a, out_mode, out_tq, out_ev,
-                     self.heat, self.work, *ev, ev_n, need, self.n_keys <= self.slots)
-            if k < N:
+                     self.z, spr, k, k_stop, out_z, out_me, out_a, out_mode, out_tq, out_ev,
+                     self.heat, self.work, *ev, ev_n, need, self.n_keys <= self.slots,
+                     self.ms_on, self.ms_off, self.wt_w, self.wt_c, self.wt_thr, self.wt_on, hit, self.Wq,
+                     self.diss)
+            if rec is not None:
+                r0, r1 = -(-k_from // spr), -(-k // spr)
+                if r1 > r0:
+                    rec['gear'][r0:r1] = self.engaged_gear
+                    rec['gear_requested'][r0:r1] = self.requested
+                    for si in range(S):
+                        m = self.st_mesh[si]
+                        sel = m if m >= 0 else self.st_target[si]
+                        rec['stage_mesh'][r0:r1, si] = m
+                        rec['stage_target'][r0:r1, si] = sel
+                        rec['stage_ratio'][r0:r1, si] = self.meshes[sel].ratio if sel >= 0 else np.nan
+                        rec['stage_offset'][r0:r1, si] = self.ms_off[m] if m >= 0 else 0.0
+            if hit[0]:
+                self._on_watch(int(hit[0]) - 1, k)
+            elif k < k_stop:
                 self._add(int(need[0]))
         m = min(int(ev_n[0]), cap)
         scale = self.h / (1 << self.levels)
+        kernel_events = []
         for i in range(m):
             t = (self.k + ev[0][i]) * self.h + ev[1][i] * scale
-            self._events.append(ModeEvent(t, self.elements[ev[2][i]], int(ev[3][i]), int(ev[4][i])))
+            kernel_events.append(ModeEvent(t, self.elements[ev[2][i]], int(ev[3][i]), int(ev[4][i])))
+        # the gearbox's own changes act between steps: merged in time order (sorted() is stable)
+        self._events.extend(sorted(kernel_events + self._py_events, key=lambda e: e.time))
         self.k += N
-        return HybridBlock(out_z, out_me, out_a, out_ev, out_mode, out_tq)
+        block = HybridBlock(out_z, out_me, out_a, out_ev, out_mode, out_tq,
+                            np.ascontiguousarray(clin[:self.Cm, ::spr].T))
+        if rec is not None:
+            block.gear, block.gear_requested = rec['gear'], rec['gear_requested']
+            block.stage_mesh, block.stage_offset, block.stage_ratio = (rec['stage_mesh'], rec['stage_offset'],
+                                                                       rec['stage_ratio'])
+            block.stage_engaged = (rec['stage_mesh'] >= 0).astype(np.int64)
+            block.stage_slip, block.stage_torque = self._stage_outputs(out_z, rec['stage_target'],
+                                                                       rec['stage_mesh'], rec['stage_offset'])
+        return block
+
+    def _actuate(self, c: int, command: np.ndarray) -> np.ndarray:
+        # the commanded engagement (clamped to 0..1) through the actuator's first-order lag, exact
+        # for a command held over each step; the value at each step's start is what the step holds
+        # (the actuator reaches its end stop, fully open or closed, within 0.1 % of its travel)
+        u_cmd = np.clip(command, 0.0, 1.0)
+        tau = self.cl_lag[c]
+        if tau <= 0:
+            self.lag_u[c] = u_cmd[-1]
+            return u_cmd
+        from scipy.signal import lfilter
+        a = math.exp(-self.h / tau)
+        nxt, _ = lfilter([1.0 - a], [1.0, -a], u_cmd, zi=[a * self.lag_u[c]])
+        out = np.empty_like(u_cmd)
+        out[0] = self.lag_u[c]
+        out[1:] = nxt[:-1]
+        for end in (0.0, 1.0):
+            out[(u_cmd == end) & (np.abs(out - end) < 1e-3)] = end
+        last = nxt[-1]
+        if u_cmd[-1] in (0.0, 1.0) and abs(last - u_cmd[-1]) < 1e-3:
+            last = u_cmd[-1]
+        self.lag_u[c] = last
+        return out
+
+    def _stage_outputs(self, states, target, mesh, offset):
+        n = self.n
+        q, v = states[:, :n], states[:, n:2 * n]
+        slip = np.zeros(target.shape)
+        torque = np.zeros(target.shape)
+        for m, ms in enumerate(self.meshes):
+            sel = target == m
+            if np.any(sel):
+                r, s = np.nonzero(sel)
+                slip[r, s] = ms.sense * (v[r] @ self.cl_a[self.Cm + m])
+            on = mesh == m
+            if np.any(on):
+                r, s = np.nonzero(on)
+                torque[r, s] = ms.sense * ms.r_pinion * (ms.k * (q[r] @ ms.a - offset[r, s]) + ms.b * (v[r] @ ms.a))
+        return slip, torque
 
     def delivered(self, command: float, throttle: bool = False) -> float:
         """The torque (N·m) the next step delivers to the engine joint if ``command`` is given now.
@@ -763,18 +1186,22 @@ class HybridEngine:
     def preview_acceleration(self, m_in: float, inputs=None) -> float:
         """a (m/s²) at the current state in the current modes under the delivered torque ``m_in`` (N·m).
 
-        What a record starting now would say unless an input changes a mode
-        first (the record itself, :attr:`HybridBlock.acceleration`, is taken
-        after the step's commanded changes).
+        ``inputs``: the model's clutches' u (default 1; the synchronisers as
+        the gearbox has them). What a record starting now would say unless an
+        input changes a mode first (the record itself,
+        :attr:`HybridBlock.acceleration`, is taken after the step's commanded
+        changes).
         """
-        u = np.ones(self.C) if inputs is None else np.asarray(inputs, float)
+        u = np.ones(self.Cm) if inputs is None else np.asarray(inputs, float)[:self.Cm]
+        u = np.concatenate([u, self.sync_on.astype(float)])
         tmax = np.where(u > 0, u * self.cl_cap, 0.0)
         return float(_preview(self.arow, self.brow, self.slot_of, self.rc, self.n, float(m_in), self.dz_reg,
-                              self.dz_alpha, self.cl_mode, tmax, self.cl_sp, self.tw, self.tf, self.tl, self.z))
+                              self.dz_alpha, self.cl_mode, tmax, self.cl_sp, self.tw, self.tf, self.tl, self.z,
+                              self.ms_on, self.ms_off))
 
     @property
     def events(self) -> list[ModeEvent]:
-        """Every located mode change since :meth:`reset`, in order."""
+        """Every located mode change since :meth:`reset`, in order (the gearbox's between steps)."""
         return list(self._events)
 
     # -- outputs ----------------------------------------------------------------------------------
@@ -788,8 +1215,12 @@ class HybridEngine:
         v = np.asarray(z)[..., self.n:self.n2]
         return 0.5 * np.sum(self.Mdiag * v * v, axis=-1)
 
-    def potential_energy(self, z) -> np.ndarray:
-        """½ qᵀ K q of the springs, each dead zone's play cut out, J."""
+    def potential_energy(self, z, stage_mesh=None, stage_offset=None) -> np.ndarray:
+        """½ qᵀ K q of the springs, each dead zone's play cut out, J.
+
+        With a gearbox, the engaged meshes of each record, ``stage_mesh`` and
+        ``stage_offset`` (R, S) of a :class:`HybridBlock`, add ½k(aᵀq − δ0)².
+        """
         q = np.asarray(z)[..., :self.n]
         e = 0.5 * np.einsum('...i,ij,...j->...', q, self.K, q)
         for d in range(self.D):
@@ -797,11 +1228,30 @@ class HybridEngine:
             k, a = self.dz_k[d], self.dz_alpha[d]
             D = np.where(delta > a, delta - a, np.where(delta < -a, delta + a, 0.0))
             e = e - 0.5 * k * (delta * delta - D * D)
+        if self.Mn:
+            if stage_mesh is None:
+                raise HybridError('potential_energy of a gearbox model needs the records\' stage_mesh and '
+                                  'stage_offset (which meshes were engaged, and where)')
+            for m, ms in enumerate(self.meshes):
+                on = np.asarray(stage_mesh) == m
+                if np.any(on):
+                    r, s = np.nonzero(on)
+                    d = q[r] @ ms.a - np.asarray(stage_offset)[r, s]
+                    np.add.at(e, r, 0.5 * ms.k * d * d)
         return e
+
+    def stored_energy(self) -> float:
+        """Kinetic and spring energy at the current state, the meshes as engaged now, J."""
+        z = self.z[None]
+        if not self.Mn:
+            return float(self.kinetic_energy(z)[0] + self.potential_energy(z)[0])
+        mesh = np.array([self.st_mesh])
+        off = np.array([[self.ms_off[m] if m >= 0 else 0.0 for m in self.st_mesh]])
+        return float(self.kinetic_energy(z)[0] + self.potential_energy(z, mesh, off)[0])
 
     @property
     def clutch_heat(self) -> np.ndarray:
-        """Energy each clutch has dissipated since :meth:`reset`, J (>= 0)."""
+        """Energy each clutch has dissipated since :meth:`reset`, J (>= 0); the synchronisers last."""
         return self.heat.copy()
 
     @property
@@ -813,3 +1263,10 @@ class HybridEngine:
     def resistance_work(self) -> float:
         """Work of the driving resistance on the wheel since :meth:`reset`, J (<= 0 when it opposes)."""
         return float(self.work[1])
+
+    @property
+    def damping_dissipation(self) -> float:
+        """Energy the dampers have dissipated since :meth:`reset`, J (needs ``dissipation=True``)."""
+        if not self.dissipation:
+            raise HybridError('damping_dissipation is booked only by an engine made with dissipation=True')
+        return float(self.diss[0])

@@ -15,7 +15,8 @@ The same :class:`Manoeuvre` drives an offline run (:func:`truck_drivetrain.simul
 ``random``      offset + Gaussian noise band-limited to [f0, f1] with r.m.s.
                 ``amplitude``, seeded, for identification (from t_on, for
                 ``sweep_time`` s)
-``csv``         a ``time_s,torque_nm`` file (:func:`from_csv`)
+``csv``         a ``time_s,torque_nm`` file (:func:`from_csv`; its optional ``clutch`` and
+                ``gear`` columns are run inputs, :func:`profile_inputs`)
 ==============  ==============================================================
 
 Steps, ramps and CSV files are piecewise linear through knots ``(t_k, M_k)``
@@ -44,6 +45,7 @@ from .errors import TruckDrivetrainError
 
 __all__ = ['MANOEUVRES', 'Manoeuvre', 'ManoeuvreError', 'build', 'from_knots', 'step', 'paper',
            'tip_in', 'tip_out', 'tip_in_out', 'ramp', 'chirp', 'band_limited_random', 'from_csv',
+           'profile_inputs', 'held_knots', 'PROFILE_INPUTS',
            'DEFAULTS']
 
 MANOEUVRES = ('paper', 'tip_in', 'tip_out', 'tip_in_out', 'ramp', 'chirp', 'random', 'csv')
@@ -342,7 +344,63 @@ def from_csv(path: str | Path) -> Manoeuvre:
     """The ``time_s,torque_nm`` CSV at ``path`` (header line required), checked row by row.
 
     Piecewise linear through its rows (a repeated time is a step); named by its path.
+    Optional columns after the two (``clutch``, ``gear``) are read by :func:`profile_inputs`.
     """
+    times, cols = _read_profile(path)
+    return from_knots(times, cols['torque_nm'], str(path))
+
+
+#: The optional columns of a profile CSV: name -> (what it is, held from its row on).
+PROFILE_INPUTS = {'clutch': ('clutch engagement 0 (open) ... 1 (closed)', False),
+                  'gear': ('requested gear, a whole number (0 neutral)', True)}
+
+
+def profile_inputs(path: str | Path) -> dict:
+    """The run inputs of a profile CSV's optional columns: name -> Manoeuvre (empty: none).
+
+    ``clutch`` (0..1) is piecewise linear like the torque; ``gear`` (a whole
+    number) holds each row's value from its time on. An empty cell keeps
+    the column's previous value.
+    """
+    times, cols = _read_profile(path)
+    out = {}
+    for name, (what, hold) in PROFILE_INPUTS.items():
+        if name not in cols:
+            continue
+        values = np.asarray(cols[name], float)
+        if name == 'clutch' and np.any((values < 0) | (values > 1)):
+            k = int(np.flatnonzero((values < 0) | (values > 1))[0])
+            raise ManoeuvreError(f'{path}: clutch = {values[k]:g} at {times[k]:g} s; expected 0 (open) ... 1 (closed)')
+        if name == 'gear' and np.any(values != np.round(values)):
+            k = int(np.flatnonzero(values != np.round(values))[0])
+            raise ManoeuvreError(f'{path}: gear = {values[k]:g} at {times[k]:g} s; expected a whole number '
+                                 '(0 neutral)')
+        out[name] = held_knots(times, values, f'{path}:{name}') if hold else from_knots(times, values,
+                                                                                       f'{path}:{name}')
+    return out
+
+
+class _Held:
+    """Piecewise-constant values: each knot's from its time on (the first before it)."""
+
+    def __init__(self, times: np.ndarray, values: np.ndarray):
+        self.times, self.values = times, values
+
+    def __call__(self, t):
+        i = np.searchsorted(self.times, t, side='right') - 1
+        return self.values[np.clip(i, 0, len(self.times) - 1)]
+
+
+def held_knots(times, values, name: str = 'held') -> Manoeuvre:
+    """Values held from each knot's time on (a command such as a gear), checked as :func:`from_knots`."""
+    ref = from_knots(times, values, name)   # the same checks
+    t, v = np.asarray(times, float).ravel(), np.asarray(values, float).ravel()
+    jumps = tuple(float(t[k]) for k in range(1, t.size) if v[k] != v[k - 1])
+    return Manoeuvre(name, _Held(t, v), ref.end_time, 0.0, jumps)
+
+
+def _read_profile(path):
+    # (times, {column: values}) of a profile CSV; the optional columns named in its header
     path = Path(path)
     try:
         fh = path.open(newline='')
@@ -350,15 +408,21 @@ def from_csv(path: str | Path) -> Manoeuvre:
         raise ManoeuvreError(f'torque profile {path} not found') from None
     except OSError as exc:
         raise ManoeuvreError(f'cannot read torque profile {path}: {exc.strerror}') from None
-    times, torques = [], []
+    times = []
     with fh:
         reader = csv.reader(fh)
         header = next(reader, None)
         if header is None:
             raise ManoeuvreError(f'{path}: empty file; expected a header "time_s,torque_nm" and rows')
-        cols = [h.strip() for h in header]
-        if cols[:2] != ['time_s', 'torque_nm']:
-            raise ManoeuvreError(f'{path}: header is {",".join(cols)!r}; expected "time_s,torque_nm"')
+        names = [h.strip() for h in header]
+        if names[:2] != ['time_s', 'torque_nm']:
+            raise ManoeuvreError(f'{path}: header is {",".join(names)!r}; expected "time_s,torque_nm"')
+        extra = [c for c in names[2:] if c]
+        unknown = [c for c in extra if c not in PROFILE_INPUTS]
+        if unknown or len(set(extra)) != len(extra):
+            raise ManoeuvreError(f'{path}: column(s) {", ".join(unknown or extra)!r} after time_s,torque_nm; '
+                                 f'expected some of {", ".join(PROFILE_INPUTS)}, each once')
+        cols = {c: [] for c in ['torque_nm'] + extra}
         for lineno, row in enumerate(reader, start=2):
             if not row or all(not c.strip() for c in row):
                 continue
@@ -374,10 +438,26 @@ def from_csv(path: str | Path) -> Manoeuvre:
                 raise ManoeuvreError(f'{path}, line {lineno}: time {t} s is before the previous '
                                      f'{times[-1]} s; expected non-decreasing times')
             times.append(t)
-            torques.append(m)
+            cols['torque_nm'].append(m)
+            for j, c in enumerate(extra, start=2):
+                cell = row[j].strip() if j < len(row) else ''
+                if not cell:
+                    if not cols[c]:
+                        raise ManoeuvreError(f'{path}, line {lineno}: no {c} value in the first row; expected '
+                                             f'a {PROFILE_INPUTS[c][0]}')
+                    cols[c].append(cols[c][-1])
+                    continue
+                try:
+                    v = float(cell)
+                except ValueError:
+                    raise ManoeuvreError(f'{path}, line {lineno}: {c} = {cell!r} is not a number; expected '
+                                         f'a {PROFILE_INPUTS[c][0]}') from None
+                if not math.isfinite(v):
+                    raise ManoeuvreError(f'{path}, line {lineno}: {c} = {cell!r}; expected a finite number')
+                cols[c].append(v)
     if not times:
         raise ManoeuvreError(f'{path}: no data rows; expected "time_s,torque_nm" rows')
-    return from_knots(times, torques, str(path))
+    return times, cols
 
 
 def build(name: str, **settings) -> Manoeuvre:

@@ -314,10 +314,12 @@ class Run:
                                     'simulate', names)
         return self
 
-    def element_inputs(self, names, n_steps: int | None = None) -> np.ndarray:
-        """The switching elements' inputs ``names`` per step, (len(names), steps): 1 where none is given.
+    def element_inputs(self, names, n_steps: int | None = None, defaults=None) -> np.ndarray:
+        """The switching elements' inputs ``names`` per step, (len(names), steps).
 
-        Refuses an input no element of the model reads.
+        Where none is given, ``defaults`` (one value per name; default 1: a
+        clutch engaged; a gearbox's ``gear`` its start gear). Refuses an input
+        no element of the model reads.
         """
         given = dict(self.inputs or ())
         unknown = sorted(set(given) - set(names))
@@ -326,6 +328,8 @@ class Run:
                                      f"model reads; expected some of {', '.join(map(repr, names)) or 'none'}")
         n = self.n_steps if n_steps is None else n_steps
         out = np.ones((len(names), n))
+        if defaults is not None:
+            out *= np.asarray(defaults, float)[:, None]
         for i, name in enumerate(names):
             if name in given:
                 out[i] = given[name].per_step(self.step, n)

@@ -45,6 +45,19 @@ class Block:
     #: torque it transmits to its driven side (N·m), at each record instant, (N, C).
     clutch_modes: np.ndarray | None = None
     clutch_torque: np.ndarray | None = None
+    #: The model's clutches' engagement u after the actuator lag, (N, C_model); with a gearbox the
+    #: gear engaged and requested (N,) and each stage's engaged flag, ratio, slip (rad/s at its
+    #: input), mesh torque (N·m at its input), mesh index and engagement offset (N, 3): see
+    #: :class:`truck_drivetrain.hybrid.HybridBlock`.
+    clutch_input: np.ndarray | None = None
+    gear: np.ndarray | None = None
+    gear_requested: np.ndarray | None = None
+    stage_engaged: np.ndarray | None = None
+    stage_ratio: np.ndarray | None = None
+    stage_slip: np.ndarray | None = None
+    stage_torque: np.ndarray | None = None
+    stage_mesh: np.ndarray | None = None
+    stage_offset: np.ndarray | None = None
 
 
 @dataclass
@@ -94,7 +107,12 @@ def _make_block(model, r0, states, torque, rate) -> Block:
                  model.acceleration(states, torque))
 
 
-def _prepare(run: Run, params: Params | None, model: DrivetrainModel | None):
+#: The gearbox's per-record arrays of a Block (None without a gearbox).
+GEARBOX_FIELDS = ('gear', 'gear_requested', 'stage_engaged', 'stage_ratio', 'stage_slip', 'stage_torque',
+                  'stage_mesh', 'stage_offset')
+
+
+def _prepare(run: Run, params: Params | None, model: DrivetrainModel | None, dissipation: bool = False):
     # Everything that can refuse the run, before anything is run or written.
     run.offline()
     model = model or DrivetrainModel(params or Params(), run.model)
@@ -109,7 +127,7 @@ def _prepare(run: Run, params: Params | None, model: DrivetrainModel | None):
             raise ParameterError(f"integrator = '{run.integrator}'{' (adaptive)' if run.adaptive else ''} with "
                                  f"switching elements ({' and '.join(model.nonlinear)}); they run 'exact' at a "
                                  'fixed step (each mode\'s exact discretisation, mode changes located)')
-        engine = HybridEngine(model, run.step)
+        engine = HybridEngine(model, run.step, dissipation=dissipation)
         run.element_inputs(engine.inputs, 0)   # refuses an input no element reads
         return model, engine
     if run.inputs:
@@ -175,7 +193,7 @@ def _hybrid_blocks(run: Run, model: DrivetrainModel, engine: HybridEngine, block
     if engine.lag:
         z0[2 * model.n] = m0
     spr, n_rec = run.steps_per_record, run.n_records
-    inputs = run.element_inputs(engine.inputs)
+    inputs = run.element_inputs(engine.inputs, defaults=engine.input_defaults)
     engine.reset(z0, m0, inputs[:, 0] if inputs.shape[1] else None)
     for r0 in range(0, n_rec, block_records):
         count = min(block_records, n_rec - r0)
@@ -186,7 +204,7 @@ def _hybrid_blocks(run: Run, model: DrivetrainModel, engine: HybridEngine, block
         r = np.arange(r0, r0 + count)
         yield Block(r / run.rate, np.round(r * (1e9 / run.rate)).astype(np.int64), b.states[:, :2 * model.n],
                     b.torque_applied, b.acceleration, cmd[::spr].copy(), b.events, b.clutch_modes,
-                    b.clutch_torque)
+                    b.clutch_torque, b.clutch_input, *(getattr(b, f) for f in GEARBOX_FIELDS))
 
 
 def _plant_blocks(run: Run, model: DrivetrainModel, plant: Plant, block_records: int):
@@ -212,10 +230,13 @@ def _plant_blocks(run: Run, model: DrivetrainModel, plant: Plant, block_records:
                     b.contact_changes)
 
 
-def simulate(run: Run | None = None, *, params: Params | None = None, **fields) -> SimulationResult:
+def simulate(run: Run | None = None, *, params: Params | None = None, dissipation: bool = False,
+             **fields) -> SimulationResult:
     """Run ``run`` on the truck ``params`` (default Table 1) and return its whole record.
 
     Give a :class:`~truck_drivetrain.run.Run` as ``run``, or its fields as ``fields``.
+    ``dissipation``: a hybrid run also books the dampers' dissipation
+    (``result.engine.damping_dissipation``, J), exactly, at about twice the cost.
 
     Examples
     --------
@@ -224,13 +245,15 @@ def simulate(run: Run | None = None, *, params: Params | None = None, **fields) 
     (100,)
     """
     run = run or Run(**fields)
-    model, integ = _prepare(run, params, None)
+    model, integ = _prepare(run, params, None, dissipation)
     blocks = list(_blocks(run, model, integ, 10000))
     keys = ['t', 'stamps_ns', 'states', 'torque', 'acceleration']
     if blocks and blocks[0].commands is not None:
         keys += ['commands', 'contact_changes']
     if blocks and blocks[0].clutch_modes is not None:
-        keys += ['clutch_modes', 'clutch_torque']
+        keys += ['clutch_modes', 'clutch_torque', 'clutch_input']
+    if blocks and blocks[0].gear is not None:
+        keys += list(GEARBOX_FIELDS)
     cat = {k: np.concatenate([getattr(b, k) for b in blocks]) for k in keys}
     res = SimulationResult(**cat, model=model, run=run)
     if isinstance(integ, HybridEngine) and not isinstance(integ, Plant):

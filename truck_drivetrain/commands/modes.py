@@ -3,6 +3,9 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
+
+from ..errors import InputError
 from ..model import DrivetrainModel
 from .common import add_model_options, params_from_args
 
@@ -26,17 +29,36 @@ def register(sub):
                                    "linearised model, lowest first. Shapes are angle amplitudes per "
                                    "joint, the largest 1.")
     add_model_options(p)
+    p.add_argument('--gear', type=int, default=None, metavar='N',
+                   help="the modes in gear N of the gearbox tables (gearbox_i1..3 of --config), the clutch "
+                        'locked; 0: neutral')
     p.add_argument('--json', action='store_true',
                    help='print a JSON list of {frequency_hz, damping_ratio, shape, joints, kind}')
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
-    model = DrivetrainModel(params_from_args(args), args.model)
+    params = params_from_args(args)
+    if args.gear is not None:
+        if not params.gearbox_i1:
+            raise InputError(f'--gear {args.gear}: the parameters have no gearbox tables (gearbox_i1, '
+                             'gearbox_i2, gearbox_i3); give a --config with them, e.g. config/amt12.yaml')
+        params = params.replace(gear=args.gear)   # refuses a gear out of range
+    model = DrivetrainModel(params, args.model)
     modes = model.modes()
     # with backlash the modes are those of one contact state: the play closed (inside it the half
     # shafts carry nothing and the driveline splits in two); an engine lag adds its real pole
     state = contact_state(model)
+    gb = model.gearbox
+    if gb is not None:
+        g = gb.gear
+        if g:
+            row = [gb.ratio(s, g) for s in range(len(gb.stages))]
+            said = (f'gear {g}: ' + ' x '.join(f'{st.name} {r:g}' for st, r in zip(gb.stages, row))
+                    + f' = {np.prod(row):.4g} (total with i4: {model.speed_ratio:.4g})')
+        else:
+            said = 'gear 0 (neutral): the main stage carries nothing, the driveline splits there'
+        state = f'{said}; {state}' if state else said
     if args.json:
         out = [dict(m.as_dict(model.joints), **({'contact_state': state} if state else {})) for m in modes]
         print(json.dumps(out, indent=2))

@@ -11,7 +11,7 @@ from pathlib import Path
 
 from ..cli import InputError
 from ..integrators import METHODS
-from ..manoeuvres import DEFAULTS, MANOEUVRES, build, from_csv
+from ..manoeuvres import DEFAULTS, MANOEUVRES, build, from_csv, profile_inputs
 from ..run import PAPER_DURATION, Run
 from .common import add_model_options
 
@@ -68,6 +68,10 @@ def manoeuvre_from_args(args):
 def run_from_args(args, **fields) -> Run:
     """The Run of the parsed options ``args`` and any other ``fields`` (checked; errors name the flags)."""
     given = {'model': args.model, 'manoeuvre': manoeuvre_from_args(args)}
+    if args.profile not in (None, 'paper') and not args.manoeuvre:
+        inputs = profile_inputs(args.profile)   # the CSV's clutch and gear columns, if any
+        if inputs:
+            given['inputs'] = inputs
     for f in ('step', 'rate', 'duration'):
         given[f] = number(CLI_NAMES[f], getattr(args, f))
     given.update(fields)

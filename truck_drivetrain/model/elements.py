@@ -184,6 +184,9 @@ class FrictionClutch:
         between its points and held beyond the last; ``((0,), (1,))``: constant.
     input : str
         The run input that carries u(t) (dimensionless; <= 0: free); '' means ``name``.
+    lag : float
+        The actuator's first-order time constant between the commanded u and
+        the u that acts, s (0: none; the hybrid engine applies it).
     """
 
     name: str
@@ -193,6 +196,7 @@ class FrictionClutch:
     slip_speeds: tuple = (0.0,)
     mu_scale: tuple = (1.0,)
     input: str = ''
+    lag: float = 0.0
 
     def __post_init__(self):
         what = f"friction clutch '{self.name}'"
@@ -212,6 +216,8 @@ class FrictionClutch:
             raise ModelError(f'{what}: slip_speeds = {list(w)} rad/s; expected 0 first, then strictly increasing')
         if np.any(f < 0) or not np.all(np.isfinite(f)):
             raise ModelError(f'{what}: mu_scale = {list(f)}; expected finite numbers >= 0')
+        if not (np.ndim(self.lag) == 0 and math.isfinite(float(self.lag)) and float(self.lag) >= 0):
+            raise ModelError(f'{what}: lag = {self.lag!r} s; expected one number >= 0')
 
     @property
     def input_name(self) -> str:
@@ -228,13 +234,14 @@ class FrictionClutch:
 
 
 def friction_clutch(name: str, coeffs: Mapping[str, Any], capacity, peak=1.0, mu_slope: float = 0.0,
-                    table=None, input: str = '') -> FrictionClutch:
+                    table=None, input: str = '', lag: float = 0.0) -> FrictionClutch:
     """A :class:`FrictionClutch` named ``name`` slipping at Δω = Σ coeffs[j]·q_j'.
 
     ``capacity`` T_c (N·m at input 1), ``peak`` (>= 1), and the slip dependence
     of μ either as ``mu_slope`` (1/(rad/s): φ = max(0, 1 + slope·|Δω|), MODEL.md's
     ``clutch_mu_slope``) or as ``table`` = (slip speeds rad/s, φ values).
-    ``input``: the run input carrying u(t) (default: ``name``).
+    ``input``: the run input carrying u(t) (default: ``name``); ``lag``: the
+    actuator's time constant, s.
     """
     if table is not None:
         if mu_slope:
@@ -246,7 +253,7 @@ def friction_clutch(name: str, coeffs: Mapping[str, Any], capacity, peak=1.0, mu
         w, f = (0.0, 1e6), (1.0, 1.0 + mu_slope * 1e6)
     else:
         w, f = (0.0,), (1.0,)
-    return FrictionClutch(name, tuple(coeffs.items()), capacity, peak, w, f, input)
+    return FrictionClutch(name, tuple(coeffs.items()), capacity, peak, w, f, input, lag)
 
 
 @njit

@@ -96,13 +96,15 @@ class System:
             layout = var.build(values)
         except KeyError as exc:
             raise ModelError(f"variant '{var.name}' needs parameter {exc}, which the value set lacks") from None
-        joints = var.joints
+        joints = tuple(layout.joints) if layout.joints is not None else var.joints
         n = len(joints)
         if len(layout.inertias) != n:
             raise ModelError(f"variant '{var.name}': {len(layout.inertias)} inertias for {n} joints")
         self.values, self.layout, self.joints, self.n, self.P, self.dtype = values, layout, joints, n, P, dtype
         ix = {j: k for k, j in enumerate(joints)}
         self.wheel, self.engine = ix[var.wheel], ix[var.engine]
+        #: The shifting gearbox (model.gearbox.Gearbox), None for fixed ratios.
+        self.gearbox = layout.gearbox
 
         def per(x):
             return x[:, None, None] if np.ndim(x) else x
@@ -171,6 +173,8 @@ class System:
                 self.dead_zones.append((el, a))
         nonlinear = [f"backlash {el.play:g} rad at '{el.name}'" for el, _ in self.dead_zones]
         nonlinear += [f"friction clutch '{el.name}'" for el, _ in self.clutches]
+        if self.gearbox is not None:
+            nonlinear.append(f'a {self.gearbox.n_gears}-speed gearbox')
         eng = layout.engine
         nonlinear += [f'{name} {val:g} s' for name, val in (('engine_lag', eng.lag), ('engine_delay', eng.delay))
                       if val > 0]
@@ -371,6 +375,7 @@ class DrivetrainModel:
         self.dead_zone = s.dead_zones[0] if s.dead_zones else None   #: (DeadZone, a (n,)) or None
         self.dead_zones = s.dead_zones   #: every (DeadZone, a (n,))
         self.clutches = s.clutches       #: every (FrictionClutch, a (n,))
+        self.gearbox = s.gearbox         #: the shifting gearbox, or None
         self.engine_dynamics = s.engine_dynamics
         self.nonlinear = s.nonlinear
 

@@ -33,7 +33,8 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
-from .elements import DeadZone, EngineDynamics, ModelError, Resistance, SpringDamper, spring
+from .elements import DeadZone, EngineDynamics, ModelError, Resistance, SpringDamper, friction_clutch, spring
+from .gearbox import Gearbox, gearbox_from_values
 
 __all__ = ['Layout', 'Variant', 'PAPER', 'SERIES', 'VARIANTS', 'get', 'register', 'c_u', 'c_sd']
 
@@ -67,6 +68,10 @@ class Layout:
     speed_ratio: Any = None
     #: The actuator between requested and delivered engine torque (default: ideal).
     engine: EngineDynamics = field(default_factory=EngineDynamics)
+    #: The coordinates of this layout where they differ from the variant's (a clutch disc added).
+    joints: Sequence[str] | None = None
+    #: The shifting gearbox (ratio tables), None for fixed ratios.
+    gearbox: Gearbox | None = None
 
 
 @dataclass(frozen=True)
@@ -148,7 +153,20 @@ PLANT_OFF = {'backlash': 0.0, 'engine_lag': 0.0, 'engine_delay': 0.0, 'engine_sp
              'sensors': False}
 
 
+#: The clutch's and the gearbox's parameters and their 'off' values (shared/MODEL.md: `series` only).
+DRIVELINE_OFF = {'clutch_torque_nm': 0.0, 'clutch_disc_inertia': 0.1, 'clutch_peak': 1.25,
+                 'clutch_mu_slope': 0.0, 'clutch_lag': 0.05, 'gearbox_i1': (), 'gearbox_i2': (),
+                 'gearbox_i3': (), 'gear': 1, 'shift_release_torque': 50.0, 'sync_torque_nm': 400.0,
+                 'sync_tolerance': 0.5}
+
+
 def _refuse_plant(v: Mapping[str, Any], model: str) -> None:
+    for name, off in DRIVELINE_OFF.items():
+        value = v.get(name, off)
+        on = len(value) > 0 if isinstance(value, (tuple, list)) else bool(np.any(np.asarray(value) != off))
+        if on:
+            raise ModelError(f"{name} = {value!r}: the '{model}' model has no friction clutch or gearbox (its "
+                             f"gear pairs are rigid); use model 'series' or {name} = {off!r}")
     for name, off in PLANT_OFF.items():
         value = v.get(name, off)
         on = len(value) > 0 if isinstance(value, (tuple, list)) else bool(np.any(np.asarray(value) != off))
@@ -183,35 +201,70 @@ def _paper(v: Mapping[str, Any]) -> Layout:
 
 
 def _series(v: Mapping[str, Any]) -> Layout:
-    i1, i2, i3, i4 = v['i1'], v['i2'], v['i3'], v['i4']
-    joints = SERIES_JOINTS
-    inertias = [v['I_z'], v['I3'], v['I4'], v['I5'], v['I6'], v['I7'], v['I8'], v['I9'],
-                2.0 * v['I10'], _wheel_inertia(v)]
+    gearbox = gearbox_from_values(v)
+    if gearbox is None:
+        i1, i2, i3 = v['i1'], v['i2'], v['i3']
+        if v.get('gear', 1) != 1:
+            raise ModelError(f"gear = {v['gear']!r} without gearbox tables; expected 1 or give gearbox_i1..3")
+    else:   # the start gear's row; in neutral the main stage has no mesh
+        i1, i2, i3 = (gearbox.ratio(s, gearbox.gear) for s in range(3))
+    i4 = v['i4']
+    T_c = v.get('clutch_torque_nm', 0.0)
+    if np.ndim(T_c) or np.ndim(v.get('gear', 1)):
+        raise ModelError('clutch_torque_nm and gear cannot be batch columns of the System (each is a '
+                         'different model); run the sets one by one')
+    disc = float(np.real(T_c)) > 0
+    joints = SERIES_CLUTCH_JOINTS if disc else SERIES_JOINTS
+    inertias = [v['I_z']] + ([v.get('clutch_disc_inertia', 0.1)] if disc else []) + [
+        v['I3'], v['I4'], v['I5'], v['I6'], v['I7'], v['I8'], v['I9'], 2.0 * v['I10'], _wheel_inertia(v)]
     J = dict(zip(joints, inertias))
     elements = [
-        spring('clutch', {'flywheel': -1.0, 'gear3': 1.0}, c_sd(v), v['k_s'], output=True),
+        # with a clutch, its damper spring c_s (in series with c_d) joins the disc to the gearbox input
+        spring('clutch', {'clutch_disc' if disc else 'flywheel': -1.0, 'gear3': 1.0}, c_sd(v), v['k_s'],
+               output=True),
         spring('shaft1', {'gear4': -1.0, 'gear5': 1.0}, v['c1'], v['k1'], output=True),
         spring('shaft2', {'gear6': -1.0, 'gear7': 1.0}, v['c2'], v['k2'], output=True),
         spring('shaft3', {'gear8': -1.0, 'gear9': 1.0}, v['c3'], v['k3'], output=True),
         _half_shafts(v),
     ]
+    if disc:
+        elements.append(_clutch(v))
     # Meshes on the tooth deflection δ = r_i q_i + r_{i+1} q_{i+1}: the driven gear's radius is
     # given, the pinion's is r_{i+1}/i_k (reduction gears); damping from zeta_mesh on the pair's m_eq.
     for pinion, driven, i, r_driven in (('gear3', 'gear4', i1, v['r4']), ('gear5', 'gear6', i2, v['r6']),
                                         ('gear7', 'gear8', i3, v['r8']), ('gear9', 'gear10', i4, v['r10'])):
+        if i is None:   # neutral: the main stage's mesh carries nothing
+            continue
         r_pinion = r_driven / i
         m_eq = 1.0 / (r_pinion ** 2 / J[pinion] + r_driven ** 2 / J[driven])
         b = 2.0 * v['zeta_mesh'] * np.sqrt(v['k_mesh'] * m_eq)
         elements.append(spring(f'mesh_{pinion}_{driven}', {pinion: r_pinion, driven: r_driven},
                                v['k_mesh'], b))
-    # Rigid-body motion: each reduction stage turns the next shaft 1/i_k as fast, opposite sense.
+    # Rigid-body motion: each reduction stage turns the next shaft 1/i_k as fast, opposite sense
+    # (in neutral, as gear 1's main ratio would: the shape of a mode the split driveline does not have)
+    i2k = gearbox.stages[1].ratios[0] if i2 is None else i2
     phi5 = -1.0 / i1
-    phi7 = -phi5 / i2
+    phi7 = -phi5 / i2k
     phi9 = -phi7 / i3
     phi11 = -phi9 / i4
-    rigid = [1.0, 1.0, phi5, phi5, phi7, phi7, phi9, phi9, phi11, phi11]
+    rigid = [1.0] + ([1.0] if disc else []) + [1.0, phi5, phi5, phi7, phi7, phi9, phi9, phi11, phi11]
     return Layout(inertias, elements, Resistance.from_values(v, 'opposing'), rigid,
-                  speed_ratio=i1 * i2 * i3 * i4, engine=EngineDynamics.from_values(v))
+                  speed_ratio=i1 * i2k * i3 * i4, engine=EngineDynamics.from_values(v),
+                  joints=joints if disc else None, gearbox=gearbox)
+
+
+def _clutch(v: Mapping[str, Any]):
+    # the friction faces between the flywheel and the disc; φ as a table (MODEL.md's max(0, 1 + slope·|Δω|))
+    slope = float(np.real(v.get('clutch_mu_slope', 0.0)))
+    if slope < 0:
+        table = ((0.0, -1.0 / slope), (1.0, 0.0))
+    elif slope > 0:   # rising: a far point, beyond any slip a drivetrain reaches
+        table = ((0.0, 1e4), (1.0, 1.0 + slope * 1e4))
+    else:
+        table = ((0.0,), (1.0,))
+    return friction_clutch('clutch_friction', {'flywheel': -1.0, 'clutch_disc': 1.0},
+                           float(np.real(v['clutch_torque_nm'])), float(np.real(v.get('clutch_peak', 1.25))),
+                           table=table, input='clutch', lag=float(np.real(v.get('clutch_lag', 0.05))))
 
 
 def _half_shafts(v: Mapping[str, Any]) -> SpringDamper:
@@ -228,6 +281,8 @@ def _half_shafts(v: Mapping[str, Any]) -> SpringDamper:
 
 PAPER_JOINTS = ('flywheel', 'gear3', 'gear5', 'gear7', 'gear9', 'wheel')
 SERIES_JOINTS = ('flywheel', 'gear3', 'gear4', 'gear5', 'gear6', 'gear7', 'gear8', 'gear9', 'gear10', 'wheel')
+#: The series model's coordinates with a friction clutch: its disc between the flywheel and gear 3.
+SERIES_CLUTCH_JOINTS = SERIES_JOINTS[:1] + ('clutch_disc',) + SERIES_JOINTS[1:]
 
 PAPER = Variant('paper', PAPER_JOINTS, _paper, rolls=False,
                 description="the paper's model: rigid gear pairs, tied to ground by the tooth terms")
