@@ -26,12 +26,12 @@ class LumpedTruck:
     """
 
     def __init__(self, settings, gear=1, v=0.0, engine_rpm=0.0, resistance_nm=600.0, release=50.0,
-                 sync_s=0.25, lag=0.05, engage=True):
+                 sync_s=0.25, lag=0.05, engage=True, clutch_closed=None):
         self.s = settings
         self.J_e, self.J_v, self.C = 3.73, 18895.0 * 0.5 ** 2, 1300.0
         self.w_w, self.w_e = v / 0.5, engine_rpm * RPM
         self.engaged, self.requested = gear, gear
-        self.u = 1.0 if v > 0 else 0.0
+        self.u = (1.0 if v > 0 else 0.0) if clutch_closed is None else float(clutch_closed)
         self.res, self.release, self.sync_s, self.lag = resistance_nm, release, sync_s, lag
         self.engage = engage
         self._sync_left = 0.0
@@ -207,6 +207,17 @@ def test_launch_slips_the_clutch_at_the_held_engine_speed_until_it_locks():
     ev = c.events[0]
     assert ev.kind == 'launch' and ev.t_end is not None and 'lock' in ev.phases
     assert p.clutch_energy > 0
+
+
+def test_at_rest_with_the_clutch_closed_the_governor_waits_for_it_to_open():
+    # the plant starts with the clutch closed and the engine stopped: no torque into the wheels
+    s = AmtSettings()
+    c, p, log = drive(lambda t, p: 0.0, 2.0, s, engine_rpm=0.0, clutch_closed=True, resistance_nm=0.0)
+    early = [cmd for t, cmd, *_ in log if t < s.clutch_open_s - 1e-9]
+    assert early and all(cmd.engine_torque == s.torque_zero_nm and cmd.clutch == 0.0 for cmd in early)
+    # the truck hardly moves: 0.02 rad/s, what the clutch's last 5 % passes (0.3 rad/s without the wait)
+    assert p.w_w < 0.03
+    assert log[-1][2] / RPM == pytest.approx(s.idle_rpm, abs=10)  # the engine is at idle
 
 
 def test_a_launch_abandoned_returns_to_idle_and_says_so():

@@ -49,7 +49,8 @@ forth (test/test_amt.py). :class:`AmtSettings` refuses shift points that a
 ratio step would make unreachable.
 
 Launch: from rest (the clutch open in ``idle``, the engine at ``idle_rpm``
-by the governor), a pedal of at least ``launch_pedal`` starts the launch:
+by the governor, which waits ``clutch_open_s`` on entering ``idle`` for the
+clutch to open: the plant's starts closed), a pedal of at least ``launch_pedal`` starts the launch:
 the engine torque is the driver's and the clutch engagement is a PI law on
 the engine speed (engaging more when the engine runs above ``launch_rpm``,
 less below), with the feedforward u = M_e / ``clutch_torque_nm`` (the
@@ -167,8 +168,8 @@ class AmtSettings:
     clutch_torque_nm: float = 1300.0
     launch_kp: float = 0.03
     launch_ki: float = 0.1
-    governor_kp: float = 20.0
-    governor_ki: float = 20.0
+    governor_kp: float = 50.0
+    governor_ki: float = 10.0
 
     def __post_init__(self):
         try:
@@ -452,7 +453,11 @@ class Amt:
         if ph == 'idle':
             self._clutch = 0.0
             self.target = s.start_gear
-            self._torque = self._governor(s.idle_rpm * RPM, w_e, dt)
+            if self._elapsed(t) < s.clutch_open_s:
+                # the clutch may still be closed (the plant's starts so): no governor torque into it
+                self._torque = s.torque_zero_nm
+            else:
+                self._torque = self._governor(s.idle_rpm * RPM, w_e, dt)
             self.gear = s.start_gear
             if pedal >= s.launch_pedal and (ge is None or ge == s.start_gear):
                 self._start('launch', s.start_gear, t)
