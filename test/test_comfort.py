@@ -429,3 +429,41 @@ def test_comfort_monitor_reports_the_shift_table_of_what_it_received():
         else:
             assert float(have) == pytest.approx(want, rel=1e-8), key
     assert float(got['clutch_energy_total_j']) == pytest.approx(1200.0)
+
+
+def test_comfort_monitor_keeps_no_growing_record_without_a_gearbox():
+    """A plant without a gearbox: the shift table's store stays at its short tail; with one it grows."""
+    import rclpy
+    from geometry_msgs.msg import AccelStamped
+    from rclpy.context import Context
+    from sensor_msgs.msg import JointState
+
+    from truck_drivetrain.nodes.comfort_monitor import _PRE_GEARBOX, ComfortMonitorNode
+
+    ctx = Context()
+    rclpy.init(context=ctx)
+    try:
+        node = ComfortMonitorNode(context=ctx)
+        try:
+            def feed(k0, k1):
+                for k in range(k0, k1):
+                    a = AccelStamped()
+                    a.header.stamp.sec, a.header.stamp.nanosec = divmod(k * 10_000_000, 1_000_000_000)
+                    node._on_accel(a)
+                    js = JointState(name=['flywheel', 'wheel'], velocity=[100.0, 1.0])
+                    js.header.stamp = a.header.stamp
+                    node._on_states(js)
+            feed(0, 3 * _PRE_GEARBOX)
+            assert len(node._rec['acc']) == len(node._rec['speeds']) == _PRE_GEARBOX
+            assert node.shift_status() is None
+            g = JointState(name=['gear', 'requested'], position=[1.0, 1.0])
+            g.header.stamp.sec, g.header.stamp.nanosec = divmod(3 * _PRE_GEARBOX * 10_000_000, 1_000_000_000)
+            node._on_gearbox(g)
+            feed(3 * _PRE_GEARBOX, 4 * _PRE_GEARBOX)
+            assert len(node._rec['acc']) == 2 * _PRE_GEARBOX
+            st = node.shift_status()
+            assert st is not None and st.message == '0 shifts, 0 launches'
+        finally:
+            node.destroy_node()
+    finally:
+        rclpy.shutdown(context=ctx)

@@ -78,6 +78,7 @@ NODE_NAME = 'comfort_monitor'
 STATUS_NAME = 'comfort: ISO 2631-1 Wd (x, seated)'
 SHIFT_STATUS_NAME = 'comfort: shifts'
 _RATE_PROBE = 8    # messages whose stamps give the sample rate
+_PRE_GEARBOX = 200  # samples per topic kept for the shift table before drivetrain/gearbox is heard
 
 
 def annex_c_reaction(a_w: float) -> str:
@@ -150,7 +151,7 @@ class ComfortMonitorNode(Node):
         self._buf_t.append(msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec)
         self._buf_a.append(msg.accel.linear.x)
         if self.shifts:
-            self._rec['acc'][self._buf_t[-1]] = msg.accel.linear.x
+            self._keep('acc', self._buf_t[-1], msg.accel.linear.x)
 
     # ------------------------------------------------------------------ the shift table's inputs
     @staticmethod
@@ -164,6 +165,14 @@ class ComfortMonitorNode(Node):
         except (ValueError, IndexError):
             return None
 
+    def _keep(self, topic: str, stamp: int, value) -> None:
+        rec = self._rec[topic]
+        rec[stamp] = value
+        # Without a gearbox (yet) only the last second or so is kept: a plant without one
+        # never grows this (a gearbox heard later still finds its first samples' partners).
+        if not self._rec['gear'] and len(rec) > _PRE_GEARBOX:
+            del rec[next(iter(rec))]
+
     def _on_gearbox(self, msg: JointState):
         gear, req = self._joint(msg, 'gear', 'position'), self._joint(msg, 'requested', 'position')
         if gear is not None:
@@ -172,17 +181,17 @@ class ComfortMonitorNode(Node):
     def _on_states(self, msg: JointState):
         w_e, w_w = self._joint(msg, 'flywheel', 'velocity'), self._joint(msg, 'wheel', 'velocity')
         if w_e is not None and w_w is not None:
-            self._rec['speeds'][self._stamp(msg)] = (w_e, w_w)
+            self._keep('speeds', self._stamp(msg), (w_e, w_w))
 
     def _on_clutch(self, msg: JointState):
         slip, torque = self._joint(msg, 'clutch', 'velocity'), self._joint(msg, 'clutch', 'effort')
         if slip is not None and torque is not None:
-            self._rec['clutch'][self._stamp(msg)] = (slip, torque)
+            self._keep('clutch', self._stamp(msg), (slip, torque))
 
     def _on_backlash(self, msg: JointState):
         rate, open_ = self._joint(msg, 'half_shafts', 'velocity'), self._joint(msg, 'play_open', 'position')
         if rate is not None and open_ is not None:
-            self._rec['backlash'][self._stamp(msg)] = (open_, rate)
+            self._keep('backlash', self._stamp(msg), (open_, rate))
 
     def _shift_table(self) -> list[dict]:
         """shift_metrics over the samples every needed topic has (see the module docstring)."""
