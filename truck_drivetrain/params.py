@@ -390,15 +390,18 @@ def check_relations(values: Mapping[str, Any]) -> None:
     (P,) for each swept parameter and one value for the others; the error
     then names the first variant that breaks a check. Raises ParameterError.
     """
-    import numpy as np
     lo, hi = values['M_emin'], values['M_emax']
-    P = max((np.shape(lo) or (0,))[0], (np.shape(hi) or (0,))[0]) if np.ndim(lo) or np.ndim(hi) else 0
-    bad = np.flatnonzero(np.broadcast_to(np.asarray(lo) > np.asarray(hi), (max(P, 1),)))
-    if bad.size:
-        k = int(bad[0])
-        where = f'variant {k}: ' if P else ''
-        raise ParameterError(f'{where}M_emin = {np.broadcast_to(lo, (max(P, 1),))[k]:g} is above M_emax = '
-                             f'{np.broadcast_to(hi, (max(P, 1),))[k]:g}; expected M_emin <= M_emax')
+    if isinstance(lo, (int, float)) and isinstance(hi, (int, float)):   # one set (Params builds many)
+        if lo > hi:
+            raise ParameterError(f'M_emin = {lo:g} is above M_emax = {hi:g}; expected M_emin <= M_emax')
+    else:
+        import numpy as np
+        P = max(np.size(lo), np.size(hi))
+        bad = np.flatnonzero(np.broadcast_to(np.asarray(lo) > np.asarray(hi), (P,)))
+        if bad.size:
+            k = int(bad[0])
+            raise ParameterError(f'variant {k}: M_emin = {np.broadcast_to(lo, (P,))[k]:g} is above M_emax = '
+                                 f'{np.broadcast_to(hi, (P,))[k]:g}; expected M_emin <= M_emax')
     check_engine_map(values.get('engine_speed_rpm', ()), values.get('engine_full_load_nm', ()),
                      values.get('engine_drag_nm', ()))
     check_driveline(values)
