@@ -280,6 +280,8 @@ def test_a_clutchless_shift_keeps_the_clutch_closed_at_zero_torque():
         assert list(e.phases) == ['ramp_down', 'select', 'ramp_up']
     t0 = ups[0].t_start
     assert all(cmd.clutch == 1.0 for t, cmd, *_ in log if t >= t0)
+    # no torque while the gear changes: it would pass the old gear and hold it in
+    assert all(cmd.engine_torque == s.torque_zero_nm for t, cmd, *_ in log if cmd.phase == 'select')
 
 
 def test_a_shift_under_load_waits_and_says_so_once():

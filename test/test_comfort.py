@@ -269,6 +269,16 @@ def test_a_hand_made_shift_has_its_known_metrics():
     assert r['clutch_energy_j'] == pytest.approx(1200.0)
 
 
+def test_a_dip_after_engagement_is_the_shuffle_not_the_interruption():
+    sig = _hand_shift()
+    t = sig['t']
+    dip = (t >= 3.6) & (t < 3.7)
+    sig['drive_torque'] = np.where(dip, -200.0, sig['drive_torque'])    # reversed in the shuffle
+    r = comfort.shift_metrics(**sig, ratios={2: 10.0, 3: 8.0}, post_s=1.0)[0]
+    assert r['interruption_s'] == pytest.approx(1.1, abs=1e-9)
+    assert r['interruption_depth'] == pytest.approx(1.4)                # 1 - (-200)/500
+
+
 def test_the_ratios_estimated_from_the_record_give_the_same_flare():
     rows = comfort.shift_metrics(**_hand_shift(), post_s=1.0)
     assert rows[0]['engine_flare_rad_s'] == pytest.approx(10.0)

@@ -53,10 +53,12 @@ def test_the_builtin_drive_goes_to_80_kmh_over_a_hill_and_stops():
     p = builtin_drive()
     assert p.speed(0.0) == 0.0 and p.speed(4.9) == 0.0
     assert max(p.speed_mps) == pytest.approx(80 * KMH)
-    assert p.speed(p.duration) == 0.0 and p.duration == 180.0
-    assert max(p.grade_rad) == pytest.approx(0.01) and p.grade(95.0) == pytest.approx(0.01)
+    assert p.speed(p.duration) == 0.0 and p.duration == 230.0
+    assert max(p.grade_rad) == pytest.approx(0.01) and p.grade(147.0) == pytest.approx(0.01)
+    assert p.speed(147.0) == pytest.approx(80 * KMH)
     assert p.grade(0.0) == 0.0 and p.grade(p.duration) == 0.0
-    assert min(p.acceleration(t) for t in np.arange(0, 180, 0.5)) == pytest.approx(-0.5)
+    acc = [p.acceleration(t) for t in np.arange(0, 230, 0.5)]
+    assert min(acc) == pytest.approx(-0.5) and max(acc) == pytest.approx(40 * KMH / 32)
 
 
 def test_a_written_profile_reads_back_the_same(tmp_path):
@@ -138,8 +140,8 @@ def test_the_builtin_drive_is_followed_within_1_kmh_rms_on_a_point_mass():
 
 def test_the_hill_needs_more_pedal_than_the_flat():
     _, r = _follow(builtin_drive())
-    on_hill = r[(r[:, 0] > 90) & (r[:, 0] < 105), 1].mean()
-    flat = r[(r[:, 0] > 118) & (r[:, 0] < 125), 1].mean()
+    on_hill = r[(r[:, 0] > 140) & (r[:, 0] < 157), 1].mean()
+    flat = r[(r[:, 0] > 170) & (r[:, 0] < 177), 1].mean()
     assert on_hill > flat + 0.1
 
 

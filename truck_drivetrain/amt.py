@@ -28,8 +28,9 @@ Phases (``AmtCommands.phase``)::
   speed governor (PI, clamped to [``torque_min_nm``, ``torque_max_nm``])
   brings the engine towards the new gear's synchronous speed
   ω_w·i_g'·i4, so the clutch closes with little slip (clutchless: the
-  torque is held at zero until the plant reports the old gear out, then the
-  governor helps the synchroniser). ``shift_timeout_s`` without the gear
+  torque is held at zero, since the engine is on the gearbox input and any
+  torque would hold the old gear in; the synchroniser brings the engine to
+  the new speed). ``shift_timeout_s`` without the gear
   is reported as a fault (once) and the wait goes on: the plant waits for
   the torque to fall below its release torque, so a shift is never forced;
 * **close**: the clutch command rises linearly from 0 to 1 in
@@ -531,11 +532,12 @@ class Amt:
                 self._enter('select', t)
                 ph = 'select'
         if ph == 'select':
-            w_sync = w_w * s.total_ratio(self.target)
-            if s.clutchless and ge is not None and ge == self.gear and self.gear != self.target:
-                self._torque = s.torque_zero_nm   # the old gear still in: no torque through it
+            if s.clutchless:
+                # The engine is on the gearbox input: any torque would pass the old gear (which
+                # the plant reports 0 from the request on, released or not) and hold it in.
+                self._torque = s.torque_zero_nm
             else:
-                self._torque = self._governor(w_sync, w_e, dt)
+                self._torque = self._governor(w_w * s.total_ratio(self.target), w_e, dt)
             if ge is None or ge == self.target:
                 self.gear = self.target
                 if s.clutchless:

@@ -459,20 +459,26 @@ def _held_integral(t, p, i0, i1):
     return float(np.sum(p[i0:i0 + dt.size] * dt))
 
 
-def _crossings(t, y, thr, i0, i1):
-    """Interpolated time of the first fall below ``thr`` and of the last rise back, in samples i0 … i1−1."""
+def _crossings(t, y, thr, i0, i1, i_rise):
+    """Interpolated time of the first fall below ``thr`` in samples i0 … i1−1 and of the first
+    rise back to it from sample ``i_rise`` on (the new gear in: later dips are the shuffle's).
+    None without a fall; the rise NaN if the torque is not back by i1."""
     below = np.flatnonzero(y[i0:i1] < thr)
     if below.size == 0:
         return None
-    a, b = i0 + int(below[0]), i0 + int(below[-1])
+    a = i0 + int(below[0])
 
     def cross(j, k):   # between samples j and k, y crosses thr
         if y[k] == y[j]:
             return t[k]
         return t[j] + (thr - y[j]) / (y[k] - y[j]) * (t[k] - t[j])
     t_down = cross(a - 1, a) if a > i0 else t[a]
-    t_up = cross(b, b + 1) if b + 1 < i1 else t[b]
-    return t_down, t_up
+    start = max(a, i_rise)
+    back = np.flatnonzero(y[start:i1] >= thr)
+    if back.size == 0:
+        return t_down, math.nan
+    b = start + int(back[0])
+    return t_down, (cross(b - 1, b) if b > a else t[b])
 
 
 def _estimated_ratios(gear, w_e, w_w, slip, min_speed):
@@ -541,10 +547,11 @@ def shift_metrics(t, gear, engine_speed, wheel_speed, acceleration, *, requested
         ``shift_time_s`` = t_end − t_start;
         ``torque_before_nm`` the mean torque over ``pre_s`` before the start, ``torque_min_nm`` its
         least value from the start to ``post_s`` after the end; ``interruption_s`` the time from
-        its interpolated fall below ``interruption_level``·torque_before to its last rise back
-        (for linear ramps at 0.5: half of each ramp plus the gap), ``interruption_depth`` =
-        1 − torque_min/torque_before (1: no torque left; NaN when the torque before is <= 0, a
-        coasting shift, and for launches);
+        its interpolated fall below ``interruption_level``·torque_before to its first rise back
+        once the new gear is in (later dips are the shuffle's; for linear ramps at 0.5: half of
+        each ramp plus the gap; NaN if it is not back within ``post_s`` of the end),
+        ``interruption_depth`` = 1 − torque_min/torque_before (1: no torque left, above 1: the
+        torque reversed; NaN when the torque before is <= 0, a coasting shift, and for launches);
         ``peak_jerk`` max |Δa/Δt| (backward difference, m/s³) and ``vdv`` the Wd-weighted VDV
         (m/s^1.75, the filter run from the record's start) from the start to ``post_s`` after the
         end; ``engine_flare_rad_s`` the most the engine runs above both gears' synchronous speeds
@@ -688,7 +695,7 @@ def shift_metrics(t, gear, engine_speed, wheel_speed, acceleration, *, requested
             row['torque_min_nm'] = float(np.min(torque[i0:j_post]))
             if before > 0:
                 row['interruption_depth'] = 1.0 - row['torque_min_nm'] / before
-                cr = _crossings(t, torque, interruption_level * before, i0, j_post)
+                cr = _crossings(t, torque, interruption_level * before, i0, j_post, ie)
                 row['interruption_s'] = 0.0 if cr is None else float(cr[1] - cr[0])
         if popen is not None:
             closes = np.flatnonzero((popen[i0:j_post - 1] > 0.5) & (popen[i0 + 1:j_post] <= 0.5)) + i0 + 1

@@ -5,8 +5,9 @@ held beyond the last; a CSV with the columns ``time_s,speed_mps`` and,
 optionally, ``grade_rad`` (the road's inclination, uphill positive, the
 model's ``alpha``) loads with :func:`load_profile`. One drive is built in
 (:data:`BUILTIN_DRIVE`, ``builtin_drive()``): 5 s at rest, 0 → 80 km/h in
-60 s, 80 km/h over a 1 % hill (the grade ramps up over 10 s, holds 20 s,
-ramps down over 10 s), 0.5 m/s² down to a stop and 10 s at rest: 180 s.
+112 s (0.35 m/s² to 40 km/h, 0.17 to 65, 0.10 to 80), 80 km/h over a 1 %
+hill (the grade ramps up over 10 s, holds 20 s, ramps down over 10 s),
+0.5 m/s² down to a stop and 8.6 s at rest: 230 s.
 
 The law, each sample (time t, measured wheel speed ω_w rad/s):
 
@@ -57,18 +58,22 @@ class DriverError(TruckDrivetrainError, ValueError):
     """A profile or a setting the driver cannot use; the message names it and what is expected."""
 
 
-#: The built-in drive: (time s, speed m/s, grade rad) breakpoints, piecewise linear.
+#: The built-in drive: (time s, speed m/s, grade rad) breakpoints, piecewise linear. The
+#: accelerations fall with speed as the truck's reserve does (825 N·m, 18.9 t: about 0.2 m/s² at
+#: full pedal at 60 km/h), so the driver can follow it with pedal to spare.
 BUILTIN_DRIVE = (
     (0.0, 0.0, 0.0),
     (5.0, 0.0, 0.0),
-    (65.0, 80.0 * KMH, 0.0),
-    (75.0, 80.0 * KMH, 0.0),
-    (85.0, 80.0 * KMH, 0.01),
-    (105.0, 80.0 * KMH, 0.01),
-    (115.0, 80.0 * KMH, 0.0),
-    (125.0, 80.0 * KMH, 0.0),
-    (125.0 + 80.0 * KMH / 0.5, 0.0, 0.0),
-    (180.0, 0.0, 0.0),
+    (37.0, 40.0 * KMH, 0.0),      # 0.35 m/s²
+    (77.0, 65.0 * KMH, 0.0),      # 0.17 m/s²
+    (117.0, 80.0 * KMH, 0.0),     # 0.10 m/s²
+    (127.0, 80.0 * KMH, 0.0),
+    (137.0, 80.0 * KMH, 0.01),    # the hill: 1 %
+    (157.0, 80.0 * KMH, 0.01),
+    (167.0, 80.0 * KMH, 0.0),
+    (177.0, 80.0 * KMH, 0.0),
+    (177.0 + 80.0 * KMH / 0.5, 0.0, 0.0),   # 0.5 m/s² to rest
+    (230.0, 0.0, 0.0),
 )
 
 
@@ -140,7 +145,7 @@ class SpeedProfile:
 
 
 def builtin_drive() -> SpeedProfile:
-    """The built-in drive (:data:`BUILTIN_DRIVE`): 0 → 80 km/h, a 1 % hill, a stop; 180 s."""
+    """The built-in drive (:data:`BUILTIN_DRIVE`): 0 → 80 km/h, a 1 % hill, a stop; 230 s."""
     rows = np.array(BUILTIN_DRIVE, dtype=float)
     return SpeedProfile(rows[:, 0], rows[:, 1], rows[:, 2], source='the built-in drive')
 

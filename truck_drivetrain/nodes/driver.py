@@ -18,7 +18,7 @@ Publishes, once per speed sample
     (the plant's ``alpha`` is a fixed parameter today);
     ``driver/speed_reference`` (std_msgs/Float64, m/s): the profile's speed.
 
-``profile`` is ``builtin`` (0 → 80 km/h → stop over a 1 % hill, 180 s) or
+``profile`` is ``builtin`` (0 → 80 km/h → stop over a 1 % hill, 230 s) or
 a CSV file ``time_s,speed_mps[,grade_rad]``; the profile's time is the
 speed sample's stamp (simulation time). With ``pair_inputs`` the n-th
 speed sample is answered with the n-th gear report (the lockstep loop,
