@@ -37,6 +37,8 @@ RETUNE_AT = 650        # record (6.5 s, during the pulse) from which the retuned
 EXAMPLES = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), 'examples')
 CLUTCHES = 'coupled_clutches:COUPLED_CLUTCHES'
 CLUTCH_INPUTS = ('clutch1', 'clutch2', 'clutch3')
+#: The built-in series truck with its friction clutch (a clutch of 1500 N·m), engaged at 0.3 from 1 s to 2 s
+SERIES_CLUTCH = {'clutch_torque_nm': 1500.0}
 
 # The FMU runs of the tests, in a child process. Inputs are fmpy signals
 # (M_e steps at the paper's instants); each job stores its outputs or its error.
@@ -200,7 +202,18 @@ def fmus(tmp_path_factory):
         clutches = build_fmu(folder / 'CLUTCHES.fmu', variant=CLUTCHES)
     finally:
         sys.path.remove(EXAMPLES)
-    return {'paper': paper, 'series': series, 'clutches': clutches, 'folder': folder}
+    series_clutch = build_fmu(folder / 'SERIES_CLUTCH.fmu', params=Params(**SERIES_CLUTCH), variant='series')
+    return {'paper': paper, 'series': series, 'clutches': clutches, 'series_clutch': series_clutch,
+            'folder': folder}
+
+
+def _series_clutch_reference():
+    """simulate's tip-in of the series truck with its clutch opened to 0.3 from 1 s to 2 s, and that input."""
+    from truck_drivetrain import manoeuvres as mv
+    from truck_drivetrain.run import Run
+    run = Run(model='series', duration=3.0, step=0.001, rate=1000.0, manoeuvre=mv.tip_in(0.5, 150.0, 825.0),
+              inputs={'clutch': mv.tip_in_out(1.0, 2.0, 1.0, 0.3)})
+    return simulate(run, params=Params(**SERIES_CLUTCH)), run.element_inputs(('clutch',))
 
 
 def _clutch_reference():
@@ -224,6 +237,7 @@ def runs(fmus):
     ref_torque = simulate(duration=40.96).torque
     paper, series, clutches = str(fmus['paper']), str(fmus['series']), str(fmus['clutches'])
     clutch_ref, clutch_u = _clutch_reference()
+    sc_ref, sc_u = _series_clutch_reference()
     jobs = [
         {'name': 'paper', 'fmu': paper, 'stop': 40.96, 'interval': 0.01, 'input': [*pulse, 'M_e']},
         {'name': 'series', 'fmu': series, 'stop': TIP_IN_DURATION, 'interval': 0.01,
@@ -251,6 +265,10 @@ def runs(fmus):
          'inputs': {n: clutch_u[k, :len(clutch_ref.torque)].tolist() for k, n in enumerate(CLUTCH_INPUTS)}},
         {'name': 'clutches_rk4', 'fmu': clutches, 'stop': 0.1, 'interval': 0.001,
          'start_values': {'integrator': 'rk4'}},
+        {'name': 'series_clutch', 'fmu': str(fmus['series_clutch']), 'exact_loop': True, 'interval': 0.001,
+         'torque': sc_ref.torque.tolist(), 'inputs': {'clutch': sc_u[0, :len(sc_ref.torque)].tolist()}},
+        {'name': 'clutch_on_later', 'fmu': series, 'stop': 0.1, 'interval': 0.01,
+         'start_values': {'clutch_torque_nm': 1500.0}},
     ]
     folder = fmus['folder']
     (folder / 'runner.py').write_text(RUNNER)
@@ -392,8 +410,23 @@ def test_a_variant_with_friction_clutches_takes_their_inputs_as_fmi_inputs_and_r
     assert np.ptp(ref.states[:, 7]) > 0.1 and len(ref.engine.events) > 2   # a run with mode changes
 
 
+def test_the_series_truck_with_its_clutch_takes_the_clutch_input_and_runs_as_simulate(runs, fmus):
+    from fmpy import read_model_description
+    md = read_model_description(str(fmus['series_clutch']))
+    by_name = {v.name: v for v in md.modelVariables}
+    assert {v.name for v in md.modelVariables if v.causality == 'input'} == {'M_e', 'throttle', 'clutch'}
+    assert float(by_name['clutch_torque_nm'].start) == SERIES_CLUTCH['clutch_torque_nm']
+    _no_error(runs, 'series_clutch')
+    ref, _ = _series_clutch_reference()
+    model = DrivetrainModel(Params(**SERIES_CLUTCH), 'series')
+    for out, joint in (('engine_speed', model.flywheel), ('wheel_speed', model.wheel)):
+        assert np.array_equal(runs[('series_clutch', out)], ref.states[:, model.n + joint]), out
+    assert len(ref.engine.events) >= 2   # the clutch slipped and locked again
+
+
 @pytest.mark.parametrize('job, expected', [
     ('bad_model', "parameter model = 'bogus'; expected one of paper, series"),
+    ('clutch_on_later', "model = 'series' reads the inputs (clutch), but the FMU was built with (none)"),
     ('clutches_rk4', "integrator = 'rk4' with switching elements (friction clutch 'clutch1'"),
     ('bad_step', 'communication step = 0.0015 s is not a whole number of internal steps of 0.001 s'),
     ('unstable', "integrator 'rk4' with step 0.002 s is unstable for the 'series' model"),
@@ -505,6 +538,13 @@ def test_cli_refuses_bad_settings_before_writing(tmp_path, capsys, argv, message
     assert main(['fmu', *argv, '--out', str(out)]) == 2
     assert message in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_a_parameter_the_fmu_does_not_carry_is_refused_at_build(tmp_path):
+    from truck_drivetrain.fmu import FmuError
+    with pytest.raises(FmuError, match=r'^the FMU does not carry sensors = True \(not a parameter of its own'):
+        build_fmu(tmp_path / 'T.fmu', params=Params(sensors=True), variant='series')
+    assert not (tmp_path / 'T.fmu').exists()
 
 
 def test_cli_refuses_a_name_without_fmu_suffix(tmp_path, capsys):

@@ -158,7 +158,8 @@ def test_the_schema_is_generated_from_the_spec_table():
     assert runner_parameters('sensitivity') == tuple(truck) + ('c_u', 'backlash', 'engine_lag')
     assert runner_parameters('sweep')[:len(truck) + 1] == tuple(truck) + ('c_u',)
     assert 'wheel_speed_teeth' in runner_parameters('sweep') and 'engine_delay' not in runner_parameters('sweep')
-    assert [s.name for s in runner_specs('fmu')][len(truck):] == ['backlash', 'engine_lag', 'engine_delay']
+    assert [s.name for s in runner_specs('fmu')][len(truck):len(truck) + 4] == [
+        'backlash', 'engine_lag', 'engine_delay', 'clutch_torque_nm']
     with pytest.raises(ParameterError, match="runner 'bogus'"):
         runner_specs('bogus')
     # the cross-check, on one set and on a sweep's columns

@@ -136,22 +136,28 @@ def _model_param_specs():
 
 
 #: A switching element's input as an FMI input: (unit, description).
-ELEMENT_INPUT = ('-', "input of the switching element '{name}' (a friction clutch's normal force as a fraction "
-                      'of its largest; <= 0 opens it), held over each communication step; 1 unless set')
+ELEMENT_INPUT = ('-', "input '{name}' of the model's switching elements (a friction clutch's normal force as a "
+                      "fraction of its largest, <= 0 opens it; a gearbox's commanded gear), held over each "
+                      'communication step; {default:g} unless set')
 
 
-def element_inputs(variant: str, params: Params, step: float) -> tuple[str, ...]:
+def element_inputs(variant: str, params: Params, step: float) -> dict[str, float]:
     """The inputs of the switching elements of ``variant`` (a clutch's u, by name), FMI inputs of the FMU.
 
-    ``params`` the truck, ``step`` the internal step (s). Empty for a
-    variant without switching elements, and for one that cannot be built
-    (the FMU then refuses it at initialisation, saying why).
+    ``params`` the truck, ``step`` the internal step (s). Returns name ->
+    the value the input holds unless set (the hybrid engine's default: a
+    clutch engaged, a gearbox's start gear). Empty for a variant without
+    switching elements, and for one that cannot be built (the FMU then
+    refuses it at initialisation, saying why).
     """
     try:
         model = DrivetrainModel(params, variant)
-        return HybridEngine(model, step).inputs if uses_hybrid(model) else ()
+        if not uses_hybrid(model):
+            return {}
+        engine = HybridEngine(model, step)
     except ValueError:
-        return ()
+        return {}
+    return dict(zip(engine.inputs, map(float, engine.input_defaults)))
 
 
 # -- the slave ---------------------------------------------------------------------------------
@@ -195,7 +201,7 @@ class TruckDrivetrain(Fmi2Slave):
             self._values[spec.name] = getattr(base, spec.name)
         #: the switching elements' inputs, FMI inputs beside M_e and throttle (1: as simulate without one)
         self._element_inputs = element_inputs(self._values['model'], base, self._values['step'])
-        self._inputs = {'M_e': float(base.M_emin), 'throttle': 0.0, **{n: 1.0 for n in self._element_inputs}}
+        self._inputs = {'M_e': float(base.M_emin), 'throttle': 0.0, **self._element_inputs}
         self._outputs = {name: 0.0 for name in OUTPUTS}
         self._initialized = False
         self._dirty = True           # a model parameter changed since the model was built
@@ -223,7 +229,7 @@ class TruckDrivetrain(Fmi2Slave):
             raise FmuError(f"the switching element input(s) {', '.join(clash)} of model = "
                            f"{self._values['model']!r} have the name of another FMU variable; rename the element")
         described = {**{n: d for n, (_, d, _, _) in INPUTS.items()},
-                     **{n: ELEMENT_INPUT[1].format(name=n) for n in self._element_inputs}}
+                     **{n: ELEMENT_INPUT[1].format(name=n, default=d) for n, d in self._element_inputs.items()}}
         for name, desc in described.items():
             self.register_variable(Real(name, causality=Fmi2Causality.input,
                                         variability=Fmi2Variability.continuous, description=desc,
@@ -305,7 +311,7 @@ class TruckDrivetrain(Fmi2Slave):
             raise FmuError(f"integrator = {self._values['integrator']!r} with switching elements "
                            f"({' and '.join(model.nonlinear)}); they run 'exact' (each mode's exact steps)")
         engine = HybridEngine(model, h)
-        if engine.inputs != self._element_inputs:
+        if engine.inputs != tuple(self._element_inputs):
             raise FmuError(f"model = {self._values['model']!r} reads the inputs ({', '.join(engine.inputs)}), "
                            f"but the FMU was built with ({', '.join(self._element_inputs) or 'none'}); build "
                            'the FMU for this model')
@@ -413,6 +419,9 @@ class TruckDrivetrain(Fmi2Slave):
                                'over to a rebuilt model; set it before initialisation')
             self._build()   # a tunable parameter changed: the state carries over
             new = self._integrator
+            if isinstance(new, HybridEngine) and not isinstance(new, Plant):
+                raise FmuError('a tunable parameter changed after initialisation gives the model switching '
+                               f"elements ({' and '.join(new.model.nonlinear)}); set it before initialisation")
             if isinstance(old, Plant) != isinstance(new, Plant) or isinstance(old, Plant) and (
                     (old.nz, old.delay_steps, old.has_dz) != (new.nz, new.delay_steps, new.has_dz)):
                 raise FmuError('a parameter change that turns a part of the HIL plant on or off, or '
@@ -591,6 +600,11 @@ def build_fmu(out, params: Params | None = None, variant: str = 'paper', method:
     if out.is_dir():
         raise FmuError(f'{out} is a directory; expected a file name like TRUCK.fmu')
     params = params if params is not None else Params()
+    dropped = {k: v for k, v in params.plant_changes.items() if k not in {s.name for s in _model_param_specs()}}
+    if dropped:
+        raise FmuError('the FMU does not carry ' + ', '.join(f'{k} = {v!r}' for k, v in dropped.items())
+                       + ' (not a parameter of its own: a list, a sensor or a setting of the node); build it '
+                       'without them')
     config = {'model': variant, 'integrator': method, 'step': float(step),
               'use_throttle': bool(use_throttle), 'initial_speed': float(initial_speed),
               'params': {s.name: getattr(params, s.name) for s in _model_param_specs()},
