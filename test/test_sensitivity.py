@@ -316,3 +316,10 @@ def test_a_sensitivity_through_a_friction_clutch_is_refused_in_one_line():
         sens.sensitivity('c_s', [100.0], params=Params(clutch_torque_nm=5.0), run=run)
     msg = str(exc.value)
     assert msg.startswith("a sensitivity of a model with friction clutch 'c' is not implemented") and '\n' not in msg
+
+
+def test_a_sensitivity_of_the_series_truck_with_its_clutch_is_refused_in_one_line():
+    with pytest.raises(ParameterError) as exc:
+        sens.sensitivity('c_s', [1.43e4], params=Params(clutch_torque_nm=1500.0), run=Run(model='series', duration=0.5))
+    msg = str(exc.value)
+    assert msg.startswith("a sensitivity of a model with friction clutch '") and '\n' not in msg

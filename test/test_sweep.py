@@ -398,3 +398,11 @@ def test_a_sweep_of_a_variant_with_a_friction_clutch_is_refused_in_one_line_befo
             call()
         msg = str(exc.value)
         assert msg.startswith("a sweep of a model with friction clutch 'c' is not implemented") and '\n' not in msg
+
+
+def test_a_sweep_of_the_series_truck_with_its_clutch_is_refused_in_one_line():
+    run = Run(model='series', duration=0.5)
+    with pytest.raises(ParameterError) as exc:
+        sweep.run_sweep({'c_s': np.array([1.2e4, 1.6e4])}, params=Params(clutch_torque_nm=1500.0), run=run,
+                        progress=False)
+    assert str(exc.value).startswith("a sweep of a model with friction clutch '") and '\n' not in str(exc.value)
