@@ -26,6 +26,8 @@ Runs (``--only`` picks some):
 ``process-prio80`` SCHED_FIFO 80 instead of 50 (above the kernel's interrupt threads, 50);
 ``process-ddsnormal`` the loop process's middleware threads on normal scheduling
               (TRUCK_DRIVETRAIN_RT_DDS_PRIORITY=0) instead of SCHED_FIFO 45 (the default);
+``process-load-pinned`` the loaded run with the loop pinned to CPU 1 (TRUCK_DRIVETRAIN_RT_CPUS=1), the
+              node's process (recording writer, executor, middleware) then kept off it (``--seconds``);
 ``process-load-udp`` the loaded run with the simulator's processes on Fast DDS's UDPv4 transport
               only (FASTDDS_BUILTIN_TRANSPORTS=UDPv4), not shared memory, whose ports have locks
               shared with the subscribers' processes;
@@ -549,6 +551,7 @@ def main(argv=None) -> int:
     ap.add_argument('--only', nargs='+', default=None,
                     choices=['process', 'process-100hz', 'process-burst', 'process-load', 'process-normal',
                              'process-pinned', 'process-prio80', 'process-ddsnormal', 'process-load-udp',
+                             'process-load-pinned',
                              'thread', 'old'])
     ap.add_argument('--old-tree', default=None, help='a source tree whose simulator to compare with')
     ap.add_argument('--foxglove', action='store_true',
@@ -581,6 +584,8 @@ def main(argv=None) -> int:
         'process-ddsnormal': (1000.0, args.short, {'TRUCK_DRIVETRAIN_RT_DDS_PRIORITY': '0'}, {}),
         'process-load-udp': (1000.0, args.short, {'FASTDDS_BUILTIN_TRANSPORTS': 'UDPv4'},
                              {'params_every': 0.1, 'subscribers': True}),
+        'process-load-pinned': (1000.0, args.seconds, {'TRUCK_DRIVETRAIN_RT_CPUS': '1'},
+                                {'params_every': 0.1, 'subscribers': True}),
         'thread': (1000.0, args.short, {'TRUCK_DRIVETRAIN_RT_LOOP': 'thread'}, {}),
     }
     if args.old_tree:
@@ -613,7 +618,7 @@ def main(argv=None) -> int:
                       f'{r["commands_per_s"]:.0f}/s against {ref["commands_per_s"]:.0f}/s')
     print(f'{load()} at end')
     print('targets (issue 11):')
-    for name in ('process', 'process-load'):
+    for name in ('process', 'process-load', 'process-load-pinned'):
         r = results.get(name)
         if r:
             f = r.get('floor') or {}
@@ -622,6 +627,16 @@ def main(argv=None) -> int:
                   f'{r["missed"]} of {r["ticks"]} {verdict(r["missed"] <= max(r["ticks"], 1) * 1e-5)}'
                   + (f'  [the C floor beside it: p99 {f["p99_ms"]:.4f}, max {f["max_ms"]:.3f} ms, '
                      f'{f["over_1ms"]} of {f["ticks"]} > 1 ms]' if f else ''))
+    print('targets (issue 17, against the C floor beside the run):')
+    for name in ('process-load', 'process-load-pinned'):
+        r, f = results.get(name), (results.get(name) or {}).get('floor')
+        if r and f:
+            max_ok = r['max_ms'] <= max(1.5 * f['max_ms'], 2.0)
+            missed_ok = r['missed'] <= 1.5 * f['over_1ms']
+            print(f'  {name}: max lateness {r["max_ms"]:.3f} ms, {r["max_ms"] / max(f["max_ms"], 1e-6):.2f}x the '
+                  f'floor\'s {f["max_ms"]:.3f} ms (<= 1.5x or 2 ms) {verdict(max_ok)}; missed {r["missed"]}, '
+                  f'{r["missed"] / max(f["over_1ms"], 1):.2f}x the floor\'s {f["over_1ms"]} ticks > 1 ms late '
+                  f'(<= 1.5x) {verdict(missed_ok)}')
     r = results.get('process-100hz')
     if r:
         f = r.get('floor') or {}

@@ -225,3 +225,34 @@ def test_the_loop_process_says_whether_its_memory_is_locked(monkeypatch):
     import ast
     ok, text = ast.literal_eval(out.stdout.strip())
     assert (ok and text == 'memory locked') or (not ok and text.startswith('memory not locked (mlockall: '))
+
+
+_KEEP_OFF = """
+import os, threading, json
+from truck_drivetrain.realtime import keep_process_off
+stop = threading.Event()
+t = threading.Thread(target=stop.wait)
+t.start()
+said = keep_process_off({0})
+late = threading.Thread(target=stop.wait)   # made after: inherits it
+late.start()
+print(json.dumps({'said': said, 'cpus': {tid: sorted(os.sched_getaffinity(int(tid)))
+                                         for tid in os.listdir('/proc/self/task')}}))
+stop.set()
+"""
+
+
+def test_a_pinned_loop_keeps_the_node_process_off_its_cpu():
+    import json
+    import os
+    import subprocess
+    import sys
+    # In a child, so that this test process keeps every CPU.
+    out = subprocess.run([sys.executable, '-c', _KEEP_OFF], capture_output=True, text=True, timeout=60)
+    got = json.loads(out.stdout.strip().splitlines()[-1])
+    rest = sorted(set(os.sched_getaffinity(0)) - {0})
+    if not rest:   # CPU 0 alone: nowhere else to go, and it says so
+        assert got['said'] == "the node process shares the loop's CPU (no other CPU allowed)"
+        return
+    assert got['said'].startswith('the node process (') and got['said'].endswith(f'on CPU {",".join(map(str, rest))}')
+    assert len(got['cpus']) >= 3 and all(cpus == rest for cpus in got['cpus'].values()), got

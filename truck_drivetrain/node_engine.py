@@ -249,8 +249,10 @@ class OutputSet:
         rclpy.serialization.serialize_message (the templates' bytes).
     frame_id : str
     sinks_for : callable
-        ``sinks_for(output)`` -> list of ``sink(data, stamp_ns)``, asked once, the first
-        time the output is active; an empty list: this set does not write it.
+        ``sinks_for(output)`` -> list of ``sink(data, stamp_ns)``, asked once: here for
+        every output active now (its packet built here too, not in a tick: that takes
+        imports and a walk of the message, up to 0.3 s under load), else the first time
+        it is; an empty list: this set does not write it.
     """
 
     def __init__(self, stepper, mode: str, serialize, frame_id: str, sinks_for, outputs=OUTPUTS):
@@ -261,6 +263,16 @@ class OutputSet:
                        for when in (STATE, AFTER, APPLIED)}
         self.count = {STATE: 0, AFTER: 0, APPLIED: 0}   #: messages written, by when
         self.stamp = 0   #: of the last state written
+        for slots in self._slots.values():
+            for slot in slots:
+                if slot[0].active(stepper, mode):
+                    self._bind(slot)
+
+    def _bind(self, slot) -> list:
+        slot[2] = sinks = list(self._sinks_for(slot[0]))
+        if sinks:
+            slot[1] = self._make(slot[0])
+        return sinks
 
     @property
     def published(self) -> int:
@@ -278,10 +290,9 @@ class OutputSet:
             o, write, sinks = slot
             if (only is not None and o.key != only) or not o.active(st, mode):
                 continue
-            if sinks is None:
-                slot[2] = sinks = list(self._sinks_for(o))
-                if sinks:
-                    slot[1] = write = self._make(o)
+            if sinks is None:   # active since (a parameter change gave the model a dead zone)
+                sinks = self._bind(slot)
+                write = slot[1]
             if not sinks:
                 continue
             for stamp, data in write(r):

@@ -39,7 +39,7 @@ import numpy as np
 
 __all__ = ['LatenessHistogram', 'DeadlineSchedule', 'sleep_until', 'set_timer_slack',
            'try_realtime_priority', 'normal_priority', 'stamp_ns', 'DEFAULT_SPIN_NS',
-           'DEFAULT_RT_PRIORITY']
+           'DEFAULT_RT_PRIORITY', 'keep_process_off']
 
 #: Spin this long before a deadline (ns): the rest of the wait is a sleep.
 DEFAULT_SPIN_NS = 200_000
@@ -311,3 +311,28 @@ def normal_priority() -> None:
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     except (AttributeError, OSError):
         pass
+
+
+def keep_process_off(cpus) -> str:
+    """Move every thread of this process (the middleware's too) off ``cpus``; new threads inherit it.
+
+    The simulator node does this when its real-time loop is pinned
+    (TRUCK_DRIVETRAIN_RT_CPUS): the recording's write and flush, the
+    executor and the node's middleware threads then never run on the loop's
+    CPU. Says what it did (nothing where no other CPU is allowed).
+    """
+    try:
+        allowed = set(os.sched_getaffinity(0))
+    except (AttributeError, OSError) as exc:
+        return f'the node process not moved ({exc})'
+    rest = allowed - set(cpus)
+    if not rest:
+        return 'the node process shares the loop\'s CPU (no other CPU allowed)'
+    moved = 0
+    for tid in os.listdir('/proc/self/task'):
+        try:
+            os.sched_setaffinity(int(tid), rest)
+            moved += 1
+        except OSError:   # a thread that ended meanwhile
+            pass
+    return f'the node process ({moved} threads) on CPU {",".join(map(str, sorted(rest)))}'

@@ -73,7 +73,7 @@ from ..command_input import THROTTLE, TORQUE, CommandGate, validate_torque_limit
 from ..integrators import UnstableStepError
 from ..params import PARAM_SPECS, SPEC_BY_NAME, NodeParameter, ParameterError, Params, node_parameters, validate_value
 from ..ratelimit import RateLimitedLog
-from ..realtime import DEFAULT_RT_PRIORITY, DEFAULT_SPIN_NS, set_timer_slack
+from ..realtime import DEFAULT_RT_PRIORITY, DEFAULT_SPIN_NS, keep_process_off, set_timer_slack
 from ..record_queue import RecordQueue
 from ..node_engine import OUTPUTS, Engine, Output, OutputSet, emitter, message_class
 from ..stepper import NodeConfig, Stepper
@@ -825,6 +825,10 @@ class SimulatorNode(Node):
             parts = {'node': self, 'subs': list(cmd_subs.values()), 'pubs': state_pubs}
         if self.records is not None:
             self.records.on_write = self._rt.note
+        if spec['cpus']:
+            # the recording's write and flush, the executor and this process's middleware threads:
+            # never on the loop's CPU (the loop's thread, made after this, pins itself)
+            self.get_logger().info(keep_process_off(spec['cpus']))
         if self.live is not None or any(not o.in_loop and o.active(st, self.mode) for o in OUTPUTS):
             self._rt.on_states = self._rows
         self._rt.start(spec, self.records, self._parameter_event,
