@@ -310,6 +310,12 @@ def test_a_coasting_shift_has_no_interruption_depth():
     r = comfort.shift_metrics(**sig, ratios={2: 10.0, 3: 8.0})[0]
     assert math.isnan(r['interruption_depth']) and math.isnan(r['interruption_s'])
     assert r['torque_before_nm'] == -50.0
+    # a few N·m before it (coasting on the clutch's drag) is not a torque to interrupt either
+    sig['drive_torque'] = np.full(sig['t'].size, 5.0)
+    r = comfort.shift_metrics(**sig, ratios={2: 10.0, 3: 8.0})[0]
+    assert math.isnan(r['interruption_depth'])
+    r = comfort.shift_metrics(**sig, ratios={2: 10.0, 3: 8.0}, min_torque=1.0)[0]
+    assert r['interruption_depth'] == pytest.approx(0.0)
 
 
 def test_a_hand_made_launch_has_its_known_metrics():

@@ -494,7 +494,8 @@ def _estimated_ratios(gear, w_e, w_w, slip, min_speed):
 def shift_metrics(t, gear, engine_speed, wheel_speed, acceleration, *, requested=None, clutch_slip=None,
                   clutch_torque=None, drive_torque=None, play_open=None, play_speed=None, ratios=None,
                   pre_s: float = 0.5, post_s: float = 2.0, slip_tol: float = 0.5,
-                  interruption_level: float = 0.5, rest_speed: float = 0.1) -> list[dict]:
+                  interruption_level: float = 0.5, rest_speed: float = 0.1,
+                  min_torque: float = 10.0) -> list[dict]:
     """Per-shift and per-launch comfort of a recorded drive: one dict per event (keys :data:`SHIFT_KEYS`).
 
     Parameters
@@ -536,6 +537,8 @@ def shift_metrics(t, gear, engine_speed, wheel_speed, acceleration, *, requested
         The interruption lasts while the torque is below this fraction of the torque before.
     rest_speed : float
         Wheel speed below which the truck is at rest, rad/s (the start of a launch).
+    min_torque : float
+        Torque before a shift below which it is a coasting shift (no interruption measured), N·m.
 
     Returns
     -------
@@ -551,7 +554,8 @@ def shift_metrics(t, gear, engine_speed, wheel_speed, acceleration, *, requested
         once the new gear is in (later dips are the shuffle's; for linear ramps at 0.5: half of
         each ramp plus the gap; NaN if it is not back within ``post_s`` of the end),
         ``interruption_depth`` = 1 − torque_min/torque_before (1: no torque left, above 1: the
-        torque reversed; NaN when the torque before is <= 0, a coasting shift, and for launches);
+        torque reversed; NaN when the torque before is below ``min_torque``, a coasting shift, and
+        for launches);
         ``peak_jerk`` max |Δa/Δt| (backward difference, m/s³) and ``vdv`` the Wd-weighted VDV
         (m/s^1.75, the filter run from the record's start) from the start to ``post_s`` after the
         end; ``engine_flare_rad_s`` the most the engine runs above both gears' synchronous speeds
@@ -602,7 +606,7 @@ def shift_metrics(t, gear, engine_speed, wheel_speed, acceleration, *, requested
         raise ComfortError('play_open and play_speed come together (the backlash topic); expected both '
                            'or neither')
     for name, v in (('pre_s', pre_s), ('post_s', post_s), ('slip_tol', slip_tol),
-                    ('rest_speed', rest_speed)):
+                    ('rest_speed', rest_speed), ('min_torque', min_torque)):
         if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
             raise ComfortError(f'{name} = {v!r}; expected a finite number >= 0')
     if not (isinstance(interruption_level, (int, float)) and 0 < interruption_level < 1):
@@ -693,7 +697,7 @@ def shift_metrics(t, gear, engine_speed, wheel_speed, acceleration, *, requested
             before = float(np.mean(torque[j_pre:i0])) if i0 > j_pre else float(torque[i0])
             row['torque_before_nm'] = before
             row['torque_min_nm'] = float(np.min(torque[i0:j_post]))
-            if before > 0:
+            if before > min_torque:
                 row['interruption_depth'] = 1.0 - row['torque_min_nm'] / before
                 cr = _crossings(t, torque, interruption_level * before, i0, j_post, ie)
                 row['interruption_s'] = 0.0 if cr is None else float(cr[1] - cr[0])
