@@ -471,3 +471,44 @@ def test_the_lockstep_loop_with_the_simulator_answers_every_tick_the_same_twice(
     assert np.array_equal(cmd1.values, cmd2.values) and np.array_equal(w1.values, w2.values)
     # idle at rest: the governor's torque, within the AMT's limits
     assert np.all((cmd1.values >= 0.0) & (cmd1.values <= 825.0))
+
+
+def test_the_drive_launch_file_starts_nodes_that_declare_what_it_sets():
+    """launch/drive.launch.py read with test_launch's ast reader (launch_ros is not on PyPI) and
+    checked against the running nodes' parameters (ListParameters over DDS)."""
+    import importlib
+    from pathlib import Path
+
+    from rcl_interfaces.srv import ListParameters
+    from test_launch import launch_file_facts
+
+    from truck_drivetrain.nodes.registry import EXECUTABLES
+
+    facts = launch_file_facts(Path(__file__).resolve().parents[1] / 'launch' / 'drive.launch.py')
+    assert facts['configurations'] == set(facts['arguments']) == {
+        'profile', 'comfort', 'clock_mode', 'record_path', 'params_file', 'duration'}
+    nodes = facts['nodes']
+    assert sorted({n['executable'] for n in nodes}) == sorted(
+        ['simulator', 'comfort_monitor', 'driver', 'comfort_controller', 'amt_controller'])
+    assert all(n['package'] == 'truck_drivetrain' and n['executable'] in EXECUTABLES for n in nodes)
+    amt_remaps = [n['remaps'] for n in nodes if n['executable'] == 'amt_controller']
+    assert {} in amt_remaps and {'engine/torque': 'driver/torque'} in amt_remaps
+    procs = []
+    try:
+        for executable in sorted({n['executable'] for n in nodes}):
+            module = importlib.import_module(f'truck_drivetrain.nodes.{executable}')
+            params = {'clock_mode': 'lockstep'} if executable == 'simulator' else None
+            procs.append((module.NODE_NAME, executable, NodeProcess(executable, params=params).start()))
+        for n in nodes:   # each node keeps its own name
+            assert n['name'] == next(name for name, ex, _ in procs if ex == n['executable'])
+        with RosHarness('drive_launch_params') as ros:
+            for node_name, executable, proc in procs:
+                reply = ros.call(ListParameters, f'/{node_name}/list_parameters', timeout=STARTUP_TIMEOUT_S)
+                declared = set(reply.result.names)
+                for n in nodes:
+                    if n['executable'] == executable:
+                        missing = n['parameters'] - declared
+                        assert not missing, f'drive.launch.py sets {sorted(missing)} on {executable}'
+    finally:
+        for _, _, proc in procs:
+            proc.stop()

@@ -1,0 +1,92 @@
+"""A drive: simulator, driver, amt_controller and comfort_monitor (and comfort_controller), in lockstep.
+
+    ros2 launch truck_drivetrain drive.launch.py [profile:=builtin|SPEED.csv] [comfort:=false]
+        [clock_mode:=lockstep] [record_path:=drive.mcap] [params_file:=amt12.yaml] [duration:=230.0]
+
+Wiring (docs/drivetrain_control.md)::
+
+    driver --driver/pedal--> amt_controller --gearbox/command, clutch/command, engine/torque--> simulator
+      ^                                                                                           |
+      `---------------- sensors/speeds, drivetrain/gearbox <-------------------------------------'
+    comfort_monitor <-- vehicle/acceleration, drivetrain/{gearbox,joint_states,clutch,backlash}
+
+With ``comfort:=true`` the AMT's torque goes to ``driver/torque`` and
+comfort_controller, between it and the engine, commands ``engine/torque``.
+The params file (the 12-speed truck by default) is given to the simulator,
+the AMT (its gearbox tables, ``i4``, ``clutch_torque_nm``) and the driver
+(``r_d``). In lockstep every node pairs the n-th sample with the n-th
+input, so a run is reproducible to the bit. The launch ends when the
+simulator stops (after ``duration`` s of simulated time).
+
+A skeleton until the simulator publishes ``drivetrain/gearbox`` and
+``drivetrain/clutch`` and takes ``clutch/command`` and ``gearbox/command``
+(then the AMT shifts; before, it launches and drives in one gear).
+test/test_amt.py checks what it starts against the nodes (ast: launch_ros is
+not on PyPI).
+"""
+from launch import LaunchDescription
+from launch.actions import DeclareLaunchArgument, OpaqueFunction, Shutdown
+from launch.substitutions import LaunchConfiguration, PathJoinSubstitution
+from launch_ros.actions import Node
+from launch_ros.substitutions import FindPackageShare
+
+PACKAGE = 'truck_drivetrain'
+#: The simulator's publish rate, and so the rate of every node of the loop, Hz.
+PUBLISH_RATE = 100.0
+
+
+def _nodes(context):
+    profile = LaunchConfiguration('profile').perform(context)
+    comfort = LaunchConfiguration('comfort').perform(context) == 'true'
+    clock_mode = LaunchConfiguration('clock_mode').perform(context)
+    params_file = LaunchConfiguration('params_file').perform(context)
+    duration = float(LaunchConfiguration('duration').perform(context))
+    record_path = LaunchConfiguration('record_path').perform(context)
+    truck = [params_file] if params_file else []
+    lockstep = clock_mode == 'lockstep'
+    nodes = [
+        Node(package=PACKAGE, executable='simulator', name='truck_drivetrain_sim', output='screen',
+             parameters=truck + [{'model': 'series', 'clock_mode': clock_mode, 'publish_rate': PUBLISH_RATE,
+                                  'duration': duration, 'record_path': record_path, 'sensors': True}],
+             on_exit=[Shutdown(reason='the simulator stopped')]),
+        Node(package=PACKAGE, executable='comfort_monitor', name='comfort_monitor', output='screen',
+             parameters=[{'sample_rate': PUBLISH_RATE}]),
+        Node(package=PACKAGE, executable='driver', name='driver', output='screen',
+             parameters=truck + [{'profile': profile, 'pair_inputs': lockstep}]),
+    ]
+    if comfort:
+        nodes += [
+            Node(package=PACKAGE, executable='comfort_controller', name='comfort_controller',
+                 output='screen', parameters=[{'pair_driver': lockstep}]),
+            Node(package=PACKAGE, executable='amt_controller', name='amt_controller', output='screen',
+                 parameters=truck + [{'pair_inputs': lockstep}],
+                 remappings=[('engine/torque', 'driver/torque')]),
+        ]
+    else:
+        nodes.append(Node(package=PACKAGE, executable='amt_controller', name='amt_controller',
+                          output='screen', parameters=truck + [{'pair_inputs': lockstep}]))
+    return nodes
+
+
+def generate_launch_description():
+    return LaunchDescription([
+        DeclareLaunchArgument('profile', default_value='builtin',
+                              description="'builtin' (0 -> 80 km/h -> stop over a hill) or a CSV "
+                                          'time_s,speed_mps[,grade_rad]'),
+        DeclareLaunchArgument('comfort', default_value='false', choices=['true', 'false'],
+                              description='true: comfort_controller between the AMT and the engine'),
+        DeclareLaunchArgument('clock_mode', default_value='lockstep',
+                              choices=['lockstep', 'fast', 'realtime'],
+                              description='simulator clock; lockstep: reproducible to the bit'),
+        DeclareLaunchArgument('record_path', default_value='',
+                              description='MCAP file to record the run to (must not exist); empty: none'),
+        DeclareLaunchArgument('params_file',
+                              default_value=PathJoinSubstitution(
+                                  [FindPackageShare(PACKAGE), 'config', 'amt12.yaml']),
+                              description='truck parameters (ROS 2 params YAML) for the simulator, the AMT '
+                                          'and the driver'),
+        DeclareLaunchArgument('duration', default_value='230.0',
+                              description='simulated time after which the run stops [s] (the built-in '
+                                          'drive: 230 s); 0: until Ctrl-C'),
+        OpaqueFunction(function=_nodes),
+    ])
