@@ -11,7 +11,9 @@ Wiring (docs/drivetrain_control.md)::
     comfort_monitor <-- vehicle/acceleration, drivetrain/{gearbox,joint_states,clutch,backlash}
 
 With ``comfort:=true`` the AMT's torque goes to ``driver/torque`` and
-comfort_controller, between it and the engine, commands ``engine/torque``.
+comfort_controller, between it and the engine, commands ``engine/torque``
+(its ``ratio`` is one fixed value today: until it follows the gear, its
+damping acts on the right twist in one gear only).
 The params file (the 12-speed truck by default) is given to the simulator,
 the AMT (its gearbox tables, ``i4``, ``clutch_torque_nm``) and the driver
 (``r_d``). In lockstep every node pairs the n-th sample with the n-th
