@@ -153,7 +153,8 @@ def test_no_clutch_and_no_tables_is_todays_model_to_the_bit():
 
 @pytest.mark.parametrize('changes, match', [
     (dict(gearbox_i1=(1.27, 1.0), gearbox_i2=(2.7,), gearbox_i3=(4.35, 4.35)), 'unequal length'),
-    (dict(gearbox_i1=(1.27, 0.0), gearbox_i2=(2.7, 2.7), gearbox_i3=(4.35, 4.35)), r'gear 2 has ratio 0; expected every ratio > 0'),
+    (dict(gearbox_i1=(1.27, 0.0), gearbox_i2=(2.7, 2.7), gearbox_i3=(4.35, 4.35)),
+     r'gear 2 has ratio 0; expected every ratio > 0'),
     (dict(gearbox_i1=(1.27, 1.0), gearbox_i2=(2.7, 2.7), gearbox_i3=(4.35, 4.35), gear=3), 'gear = 3 is out of range'),
     (dict(gear=2), 'without gearbox tables'),
     (dict(clutch_peak=0.9), 'clutch_peak = 0.9'),
@@ -411,11 +412,31 @@ def test_a_shift_under_load_waits_and_says_so(tmp_path, amt12):
 
 
 def test_simulate_records_a_shift_from_the_csv(tmp_path, shifts):
-    csv, _ = shifts['123']
+    from truck_drivetrain.recording.reader import BagReader
+    csv, res = shifts['123']
+    bag = tmp_path / 's.mcap'
     out = _cli('simulate', '--model', 'series', '--config', str(AMT12), '--profile', str(csv), '--duration', '12.5',
-               '--initial-speed', '2', '--out', str(tmp_path / 's.mcap'))
+               '--initial-speed', '2', '--out', str(bag))
     assert out.returncode == 0, out.stderr
-    assert (tmp_path / 's.mcap').stat().st_size > 0
+    with BagReader(bag) as r:
+        gb = [m for _, _, m in r.messages('drivetrain/gearbox')]
+        cl = [m for _, _, m in r.messages('drivetrain/clutch')]
+    assert len(gb) == len(cl) == 1250
+    assert list(gb[0].name) == ['gear', 'requested', 'splitter', 'main', 'range']
+    assert list(cl[0].name) == ['clutch', 'mode']
+    # the same steps as the 1 kHz record of the same profile, every 10th record
+    pos = np.array([m.position for m in gb])
+    np.testing.assert_array_equal(pos[:, 0], res.gear[::10])
+    np.testing.assert_array_equal(pos[:, 1], res.gear_requested[::10])
+    np.testing.assert_array_equal(pos[:, 2:], res.stage_engaged[::10])
+    np.testing.assert_array_equal(np.array([m.velocity for m in gb])[:, 2:], res.stage_slip[::10])
+    c = np.array([[m.position[0], m.velocity[0], m.effort[0], m.position[1]] for m in cl])
+    np.testing.assert_array_equal(c[:, 0], res.clutch_input[::10, 0])
+    np.testing.assert_array_equal(c[:, 2], res.clutch_torque[::10, 0])
+    np.testing.assert_array_equal(c[:, 3], res.clutch_modes[::10, 0])
+    n = res.model.n
+    np.testing.assert_array_equal(c[:, 1], res.states[::10, n] - res.states[::10, n + 1])
+    assert set(np.unique(pos[:, 0])) == {0.0, 1.0, 2.0, 3.0}
 
 
 # -- one shift against solve_ivp with events ---------------------------------------------------------

@@ -96,6 +96,33 @@ def test_csv_with_decreasing_time_is_refused(tmp_path):
     assert (m(0.5), m(1.0), m(10.0)) == (150.0, 825.0, 825.0) and m.breakpoints == (1.0,)
 
 
+def test_profile_columns_clutch_piecewise_linear_gear_held_from_its_row(tmp_path):
+    p = tmp_path / 'm.csv'
+    p.write_text('time_s,torque_nm,clutch,gear\n0,150,1,1\n1,150,0,\n2,0,0,2\n3,0,0.5,\n')
+    ins = manoeuvres.profile_inputs(p)
+    assert set(ins) == {'clutch', 'gear'}
+    assert (ins['clutch'](0.5), ins['clutch'](2.5), ins['clutch'](9.0)) == (0.5, 0.25, 0.5)
+    # an empty cell keeps the column's value; the gear holds until the next row that gives one
+    assert (ins['gear'](0.0), ins['gear'](1.99), ins['gear'](2.0), ins['gear'](9.0)) == (1.0, 1.0, 2.0, 2.0)
+    assert ins['gear'].breakpoints == (2.0,)
+    assert manoeuvres.from_csv(p)(0.5) == 150.0          # the torque as before
+    p.write_text('time_s,torque_nm\n0,150\n')
+    assert manoeuvres.profile_inputs(p) == {}
+
+
+@pytest.mark.parametrize('text, match', [
+    ('time_s,torque_nm,gear\n0,0,\n', r'no gear value in the first row'),
+    ('time_s,torque_nm,gear\n0,0,x\n', r"gear = 'x' is not a number"),
+    ('time_s,torque_nm,gear,gear\n0,0,1,1\n', r"column\(s\) 'gear, gear'.*each once"),
+    ('time_s,torque_nm,clutch\n0,0,-0.1\n', r'clutch = -0.1 at 0 s; expected 0 \(open\) ... 1'),
+])
+def test_bad_profile_columns_are_refused_naming_the_cell(tmp_path, text, match):
+    p = tmp_path / 'm.csv'
+    p.write_text(text)
+    with pytest.raises(ManoeuvreError, match=match):
+        manoeuvres.profile_inputs(p)
+
+
 def test_looped_manoeuvre_repeats_with_its_length():
     m = build('tip_in_out', t_on=1.0, t_off=2.0).looped()
     t = np.arange(0, 3, 0.01)

@@ -172,25 +172,38 @@ def _inputs(u, m_in, q, dz_reg, dz_alpha, cl_mode, tmax, cl_a, tw, tf, tl, z, n,
 
 
 @_inline
-def _mv(A, B, z, u, y):
+def _mv(AdT, BdT, slot, lev, z, u, y, ju):
+    # y = Ad·z + Bd·u of the slot and level from their transposes, column by column: each y[i] sums
+    # its terms in the same order as a row's dot product would (the inputs, then the states), so the
+    # result is that one to the bit, but the rows' sums run side by side (no chain of dependent adds).
+    # Only the nonzero inputs: a free clutch's, a disengaged mesh's are 0 (x + 0·b = x). Indexed in
+    # place: a view per call costs its reference counting.
     nz = z.shape[0]
-    nu = u.shape[0]
+    m = 0
+    for j in range(u.shape[0]):
+        if u[j] != 0.0:
+            ju[m] = j
+            m += 1
     for i in range(nz):
-        acc = 0.0
-        for j in range(nu):
-            acc += B[i, j] * u[j]
-        for j in range(nz):
-            acc += A[i, j] * z[j]
-        y[i] = acc
+        y[i] = 0.0
+    for jj in range(m):
+        j = ju[jj]
+        uj = u[j]
+        for i in range(nz):
+            y[i] += BdT[slot, lev, j, i] * uj
+    for j in range(nz):
+        zj = z[j]
+        for i in range(nz):
+            y[i] += AdT[slot, lev, j, i] * zj
 
 
 @_inline
-def _lam(Lx, Lu, c, z, u):
+def _lam(Lx, Lu, slot, c, z, u):
     acc = 0.0
     for j in range(u.shape[0]):
-        acc += Lu[c, j] * u[j]
+        acc += Lu[slot, c, j] * u[j]
     for j in range(z.shape[0]):
-        acc += Lx[c, j] * z[j]
+        acc += Lx[slot, c, j] * z[j]
     return acc
 
 
@@ -206,7 +219,7 @@ def _stays(y, u, slot, dz_reg, dz_a, dz_alpha, cl_mode, cl_a, cl_peak, tmax, Lx,
             if mo * _sdot(cl_a[0], cl_a[1], c, y, n) <= 0.0:
                 return False
         elif mo == 0:
-            if abs(_lam(Lx[slot], Lu[slot], c, y, u)) > cl_peak[c] * tmax[c]:
+            if abs(_lam(Lx, Lu, slot, c, y, u)) > cl_peak[c] * tmax[c]:
                 return False
     return True
 
@@ -243,7 +256,7 @@ def _resolve(z, u, slot_of, Lx, Lu, dz_reg, cl_mode, cand, tmax, cl_peak, m_in, 
         for c in range(C):
             if trial[c] == 0:
                 lim = cl_peak[c] * tmax[c]
-                lam = _lam(Lx[slot], Lu[slot], c, z, u)
+                lam = _lam(Lx, Lu, slot, c, z, u)
                 if abs(lam) > lim:
                     r = abs(lam) / lim if lim > 0.0 else np.inf
                     if worst < 0 or r > ratio:
@@ -301,7 +314,7 @@ def _lock(z, Pj, slot, n, Mdiag, was, cl_mode, heat):
 
 
 @njit
-def _run(Ad, Bd, Lx, Lu, Pj, arow, brow, slot_of, rc, n, lag, engine, wheel, Mdiag,
+def _run(AdT, BdT, Lx, Lu, Pj, arow, brow, slot_of, rc, n, lag, engine, wheel, Mdiag,
          dz_a, dz_alpha, dz_reg, cl_a, cl_cap, cl_peak, tw, tf, tl, cl_mode,
          table, has_map, M_lo, M_hi, cmd, thr, clin, delay, buf_cmd, buf_thr, head,
          z, spr, k0, k1, out_z, out_me, out_a, out_mode, out_tq, out_ev,
@@ -325,7 +338,8 @@ def _run(Ad, Bd, Lx, Lu, Pj, arow, brow, slot_of, rc, n, lag, engine, wheel, Mdi
     dis_on = Wq.shape[2] == nz + nu
     diss_save = 0.0
     xa = np.empty(nz + nu)
-    L = Ad.shape[1] - 1
+    ju = np.empty(nu, np.int64)
+    L = AdT.shape[1] - 1
     N = 1 << L
     u = np.empty(nu)
     y = np.empty(nz)
@@ -387,7 +401,7 @@ def _run(Ad, Bd, Lx, Lu, Pj, arow, brow, slot_of, rc, n, lag, engine, wheel, Mdi
         # a stuck clutch whose limit fell below its holding torque breaks away at the step's start
         if not any_cand and slot >= 0:
             for c in range(C):
-                if cl_mode[c] == 0 and abs(_lam(Lx[slot], Lu[slot], c, z, u)) > cl_peak[c] * tmax[c]:
+                if cl_mode[c] == 0 and abs(_lam(Lx, Lu, slot, c, z, u)) > cl_peak[c] * tmax[c]:
                     any_cand = True
         if any_cand:
             was[:] = cl_mode
@@ -409,7 +423,7 @@ def _run(Ad, Bd, Lx, Lu, Pj, arow, brow, slot_of, rc, n, lag, engine, wheel, Mdi
             out_me[r] = z[2 * n] if lag else m_in
             for c in range(C):
                 out_mode[r, c] = cl_mode[c]
-                out_tq[r, c] = _lam(Lx[slot], Lu[slot], c, z, u) if cl_mode[c] == 0 else u[2 + D + c]
+                out_tq[r, c] = _lam(Lx, Lu, slot, c, z, u) if cl_mode[c] == 0 else u[2 + D + c]
         events_before = ev_n[0]
         units = 0
         lev = 0
@@ -419,7 +433,7 @@ def _run(Ad, Bd, Lx, Lu, Pj, arow, brow, slot_of, rc, n, lag, engine, wheel, Mdi
             while units % (N >> lev) != 0:
                 lev += 1
             while True:
-                _mv(Ad[slot, lev], Bd[slot, lev], z, u, y)
+                _mv(AdT, BdT, slot, lev, z, u, y, ju)
                 ok = _stays(y, u, slot, dz_reg, dz_a, dz_alpha, cl_mode, cl_a, cl_peak, tmax, Lx, Lu, n)
                 if ok or lev == L:
                     break
@@ -701,8 +715,9 @@ class HybridEngine:
         self.slots = max(min(self.C + 2, self.n_keys), min(int(cache_slots), self.n_keys))
         L1 = self.levels + 1
         self.slot_of = np.full(self.n_keys, -1, np.int64)
-        self.Ad = np.zeros((self.slots, L1, self.nz, self.nz))
-        self.Bd = np.zeros((self.slots, L1, self.nz, self.nu))
+        # each level's hold transposed (column-wise products in the kernel)
+        self.AdT = np.zeros((self.slots, L1, self.nz, self.nz))
+        self.BdT = np.zeros((self.slots, L1, self.nu, self.nz))
         self.Lx = np.zeros((self.slots, C, self.nz))
         self.Lu = np.zeros((self.slots, C, self.nu))
         self.Pj = np.zeros((self.slots, n, n))
@@ -831,7 +846,8 @@ class HybridEngine:
             self.slot_of[old] = -1
         A, B, Lx, Lu, Pj, Cd = self._mode(key)
         for lev in range(self.levels + 1):
-            self.Ad[slot, lev], self.Bd[slot, lev] = zoh(A, B, self.h / 2 ** lev)
+            Ad, Bd = zoh(A, B, self.h / 2 ** lev)
+            self.AdT[slot, lev], self.BdT[slot, lev] = Ad.T, Bd.T
         if self.dissipation:
             self.Wq[slot] = self._dissipation_forms(A, B, Cd)
         self.Lx[slot], self.Lu[slot], self.Pj[slot] = Lx, Lu, Pj
@@ -1074,17 +1090,21 @@ class HybridEngine:
         hit = np.zeros(1, np.int64)
         self._py_events = []
         changes = np.flatnonzero(np.diff(req)) + 1 if req is not None else np.zeros(0, np.int64)
+        sync_val, sync_to = np.zeros(self.Mn), np.zeros(self.Mn, np.int64)   # what clin holds, up to where
         k = 0
         while k < N:
             if req is not None and req[k] != self.requested:
                 self._request(int(req[k]), k)
             k_stop = int(changes[np.searchsorted(changes, k, side='right')]) if req is not None and \
                 np.searchsorted(changes, k, side='right') < len(changes) else N
-            for m in range(self.Mn):   # the synchronisers engaged from here on, as the stages ask
-                clin[self.Cm + m, k:] = 1.0 if self.sync_on[m] else 0.0
+            for m in range(self.Mn):   # the synchronisers over this stretch, as the stages ask
+                want = 1.0 if self.sync_on[m] else 0.0
+                if sync_val[m] != want or sync_to[m] < k_stop:
+                    clin[self.Cm + m, k:k_stop] = want
+                    sync_val[m], sync_to[m] = want, k_stop
             hit[0] = 0
             k_from = k
-            k = _run(self.Ad, self.Bd, self.Lx, self.Lu, self.Pj, self.arow, self.brow, self.slot_of, self.rc,
+            k = _run(self.AdT, self.BdT, self.Lx, self.Lu, self.Pj, self.arow, self.brow, self.slot_of, self.rc,
                      self.n, self.lag, self.model.flywheel, self.model.wheel, self.Mdiag,
                      self.dz_sp, self.dz_alpha, self.dz_reg, self.cl_sp, self.cl_cap, self.cl_peak,
                      self.tw, self.tf, self.tl, self.cl_mode, self.table, self.has_map, self.M_lo, self.M_hi,

@@ -297,7 +297,16 @@ class PlantTopics:
       and joint ``play_open`` (position 1.0 while |θ| <= α, else 0.0);
     - ``sensors/speeds`` (JointState, joints ``wheel`` and ``flywheel``) and
       ``sensors/acceleration`` (AccelStamped), with ``sensors`` true,
-      stamped with the measurement time (truck_drivetrain.sensors).
+      stamped with the measurement time (truck_drivetrain.sensors);
+    - ``drivetrain/clutch`` (JointState), with the friction clutch: joint
+      ``clutch`` (position the engagement u after the actuator lag, velocity
+      the slip q1' − q2' in rad/s, effort the torque it transmits in N·m)
+      and joint ``mode`` (position the mode code: ±1 sliding, 0 stuck, 2 free);
+    - ``drivetrain/gearbox`` (JointState), with the gearbox tables: joints
+      ``gear`` (position the gear engaged, 0 in neutral or while changing),
+      ``requested`` (position the gear asked for) and ``splitter``, ``main``,
+      ``range`` (position 1 engaged / 0 not, velocity the slip at the stage's
+      input in rad/s).
     """
 
     def __init__(self, model: DrivetrainModel, params: Params, rate: float):
@@ -305,6 +314,8 @@ class PlantTopics:
         self.model = model
         self.sensors = Sensors(params, rate) if params.sensors else None
         self.engine = model.engine_dynamics.active
+        inputs = [el.input_name for el, _ in model.clutches]
+        self.clutch = inputs.index('clutch') if 'clutch' in inputs and 'clutch_disc' in model.joints else None
 
     def write(self, rec, b: Block) -> None:
         from sensor_msgs.msg import JointState
@@ -324,6 +335,24 @@ class PlantTopics:
                 'position': np.stack([theta, opened], axis=1),
                 'velocity': np.stack([b.states[:, m.n:2 * m.n] @ a, zero], axis=1),
                 'effort': np.stack([m.shaft_torques(b.states)[el.name], zero], axis=1)})
+        if self.clutch is not None and b.clutch_modes is not None:
+            c, v = self.clutch, b.states[:, m.n:2 * m.n]
+            zero = np.zeros(len(b.t))
+            js = JointState(name=['clutch', 'mode'], position=[0.0, 0.0], velocity=[0.0, 0.0], effort=[0.0, 0.0])
+            js.header.frame_id = 'base_link'
+            rec.write_rows('drivetrain/clutch', js, b.stamps_ns, {
+                'position': np.stack([b.clutch_input[:, c], b.clutch_modes[:, c].astype(float)], axis=1),
+                'velocity': np.stack([v[:, m.flywheel] - v[:, m.joints.index('clutch_disc')], zero], axis=1),
+                'effort': np.stack([b.clutch_torque[:, c], zero], axis=1)})
+        if b.gear is not None:
+            zero = np.zeros(len(b.t))
+            names = ['gear', 'requested', 'splitter', 'main', 'range']
+            js = JointState(name=names, position=[0.0] * 5, velocity=[0.0] * 5, effort=[0.0] * 5)
+            js.header.frame_id = 'base_link'
+            rec.write_rows('drivetrain/gearbox', js, b.stamps_ns, {
+                'position': np.column_stack([b.gear, b.gear_requested, b.stage_engaged]).astype(float),
+                'velocity': np.column_stack([zero, zero, b.stage_slip]),
+                'effort': np.zeros((len(b.t), 5))})
         if self.sensors is not None:
             w, f = m.wheel, m.flywheel
             meas = self.sensors.measure(b.stamps_ns, b.states[:, w], b.states[:, f], b.states[:, m.n + w],
