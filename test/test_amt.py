@@ -419,10 +419,12 @@ def test_amt_controller_answers_each_sample_as_the_offline_amt_does_to_the_bit()
             for p in (p_speeds, p_pedal, p_gear):
                 ros.wait_for_subscribers(p, timeout=STARTUP_TIMEOUT_S)
             for k, w_e, w_w, pedal, engaged, requested in rows:
+                # one sample per answer, as a lockstep simulator does (no burst for the queues)
+                assert torque.wait_for(k, timeout=DISCOVERY_TIMEOUT_S), (k, len(torque), node.output[-2000:])
                 p_gear.publish(_gear_report(k, engaged, requested))
                 p_pedal.publish(Float64(data=pedal))
                 p_speeds.publish(_speeds(k, w_e, w_w))
-            assert torque.wait_for(len(rows), timeout=DISCOVERY_TIMEOUT_S + 30), (len(torque), node.output[-2000:])
+            assert torque.wait_for(len(rows), timeout=DISCOVERY_TIMEOUT_S), (len(torque), node.output[-2000:])
             assert clutch.wait_for(len(rows), timeout=DISCOVERY_TIMEOUT_S)
             assert gear.wait_for(len(rows), timeout=DISCOVERY_TIMEOUT_S)
             assert torque.snapshot() == [c.engine_torque for c in expected]

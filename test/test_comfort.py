@@ -408,7 +408,11 @@ def test_comfort_monitor_reports_the_shift_table_of_what_it_received():
             def shifts_status(arr):
                 st = [s for s in arr.status if s.name == 'comfort: shifts']
                 return {kv.key: kv.value for kv in st[0].values} if st else None
+
+            def samples(arr):   # the ISO status: samples weighted so far
+                return int({kv.key: kv.value for kv in arr.status[0].values}.get('samples', 0))
             reports = ros.subscribe('/comfort', DiagnosticArray, 100, keep=shifts_status)
+            weighted = ros.subscribe('/comfort', DiagnosticArray, 100, keep=samples)
             pubs = {name: ros.publisher(name, typ, 2000) for name, typ in (
                 ('/vehicle/acceleration', AccelStamped), ('/drivetrain/gearbox', JointState),
                 ('/drivetrain/joint_states', JointState), ('/drivetrain/clutch', JointState),
@@ -416,6 +420,9 @@ def test_comfort_monitor_reports_the_shift_table_of_what_it_received():
             for p in pubs.values():
                 ros.wait_for_subscribers(p, timeout=STARTUP_TIMEOUT_S)
             for k in range(n):
+                if k and k % 100 == 0:   # in chunks the node's queues hold, each taken before the next
+                    assert weighted.wait_for(1, timeout=DISCOVERY_TIMEOUT_S, where=lambda m: m >= k), \
+                        node.output[-2000:]
                 a = AccelStamped()
                 a.accel.linear.x = float(sig['acceleration'][k])
                 pubs['/vehicle/acceleration'].publish(stamped(a, k))

@@ -213,10 +213,12 @@ def test_driver_node_answers_each_sample_as_the_offline_driver_does_to_the_bit()
             for p in (p_speeds, p_gear):
                 ros.wait_for_subscribers(p, timeout=STARTUP_TIMEOUT_S)
             for k in range(n):
+                # one sample per answer, as a lockstep simulator does (no burst for the queues)
+                assert pedal.wait_for(k, timeout=DISCOVERY_TIMEOUT_S), (k, len(pedal), node.output[-2000:])
                 p_gear.publish(_stamped(JointState(name=['gear', 'requested'],
                                                    position=[float(gears[k][0]), float(gears[k][1])]), k))
                 p_speeds.publish(_stamped(JointState(name=['flywheel', 'wheel'], velocity=[0.0, w[k]]), k))
-            assert pedal.wait_for(n, timeout=DISCOVERY_TIMEOUT_S + 30), (len(pedal), node.output[-2000:])
+            assert pedal.wait_for(n, timeout=DISCOVERY_TIMEOUT_S), (len(pedal), node.output[-2000:])
             assert brake.wait_for(n, timeout=DISCOVERY_TIMEOUT_S) and ref.wait_for(n, timeout=DISCOVERY_TIMEOUT_S)
             assert pedal.snapshot() == [c.pedal for c in expected]
             assert brake.snapshot() == [c.brake for c in expected]
