@@ -26,6 +26,7 @@ from truck_drivetrain.hybrid import HybridError
 from truck_drivetrain.manoeuvres import ManoeuvreError, from_csv, from_knots, profile_inputs
 from truck_drivetrain.model import ModelError
 from truck_drivetrain.model.system import modes_of
+from truck_drivetrain.run import RunError
 
 ROOT = Path(__file__).resolve().parent.parent
 AMT12 = ROOT / 'config' / 'amt12.yaml'
@@ -182,6 +183,13 @@ def test_bad_gear_and_clutch_columns_are_refused(tmp_path, amt12):
     bad.write_text('time_s,torque_nm,brake\n0,0,1\n')
     with pytest.raises(ManoeuvreError, match=r"column\(s\) 'brake'"):
         profile_inputs(bad)
+    bad.write_text('time_s,torque_nm,clutch\n0,0,1\n1,0,nan\n')
+    with pytest.raises(ManoeuvreError, match=r"line 3: clutch = 'nan'; expected a finite number"):
+        profile_inputs(bad)
+    # a clutch command to a model without the clutch, a gear to one without tables: refused in one line
+    bad.write_text('time_s,torque_nm,clutch,gear\n0,0,1,1\n')
+    with pytest.raises(RunError, match=r"names 'clutch', 'gear', which no element of the model reads"):
+        td.simulate(td.Run(model='series', duration=1.0, manoeuvre=from_csv(bad), inputs=profile_inputs(bad)))
     bad.write_text('time_s,torque_nm,gear\n0,0,1\n1,0,13\n')
     run = td.Run(model='series', duration=2.0, manoeuvre=from_csv(bad), inputs=profile_inputs(bad),
                  initial_speed=2.0)
@@ -334,7 +342,7 @@ def _shift(tmp_path, amt12, text, name, gear0, v0, duration):
     csv.write_text(text)
     run = td.Run(model='series', step=H, rate=1000.0, duration=duration, manoeuvre=from_csv(csv),
                  inputs=profile_inputs(csv), initial_speed=v0)
-    return csv, td.simulate(run, params=amt12.replace(gear=gear0))
+    return csv, td.simulate(run, params=amt12.replace(gear=gear0), dissipation=True)
 
 
 @pytest.fixture(scope='module')
@@ -391,6 +399,22 @@ def test_shifts_1_2_3_synchronise_engage_and_settle(shifts):
 def test_shift_6_7_changes_every_stage_and_settles(shifts):
     _, res = shifts['67']
     _check_shift(res, 1.35, 6, 7, 5.5)
+
+
+@pytest.mark.parametrize('which', ['123', '67'])
+def test_energy_closes_through_the_shifts(shifts, which):
+    # the synchronisers' heat, the released meshes' springs and the engaged ones' offsets all booked
+    _, res = shifts[which]
+    e = res.engine
+    E0 = (e.kinetic_energy(res.states[:1]) + e.potential_energy(res.states[:1], res.stage_mesh[:1],
+                                                                 res.stage_offset[:1]))[0]
+    W = e.engine_work
+    parts = [e.stored_energy() - E0, e.clutch_heat.sum(), e.damping_dissipation, -e.resistance_work,
+             e.release_energy]
+    residual = W - sum(parts)
+    print(f'{which}: work {W:.1f} J, synchronisers\' heat {e.clutch_heat[1:].sum():.1f} J, released springs '
+          f'{e.release_energy:.2e} J; residual {residual:.3g} J ({residual / W:.1e})')
+    assert e.clutch_heat[1:].sum() > 0 and abs(residual) < 1e-6 * W
 
 
 def test_a_shift_under_load_waits_and_says_so(tmp_path, amt12):

@@ -319,7 +319,7 @@ def _run(AdT, BdT, Lx, Lu, Pj, arow, brow, slot_of, rc, n, lag, engine, wheel, M
          table, has_map, M_lo, M_hi, cmd, thr, clin, delay, buf_cmd, buf_thr, head,
          z, spr, k0, k1, out_z, out_me, out_a, out_mode, out_tq, out_ev,
          heat, work, ev_k, ev_f, ev_e, ev_old, ev_new, ev_n, need, complete,
-         ms_on, ms_off, wt_w, wt_c, wt_thr, wt_on, hit, Wq, diss):
+         ms_on, ms_off, wt_w, wt_c, wt_thr, wt_on, hit, Wq, Tw, diss):
     """Advance steps k0 .. k1-1 (of this call's arrays); records at every spr-th step from the call's start.
 
     Returns the step reached: k1 when done, or the step to restart from after
@@ -338,6 +338,7 @@ def _run(AdT, BdT, Lx, Lu, Pj, arow, brow, slot_of, rc, n, lag, engine, wheel, M
     dis_on = Wq.shape[2] == nz + nu
     diss_save = 0.0
     xa = np.empty(nz + nu)
+    xb = np.empty(nz + nu)
     ju = np.empty(nu, np.int64)
     L = AdT.shape[1] - 1
     N = 1 << L
@@ -440,16 +441,26 @@ def _run(AdT, BdT, Lx, Lu, Pj, arow, brow, slot_of, rc, n, lag, engine, wheel, M
                 lev += 1
             # energy over the sub-step, exact for inputs held over it
             if dis_on:
+                # the form on [w, q', (M_e), u], w the position-dependent forces (−K·q and the springs'
+                # offsets): their large terms (absolute angles, a mesh's offset) cancel here, linearly,
+                # not inside a quadratic form
                 for i in range(nz):
                     xa[i] = z[i]
                 for j in range(nu):
                     xa[nz + j] = u[j]
+                for i in range(n):
+                    acc = 0.0
+                    for j in range(nz + nu):
+                        acc += Tw[slot, i, j] * xa[j]
+                    xb[i] = acc
+                for i in range(n, nz + nu):
+                    xb[i] = xa[i]
                 acc = 0.0
                 for i in range(nz + nu):
                     row = 0.0
                     for j in range(nz + nu):
-                        row += Wq[slot, lev, i, j] * xa[j]
-                    acc += xa[i] * row
+                        row += Wq[slot, lev, i, j] * xb[j]
+                    acc += xb[i] * row
                 diss[0] += acc
             work[0] += (z[2 * n] if lag else m_in) * (y[engine] - z[engine])
             work[1] += q * (y[wheel] - z[wheel])
@@ -726,6 +737,7 @@ class HybridEngine:
         self.dissipation = bool(dissipation)
         na = self.nz + self.nu
         self.Wq = np.zeros((self.slots, L1, na, na) if self.dissipation else (1, 1, 1, 1))
+        self.Tw = np.zeros((self.slots, n, na) if self.dissipation else (1, 1, 1))
         self._lru: OrderedDict[int, int] = OrderedDict()
         self.exponentials = 0   #: mode combinations discretised so far (a loop's warm-up takes them all)
         if self.n_keys <= self.slots:
@@ -833,7 +845,7 @@ class HybridEngine:
         if self.lag:
             A[n2, n2] = -1.0 / self.lag_tau
             B[n2, 0] = 1.0 / self.lag_tau
-        return A, B, Lx, Lu, Pj, Cd
+        return A, B, Lx, Lu, Pj, Cd, K, (P if stuck else np.diag(self.Minv)), Fg
 
     def _add(self, key: int) -> None:
         if key in self._lru:
@@ -844,12 +856,12 @@ class HybridEngine:
         else:   # least recently used out
             old, slot = self._lru.popitem(last=False)
             self.slot_of[old] = -1
-        A, B, Lx, Lu, Pj, Cd = self._mode(key)
+        A, B, Lx, Lu, Pj, Cd, K, P, Fg = self._mode(key)
         for lev in range(self.levels + 1):
             Ad, Bd = zoh(A, B, self.h / 2 ** lev)
             self.AdT[slot, lev], self.BdT[slot, lev] = Ad.T, Bd.T
         if self.dissipation:
-            self.Wq[slot] = self._dissipation_forms(A, B, Cd)
+            self.Wq[slot], self.Tw[slot] = self._dissipation_forms(A, B, Cd, K, P, Fg)
         self.Lx[slot], self.Lu[slot], self.Pj[slot] = Lx, Lu, Pj
         w = self.n + self.model.wheel
         self.arow[slot], self.brow[slot] = self.r_d * A[w], self.r_d * B[w]
@@ -857,24 +869,34 @@ class HybridEngine:
         self._lru[key] = slot
         self.exponentials += 1
 
-    def _dissipation_forms(self, A, B, Cd):
-        # ∫_0^τ x_a(t)ᵀ Q x_a(t) dt for x_a = [z, u], u held: x_aᵀ W x_a, W = F22ᵀ F12 of
-        # expm([[-A_aᵀ, Q], [0, A_a]]·τ) (Van Loan), Q the dampers on the speeds
+    def _dissipation_forms(self, A, B, Cd, K, P, Fg):
+        # The dampers' ∫_0^τ q'ᵀ C q' dt over a sub-step with u held, as a quadratic form x_bᵀ W x_b in
+        # x_b = [w, q', (M_e), u], w = −K q + the offset inputs' forces (Tw·[z, u]): in w and q' the
+        # motion is closed (w' = −K q', q'' = P(w − C q' + ...)), and w is small where q is not.
+        # W = F22ᵀ F12 of expm([[-A_bᵀ, Q], [0, A_b]]·τ) (Van Loan), Q the dampers on q'.
         import scipy.linalg
-        nz, nu, n, n2 = self.nz, self.nu, self.n, self.n2
+        nz, nu, n, n2, D, C = self.nz, self.nu, self.n, self.n2, self.D, self.C
         na = nz + nu
-        Aa = np.zeros((na, na))
-        Aa[:nz, :nz], Aa[:nz, nz:] = A, B
+        off = [2 + d for d in range(D)] + [2 + D + C + m for m in range(self.Mn)]
+        Tw = np.zeros((n, na))
+        Tw[:, :n] = -K
+        Tw[:, [nz + j for j in off]] = Fg[:, off]
+        Ab = np.zeros((na, na))
+        Ab[:n, n:n2] = -K
+        Ab[n:n2, :n] = P
+        Ab[n:nz, n:nz] = A[n:, n:]
+        Ab[n:nz, nz:] = B[n:]
+        Ab[n:n2, [nz + j for j in off]] = 0.0   # inside w
         Q = np.zeros((na, na))
         Q[n:n2, n:n2] = Cd
         big = np.zeros((2 * na, 2 * na))
-        big[:na, :na], big[:na, na:], big[na:, na:] = -Aa.T, Q, Aa
+        big[:na, :na], big[:na, na:], big[na:, na:] = -Ab.T, Q, Ab
         out = np.empty((self.levels + 1, na, na))
         for lev in range(self.levels + 1):
             e = scipy.linalg.expm(big * (self.h / 2 ** lev))
             W = e[na:, na:].T @ e[:na, na:]
             out[lev] = 0.5 * (W + W.T)
-        return out
+        return out, Tw
 
     # -- the start ----------------------------------------------------------------------------
     def initial_modes(self, z: np.ndarray, inputs0) -> None:
@@ -1112,7 +1134,7 @@ class HybridEngine:
                      self.z, spr, k, k_stop, out_z, out_me, out_a, out_mode, out_tq, out_ev,
                      self.heat, self.work, *ev, ev_n, need, self.n_keys <= self.slots,
                      self.ms_on, self.ms_off, self.wt_w, self.wt_c, self.wt_thr, self.wt_on, hit, self.Wq,
-                     self.diss)
+                     self.Tw, self.diss)
             if rec is not None:
                 r0, r1 = -(-k_from // spr), -(-k // spr)
                 if r1 > r0:
