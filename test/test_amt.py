@@ -9,6 +9,7 @@ import inspect
 import math
 import re
 
+import numpy as np
 import pytest
 
 from truck_drivetrain import amt
@@ -173,6 +174,14 @@ def test_bad_sensor_values_and_time_going_back_are_refused():
         c.step(0.01, AmtSensors(math.inf, 0.0, 0.0, 1))
     c.reset()
     assert c.step(-1.0, AmtSensors(60.0, 0.0, 0.0, 1)).phase == 'idle'
+
+
+def test_numpy_numbers_are_numbers():
+    c = Amt()
+    s = c.settings
+    w_w = np.float64(1200 * RPM / s.total_ratio(8))
+    cmd = c.step(np.float64(0.0), AmtSensors(w_w * s.total_ratio(8), w_w, np.float64(0.5), np.int64(8)))
+    assert cmd.phase == 'drive' and cmd.gear == 8 and type(cmd.gear) is int
 
 
 def test_the_pedal_is_clamped_to_0_1():
@@ -367,7 +376,6 @@ def test_the_commands_are_the_same_twice_to_the_bit():
 # What waits for the plant: the same loop with the simulator's drivetrain/gearbox and clutch
 # topics (a launch that locks, shifts through the gears) is the drive's end-to-end test, written
 # once the simulator publishes them (docs/drivetrain_control.md).
-import numpy as np  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
 from std_msgs.msg import Float64, Int32  # noqa: E402
 

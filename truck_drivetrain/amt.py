@@ -70,6 +70,7 @@ Units: s, N·m, rad/s, rpm (shift points, as truck people give them).
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass, field, fields
 
 from .errors import TruckDrivetrainError
@@ -122,7 +123,7 @@ SETTING_UNITS = {
 
 def _number(name, value, *, low=None, low_open=False, high=None):
     unit = SETTING_UNITS[name][0]
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value):
         raise AmtError(f'AMT setting {name} = {value!r} [{unit}]; expected a finite number')
     if low is not None and (value <= low if low_open else value < low):
         raise AmtError(f'AMT setting {name} = {value!r} [{unit}]; expected {">" if low_open else ">="} '
@@ -180,17 +181,18 @@ class AmtSettings:
         if not ratios:
             raise AmtError('AMT setting ratios is empty; expected the ratio of each forward gear, gear 1 first')
         for g, r in enumerate(ratios, 1):
-            if isinstance(r, bool) or not isinstance(r, (int, float)) or not math.isfinite(r) or r <= 0:
+            if isinstance(r, bool) or not isinstance(r, numbers.Real) or not math.isfinite(r) or r <= 0:
                 raise AmtError(f'AMT setting ratios: gear {g} has ratio {r!r}; expected a finite number > 0')
         for g in range(1, len(ratios)):
             if not ratios[g] < ratios[g - 1]:
                 raise AmtError(f'AMT setting ratios: gear {g + 1} ({ratios[g]!r}) is not below gear {g} '
                                f'({ratios[g - 1]!r}); expected ratios falling from gear 1')
         object.__setattr__(self, 'ratios', tuple(float(r) for r in ratios))
-        if isinstance(self.start_gear, bool) or not isinstance(self.start_gear, int) \
+        if isinstance(self.start_gear, bool) or not isinstance(self.start_gear, numbers.Integral) \
                 or not 1 <= self.start_gear <= len(ratios):
             raise AmtError(f'AMT setting start_gear = {self.start_gear!r}; expected an integer in '
                            f'1 … {len(ratios)}')
+        object.__setattr__(self, 'start_gear', int(self.start_gear))
         if not isinstance(self.clutchless, bool):
             raise AmtError(f'AMT setting clutchless = {self.clutchless!r}; expected true or false')
         _number('final_drive', self.final_drive, low=0.0, low_open=True)
@@ -422,19 +424,23 @@ class Amt:
         AmtCommands
         """
         s = self.settings
-        if not isinstance(t, (int, float)) or isinstance(t, bool) or not math.isfinite(t):
+        if not isinstance(t, numbers.Real) or isinstance(t, bool) or not math.isfinite(t):
             raise AmtError(f'time {t!r}; expected a finite number of seconds')
         if self.t is not None and t < self.t:
             raise AmtError(f'time went back from {self.t!r} s to {t!r} s; expected non-decreasing '
                            'time (reset() starts a new run)')
         for name in ('engine_speed', 'wheel_speed', 'pedal'):
             v = getattr(sensors, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            if isinstance(v, bool) or not isinstance(v, numbers.Real) or not math.isfinite(v):
                 raise AmtError(f'sensor {name} = {v!r}; expected a finite number')
         ge = sensors.gear_engaged
-        if ge is not None and (isinstance(ge, bool) or not isinstance(ge, int) or not 0 <= ge <= s.gears):
+        if ge is not None and (isinstance(ge, bool) or not isinstance(ge, numbers.Integral)
+                               or not 0 <= ge <= s.gears):
             raise AmtError(f'gear engaged {ge!r}; expected an integer in 0 … {s.gears} (0: neutral or '
                            'changing)')
+        if ge is not None:
+            ge = int(ge)
+        t = float(t)
         dt = 0.0 if self.t is None else t - self.t
         self.t = t
         pedal = min(max(float(sensors.pedal), 0.0), 1.0)

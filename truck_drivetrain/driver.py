@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import csv
 import math
+import numbers
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -237,7 +238,7 @@ class DriverSettings:
         for name in SETTING_UNITS:
             v = getattr(self, name)
             unit = SETTING_UNITS[name][0]
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+            if isinstance(v, bool) or not isinstance(v, numbers.Real) or not math.isfinite(v) or v < 0:
                 raise DriverError(f'driver setting {name} = {v!r} [{unit}]; expected a finite number >= 0')
         if self.r_d <= 0:
             raise DriverError(f'driver setting r_d = {self.r_d!r} [m]; expected > 0')
@@ -294,14 +295,15 @@ class Driver:
             True while the gearbox changes gear: the integral is held.
         """
         s = self.settings
-        if isinstance(t, bool) or not isinstance(t, (int, float)) or not math.isfinite(t):
+        if isinstance(t, bool) or not isinstance(t, numbers.Real) or not math.isfinite(t):
             raise DriverError(f'time {t!r}; expected a finite number of seconds')
-        if isinstance(wheel_speed, bool) or not isinstance(wheel_speed, (int, float)) \
+        if isinstance(wheel_speed, bool) or not isinstance(wheel_speed, numbers.Real) \
                 or not math.isfinite(wheel_speed):
             raise DriverError(f'wheel speed {wheel_speed!r}; expected a finite number of rad/s')
         if self.t is not None and t < self.t:
             raise DriverError(f'time went back from {self.t!r} s to {t!r} s; expected non-decreasing '
                               'time (reset() starts a new run)')
+        t = float(t)
         dt = 0.0 if self.t is None else t - self.t
         self.t = t
         v_meas = float(wheel_speed) * s.r_d
