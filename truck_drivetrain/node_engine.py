@@ -52,7 +52,7 @@ def emitter(logger):
 
 
 def message_class(type_name: str):
-    """The message class of ``pkg/msg/Name``."""
+    """The message class of ``type_name`` (``pkg/msg/Name``)."""
     pkg, kind, name = type_name.split('/')
     return getattr(importlib.import_module(f'{pkg}.{kind}'), name)
 

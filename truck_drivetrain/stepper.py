@@ -122,7 +122,7 @@ class Candidate:
 
 
 def params_key(params: Params) -> tuple:
-    """A hashable name of a parameter set: equal for parameter sets that build the same model."""
+    """A hashable name of the parameter set ``params``: equal for parameter sets that build the same model."""
     return tuple((f.name, tuple(v) if isinstance(v, (list, tuple)) else v)
                  for f in fields(params) for v in (getattr(params, f.name),))
 

@@ -128,7 +128,7 @@ _LE_DOUBLE, _BE_DOUBLE = struct.Struct('<d'), struct.Struct('>d')
 
 
 def float64_of(data: bytes) -> float:
-    """std_msgs/Float64.data from its CDR bytes (4-byte encapsulation, then the double); NaN if malformed."""
+    """std_msgs/Float64.data from ``data``, its CDR bytes (4-byte encapsulation, then the double); NaN if malformed."""
     if len(data) < 12:
         return math.nan   # counted as a rejected (non-finite) command
     # Encapsulation byte 1: 0x01 (or 0x03) little-endian CDR, 0x00 (or 0x02) big-endian.
