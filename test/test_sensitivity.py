@@ -306,8 +306,9 @@ def test_docstring_examples_run():
         assert result.failed == 0 and result.attempted > 0
 
 
-def test_a_sensitivity_through_a_friction_clutch_is_refused_in_one_line():
-    # the clutch comes of the parameters given (a variant of the user's own), not of Table 1's
+def test_a_sensitivity_through_a_slipping_friction_clutch_is_refused_in_one_line():
+    # the clutch comes of the parameters given (a variant of the user's own), not of Table 1's; a 5 N·m
+    # clutch under the pulse's 150 N·m slips at once: refused, naming how many mode changes and the first
     from test_sweep import _maybe_clutch_variant
     run = Run(model=_maybe_clutch_variant(), duration=0.5)
     linear = sens.sensitivity('c_s', [100.0], run=run)
@@ -315,11 +316,120 @@ def test_a_sensitivity_through_a_friction_clutch_is_refused_in_one_line():
     with pytest.raises(ParameterError) as exc:
         sens.sensitivity('c_s', [100.0], params=Params(clutch_torque_nm=5.0), run=run)
     msg = str(exc.value)
-    assert msg.startswith("a sensitivity of a model with friction clutch 'c' is not implemented") and '\n' not in msg
+    assert msg.startswith('a sensitivity across mode changes is not implemented') and '\n' not in msg
+    assert 'changes mode 1 time(s), first at t = 0.0000 s (c 0 -> -1)' in msg
 
 
-def test_a_sensitivity_of_the_series_truck_with_its_clutch_is_refused_in_one_line():
+AMT12 = Path(__file__).resolve().parents[1] / 'config' / 'amt12.yaml'
+
+
+def _amt12(**changes):
+    from truck_drivetrain.params import load_params
+    return load_params(AMT12).replace(**changes)
+
+
+def test_a_sensitivity_of_the_series_truck_refused_across_a_slip_naming_the_count_and_the_first_time():
+    # 300 N·m of clutch (x1.25 static) under the pulse's 825 N·m from t = 5 s: it slips there
     with pytest.raises(ParameterError) as exc:
-        sens.sensitivity('c_s', [1.43e4], params=Params(clutch_torque_nm=1500.0), run=Run(model='series', duration=0.5))
+        sens.sensitivity('c_s', [1.43e4], params=_amt12(gear=3, clutch_torque_nm=300.0),
+                         run=Run(model='series', duration=6.0))
     msg = str(exc.value)
-    assert msg.startswith("a sensitivity of a model with friction clutch '") and '\n' not in msg
+    assert msg.startswith('a sensitivity across mode changes is not implemented') and '\n' not in msg
+    assert 'first at t = 5.0' in msg and "(clutch_friction 0 -> -1)" in msg
+
+
+def _locked_pair(params, run):
+    # the hybrid engine's run and the locked linear model's, from the locked model's equilibrium
+    from truck_drivetrain.hybrid import HybridEngine
+    from truck_drivetrain.integrators import Integrator
+    from truck_drivetrain.model.locked import expand_state, locked_variant, merged_joints
+    full, lm = DrivetrainModel(params, 'series'), DrivetrainModel(params, locked_variant('series'))
+    m0 = run.start_torque(params)
+    x0 = lm.equilibrium(m0)
+    merge = merged_joints(full.definition, full.system.layout)
+    eng = HybridEngine(full, run.step)
+    eng.reset(expand_state(x0, lm.joints, full.joints, merge), m0)
+    cmd = run.torque_input(params)(np.arange(run.n_steps) * run.step + run.step * 1e-6)
+    hyb = eng.run(cmd, run.steps_per_record)
+    states, torque = next(Integrator(lm, 'exact', run.step).run(x0, cmd, run.steps_per_record,
+                                                                   block_records=run.n_records))
+    return eng, full, lm, hyb, expand_state(states, lm.joints, full.joints, merge), lm.acceleration(states, torque), cmd
+
+
+@pytest.mark.parametrize('gear', [1, 7, 12])
+def test_the_locked_model_is_the_hybrid_run_where_no_mode_changes(gear):
+    # amt12 in gear N, clutch stuck throughout (the paper pulse over 10 s): the hybrid engine's run and
+    # the locked linear model's (series in that gear, the disc merged into the flywheel) are one run
+    run = Run(model='series', duration=10.0)
+    eng, full, lm, hyb, x_lock, a_lock, _ = _locked_pair(_amt12(gear=gear), run)
+    assert eng.events == []
+    assert full.n == lm.n + 1 and 'clutch_disc' in full.joints and 'clutch_disc' not in lm.joints
+    d = np.abs(hyb.states[:, :2 * full.n] - x_lock)
+    rel = d.max() / np.abs(x_lock).max()
+    da = np.abs(hyb.acceleration - a_lock).max() / np.abs(a_lock).max()
+    print(f'gear {gear}: max |x_hybrid - x_locked| = {d.max():.3g} ({rel:.2g} of max|x|), '
+          f'a: {da:.2g} of max|a|')
+    assert rel < 1e-7 and da < 1e-6
+
+
+def test_the_locked_model_matches_the_hybrid_step_to_round_off():
+    # One step from the hybrid's own states. The clutch alone (no gearbox): the projected (stuck) and the
+    # merged model agree to round-off. With the gearbox, the hybrid's hold carries its meshes' offset
+    # inputs (k·a, ~5e7 per unit) beside B: the same inert columns beside the locked model's B move its
+    # hold by as much, so the whole difference is that exponential's rounding.
+    from truck_drivetrain.discretize import zoh
+    from truck_drivetrain.model.elements import q11
+    for params, bound in ((_amt12(gearbox_i1=(), gearbox_i2=(), gearbox_i3=()), None), (_amt12(gear=7), 'pad')):
+        run = Run(model='series', duration=1.0, rate=1000.0)
+        eng, full, lm, hyb, _, _, cmd = _locked_pair(params, run)
+        n = full.n
+        keep = [full.joints.index(j) for j in lm.joints]
+        rows = keep + [n + k for k in keep]
+        X = hyb.states[:, rows]
+        Ad, Bd = zoh(lm.A, lm.B, run.step)
+        U = np.stack([cmd[:-1], [q11(x, lm.rc) for x in X[:-1]]], axis=1)
+        pred = X[:-1] @ Ad.T + U @ Bd.T
+        one = (np.abs(pred - X[1:]).max(axis=1) / np.abs(X[1:]).max(axis=1)).max()
+        if bound is None:
+            print(f'clutch only: one step, hybrid vs locked: {one:.2g} of max|x|')
+            assert one < 1e-12   # a few ulps of |Ad| (entries up to 2e3) times the state
+            continue
+        key = sum(1 << (eng.D + eng.C + m) for m in np.flatnonzero(eng.ms_on0)) | (1 << eng.D)
+        extra = eng.mode_matrices(key)[1][:, 2:][rows]
+        Ad2, Bd2 = zoh(lm.A, np.concatenate([lm.B, extra], axis=1), run.step)
+        pad = (np.abs(X[:-1] @ (Ad2 - Ad).T + U @ (Bd2[:, :2] - Bd).T).max(axis=1)
+               / np.abs(X[1:]).max(axis=1)).max()
+        print(f'gear 7: one step, hybrid vs locked: {one:.2g} of max|x|; the inert columns alone: {pad:.2g}')
+        assert one < 1e-8 and one < 30 * pad
+
+
+def test_a_sensitivity_per_gear_with_the_clutch_locked_is_the_series_model_in_that_gear():
+    # against an independent construction: the plain series model with gear 7's ratios, no clutch,
+    # the disc's inertia on the flywheel
+    p = _amt12(gear=7)
+    row = (p.gearbox_i1[6], p.gearbox_i2[6], p.gearbox_i3[6])
+    plain = p.replace(gearbox_i1=(), gearbox_i2=(), gearbox_i3=(), gear=1, clutch_torque_nm=0.0,
+                      i1=row[0], i2=row[1], i3=row[2], I_z=p.I_z + p.clutch_disc_inertia)
+    run = Run(model='series', duration=10.0)
+    for name in ('c_s', 'I_z', 'M_emax'):
+        # (I_z: the plain model carries the disc in I_z, so its I_z is stepped at I_z + the disc)
+        got = sens.sensitivity(name, [getattr(p, name)], params=p, run=run)
+        want = sens.sensitivity(name, [getattr(plain, name)], params=plain, run=run)
+        assert np.max(np.abs(got.acceleration - want.acceleration)) <= 1e-12 * np.max(np.abs(want.acceleration))
+        assert np.max(np.abs(got.sensitivity - want.sensitivity)) <= 1e-12 * np.max(np.abs(want.sensitivity))
+        assert np.max(np.abs(got.sensitivity)) > 0
+
+
+def test_neutral_has_no_locked_model():
+    with pytest.raises(ParameterError, match=r'gear = 0 \(neutral\)'):
+        sens.sensitivity('c_s', [1.43e4], params=_amt12(gear=0), run=Run(model='series', duration=1.0))
+
+
+def test_cli_sensitivity_in_a_gear(capsys):
+    code = cli_main(['sensitivity', '--param', 'c_s', '--min', '12000', '--max', '16000', '--points', '2',
+                     '--model', 'series', '--config', str(AMT12), '--gear', '12', '--duration', '10', '--json'])
+    out = json.loads(capsys.readouterr().out)
+    assert code == 0 and len(out['max_abs_sensitivity']) == 2 and min(out['max_abs_sensitivity']) > 0
+    code = cli_main(['sensitivity', '--param', 'c_s', '--gear', '3', '--duration', '1'])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count('\n') == 1 and 'no gearbox tables' in err

@@ -52,12 +52,13 @@ import numpy as np
 from .discretize import zoh
 from .model import System
 from .model.elements import njit as _njit, q11_dual_lanes
-from .params import (PLANT_KEYS, ParameterError, Params, check_relations, check_runner_value, runner_parameters,
+from .params import (DRIVELINE_SPECS, PLANT_KEYS, ParameterError, Params, check_relations, check_runner_value, runner_parameters,
                      runner_spec, split_plant)
 from .run import Run
 
 __all__ = ['SensitivityResult', 'Table2Row', 'TABLE2', 'TABLE2_COLUMNS', 'COMPLEX_STEP',
            'known_parameters', 'parameter_unit', 'sensitivity_unit', 'variant_values', 'refuse_switching',
+           'mode_changes', 'refuse_mode_changes',
            'check_value', 'parameter_grid', 'default_range', 'simulate_sensitivity', 'single_threaded_blas', 'sensitivity', 'table2', 'table2_grid',
            'write_table2', 'table2_markdown', 'plot_sensitivity']
 
@@ -108,21 +109,82 @@ def sensitivity_unit(name: str) -> str:
     return _SENS_UNITS[parameter_unit(name)]
 
 
-def refuse_switching(system: System, by: str) -> None:
+def refuse_switching(system: System, by: str, locked_ok: bool = False) -> None:
     """Refuse, in one line naming them, the switching elements ``by`` ('a sensitivity', 'a sweep') does not step.
 
     ``system`` is the model's :class:`~truck_drivetrain.model.System`.
     Those are friction clutches, and every dead zone beyond the HIL plant's
     one (truck_drivetrain.plant steps one, with its contact changes
-    located). Raises ParameterError.
+    located). With ``locked_ok`` the clutches and the gearbox pass (the
+    runner takes their locked linear model where no mode changes) but a dead
+    zone beside them does not. Raises ParameterError.
     """
-    extra = [f"friction clutch '{el.name}'" for el, _ in system.clutches]
+    extra = [] if locked_ok else [f"friction clutch '{el.name}'" for el, _ in system.clutches]
+    if locked_ok and (system.clutches or system.gearbox is not None) and system.dead_zones:
+        extra += [f"backlash at '{system.dead_zones[0][0].name}' beside the clutch or gearbox"]
     if len(system.dead_zones) > 1:
         extra += [f"{len(system.dead_zones)} dead zones ({', '.join(el.name for el, _ in system.dead_zones)})"]
     if extra:
         raise ParameterError(f"{by} of a model with {' and '.join(extra)} is not implemented: those switch mode "
                              'with the state (a clutch between stick, slip and free), which it does not step '
                              'nor differentiate across; run the model with simulate')
+
+
+#: The clutch's and the gearbox's parameters: structure (scalars shared by a batch), not lane columns.
+_DRIVELINE = frozenset(s.name for s in DRIVELINE_SPECS)
+
+
+def _driveline_on(system: System) -> bool:
+    return bool(system.clutches) or system.gearbox is not None
+
+
+def mode_changes(values: Mapping[str, float], variant, scenario: Run) -> list:
+    """The hybrid engine's mode changes along ``scenario`` for one parameter set (its located events).
+
+    The run starts, as a sensitivity does, in the static equilibrium under
+    M_e(0) of the locked model (:mod:`truck_drivetrain.model.locked`) with
+    every clutch stuck and the gearbox in the start gear. An empty list: the
+    run is exactly the locked linear model's.
+    """
+    from .hybrid import HybridEngine
+    from .model import DrivetrainModel
+    from .model.locked import expand_state, locked_variant, merged_joints
+    values = dict(values)
+    given = {k: v for k, v in values.items() if k != 'c_u'}
+    if 'c_u' in values:   # eq 9 overridden: the drive shaft c_o that gives that c_u with this c_t
+        if not values['c_u'] < values['c_t']:
+            raise ParameterError(f"c_u = {values['c_u']:g} N·m/rad >= c_t = {values['c_t']:g}: no drive shaft "
+                                 'gives it (1/c_u = 1/c_o + 1/c_t) for the hybrid engine\'s check of the modes')
+        given['c_o'] = 1.0 / (1.0 / values['c_u'] - 1.0 / values['c_t'])
+    params = Params.from_mapping(given)
+    from .model import ModelError
+    try:
+        full = DrivetrainModel(params, variant)
+        locked = System(locked_variant(variant), values)
+    except ModelError as exc:   # neutral, a clutch the locked model cannot merge: the caller's input
+        raise ParameterError(str(exc)) from None
+    m0 = float(np.real(scenario.torque_coefficients(values) @ scenario.torque_basis()[1]))
+    z0 = np.zeros(full.n * 2)
+    z0[:] = expand_state(locked.equilibrium(m0)[0], locked.joints, full.joints,
+                         merged_joints(full.definition, full.system.layout))
+    eng = HybridEngine(full, scenario.step)
+    if eng.lag:
+        raise ParameterError('a sensitivity of a model with a clutch or gearbox and engine_lag is not implemented; '
+                             'set engine_lag to 0')
+    eng.reset(z0, m0)
+    G, _ = scenario.torque_basis()
+    eng.run(np.real(scenario.torque_coefficients(values)) @ G, scenario.steps_per_record)
+    return eng.events
+
+
+def refuse_mode_changes(events, by: str) -> None:
+    """Refuse, in one line naming how many and the first, a run whose hybrid engine changed mode."""
+    if events:
+        e = events[0]
+        raise ParameterError(
+            f'{by} across mode changes is not implemented (the derivative jumps where a clutch slips or the '
+            f'gear changes): this run changes mode {len(events)} time(s), first at t = {e.time:.4f} s '
+            f'({e.element} {e.old} -> {e.new}); choose a run that keeps the clutch locked and the gear engaged')
 
 
 def _check_name(name: str) -> None:
@@ -311,7 +373,7 @@ def _lane_arrays(lanes, variant, scenario: Run, G0: np.ndarray) -> tuple:
     """
     h = scenario.step
     for values, name in lanes:
-        _, plant = split_plant(values)
+        plant = {k: v for k, v in split_plant(values)[1].items() if k not in _DRIVELINE}
         if plant:
             raise ParameterError(
                 'sensitivity takes the linear model only, not the HIL plant (' + ', '.join(
@@ -328,6 +390,10 @@ def _lane_arrays(lanes, variant, scenario: Run, G0: np.ndarray) -> tuple:
     for l, (_, name) in enumerate(lanes):
         if name is not None:
             cbatch[name][l] += 1j * COMPLEX_STEP
+    # the clutch and gearbox values: the structure of the (locked) model, shared by the chunk's lanes
+    fixed = {k: lanes[0][0][k] for k in _DRIVELINE if k in lanes[0][0]}
+    batch.update(fixed)
+    cbatch.update(fixed)
     ss, css = System(variant, batch), System(variant, cbatch)
     tc = np.array([np.real(scenario.torque_coefficients({k: batch[k][l] for k in keys}))
                    for l in range(len(lanes))])
@@ -384,13 +450,30 @@ def simulate_sensitivity(lanes: Sequence[tuple[Mapping[str, float], str | None]]
     variant = scenario.model
     lanes = list(lanes)
     # the elements come of the truck's structure and of the plant's and driveline's values, not of Table 1's
-    seen = set()
+    seen, switched = set(), []
     for values, _ in lanes:
         plant = repr(sorted(split_plant(values)[1].items()))
         if plant not in seen:
             seen.add(plant)
-            refuse_switching(System(variant, values), 'a sensitivity')
-    if any(split_plant(values)[1] for values, _ in lanes):
+            system = System(variant, values)
+            refuse_switching(system, 'a sensitivity', locked_ok=True)
+            if _driveline_on(system):
+                other = sorted(k for k in split_plant(values)[1] if k not in _DRIVELINE)
+                if other:
+                    raise ParameterError(f"a sensitivity of a model with a clutch or gearbox and the HIL plant's "
+                                         f"{', '.join(other)} is not implemented; set those to their off values")
+                switched.append(plant)
+    if switched:
+        # exact on the locked linear model, where the hybrid run of each set changes no mode
+        from .model.locked import locked_variant
+        checked = set()
+        for values, _ in lanes:
+            key = repr(sorted(values.items()))
+            if key not in checked and repr(sorted(split_plant(values)[1].items())) in switched:
+                checked.add(key)
+                refuse_mode_changes(mode_changes(values, variant, scenario), 'a sensitivity')
+        variant = locked_variant(variant)
+    if any(k not in _DRIVELINE for values, _ in lanes for k in split_plant(values)[1]):
         # the HIL plant: lane by lane through its exact steps (truck_drivetrain.plant), correct
         # through the engine lag and delay; a contact change of the backlash is refused there
         from .plant import plant_sensitivity
@@ -407,7 +490,7 @@ def simulate_sensitivity(lanes: Sequence[tuple[Mapping[str, float], str | None]]
     # lanes with the same parameter names form one batch (a 'c_u' entry replaces eq 9 in its lanes)
     groups: dict[tuple, list[int]] = {}
     for i, (values, _) in enumerate(lanes):
-        groups.setdefault(tuple(values), []).append(i)
+        groups.setdefault((tuple(values), repr([values.get(k) for k in sorted(_DRIVELINE)])), []).append(i)
     for members in groups.values():
         for start in range(0, len(members), LANES):
             idx = members[start:start + LANES]

@@ -54,6 +54,9 @@ def register(sub):
     p.add_argument('--points', default='21', metavar='N', help='values of p, evenly spaced (default 21)')
     add_scenario_options(p)
     add_model_options(p)
+    p.add_argument('--gear', metavar='N', default=None,
+                   help='in gear N of the gearbox tables (gearbox_i1..3 of --config), the clutch locked: '
+                        'a run that slips or shifts is refused')
     p.add_argument('--json', action='store_true', help='print one JSON object (SI) instead of text')
     p.add_argument('--plot', metavar='OUT.png', help='draw S_p(t) (like Figs 13-14) to this PNG')
     p.add_argument('--table', action='store_true',
@@ -75,6 +78,12 @@ def run(args) -> int:
     if args.table and (args.vmin is not None or args.vmax is not None):
         raise InputError("--table uses Table 2's printed ranges; --min/--max go with --param")
     params = params_from_args(args)
+    if args.gear is not None:
+        gear = _count('--gear', args.gear)
+        if not params.gearbox_i1:
+            raise InputError(f'--gear {gear}: the parameters have no gearbox tables (gearbox_i1, gearbox_i2, '
+                             'gearbox_i3); give a --config with them, e.g. config/amt12.yaml')
+        params = params.replace(gear=gear)   # refuses a gear out of range
     scenario = scenario_from_args(args)
     points = _count('--points', args.points)
     if args.table:
