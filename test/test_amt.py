@@ -8,11 +8,12 @@ on the sequence's events; the real plant's tests are the plant's.
 import inspect
 import math
 import re
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from truck_drivetrain import amt
+from truck_drivetrain import amt, comfort
 from truck_drivetrain.amt import RPM, Amt, AmtError, AmtSensors, AmtSettings
 
 DT = 0.01   # the simulator's default publish period, s
@@ -522,3 +523,93 @@ def test_the_drive_launch_file_starts_nodes_that_declare_what_it_sets():
     finally:
         for _, _, proc in procs:
             proc.stop()
+
+
+# ---------------------------------------------------------------------------- on the amt12 plant, offline
+# The AMT (and the driver) closed on the plant's hybrid engine, 10 ms at a time, without DDS: the
+# sensors are the true flywheel and wheel speeds, the gear is the engine's engaged_gear.
+CONFIG_AMT12 = Path(__file__).resolve().parents[1] / 'config' / 'amt12.yaml'
+
+
+def _on_amt12(T, pedal_of, settings_kw=None, driver=None):
+    from truck_drivetrain.params import load_params
+    from truck_drivetrain.run import Run
+    from truck_drivetrain.stepper import Stepper
+
+    p = load_params(CONFIG_AMT12)
+    st = Stepper(p, Run(model='series', duration=T, start_at_rest=True))
+    eng, n, spr = st.engine, st.n, st.spr
+    assert set(eng.inputs) == {'clutch', 'gear'}
+    amt = Amt(AmtSettings.from_stages(p.gearbox_i1, p.gearbox_i2, p.gearbox_i3, p.i4, **(settings_kw or {})))
+    x = eng.z[:2 * n].copy()
+    rows = []
+    for k in range(int(round(T * 100))):
+        t = k * 0.01
+        w_e, w_d, w_w = float(x[n]), float(x[n + 1]), float(x[2 * n - 1])
+        ge = int(eng.engaged_gear)
+        pedal = driver.step(t, w_w, ge == 0 and amt.target != 0).pedal if driver else pedal_of(t)
+        cmd = amt.step(t, AmtSensors(w_e, w_w, pedal, ge))
+        u = np.array([[cmd.clutch if name == 'clutch' else cmd.gear] * spr for name in eng.inputs], float)
+        b = eng.run(np.full(spr, cmd.engine_torque), spr, u)
+        rows.append((t, ge, cmd.gear, w_e, w_w, w_e - w_d, float(b.acceleration[0]),
+                     float(b.clutch_torque[0, 0]), cmd.engine_torque, cmd.clutch, cmd.phase, pedal))
+        x = eng.z[:2 * n].copy()
+    cols = ('t', 'gear', 'requested', 'w_e', 'w_w', 'slip', 'a', 'clutch_torque', 'M_e', 'u', 'phase', 'pedal')
+    return amt, {c: np.array([r[i] for r in rows]) for i, c in enumerate(cols)}
+
+
+@pytest.fixture(scope='module')
+def amt12_launch():
+    return _on_amt12(14.0, lambda t: 0.0 if t < 1.0 else 0.8)
+
+
+def test_on_amt12_a_launch_from_rest_slips_the_clutch_then_locks(amt12_launch):
+    amt, r = amt12_launch
+    s = amt.settings
+    launch = amt.events[0]
+    assert launch.kind == 'launch' and launch.t_end is not None and not launch.faults
+    t_lock = launch.phases['lock']
+    slipping = (r['t'] > launch.t_start + 0.5) & (r['t'] < t_lock)
+    assert np.all(r['slip'][slipping] > 0)                                   # it slips ...
+    assert np.all(np.abs(r['w_e'][slipping] / RPM - s.launch_rpm) < 60.0)    # ... at the held engine speed
+    locked = (r['t'] > launch.t_end) & (r['t'] < amt.events[1].t_start)
+    assert locked.sum() > 20 and np.all(np.abs(r['slip'][locked]) < 1e-6)    # then it locks
+    # and the engine turns with the wheels at gear 1's ratio (the shuffle's twist aside)
+    ratio = r['w_e'][locked].mean() / r['w_w'][locked].mean()
+    assert ratio == pytest.approx(s.total_ratio(1), rel=0.01)
+
+
+def test_on_amt12_the_upshifts_go_through_the_sequence_and_engage(amt12_launch):
+    amt, r = amt12_launch
+    ups = [e for e in amt.events if e.kind == 'upshift' and e.t_end is not None]
+    assert [e.to_gear for e in ups][:3] == [2, 3, 4] and not any(e.faults for e in ups)
+    for e in ups:
+        assert list(e.phases) == ['ramp_down', 'open', 'select', 'close', 'ramp_up']
+        after = (r['t'] > e.t_end) & (r['t'] < e.t_end + 0.5)
+        assert np.all(r['gear'][after] == e.to_gear) and np.all(np.abs(r['slip'][after]) < 1e-6)
+    for a, b in zip(ups, ups[1:]):
+        assert b.t_start - a.t_end >= amt.settings.min_shift_interval_s - 1e-9
+    rows = comfort.shift_metrics(r['t'], r['gear'], r['w_e'], r['w_w'], r['a'], requested=r['requested'],
+                                 clutch_slip=r['slip'], clutch_torque=r['clutch_torque'])
+    assert [x['kind'] for x in rows[:4]] == ['launch', 'upshift', 'upshift', 'upshift']
+    assert all(x['complete'] and x['clutch_energy_j'] > 0 and x['peak_jerk'] > 0 for x in rows[:4])
+
+
+def test_on_amt12_a_clutchless_upshift_keeps_the_clutch_closed():
+    amt, r = _on_amt12(8.0, lambda t: 0.0 if t < 1.0 else 0.8, {'clutchless': True})
+    up = next(e for e in amt.events if e.kind == 'upshift')
+    assert up.t_end is not None and list(up.phases) == ['ramp_down', 'select', 'ramp_up']
+    during = (r['t'] >= up.t_start) & (r['t'] <= up.t_end)
+    assert np.all(r['u'][during] == 1.0) and r['gear'][r['t'] > up.t_end][0] == 2
+
+
+def test_on_amt12_the_driver_follows_the_builtin_drive_within_1_kmh_rms_outside_the_shifts():
+    from truck_drivetrain.driver import Driver, builtin_drive
+    prof = builtin_drive()
+    amt, r = _on_amt12(120.0, None, driver=Driver(prof))
+    ref = np.array([prof.speed(t) for t in r['t']])
+    outside = r['gear'] != 0
+    from truck_drivetrain.params import load_params
+    err_kmh = (ref - r['w_w'] * load_params(CONFIG_AMT12).r_d)[outside] * 3.6
+    assert math.sqrt(np.mean(err_kmh ** 2)) < 1.0
+    assert r['gear'][-1] >= 9 and [e.kind for e in amt.events][0] == 'launch'
