@@ -45,9 +45,22 @@ What the engine provides (issue 17):
   clutch, u > 0 engages a free one) acts between steps, then the modes are
   resolved as above.
 
+What it adds for a gearbox (issue 18; :mod:`truck_drivetrain.model.gearbox`, docs/drivetrain.md):
+
+- **gear meshes**: one switching element per ratio a stage can take, engaged
+  or not by command (a bit of the mode key each); an engaged mesh acts on its
+  deflection from the offset δ0 it engaged at, δ0 one more held input;
+- **synchronisers**: a friction clutch per ratio on the slip across it, its
+  input switched by the gearbox;
+- **watches**: one linear function of the state per stage, checked at each
+  step's end (a mesh's torque below the release torque, a synchroniser's slip
+  within tolerance); the kernel stops the call there and the gearbox, in
+  Python, releases or engages between steps, then the run goes on.
+
 Energy is booked exactly for held inputs: over a (sub-)step the slip's
 integral is the change of the slip angle, so a sliding clutch dissipates
-s·T·Δδ (>= 0), the engine does M_e·Δq_engine and the resistance Q11·Δq_wheel.
+s·T·Δδ (>= 0), the engine does M_e·Δq_engine and the resistance Q11·Δq_wheel;
+on request (``dissipation``) the dampers' ∫q'ᵀCq'dt, exactly, per sub-step.
 
 Units: rad, rad/s, N·m, J, s.
 """
@@ -55,7 +68,7 @@ from __future__ import annotations
 
 import math
 from collections import OrderedDict
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -580,8 +593,22 @@ class HybridBlock:
     gear_requested: np.ndarray | None = None
     stage_engaged: np.ndarray | None = None
     stage_ratio: np.ndarray | None = None
-    stage_slip: np.ndarray | None = None
-    stage_torque: np.ndarray | None = None
+    stage_target: np.ndarray | None = None   #: the mesh engaged or being synchronised to, (R, S), −1 none
+    _outputs: object = field(default=None, repr=False)   # the engine's stage outputs, computed when asked
+
+    @property
+    def stage_slip(self) -> np.ndarray | None:
+        return None if self._outputs is None else self._stage()[0]
+
+    @property
+    def stage_torque(self) -> np.ndarray | None:
+        return None if self._outputs is None else self._stage()[1]
+
+    def _stage(self):
+        # a node's tick reads the slip at most: neither is computed unless asked, then once
+        if not isinstance(self._outputs, tuple):
+            self._outputs = self._outputs(self.states, self.stage_target, self.stage_mesh, self.stage_offset)
+        return self._outputs
     stage_mesh: np.ndarray | None = None
     stage_offset: np.ndarray | None = None
 
@@ -690,6 +717,8 @@ class HybridEngine:
         self.Minv = 1.0 / self.Mdiag
         self.K, self.Cd = np.real(model.K).astype(float), np.real(model.C).astype(float)
         self.ms_a = np.array([m.a for m in meshes]).reshape(Mn, n)
+        self._ms_sense, self._ms_rp = np.array([m.sense for m in meshes]), np.array([m.r_pinion for m in meshes])
+        self._ms_k, self._ms_b = np.array([m.k for m in meshes]), np.array([m.b for m in meshes])
         self.ms_on0 = np.zeros(Mn, np.int64)
         if gb is not None:   # the base matrices without any mesh; each mode adds the meshes it engages
             for si in range(len(gb.stages)):
@@ -1060,6 +1089,8 @@ class HybridEngine:
 
     def _gear_requests(self, row: np.ndarray) -> np.ndarray:
         n = self.gearbox.n_gears
+        if row.min() >= 0 and row.max() <= n and np.array_equal(row, np.round(row)):
+            return row.astype(np.int64)
         bad = ~((row == np.round(row)) & (row >= 0) & (row <= n))
         if np.any(bad):
             k = int(np.flatnonzero(bad)[0])
@@ -1167,47 +1198,49 @@ class HybridEngine:
             block.stage_mesh, block.stage_offset, block.stage_ratio = (rec['stage_mesh'], rec['stage_offset'],
                                                                        rec['stage_ratio'])
             block.stage_engaged = (rec['stage_mesh'] >= 0).astype(np.int64)
-            block.stage_slip, block.stage_torque = self._stage_outputs(out_z, rec['stage_target'],
-                                                                       rec['stage_mesh'], rec['stage_offset'])
+            block.stage_target, block._outputs = rec['stage_target'], self._stage_outputs
         return block
 
     def _actuate(self, c: int, command: np.ndarray) -> np.ndarray:
         # the commanded engagement (clamped to 0..1) through the actuator's first-order lag, exact
-        # for a command held over each step; the value at each step's start is what the step holds
-        # (the actuator reaches its end stop, fully open or closed, within 0.1 % of its travel)
+        # for a command held over each step; the value at each step's start is what the step holds.
+        # The lag's own sequence does not depend on how a run is cut into calls (a node's ticks give
+        # an offline run's numbers); what acts is it with the end stops: fully open or closed within
+        # 0.1 % of the travel
         u_cmd = np.clip(command, 0.0, 1.0)
         tau = self.cl_lag[c]
         if tau <= 0:
             self.lag_u[c] = u_cmd[-1]
             return u_cmd
-        from scipy.signal import lfilter
         a = math.exp(-self.h / tau)
-        nxt, _ = lfilter([1.0 - a], [1.0, -a], u_cmd, zi=[a * self.lag_u[c]])
+        b0 = 1.0 - a
         out = np.empty_like(u_cmd)
-        out[0] = self.lag_u[c]
-        out[1:] = nxt[:-1]
+        y = self.lag_u[c]
+        if len(u_cmd) <= 64:   # a node's tick: a loop costs less than the filter's call
+            for k in range(len(u_cmd)):
+                out[k] = y
+                y = b0 * u_cmd[k] + a * y
+        else:   # the same recursion, y_k+1 = (1 − a)·u_k + a·y_k
+            from scipy.signal import lfilter
+            nxt, _ = lfilter([b0], [1.0, -a], u_cmd, zi=[a * y])
+            out[0] = y
+            out[1:] = nxt[:-1]
+            y = nxt[-1]
+        self.lag_u[c] = y
         for end in (0.0, 1.0):
             out[(u_cmd == end) & (np.abs(out - end) < 1e-3)] = end
-        last = nxt[-1]
-        if u_cmd[-1] in (0.0, 1.0) and abs(last - u_cmd[-1]) < 1e-3:
-            last = u_cmd[-1]
-        self.lag_u[c] = last
         return out
 
     def _stage_outputs(self, states, target, mesh, offset):
+        # each stage's slip across its ratio (engaged or being synchronised to) and mesh torque, drive positive
         n = self.n
-        q, v = states[:, :n], states[:, n:2 * n]
-        slip = np.zeros(target.shape)
-        torque = np.zeros(target.shape)
-        for m, ms in enumerate(self.meshes):
-            sel = target == m
-            if np.any(sel):
-                r, s = np.nonzero(sel)
-                slip[r, s] = ms.sense * (v[r] @ self.cl_a[self.Cm + m])
-            on = mesh == m
-            if np.any(on):
-                r, s = np.nonzero(on)
-                torque[r, s] = ms.sense * ms.r_pinion * (ms.k * (q[r] @ ms.a - offset[r, s]) + ms.b * (v[r] @ ms.a))
+        q, v = states[:, None, :n], states[:, None, n:2 * n]
+        t, m = np.maximum(target, 0), np.maximum(mesh, 0)
+        sense, rp = self._ms_sense, self._ms_rp
+        slip = np.where(target >= 0, sense[t] * np.sum(v * self.cl_a[self.Cm:][t], axis=2), 0.0)
+        a = self.ms_a[m]
+        torque = np.where(mesh >= 0, sense[m] * rp[m] * (self._ms_k[m] * (np.sum(q * a, axis=2) - offset)
+                                                          + self._ms_b[m] * np.sum(v * a, axis=2)), 0.0)
         return slip, torque
 
     def delivered(self, command: float, throttle: bool = False) -> float:

@@ -356,7 +356,7 @@ PROFILE_INPUTS = {'clutch': ('clutch engagement 0 (open) ... 1 (closed)', False)
 
 
 def profile_inputs(path: str | Path) -> dict:
-    """The run inputs of a profile CSV's optional columns: name -> Manoeuvre (empty: none).
+    """The run inputs of the profile CSV at ``path``'s optional columns: name -> Manoeuvre (empty: none).
 
     ``clutch`` (0..1) is piecewise linear like the torque; ``gear`` (a whole
     number) holds each row's value from its time on. An empty cell keeps
@@ -392,7 +392,10 @@ class _Held:
 
 
 def held_knots(times, values, name: str = 'held') -> Manoeuvre:
-    """Values held from each knot's time on (a command such as a gear), checked as :func:`from_knots`."""
+    """``values`` held from each of ``times`` (s) on (a command such as a gear), checked as :func:`from_knots`.
+
+    ``name`` labels it in errors; before the first time the first value holds.
+    """
     ref = from_knots(times, values, name)   # the same checks
     t, v = np.asarray(times, float).ravel(), np.asarray(values, float).ravel()
     jumps = tuple(float(t[k]) for k in range(1, t.size) if v[k] != v[k - 1])

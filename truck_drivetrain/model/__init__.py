@@ -4,6 +4,7 @@
 - :mod:`.variants`: ``paper`` and ``series`` (shared/MODEL.md) as data; a user's own the same way.
 - :mod:`.system`: :class:`System` (batched, complex-safe) and its one-set view
   :class:`DrivetrainModel` (outputs, equilibrium, modes, FRF).
+- :mod:`.gearbox`: the ``series`` model's shifting gearbox (ratio tables, stages, thresholds).
 
 Units: rad, rad/s, N·m, N·m/rad, N·m·s/rad, kg·m², m, kg, s.
 """
@@ -14,12 +15,13 @@ from typing import Any, Mapping
 from ..params import Params
 from .elements import (RESISTANCE_KINDS, DeadZone, FrictionClutch, ModelError, Resistance, SpringDamper,
                        friction_clutch, spring)
+from .gearbox import Gearbox, GearStage
 from .system import DrivetrainModel, Mode, System, modes_of
 from .variants import PAPER, SERIES, VARIANTS, Layout, Variant, get as get_variant, register
 
 __all__ = ['VARIANTS', 'JOINTS', 'SHAFTS', 'DrivetrainModel', 'System', 'Mode', 'modes_of', 'Variant',
            'Layout', 'SpringDamper', 'DeadZone', 'FrictionClutch', 'friction_clutch', 'Resistance', 'RESISTANCE_KINDS', 'spring', 'get_variant', 'register',
-           'ModelError', 'PAPER', 'SERIES', 'second_order_matrices', 'resistance_torque']
+           'ModelError', 'PAPER', 'SERIES', 'second_order_matrices', 'resistance_torque', 'Gearbox', 'GearStage']
 
 #: Inertial coordinates of each built-in variant, as joint names (shared/INTERFACE.md).
 JOINTS = {v.name: v.joints for v in (PAPER, SERIES)}
