@@ -545,3 +545,28 @@ def test_a_splitter_shift_matches_solve_ivp_with_located_events(amt12):
           f'angle error {err_q:.2e} rad')
     # the engine holds the resistance over each step (its one approximation here)
     assert err_w < 1e-4 and err_q < 1e-6
+
+
+def test_a_run_cut_into_ticks_is_the_run_in_one_call_to_the_bit(tmp_path, amt12):
+    """What a node stepping 10 steps a tick computes: the same states, modes and gearbox events."""
+    from truck_drivetrain.hybrid import HybridEngine
+    csv = tmp_path / 'tick.csv'
+    csv.write_text(SHIFT_123)
+    run = td.Run(model='series', step=H, rate=100.0, duration=3.0, manoeuvre=from_csv(csv),
+                 inputs=profile_inputs(csv), initial_speed=2.0)
+    m = td.DrivetrainModel(amt12, 'series')
+    cmd = run.manoeuvre.per_step(H, run.n_steps)
+    z0 = m.equilibrium(float(cmd[0]), 2.0)
+    blocks = []
+    for chunk in (run.n_steps, 10):
+        eng = HybridEngine(m, H)
+        ins = run.element_inputs(eng.inputs, defaults=eng.input_defaults)
+        eng.reset(z0, float(cmd[0]), ins[:, 0])
+        parts = [eng.run(cmd[k:k + chunk], 10, ins[:, k:k + chunk]) for k in range(0, run.n_steps, chunk)]
+        blocks.append(({f: np.concatenate([getattr(b, f) for b in parts]) for f in
+                        ('states', 'clutch_input', 'clutch_modes', 'gear', 'stage_engaged', 'stage_slip')},
+                       eng.events))
+    (whole, ev_whole), (ticks, ev_ticks) = blocks
+    for f in whole:
+        np.testing.assert_array_equal(whole[f], ticks[f], err_msg=f)
+    assert ev_whole == ev_ticks and any(e.element == 'gear' and e.new == 2 for e in ev_whole)
