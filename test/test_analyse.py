@@ -410,3 +410,61 @@ def test_svg_on_request_and_the_model_variant_from_the_bag(tmp_path, capsys):
         <= rep['bias_resolution_hz']
     svg = Path(rep['files']['fig12_svg'])
     assert svg.suffix == '.svg' and svg.read_text()[:200].lstrip().startswith('<?xml')
+
+
+# -- a record that spans shifts ----------------------------------------------------------------
+
+SHIFT_12 = """time_s,torque_nm,clutch,gear
+0,600,1,1
+1.0,600,1,
+1.2,0,1,
+1.3,0,0,
+1.35,0,0,2
+2.35,0,0,
+2.55,0,1,
+2.75,600,1,
+6.0,600,1,
+"""
+
+
+def test_analyse_warns_when_the_record_spans_a_shift_and_clutch_mode_changes(tmp_path, paper_bag, capsys):
+    # a 1 -> 2 shift on amt12 recorded by simulate (drivetrain/gearbox and drivetrain/clutch in the bag)
+    from truck_drivetrain.manoeuvres import from_csv, profile_inputs
+    from truck_drivetrain.params import load_params
+    csv_path = tmp_path / 'shift.csv'
+    csv_path.write_text(SHIFT_12)
+    params = load_params(Path(__file__).resolve().parents[1] / 'config' / 'amt12.yaml')
+    run = Run(model='series', duration=6.0, manoeuvre=from_csv(csv_path), inputs=profile_inputs(csv_path),
+              initial_speed=2.0)
+    bag = tmp_path / 'shift.mcap'
+    record(run, bag, params=params, progress=False)
+    with BagReader(bag) as reader:
+        gear = reader.read_signal(analysis.GEAR_ENGAGED)
+        mode = reader.read_signal(analysis.CLUTCH_MODE)
+    # the record's own story: gear 1, 0 while changing, then 2; the clutch stuck, free, and back
+    assert set(np.unique(gear.values)) == {0.0, 1.0, 2.0}
+    g_left = float(gear.t[np.flatnonzero(np.asarray(gear.values) != 1.0)[0]])
+    modes = np.asarray(mode.values)
+    m_changes = int(np.count_nonzero(np.diff(modes)))
+    assert m_changes >= 2 and 2.0 in modes
+    code, _, err = analyse(capsys, bag, '--out', tmp_path / 'rep', '--no-plots', '--segment', '256')
+    assert code == 0, err
+    warn = [ln for ln in err.splitlines() if '1 shift(s)' in ln]
+    assert len(warn) == 1, err
+    assert f'(gears 1 -> 2; at t = {g_left:.3f} s)' in warn[0]
+    assert f'{m_changes} clutch mode change(s)' in warn[0] and 'mix two linear systems' in warn[0]
+    rep = json.loads((tmp_path / 'rep' / 'report.json').read_text())
+    assert rep['switching']['shifts'] == 1 and rep['switching']['gears'] == [1, 2]
+    assert rep['switching']['shift_times_s'] == [pytest.approx(g_left)]
+    assert rep['switching']['clutch_mode_changes'] == m_changes
+    # a record without gearbox or clutch: no such section, no such warning
+    plain = analysis.run_report(paper_bag, tmp_path / 'plain', plots=False)
+    assert 'switching' not in plain and not any('shift' in w for w in plain['warnings'])
+
+
+def test_switching_summary_counts_a_shift_through_neutral_once():
+    t = np.arange(10.0)
+    s = analysis.switching_summary((t, [1, 1, 0, 0, 2, 2, 0, 3, 3, 3]), (t, [0, 0, 2, 2, 1, 0, 0, 0, 0, 0]))
+    assert s == {'shifts': 2, 'shift_times_s': [2.0, 6.0], 'gears': [1, 2, 3], 'clutch_mode_changes': 3,
+                 'clutch_change_times_s': [2.0, 4.0, 5.0]}
+    assert analysis.switching_summary((t, [1, 1, 0, 0, 2, 2, 0, 3, 3, 3]), window=(0.0, 3.0))['shifts'] == 0

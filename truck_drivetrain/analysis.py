@@ -41,7 +41,7 @@ from .errors import TruckDrivetrainError
 
 __all__ = ['AnalysisError', 'Resampled', 'nominal_rate',
            'resample_pair', 'channel_of', 'Analysis', 'analyse_signals', 'write_spectra_csv',
-           'SPECTRA_COLUMNS', 'PEAK_KEYS', 'run_report', 'DEFAULT_INPUT', 'DEFAULT_OUTPUT']
+           'SPECTRA_COLUMNS', 'PEAK_KEYS', 'run_report', 'DEFAULT_INPUT', 'DEFAULT_OUTPUT', 'switching_summary']
 
 DEFAULT_INPUT = '/engine/torque_applied'
 DEFAULT_OUTPUT = '/vehicle/acceleration'
@@ -516,6 +516,85 @@ def _contact_report(report: dict, play, sig_x, sig_y) -> None:
             f't = {first:.3f} s): H1 mixes contact states, while the model FRF is the play-closed one')
 
 
+#: The recorded gear engaged (0 in neutral or while changing) and the clutch's mode code (INTERFACE.md).
+GEAR_ENGAGED = '/drivetrain/gearbox:position[gear]'
+CLUTCH_MODE = '/drivetrain/clutch:position[mode]'
+
+
+def _switching_signals(reader):
+    # the gear and the clutch mode of a recording with a gearbox or a clutch ({} without)
+    from .recording import BagError
+    out = {}
+    for key, spec in (('gear', GEAR_ENGAGED), ('clutch', CLUTCH_MODE)):
+        try:
+            out[key] = reader.read_signal(spec)
+        except (BagError, KeyError, ValueError):
+            pass
+    return out
+
+
+def switching_summary(gear=None, clutch_mode=None, window=None) -> dict:
+    """Shifts and clutch mode changes within ``window`` = (t0, t1) s of recorded signals.
+
+    ``gear``: the gear engaged per sample (0 while changing); a shift is the
+    engaged gear leaving one forward gear and arriving at another (1 → 0 → 2
+    is one shift, at the time it left 1). ``clutch_mode``: the mode code per
+    sample; every change counts. Each is a (times s, values) pair.
+    Returns counts and times (s).
+    """
+    out = {}
+    for key, sig in (('gear', gear), ('clutch', clutch_mode)):
+        if sig is None:
+            continue
+        ts, v = (np.asarray(x, float) for x in sig)
+        if window is not None:
+            keep = (ts >= window[0]) & (ts <= window[1])
+            ts, v = ts[keep], v[keep]
+        if key == 'clutch':
+            idx = np.flatnonzero(np.diff(v) != 0) + 1
+            out['clutch_mode_changes'] = int(idx.size)
+            out['clutch_change_times_s'] = [float(x) for x in ts[idx]]
+            continue
+        times, gears, last, left = [], [], None, None
+        for ti, g in zip(ts, v):
+            if g == 0:
+                if last is not None and left is None:
+                    left = ti
+                continue
+            if last is not None and g != last:
+                times.append(float(left if left is not None else ti))
+            if last is None or g != last:
+                gears.append(int(g))
+            last, left = g, None
+        out['shifts'] = len(times)
+        out['shift_times_s'] = times
+        out['gears'] = gears
+    return out
+
+
+def _switching_report(report: dict, signals: dict, sig_x, sig_y) -> None:
+    # spectra across a change of gear or of the clutch's mode mix two linear systems: say how many and when
+    t0 = max(float(sig_x.t[0]), float(sig_y.t[0]))
+    t1 = min(float(sig_x.t[-1]), float(sig_y.t[-1]))
+    pairs = {k: (np.asarray(sig.t, float), np.asarray(sig.values, float)) for k, sig in signals.items()}
+    summary = switching_summary(pairs.get('gear'), pairs.get('clutch'), (t0, t1))
+    report['switching'] = summary
+    said = []
+    if summary.get('shifts'):
+        said.append(f"{summary['shifts']} shift(s) (gears {' -> '.join(map(str, summary['gears']))}; at t = "
+                    + ', '.join(f'{x:.3f}' for x in summary['shift_times_s'][:5])
+                    + (' ...' if summary['shifts'] > 5 else '') + ' s)')
+    if summary.get('clutch_mode_changes'):
+        ct = summary['clutch_change_times_s']
+        said.append(f"{summary['clutch_mode_changes']} clutch mode change(s) (first at t = {ct[0]:.3f} s, last at "
+                    f't = {ct[-1]:.3f} s)')
+    if said:
+        report['warnings'].append(
+            f"the analysed window spans {' and '.join(said)}: spectra across a change of gear or of the clutch's "
+            'mode mix two linear systems (the shuffle frequency moves with the gear), while the model FRF is one '
+            "gear's with the clutch locked; analyse a stretch between them")
+
+
 def run_report(bag, out_dir, input_spec: str = DEFAULT_INPUT, output_spec: str = DEFAULT_OUTPUT,
                segment: int = 1024, overlap: float = 0.5, window='hann', *,
                detrend: str = 'constant', paper_settings: bool = False, rate: float | None = None,
@@ -581,6 +660,7 @@ def run_report(bag, out_dir, input_spec: str = DEFAULT_INPUT, output_spec: str =
         sig_x = reader.read_signal(input_spec)
         sig_y = reader.read_signal(output_spec)
         play = _play_signal(reader)
+        switching = _switching_signals(reader)
         truncated, loss = bool(reader.truncated), reader.loss or ''
         path = reader.path
     meta = _bag_metadata(path) if not truncated else {}
@@ -602,6 +682,8 @@ def run_report(bag, out_dir, input_spec: str = DEFAULT_INPUT, output_spec: str =
             'check that they share a clock')
     if play is not None:
         _contact_report(report, play, sig_x, sig_y)
+    if switching:
+        _switching_report(report, switching, sig_x, sig_y)
     report['truncated'] = truncated
     report['loss'] = loss
     if report['loss']:
