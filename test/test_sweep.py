@@ -3,6 +3,8 @@ import csv
 import json
 import math
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -387,22 +389,73 @@ def _maybe_clutch_variant():
     return Variant('maybe_clutch', ('a', 'b', 'c'), build, rolls=True, engine='a', wheel='b')
 
 
-def test_a_sweep_of_a_variant_with_a_friction_clutch_is_refused_in_one_line_before_any_batch():
+def test_a_sweep_of_a_variant_with_a_slipping_friction_clutch_is_refused_in_one_line_before_any_batch():
+    # a 5 N·m clutch under the pulse's 150 N·m slips at once: the row is refused, naming it, the count of
+    # mode changes and the first, before any batch has run (the progress bar never moved)
+    import io
     run = Run(model=_maybe_clutch_variant(), duration=0.5)
     cols = {'c_s': np.array([90.0, 110.0])}
     linear = sweep.run_sweep(cols, run=run, progress=False)      # without the clutch: the linear sweep
     assert np.all(np.isfinite(linear['rms_a_mps2']))
-    for call in (lambda: sweep.run_sweep(cols, params=Params(clutch_torque_nm=5.0), run=run, progress=False),
+    stream = io.StringIO()
+    bar = sweep.TextProgress(2, stream=stream, enabled=True)
+    for call in (lambda: sweep.run_sweep(cols, params=Params(clutch_torque_nm=5.0), run=run, progress=bar,
+                                         batch_size=1),
                  lambda: sweep.run_batch(cols, base=Params(clutch_torque_nm=5.0).as_dict(), run=run)):
         with pytest.raises(ParameterError) as exc:
             call()
         msg = str(exc.value)
-        assert msg.startswith("a sweep of a model with friction clutch 'c' is not implemented") and '\n' not in msg
+        assert msg.startswith('a sweep across mode changes is not implemented') and '\n' not in msg
+        assert 'row 0 (c_s = 90) changes mode 1 time(s), first at t = 0.0000 s (c 0 -> -1)' in msg
+    assert stream.getvalue() == ''
 
 
-def test_a_sweep_of_the_series_truck_with_its_clutch_is_refused_in_one_line():
-    run = Run(model='series', duration=0.5)
+AMT12 = Path(__file__).resolve().parents[1] / 'config' / 'amt12.yaml'
+
+
+def _amt12(**changes):
+    from truck_drivetrain.params import load_params
+    return load_params(AMT12).replace(**changes)
+
+
+def test_a_sweep_with_gear_and_clutch_columns_runs_each_row_as_the_series_model_in_that_gear():
+    # amt12, clutch locked (the paper pulse stays under 1300 x 1.25 N·m): every row is the plain series
+    # model with that gear's ratios and the disc on the flywheel, built here, to the bit
+    p = _amt12()
+    run = Run(model='series', duration=10.0)
+    cols = {'gear': np.array([1.0, 7.0, 12.0, 7.0]), 'clutch_disc_inertia': np.array([0.1, 0.1, 0.1, 0.2]),
+            'c_s': np.array([1.43e4, 1.2e4, 1.43e4, 1.43e4])}
+    tab = sweep.run_sweep(cols, params=p, run=run, batch_size=3)
+    for i, (g, J, cs) in enumerate(zip(*cols.values())):
+        g = int(g)
+        plain = p.replace(gearbox_i1=(), gearbox_i2=(), gearbox_i3=(), gear=1, clutch_torque_nm=0.0,
+                          i1=p.gearbox_i1[g - 1], i2=p.gearbox_i2[g - 1], i3=p.gearbox_i3[g - 1], I_z=p.I_z + J)
+        one = sweep.run_sweep({'c_s': np.array([cs])}, params=plain, run=run)
+        for k in sweep.OUTPUT_COLUMNS:
+            assert np.array_equal(one[k], tab[k][i:i + 1], equal_nan=True), (i, k)
+    assert len(set(np.round(tab['lowest_mode_hz'], 6))) == 4   # the shuffle moves with the gear (and the disc)
+    # a row that slips (300 N·m under 825 from t = 5 s) is refused, before any batch
     with pytest.raises(ParameterError) as exc:
-        sweep.run_sweep({'c_s': np.array([1.2e4, 1.6e4])}, params=Params(clutch_torque_nm=1500.0), run=run,
-                        progress=False)
-    assert str(exc.value).startswith("a sweep of a model with friction clutch '") and '\n' not in str(exc.value)
+        sweep.run_sweep({'clutch_torque_nm': np.array([1300.0, 300.0])}, params=p.replace(gear=3), run=run)
+    msg = str(exc.value)
+    assert '\n' not in msg and 'row 1 (clutch_torque_nm = 300) changes mode 1 time(s), first at t = 5.0' in msg
+
+
+@pytest.mark.parametrize('cols, fragment', [
+    ({'gear': np.array([3.0, 13.0])}, 'variant 1: gear = 13 is out of range'),
+    ({'gear': np.array([3.0, 0.0])}, 'gear = 0 (neutral)'),
+    ({'gear': np.array([2.5])}, "'gear' = 2.5; expected a whole number"),
+    ({'clutch_peak': np.array([1.25, 0.9])}, 'variant 1: clutch_peak = 0.9'),
+])
+def test_bad_gear_and_clutch_columns_are_refused_in_one_line(cols, fragment):
+    with pytest.raises(ParameterError) as exc:
+        sweep.run_sweep(cols, params=_amt12(), run=Run(model='series', duration=1.0))
+    assert fragment in str(exc.value) and '\n' not in str(exc.value)
+
+
+def test_a_sweep_of_the_series_truck_with_its_clutch_locked_runs():
+    # 1500 N·m of clutch under the pulse's first 0.5 s (150 N·m): stuck throughout, the locked model
+    run = Run(model='series', duration=0.5)
+    tab = sweep.run_sweep({'c_s': np.array([1.2e4, 1.6e4])}, params=Params(clutch_torque_nm=1500.0), run=run,
+                          progress=False)
+    assert np.all(np.isfinite(tab['rms_a_mps2'])) and tab['rms_a_mps2'][0] != tab['rms_a_mps2'][1]

@@ -204,20 +204,21 @@ PLANT_SPECS: tuple[ParamSpec, ...] = (
 #: The clutch and the gearbox (shared/MODEL.md "The clutch and the gearbox"; `series` only): off by default.
 DRIVELINE_SPECS: tuple[ParamSpec, ...] = (
     _S('clutch_torque_nm', 0.0, 'N·m', 'friction clutch capacity (kinetic, at full engagement; 0 = none, '
-       'a rigid connection)', 'nonneg', False, ('fmu',)),
+       'a rigid connection)', 'nonneg', False, ('sweep', 'fmu')),
     _S('clutch_disc_inertia', 0.1, 'kg·m²', "the clutch disc's friction ring (a coordinate of its own when "
-       'clutch_torque_nm > 0)', 'inertia', False, ('fmu',)),
+       'clutch_torque_nm > 0)', 'inertia', False, ('sweep', 'fmu')),
     _S('clutch_peak', 1.25, '-', 'static over kinetic friction of the clutch (>= 1)', 'positive', False,
-       ('fmu',)),
+       ('sweep', 'fmu')),
     _S('clutch_mu_slope', 0.0, '1/(rad/s)', 'slip dependence of the clutch friction, '
-       'φ = max(0, 1 + slope·|Δω|) (< 0: judder)', 'any', False, ('fmu',)),
+       'φ = max(0, 1 + slope·|Δω|) (< 0: judder)', 'any', False, ('sweep', 'fmu')),
     _S('clutch_lag', 0.05, 's', 'clutch actuator first-order time constant (0 = none)', 'nonneg', False,
-       ('fmu',)),
+       ('sweep', 'fmu')),
     _S('gearbox_i1', (), '-', 'splitter ratio (gears 3-4) of each forward gear, gear 1 first '
        '([] = the fixed i1)', 'list'),
     _S('gearbox_i2', (), '-', 'main box ratio (gears 5-6) of each forward gear ([] = the fixed i2)', 'list'),
     _S('gearbox_i3', (), '-', 'range ratio (gears 7-8) of each forward gear ([] = the fixed i3)', 'list'),
-    _S('gear', 1, '-', 'the gear engaged at the start, 0 (neutral) ... n (1 without tables)', 'count'),
+    _S('gear', 1, '-', 'the gear engaged at the start, 0 (neutral) ... n (1 without tables)', 'count', False,
+       ('sweep',)),
     _S('shift_release_torque', 50.0, 'N·m', 'a changing stage disengages once the torque at its input is '
        'below this', 'positive'),
     _S('sync_torque_nm', 400.0, 'N·m', 'synchroniser capacity, at the stage input', 'positive'),

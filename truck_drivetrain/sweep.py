@@ -43,10 +43,11 @@ import numpy as np
 from .discretize import zoh
 from .model import DrivetrainModel, System
 from .model.elements import njit as _njit, q11_lanes
-from .params import ParameterError, Params, c_u, check_relations, check_runner_value, runner_parameters, split_plant
+from .params import (ParameterError, Params, c_u, check_driveline, check_relations, check_runner_value, runner_parameters,
+                     split_plant)
 from .run import Run
-from .sensitivity import (known_parameters as _known_linear, parameter_unit, refuse_switching, simulate_sensitivity,
-                          single_threaded_blas)
+from .sensitivity import (_DRIVELINE, known_parameters as _known_linear, mode_changes, parameter_unit,
+                          refuse_switching, simulate_sensitivity, single_threaded_blas)
 
 
 def known_parameters() -> tuple[str, ...]:
@@ -723,13 +724,17 @@ def _paper_torque_basis(duration: float, step: float, rate: float):
     return G, G0
 
 
-def _simulate(values: Mapping[str, object], variant: str, scenario: Run, modal: bool = True
-              ) -> dict[str, np.ndarray]:
+def _simulate(values: Mapping[str, object], variant: str, scenario: Run, modal: bool = True,
+              locked: bool = False) -> dict[str, np.ndarray]:
     # The batch: matrices, eigen-decomposition and modal maps stacked, then the loops.
     # 'records' (R, W) is records-major, as the loops write it: the modal lanes in whole
     # chunks (padding included), then the dense ones; variant i is column column[i].
     linear, plant = split_plant(values)
-    if plant:
+    if locked:   # a locked model's batch: its structure is in the variant, the disc's inertia a number
+        linear.update({k: values[k] for k in ('clutch_disc_inertia',) if k in values})
+    elif any(k in _DRIVELINE for k in plant):
+        return _simulate_locked(values, variant, scenario, modal)
+    elif plant:
         return _simulate_plant(values, linear, variant, scenario)
     v, P = _as_batch(linear)
     R, h, spr = scenario.n_records, scenario.step, scenario.steps_per_record
@@ -793,18 +798,125 @@ def _simulate(values: Mapping[str, object], variant: str, scenario: Run, modal: 
     return {'records': rec, 'column': column, 'modal': in_modal, 'lam': lam, 'V': V, 'M': ss.M}
 
 
-def _check_model(columns: Mapping[str, np.ndarray], base: Mapping[str, object], variant: str) -> None:
+#: The clutch's and gearbox's values that shape the locked model (each group of rows shares them); the
+#: disc's inertia is the one that also enters it as a number (a batch column).
+_STRUCTURE = tuple(sorted(_DRIVELINE - {'clutch_disc_inertia'}))
+
+
+def _row(values: Mapping[str, object], i: int) -> dict:
+    # one row's values of a batch (columns are arrays (P,); the tables stay tuples)
+    return {k: (c[i] if isinstance(c, np.ndarray) and c.ndim else c) for k, c in values.items()}
+
+
+def _structure_key(row: Mapping[str, object]) -> tuple:
+    # a row's locked structure: its gear, and whether it has a clutch (its capacity is only the mode
+    # check's: in the locked model the clutch holds whatever it takes)
+    return (int(round(float(row.get('gear', 1)))), float(row.get('clutch_torque_nm', 0.0)) > 0)
+
+
+def _simulate_locked(values: Mapping[str, object], variant: str, scenario: Run, modal: bool) -> dict:
+    # Rows with a clutch or a gearbox, none of which changes mode (checked before: _refuse_mode_changes):
+    # each row is its locked linear model (model.locked), rows of one gear and clutch together as one
+    # linear batch, the results put back in row order.
+    from .model.locked import locked_variant
+    P = max([np.shape(c)[0] for c in values.values() if isinstance(c, np.ndarray) and c.ndim] or [1])
+    groups: dict[tuple, list[int]] = {}
+    for i in range(P):
+        groups.setdefault(_structure_key(_row(values, i)), []).append(i)
+    locked = locked_variant(variant)
+    parts = []
+    for idx in groups.values():
+        sub = {k: (c[idx] if isinstance(c, np.ndarray) and c.ndim else c) for k, c in values.items()}
+        first = _row(values, idx[0])
+        for k in _STRUCTURE:   # the group's shared structure, as the one value the build takes
+            if k in sub and isinstance(sub[k], np.ndarray):
+                sub[k] = first[k]
+        if 'gear' in sub:
+            sub['gear'] = int(round(float(sub['gear'])))
+        plain = {k: c for k, c in sub.items() if k not in _STRUCTURE}
+        # the locked model is linear: its structure goes into the build, not into the batch
+        res = _simulate(plain, _with_structure(locked, {k: sub[k] for k in _STRUCTURE if k in sub}), scenario,
+                        modal, locked=True)
+        parts.append((np.asarray(idx), res))
+    W = sum(r['records'].shape[1] for _, r in parts)
+    rec = np.empty((scenario.n_records, W))
+    column = np.empty(P, np.int64)
+    modal_rows = np.zeros(P, bool)
+    first = parts[0][1]
+    lam = np.empty((P,) + first['lam'].shape[1:], first['lam'].dtype)
+    V = np.empty((P,) + first['V'].shape[1:], first['V'].dtype)
+    M = np.empty((P,) + first['M'].shape[1:], first['M'].dtype)
+    off = 0
+    for idx, r in parts:
+        w = r['records'].shape[1]
+        rec[:, off:off + w] = r['records']
+        column[idx] = off + r['column']
+        modal_rows[idx] = r['modal']
+        for dst, key in ((lam, 'lam'), (V, 'V'), (M, 'M')):
+            dst[idx] = np.broadcast_to(r[key], (len(idx),) + r[key].shape[1:])
+        off += w
+    return {'records': rec, 'column': column, 'modal': modal_rows, 'lam': lam, 'V': V, 'M': M}
+
+
+def _with_structure(variant, fixed: Mapping[str, object]):
+    # ``variant`` built with the scalar values ``fixed`` added to every value set it is given
+    from .model import Variant
+    return Variant(variant.name, variant.joints, lambda v: variant.build({**v, **fixed}), rolls=variant.rolls,
+                   description=variant.description, engine=variant.engine, wheel=variant.wheel)
+
+
+def _check_model(columns: Mapping[str, np.ndarray], base: Mapping[str, object], variant: str) -> bool:
     # before any batch runs: a variant that refuses the plant (paper) says so, and switching elements
-    # the sweep does not step (friction clutches; more than the plant's one dead zone) are refused
+    # the sweep does not step (more than the plant's one dead zone; a dead zone beside a clutch) are
+    # refused. Returns whether rows have a clutch or gearbox (each then checked for mode changes).
     probe = dict(base)
     linear = _known_linear()
     for k, c in columns.items():   # a plant column's largest value (a whole count is taken as the int it is)
         probe[k] = float(c[0]) if k in linear else float(np.max(c))
+    if 'gear' in columns:
+        probe['gear'] = int(np.min(columns['gear']))   # neutral, if any row asks for it, is refused below
     try:
         model = DrivetrainModel(Params.from_mapping(probe), variant)
     except ValueError as exc:
         raise ParameterError(str(exc)) from None
-    refuse_switching(model.system, 'a sweep')
+    refuse_switching(model.system, 'a sweep', locked_ok=True)
+    on = bool(model.system.clutches) or model.system.gearbox is not None
+    other = sorted(k for k in split_plant(probe)[1] if k not in _DRIVELINE)
+    if on and other:
+        raise ParameterError(f"a sweep of a model with a clutch or gearbox and the HIL plant's {', '.join(other)} "
+                             'is not implemented; set those to their off values')
+    return on
+
+
+#: Mode checks done in this process: (row, run) -> the number of mode changes and the first (a sweep's
+#: check before any batch, and each batch's own, run the hybrid engine once per row).
+_MODE_CHECKS: dict = {}
+
+
+def _refuse_mode_changes(columns: Mapping[str, np.ndarray], base: Mapping[str, object], scenario: Run) -> None:
+    # every row with a clutch or a gearbox through the hybrid engine: a row that slips or shifts is
+    # refused in one line, naming the row, how many mode changes and the first
+    P = len(next(iter(columns.values())))
+    for i in range(P):
+        row = {**base, **{k: float(c[i]) for k, c in columns.items()}}
+        if 'gear' in row:
+            row['gear'] = int(round(row['gear']))
+        key = (repr(sorted(row.items())), repr(scenario))
+        if key not in _MODE_CHECKS:
+            if len(_MODE_CHECKS) > 100000:
+                _MODE_CHECKS.clear()
+            try:
+                events = mode_changes(row, scenario.model, scenario)
+            except ParameterError as exc:
+                raise ParameterError(f'a sweep: row {i}: {exc}') from None
+            _MODE_CHECKS[key] = (len(events), events[0] if events else None)
+        count, e = _MODE_CHECKS[key]
+        if count:
+            swept = ', '.join(f'{k} = {row[k]:g}' for k in columns)
+            raise ParameterError(
+                f'a sweep across mode changes is not implemented (the linear batch would not be that run): row {i} '
+                f'({swept}) changes mode {count} time(s), first at t = {e.time:.4f} s ({e.element} {e.old} -> '
+                f'{e.new}); sweep values that keep the clutch locked and the gear engaged, or run that row with simulate')
 
 
 def _simulate_plant(values: Mapping[str, object], linear: Mapping[str, object], variant: str,
@@ -946,7 +1058,13 @@ def check_columns(columns: Mapping[str, np.ndarray], base: Mapping[str, float]) 
                         raise ParameterError(f'variant {k}: {exc}') from None
                 raise
         cols[name] = arr
-    check_relations({**base, **cols})
+    drive = [k for k in cols if k in _DRIVELINE]
+    check_relations({**base, **{k: c for k, c in cols.items() if k not in drive}})
+    for i in range(P if drive else 0):   # the clutch and the gearbox: each variant's own (tables, gear, peak)
+        try:
+            check_driveline({**base, **{k: int(cols[k][i]) if k == 'gear' else float(cols[k][i]) for k in drive}})
+        except ParameterError as exc:
+            raise ParameterError(f'variant {i}: {exc}') from None
     return cols
 
 
@@ -978,7 +1096,8 @@ def run_batch(columns: Mapping[str, np.ndarray], base: Mapping[str, float] | Non
     cols = check_columns(columns, base_values)
     if not cols or not len(next(iter(cols.values()))):
         raise ParameterError('no variants in the batch; expected at least one')
-    _check_model(cols, base_values, variant)
+    if _check_model(cols, base_values, variant):
+        _refuse_mode_changes(cols, base_values, scenario)
     values = dict(base_values)
     values.update(cols)
     with single_threaded_blas():
@@ -1105,7 +1224,8 @@ def run_sweep(columns: Mapping[str, np.ndarray], *, params: Params | None = None
     params = params or Params()
     base = params.as_dict()
     columns = check_columns(columns, base)     # bad input is refused before any batch starts
-    _check_model(columns, base, run.model)
+    if _check_model(columns, base, run.model):   # before any batch: each row with a clutch or gearbox
+        _refuse_mode_changes(columns, base, run)
     batches = _batches(columns, batch_size)
     P = sum(len(next(iter(b.values()))) for b in batches)
     bar = progress if isinstance(progress, TextProgress) else TextProgress(P, enabled=bool(progress))
