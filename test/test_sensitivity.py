@@ -433,3 +433,24 @@ def test_cli_sensitivity_in_a_gear(capsys):
     code = cli_main(['sensitivity', '--param', 'c_s', '--gear', '3', '--duration', '1'])
     err = capsys.readouterr().err
     assert code == 2 and err.count('\n') == 1 and 'no gearbox tables' in err
+
+
+def test_a_sensitivity_honours_clutch_and_gear_inputs_where_no_mode_changes():
+    # a clutch held at 0.95 (1235 N·m x 1.25: the pulse's 825 N·m does not break it) and the gear held: exact,
+    # and the same as without the profile; a gear asked for at 2 s is refused, naming it and the count
+    from truck_drivetrain.manoeuvres import held_knots
+    p = _amt12(gear=7)
+    base = Run(model='series', duration=10.0)
+    held = base.replace(inputs={'clutch': held_knots([0.0], [0.95]), 'gear': held_knots([0.0], [7.0])})
+    a = sens.sensitivity('c_s', [1.43e4], params=p, run=base)
+    b = sens.sensitivity('c_s', [1.43e4], params=p, run=held)
+    assert np.array_equal(a.sensitivity, b.sensitivity) and np.array_equal(a.acceleration, b.acceleration)
+    shift = base.replace(inputs={'gear': held_knots([0.0, 2.0], [7.0, 8.0])})
+    with pytest.raises(ParameterError) as exc:
+        sens.sensitivity('c_s', [1.43e4], params=p, run=shift)
+    msg = str(exc.value)
+    assert msg.startswith('a sensitivity across mode changes is not implemented') and '\n' not in msg
+    assert 'first at t = 2.0000 s (gear_requested 7 -> 8)' in msg
+    with pytest.raises(ParameterError, match="names 'clutch', which no element of the model reads"):
+        sens.sensitivity('c_s', [1.43e4], params=Params(), run=Run(model='series', duration=1.0, inputs={
+            'clutch': held_knots([0.0], [1.0])}))

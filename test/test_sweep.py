@@ -459,3 +459,31 @@ def test_a_sweep_of_the_series_truck_with_its_clutch_locked_runs():
     tab = sweep.run_sweep({'c_s': np.array([1.2e4, 1.6e4])}, params=Params(clutch_torque_nm=1500.0), run=run,
                           progress=False)
     assert np.all(np.isfinite(tab['rms_a_mps2'])) and tab['rms_a_mps2'][0] != tab['rms_a_mps2'][1]
+
+
+def test_cli_sweep_over_the_gears(capsys, tmp_path):
+    out = tmp_path / 'gears.csv'
+    code = cli_main(['sweep', '--grid', 'gear=1:3:3', '--model', 'series', '--config', str(AMT12), '--duration', '2',
+                     '--out', str(out), '--no-progress'])
+    assert code == 0, capsys.readouterr().err
+    rows = list(csv.DictReader(out.open()))
+    assert [float(r['gear']) for r in rows] == [1.0, 2.0, 3.0] and all(float(r['rms_a_mps2']) > 0 for r in rows)
+    for grid, fragment in (('gear=0:2:3', 'gear = 0 (neutral)'), ('gear=1:13:2', 'variant 1: gear = 13 is out of range')):
+        code = cli_main(['sweep', '--grid', grid, '--model', 'series', '--config', str(AMT12), '--duration', '2',
+                         '--out', str(tmp_path / 'x.csv'), '--no-progress'])
+        err = capsys.readouterr().err
+        assert code == 2 and err.count('\n') == 1 and fragment in err
+    assert not (tmp_path / 'x.csv').exists()
+
+
+def test_a_sweep_with_a_shift_in_its_profile_is_refused_naming_the_row_and_the_first_change():
+    from truck_drivetrain.manoeuvres import held_knots
+    run = Run(model='series', duration=4.0, inputs={'gear': held_knots([0.0, 2.0], [7.0, 8.0])})
+    with pytest.raises(ParameterError) as exc:
+        sweep.run_sweep({'c_s': np.array([1.43e4])}, params=_amt12(gear=7), run=run)
+    msg = str(exc.value)
+    assert '\n' not in msg and 'row 0 (c_s = 14300) changes mode' in msg and 'first at t = 2.0000 s (gear_requested 7 -> 8)' in msg
+    held = run.replace(inputs={'gear': held_knots([0.0], [7.0])})   # the gear held: the locked rows, as without
+    a = sweep.run_sweep({'c_s': np.array([1.43e4])}, params=_amt12(gear=7), run=held)
+    b = sweep.run_sweep({'c_s': np.array([1.43e4])}, params=_amt12(gear=7), run=run.replace(inputs=None))
+    assert all(np.array_equal(a[k], b[k], equal_nan=True) for k in sweep.OUTPUT_COLUMNS)

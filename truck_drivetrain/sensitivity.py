@@ -141,8 +141,8 @@ def _driveline_on(system: System) -> bool:
 def mode_changes(values: Mapping[str, float], variant, scenario: Run) -> list:
     """The hybrid engine's mode changes along ``scenario`` for one parameter set (its located events).
 
-    The run starts, as a sensitivity does, in the static equilibrium under
-    M_e(0) of the locked model (:mod:`truck_drivetrain.model.locked`) with
+    The run (its clutch and gear inputs too) starts, as a sensitivity does,
+    in the static equilibrium under M_e(0) of the locked model (:mod:`truck_drivetrain.model.locked`) with
     every clutch stuck and the gearbox in the start gear. An empty list: the
     run is exactly the locked linear model's.
     """
@@ -171,9 +171,10 @@ def mode_changes(values: Mapping[str, float], variant, scenario: Run) -> list:
     if eng.lag:
         raise ParameterError('a sensitivity of a model with a clutch or gearbox and engine_lag is not implemented; '
                              'set engine_lag to 0')
-    eng.reset(z0, m0)
+    inputs = scenario.element_inputs(eng.inputs, defaults=eng.input_defaults)
+    eng.reset(z0, m0, inputs[:, 0] if inputs.shape[1] else None)
     G, _ = scenario.torque_basis()
-    eng.run(np.real(scenario.torque_coefficients(values)) @ G, scenario.steps_per_record)
+    eng.run(np.real(scenario.torque_coefficients(values)) @ G, scenario.steps_per_record, inputs)
     return eng.events
 
 
@@ -270,6 +271,9 @@ def _run_for(run: Run | None, by: str) -> Run:
     run = Run() if run is None else run
     if not isinstance(run, Run):
         raise ParameterError(f'run = {run!r}; expected a truck_drivetrain.run.Run')
+    if run.inputs:   # a clutch or gear profile: honoured where it changes no mode (mode_changes says)
+        run.replace(inputs=None).exact_from_equilibrium(by)
+        return run
     return run.exact_from_equilibrium(by)
 
 
@@ -463,6 +467,8 @@ def simulate_sensitivity(lanes: Sequence[tuple[Mapping[str, float], str | None]]
                     raise ParameterError(f"a sensitivity of a model with a clutch or gearbox and the HIL plant's "
                                          f"{', '.join(other)} is not implemented; set those to their off values")
                 switched.append(plant)
+    if scenario.inputs and len(switched) < len(seen):
+        scenario.element_inputs((), 0)   # a set without clutch or gearbox reads none: refused, named
     if switched:
         # exact on the locked linear model, where the hybrid run of each set changes no mode
         from .model.locked import locked_variant

@@ -206,8 +206,21 @@ def design(grid: Sequence[tuple[str, np.ndarray]] = (), ranges: Sequence[tuple[s
         cols[name] = np.repeat(col, n_r)
     for name, col in r_cols.items():
         cols[name] = np.tile(col, n_g)
-    check_relations({**(params or Params()).as_dict(), **cols})
+    _check_relations((params or Params()).as_dict(), cols)
     return cols
+
+
+def _check_relations(base: Mapping[str, object], cols: Mapping[str, np.ndarray]) -> None:
+    # params.check_relations over the columns (M_emin <= M_emax, variant by variant); the clutch's and the
+    # gearbox's checks (tables, gear, peak) take one set: each variant's own
+    drive = [k for k in cols if k in _DRIVELINE]
+    check_relations({**base, **{k: c for k, c in cols.items() if k not in drive}})
+    P = len(next(iter(cols.values()))) if drive else 0
+    for i in range(P):
+        try:
+            check_driveline({**base, **{k: int(cols[k][i]) if k == 'gear' else float(cols[k][i]) for k in drive}})
+        except ParameterError as exc:
+            raise ParameterError(f'variant {i}: {exc}') from None
 
 
 # ----------------------------------------------------------------------------------------------
@@ -706,6 +719,9 @@ def _run_for(run: Run | None) -> Run:
     run = Run() if run is None else run
     if not isinstance(run, Run):
         raise ParameterError(f'run = {run!r}; expected a truck_drivetrain.run.Run')
+    if run.inputs:   # a clutch or gear profile: honoured in rows where it changes no mode (checked per row)
+        run.replace(inputs=None).exact_from_equilibrium('a sweep')
+        return run
     return run.exact_from_equilibrium('a sweep')
 
 
@@ -1058,13 +1074,7 @@ def check_columns(columns: Mapping[str, np.ndarray], base: Mapping[str, float]) 
                         raise ParameterError(f'variant {k}: {exc}') from None
                 raise
         cols[name] = arr
-    drive = [k for k in cols if k in _DRIVELINE]
-    check_relations({**base, **{k: c for k, c in cols.items() if k not in drive}})
-    for i in range(P if drive else 0):   # the clutch and the gearbox: each variant's own (tables, gear, peak)
-        try:
-            check_driveline({**base, **{k: int(cols[k][i]) if k == 'gear' else float(cols[k][i]) for k in drive}})
-        except ParameterError as exc:
-            raise ParameterError(f'variant {i}: {exc}') from None
+    _check_relations(base, cols)
     return cols
 
 
@@ -1098,6 +1108,8 @@ def run_batch(columns: Mapping[str, np.ndarray], base: Mapping[str, float] | Non
         raise ParameterError('no variants in the batch; expected at least one')
     if _check_model(cols, base_values, variant):
         _refuse_mode_changes(cols, base_values, scenario)
+    elif scenario.inputs:
+        scenario.element_inputs((), 0)   # no clutch or gearbox reads them: refused, named
     values = dict(base_values)
     values.update(cols)
     with single_threaded_blas():
@@ -1226,6 +1238,8 @@ def run_sweep(columns: Mapping[str, np.ndarray], *, params: Params | None = None
     columns = check_columns(columns, base)     # bad input is refused before any batch starts
     if _check_model(columns, base, run.model):   # before any batch: each row with a clutch or gearbox
         _refuse_mode_changes(columns, base, run)
+    elif run.inputs:
+        run.element_inputs((), 0)
     batches = _batches(columns, batch_size)
     P = sum(len(next(iter(b.values()))) for b in batches)
     bar = progress if isinstance(progress, TextProgress) else TextProgress(P, enabled=bool(progress))

@@ -76,6 +76,8 @@ def in_gear(values: Mapping[str, Any]) -> dict:
     if not any(tables):
         return v
     g = v.get('gear', 1)
+    if isinstance(g, (float, np.floating)) and float(g).is_integer():   # a sweep's column is floats
+        g = int(g)
     n = max(len(t) for t in tables)
     if g == 0:
         raise ModelError('gear = 0 (neutral): the engine is not connected to the wheels, there is no locked '
