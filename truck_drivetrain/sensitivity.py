@@ -139,7 +139,10 @@ def _driveline_on(system: System) -> bool:
 
 
 def mode_changes(values: Mapping[str, float], variant, scenario: Run) -> list:
-    """The hybrid engine's mode changes along ``scenario`` for one parameter set (its located events).
+    """The hybrid engine's mode changes along ``scenario`` for the parameter set ``values`` of ``variant``.
+
+    ``values``: one set (Params.as_dict() form; a 'c_u' entry overrides eq 9);
+    ``variant``: a name or Variant. Returns the engine's located events.
 
     The run (its clutch and gear inputs too) starts, as a sensitivity does,
     in the static equilibrium under M_e(0) of the locked model (:mod:`truck_drivetrain.model.locked`) with
@@ -179,7 +182,11 @@ def mode_changes(values: Mapping[str, float], variant, scenario: Run) -> list:
 
 
 def refuse_mode_changes(events, by: str) -> None:
-    """Refuse, in one line naming how many and the first, a run whose hybrid engine changed mode."""
+    """Refuse, in one line naming how many and the first, a run whose hybrid engine changed mode.
+
+    ``events``: :func:`mode_changes`'s list (empty: nothing refused); ``by``
+    names the runner ('a sensitivity'). Raises ParameterError.
+    """
     if events:
         e = events[0]
         raise ParameterError(

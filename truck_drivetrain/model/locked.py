@@ -141,7 +141,8 @@ def locked_variant(variant: str | Variant) -> Variant:
 def expand_state(x, locked_joints, full_joints, merge: Mapping[str, str], offsets: Mapping[str, float] | None = None):
     """A locked model's state(s) x (..., 2·len(locked_joints)) in the full coordinates (..., 2·len(full_joints)).
 
-    A merged joint turns with the one it rides with, at its angle plus
+    ``merge`` is :func:`merged_joints`'s {joint taken out: joint it rides
+    with}: a merged joint turns with that one, at its angle plus
     ``offsets[joint]`` (rad, default 0).
     """
     x = np.asarray(x)
