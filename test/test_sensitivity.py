@@ -454,3 +454,27 @@ def test_a_sensitivity_honours_clutch_and_gear_inputs_where_no_mode_changes():
     with pytest.raises(ParameterError, match="names 'clutch', which no element of the model reads"):
         sens.sensitivity('c_s', [1.43e4], params=Params(), run=Run(model='series', duration=1.0, inputs={
             'clutch': held_knots([0.0], [1.0])}))
+
+
+def test_the_locked_sensitivity_is_the_derivative_of_the_hybrid_runs():
+    # 4th-order central differences of the hybrid engine's own runs (simulate, clutch stuck, from each
+    # set's locked equilibrium) against the exact S on the locked model: amt12 in 12th, c_s
+    import truck_drivetrain as td
+    from truck_drivetrain.model.locked import expand_state, locked_variant, merged_joints
+    p0 = _amt12(gear=12)
+    run = Run(model='series', duration=10.0)
+    S = sens.sensitivity('c_s', [p0.c_s], params=p0, run=run).sensitivity[0]
+
+    def hybrid(cs):
+        p = p0.replace(c_s=cs)
+        full, lm = DrivetrainModel(p, 'series'), DrivetrainModel(p, locked_variant('series'))
+        z0 = expand_state(lm.equilibrium(run.start_torque(p)), lm.joints, full.joints,
+                          merged_joints(full.definition, full.system.layout))
+        res = td.simulate(run.replace(initial_state=tuple(z0)), params=p)
+        assert res.engine.events == []
+        return res.acceleration
+    h = 1e-3 * p0.c_s
+    fd = fd_derivative([hybrid(p0.c_s + k * h) for k in (1, -1, 2, -2)], h)
+    err = np.max(np.abs(fd - S)) / np.max(np.abs(S))
+    print(f'exact S vs differences of the hybrid runs: {err:.2g} of max|S|')
+    assert err < 1e-6
