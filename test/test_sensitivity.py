@@ -478,3 +478,12 @@ def test_the_locked_sensitivity_is_the_derivative_of_the_hybrid_runs():
     err = np.max(np.abs(fd - S)) / np.max(np.abs(S))
     print(f'exact S vs differences of the hybrid runs: {err:.2g} of max|S|')
     assert err < 1e-6
+
+
+def test_backlash_or_the_plant_beside_the_clutch_is_refused_in_one_line():
+    run = Run(model='series', duration=1.0)
+    for changes, fragment in ((dict(backlash=0.01), "backlash at 'half_shafts' beside the clutch or gearbox"),
+                              (dict(engine_lag=0.05), "and the HIL plant's engine_lag is not implemented")):
+        with pytest.raises(ParameterError) as exc:
+            sens.sensitivity('c_s', [1.43e4], params=_amt12(gear=7, **changes), run=run)
+        assert fragment in str(exc.value) and '\n' not in str(exc.value)
