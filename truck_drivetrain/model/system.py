@@ -233,6 +233,8 @@ class System:
         if phi is None:
             x0[:, :n] = np.linalg.solve(self.K, load[:, :, None])[:, :, 0]
             return x0
+        if self.clutches:
+            return self._locked_equilibrium(x0, load, phi, w)
         if x0.dtype != complex:
             for p in range(P):
                 f, Mp = phi[p], self.M[p]
@@ -247,6 +249,35 @@ class System:
         rhs = load - Mphi * alpha[:, None]
         keep = np.flatnonzero(np.arange(n) != w)
         x0[:, keep] = np.linalg.solve(self.K[:, keep[:, None], keep[None, :]], rhs[:, keep, None])[:, :, 0]
+        return x0
+
+    def _locked_equilibrium(self, x0, load, phi, w):
+        """:meth:`equilibrium` of a rolling driveline with friction clutches: those whose two sides
+        turn together in the rigid motion (a closed main clutch) held stuck, the others (a
+        synchroniser across another ratio, a brake) carrying nothing.
+
+        A clutch adds no stiffness, so K alone leaves its two sides apart and a least-squares
+        solve would not put the torque through it: solve on the coordinates the locks leave,
+        q = T·r with T the null space of the locked slip rows (the holding torques are the
+        constraint forces, which do no work along T).
+        """
+        import scipy.linalg
+        if np.iscomplexobj(x0) or np.iscomplexobj(load):
+            raise ModelError('a complex-step equilibrium of a model with friction clutches is not offered; '
+                             'use the locked model (model.locked)')
+        n = self.n
+        for p in range(self.P):
+            f, Mp = np.real(phi[p]).astype(float), np.real(self.M[p]).astype(float)
+            rows = [a for _, a in self.clutches if abs(a @ f) <= 1e-12 * np.linalg.norm(a) * np.linalg.norm(f)]
+            T = scipy.linalg.null_space(np.array(rows)) if rows else np.eye(n)
+            Kp = np.real(self.K[p]).astype(float)
+            lp = np.real(load[p]).astype(float)
+            alpha = (f @ lp) / (f @ Mp @ f)
+            rhs = T.T @ (lp - Mp @ f * alpha)
+            r, *_ = np.linalg.lstsq(T.T @ Kp @ T, rhs, rcond=None)
+            q = T @ r
+            q -= f * q[w] / f[w]
+            x0[p, :n] = q
         return x0
 
 
