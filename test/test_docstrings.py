@@ -7,7 +7,8 @@ import pytest
 
 MODULES = ['params', 'model', 'model.elements', 'model.variants', 'model.system', 'discretize', 'integrators', 'run', 'simulation', 'recording', 'spectra',
            'analysis', 'plots', 'sensitivity', 'sweep', 'comfort', 'manoeuvres', 'controllers',
-           'plant', 'sensors']
+           'plant', 'sensors', 'hybrid', 'model.gearbox', 'model.locked', 'amt', 'driver', 'node_engine',
+           'transport']
 
 
 @pytest.mark.parametrize('module', MODULES)
