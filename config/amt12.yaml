@@ -86,3 +86,6 @@
     shift_release_torque: 50.0 # N·m; a changing stage disengages once the torque at its input is below this
     sync_torque_nm: 400.0   # N·m; synchroniser capacity, at the stage input
     sync_tolerance: 0.5     # rad/s; a stage engages once its slip (at its input) is within this
+    # a truck's service brake gives about 40 kN at the tyres (2 m/s² on 18.9 t): 40 kN × r_d 0.5 m = 20 000 N·m;
+    # off here until the node starts the brake input released and the locked runners skip it (docs/drivetrain.md)
+    brake_torque_nm: 0.0    # N·m; service brake capacity at the wheels at full brake input (0 = none)

@@ -80,3 +80,4 @@
     shift_release_torque: 50.0 # N·m; a changing stage disengages once the torque at its input is below this
     sync_torque_nm: 400.0   # N·m; synchroniser capacity, at the stage input
     sync_tolerance: 0.5     # rad/s; a stage engages once its slip (at its input) is within this
+    brake_torque_nm: 0.0    # N·m; service brake capacity at the wheels at full brake input (0 = none)

@@ -570,3 +570,99 @@ def test_a_run_cut_into_ticks_is_the_run_in_one_call_to_the_bit(tmp_path, amt12)
     for f in whole:
         np.testing.assert_array_equal(whole[f], ticks[f], err_msg=f)
     assert ev_whole == ev_ticks and any(e.element == 'gear' and e.new == 2 for e in ev_whole)
+
+
+# -- the service brake and the road grade as inputs (issue 18: the built-in drive's stop and hill) ------
+
+BRAKE_NM = 20000.0   # 40 kN at the tyres × r_d = 0.5 m: 2 m/s² on the 18.9 t truck
+
+
+@pytest.fixture(scope='module')
+def hill_and_brake(amt12):
+    """A launch up a 1 % hill (the grade ramped in over 1-2 s), then the clutch open and full brake to a stop.
+
+    In gear 1 the gearbox's inertias (Table 1's, times the ratio squared) are 70 % of the truck's at the
+    wheel: full brake decelerates about 0.9 m/s², not 2.
+    """
+    p = amt12.replace(brake_torque_nm=BRAKE_NM)
+    m = td.DrivetrainModel(p, 'series')
+    x0 = np.zeros(2 * m.n)
+    x0[m.n + m.flywheel] = 1000 * np.pi / 30
+    T = 9.0
+    run = td.Run(model='series', step=H, rate=1000.0, duration=T,
+                 manoeuvre=from_knots([0, 4.0, 4.2, T], [600, 600, 0, 0]),
+                 inputs={'clutch': from_knots([0, 0.1, 3.0, 4.2, 4.3, T], [0, 0.35, 0.6, 0.6, 0, 0]),
+                         'brake': from_knots([0, 4.3, 4.6, T], [0, 0, 1.0, 1.0]),
+                         'grade': from_knots([0, 1.0, 2.0, T], [0, 0, 0.01, 0.01])},
+                 initial_state=tuple(x0))
+    return td.simulate(run, params=p, dissipation=True)
+
+
+def test_the_brake_is_off_by_default_and_an_input_when_on(amt12):
+    assert 'brake' not in td.HybridEngine(td.DrivetrainModel(amt12, 'series'), H).inputs
+    e = td.HybridEngine(td.DrivetrainModel(amt12.replace(brake_torque_nm=BRAKE_NM), 'series'), H)
+    assert e.inputs == ('clutch', 'brake', 'gear') and e.input_defaults == (1.0, 0.0, 1.0)
+    with pytest.raises(ModelError, match='brake_torque_nm'):
+        td.DrivetrainModel(td.Params(brake_torque_nm=1.0), 'paper')
+    e.reset(np.zeros(e.nz))
+    with pytest.raises(HybridError, match='non-finite'):
+        e.run(np.zeros(10), 10, np.array([[1.0] * 10, [np.nan] * 10, [1.0] * 10]))
+    with pytest.raises(HybridError, match='grade input'):
+        e.run(np.zeros(10), 10, grade=np.full(10, np.nan))
+    with pytest.raises(HybridError, match='grade input'):
+        e.run(np.zeros(10), 10, grade=1.0)
+
+
+def test_the_brake_stops_the_truck_on_the_hill_and_holds_it(hill_and_brake):
+    res = hill_and_brake
+    n, w = res.model.n, res.model.wheel
+    ib = res.engine.elements.index('brake') - res.engine.D
+    v = res.states[:, n + w] * res.model.params.r_d
+    k_stop = int(np.flatnonzero(res.clutch_modes[:, ib] == 0)[0])
+    t_stop = res.t[k_stop]
+    a = np.diff(v[int(4.7 / H):k_stop]) / H
+    hold = res.clutch_torque[k_stop + 100:, ib]
+    # the grade's torque at the wheel the brake holds: m·g·sin(0.01)·r_d/η_u
+    p = res.model.params
+    grade_nm = p.m * p.g * np.sin(0.01) * p.r_d / p.eta_u
+    print(f'speed at 4.3 s {v[int(4.3 / H)] * 3.6:.2f} km/h; braking {a.mean():.2f} m/s²; stopped and stuck at '
+          f'{t_stop:.3f} s; held to {res.t[-1]:g} s at {np.max(np.abs(res.states[k_stop:, n + w])):.1e} rad/s '
+          f'with |torque| <= {np.max(np.abs(hold)):.0f} N·m (grade {grade_nm:.0f} N·m, limit {BRAKE_NM:.0f})')
+    assert v[int(4.3 / H)] > 1.0 and -2.5 < a.mean() < -0.5
+    assert np.all(res.clutch_modes[k_stop:, ib] == 0) and t_stop < res.t[-1] - 1.0
+    assert np.all(res.states[k_stop:, n + w] == res.states[k_stop, n + w])   # stuck: the wheel held at rest
+    # the gear train winds the half-shafts up against the held wheel and rings (the torque swings about
+    # the grade's); the brake holds through it, below its capacity
+    assert np.all(np.abs(hold) <= BRAKE_NM) and np.max(np.abs(hold)) > grade_nm
+
+
+def test_energy_closes_with_the_hill_and_the_brake(hill_and_brake):
+    res = hill_and_brake
+    e = res.engine
+    ib = e.elements.index('brake') - e.D
+    E0 = (e.kinetic_energy(res.states[:1]) + e.potential_energy(res.states[:1], res.stage_mesh[:1],
+                                                                 res.stage_offset[:1]))[0]
+    W = e.engine_work
+    parts = {'stored': e.stored_energy() - E0, 'clutch heat': e.clutch_heat[0], 'brake heat': e.clutch_heat[ib],
+             'synchronisers': e.clutch_heat.sum() - e.clutch_heat[0] - e.clutch_heat[ib],
+             'dampers': e.damping_dissipation, 'resistance and the hill': -e.resistance_work,
+             'released springs': e.release_energy}
+    residual = W - sum(parts.values())
+    print(f'work in {W:.1f} J; ' + ', '.join(f'{k} {v:.1f} J' for k, v in parts.items())
+          + f'; residual {residual:.3g} J ({residual / W:.2e} of the work)')
+    assert parts['brake heat'] > 0.05 * W and abs(residual) < 1e-6 * W
+
+
+def test_a_grade_input_equal_to_alpha_is_alpha(amt12):
+    # the grade input replaces alpha for the run: given as alpha's value, the same run to rounding
+    x0 = np.zeros(2 * td.DrivetrainModel(amt12, 'series').n)
+    base = dict(model='series', step=H, rate=100.0, duration=1.0, manoeuvre=from_knots([0, 1], [300, 300]),
+                initial_state=tuple(x0))
+    p = amt12.replace(alpha=0.02)
+    a = td.simulate(td.Run(**base), params=p)
+    b = td.simulate(td.Run(**base, inputs={'grade': from_knots([0, 1], [0.02, 0.02])}), params=amt12)
+    c = td.simulate(td.Run(**base, inputs={'grade': from_knots([0, 1], [0.0, 0.0])}), params=p)
+    d = td.simulate(td.Run(**base), params=amt12)
+    scale = np.max(np.abs(a.states))
+    assert np.max(np.abs(a.states - b.states)) < 1e-12 * scale
+    assert np.max(np.abs(c.states - d.states)) < 1e-12 * scale and np.max(np.abs(a.states - d.states)) > 1e-3

@@ -110,11 +110,24 @@ def test_profile_columns_clutch_piecewise_linear_gear_held_from_its_row(tmp_path
     assert manoeuvres.profile_inputs(p) == {}
 
 
+def test_profile_columns_brake_and_grade_piecewise_linear(tmp_path):
+    p = tmp_path / 'm.csv'
+    p.write_text('time_s,torque_nm,grade,brake\n0,150,0,0\n10,150,0.01,\n20,0,,1\n')
+    ins = manoeuvres.profile_inputs(p)
+    assert set(ins) == {'brake', 'grade'}
+    assert (ins['grade'](5.0), ins['grade'](15.0), ins['grade'](30.0)) == (0.005, 0.01, 0.01)
+    assert (ins['brake'](5.0), ins['brake'](15.0), ins['brake'](20.0)) == (0.0, 0.5, 1.0)
+
+
 @pytest.mark.parametrize('text, match', [
     ('time_s,torque_nm,gear\n0,0,\n', r'no gear value in the first row'),
     ('time_s,torque_nm,gear\n0,0,x\n', r"gear = 'x' is not a number"),
     ('time_s,torque_nm,gear,gear\n0,0,1,1\n', r"column\(s\) 'gear, gear'.*each once"),
     ('time_s,torque_nm,clutch\n0,0,-0.1\n', r'clutch = -0.1 at 0 s; expected 0 \(open\) ... 1'),
+    ('time_s,torque_nm,brake\n0,0,0\n1,0,1.5\n', r'brake = 1.5 at 1 s; expected 0 \(released\) ... 1'),
+    ('time_s,torque_nm,brake\n0,0,nan\n', r"brake = 'nan'; expected a finite number"),
+    ('time_s,torque_nm,grade\n0,0,1\n', r'grade = 1 rad at 0 s; expected a road inclination in rad'),
+    ('time_s,torque_nm,grade\n0,0,1 %\n', r"grade = '1 %' is not a number; expected a road grade in rad"),
 ])
 def test_bad_profile_columns_are_refused_naming_the_cell(tmp_path, text, match):
     p = tmp_path / 'm.csv'

@@ -335,6 +335,7 @@ def _run(AdT, BdT, Lx, Lu, Pj, arow, brow, slot_of, rc, n, lag, engine, wheel, M
          ms_on, ms_off, wt_w, wt_c, wt_thr, wt_on, hit, Wq, Tw, diss):
     """Advance steps k0 .. k1-1 (of this call's arrays); records at every spr-th step from the call's start.
 
+    rc: the resistance's coefficients, one row (8,) for the run or one per step (a road grade input).
     Returns the step reached: k1 when done, or the step to restart from after
     the matrices of need[0] are added (the state is that step's start), or,
     with hit[0] = w + 1, the step after the one at whose end watch w held
@@ -383,7 +384,7 @@ def _run(AdT, BdT, Lx, Lu, Pj, arow, brow, slot_of, rc, n, lag, engine, wheel, M
         else:
             c_out, t_out = cmd[k], thr[k]
         m_in = _deliver(c_out, t_out > 0.5, table, has_map, M_lo, M_hi, z[n + engine])
-        q = q11(z, rc)
+        q = q11(z, rc[k if rc.shape[0] > 1 else 0])   # rc: one row, or one per step (a road grade given)
         # commanded modes: an input at or below zero frees a clutch, above zero engages a free one
         any_cand = False
         for c in range(C):
@@ -710,7 +711,9 @@ class HybridEngine:
         model_inputs = tuple(el.input_name for el, _ in s.clutches)
         self.stages = tuple(st.name for st in gb.stages) if gb is not None else ()
         self.inputs = model_inputs + (('gear',) if gb is not None else ())
-        self.input_defaults = (1.0,) * self.Cm + ((float(gb.gear),) if gb is not None else ())
+        # a clutch engaged (1), a brake released (its element's input_default, 0)
+        self.input_defaults = (tuple(float(getattr(el, 'input_default', 1.0)) for el, _ in s.clutches)
+                               + ((float(gb.gear),) if gb is not None else ()))
         self.cl_lag = np.array([float(getattr(el, 'lag', 0.0)) for el, _ in s.clutches])
         M = np.real(model.M).astype(float)
         self.Mdiag = np.ascontiguousarray(np.diagonal(M))
@@ -747,6 +750,11 @@ class HybridEngine:
         self.table = eng.map_table() if eng.has_map else np.zeros((3, 1))
         self.has_map = eng.has_map
         self.rc = np.ascontiguousarray(np.real(model.rc), dtype=float)
+        self._rc1 = np.ascontiguousarray(self.rc[None])   # the run's one row (no grade input)
+        self.rc_now = self.rc   #: the resistance row of the last step run (a road grade input changes it)
+        P = model.params
+        self.grade0 = float(np.real(P.alpha))   #: the road grade without a ``grade`` input, rad
+        self._mgf, self._mg = float(np.real(P.m * P.g * P.f)), float(np.real(P.m * P.g))
         self.M_lo, self.M_hi = float(model.params.M_emin), float(model.params.M_emax)
         self.r_d = float(model.params.r_d)
         # the mode table: key -> slot; the slots' matrices
@@ -964,6 +972,7 @@ class HybridEngine:
         self.work = np.zeros(2)
         self.diss = np.zeros(1)
         self.release_energy = 0.0
+        self.rc_now = self.rc
         self.k = 0
         self._events: list[ModeEvent] = []
         self.log: list[str] = []   #: what the gearbox said (a shift waiting under load), in order
@@ -1099,16 +1108,21 @@ class HybridEngine:
         return row.astype(np.int64)
 
     # -- stepping -----------------------------------------------------------------------------
-    def run(self, commands, steps_per_record: int, inputs=None, throttle=None) -> HybridBlock:
+    def run(self, commands, steps_per_record: int, inputs=None, throttle=None, grade=None) -> HybridBlock:
         """Advance through ``commands`` (one per step: N·m, or throttle 0..1 where ``throttle`` is true).
 
-        ``inputs`` (len(:attr:`inputs`), steps): each clutch's commanded u per
-        step (default 1: engaged; through its actuator lag), then the
-        requested gear (default: the start gear).
+        ``inputs`` (len(:attr:`inputs`), steps): each clutch's (and the
+        brake's) commanded u per step (default :attr:`input_defaults`: a
+        clutch engaged, the brake released; through its actuator lag), then
+        the requested gear (default: the start gear).
+        ``grade``: the road's inclination per step (or one value), rad, in place
+        of the parameter ``alpha`` for these steps (held over each step, as the
+        resistance is); None: ``alpha``.
         Returns the records at the start of every ``steps_per_record``-th step.
         """
         cmd = np.ascontiguousarray(commands, dtype=float)
         N = cmd.shape[0]
+        rc = self._rc1 if grade is None else self.grade_rows(grade, N)
         spr = int(steps_per_record)
         if N % spr:
             raise HybridError(f'{N} steps is not a whole number of records of {spr}')
@@ -1157,7 +1171,7 @@ class HybridEngine:
                     sync_val[m], sync_to[m] = want, k_stop
             hit[0] = 0
             k_from = k
-            k = _run(self.AdT, self.BdT, self.Lx, self.Lu, self.Pj, self.arow, self.brow, self.slot_of, self.rc,
+            k = _run(self.AdT, self.BdT, self.Lx, self.Lu, self.Pj, self.arow, self.brow, self.slot_of, rc,
                      self.n, self.lag, self.model.flywheel, self.model.wheel, self.Mdiag,
                      self.dz_sp, self.dz_alpha, self.dz_reg, self.cl_sp, self.cl_cap, self.cl_peak,
                      self.tw, self.tf, self.tl, self.cl_mode, self.table, self.has_map, self.M_lo, self.M_hi,
@@ -1182,6 +1196,8 @@ class HybridEngine:
                 self._on_watch(int(hit[0]) - 1, k)
             elif k < k_stop:
                 self._add(int(need[0]))
+        if N:
+            self.rc_now = rc[-1] if rc.shape[0] > 1 else rc[0]
         m = min(int(ev_n[0]), cap)
         scale = self.h / (1 << self.levels)
         kernel_events = []
@@ -1200,6 +1216,25 @@ class HybridEngine:
             block.stage_engaged = (rec['stage_mesh'] >= 0).astype(np.int64)
             block.stage_target, block._outputs = rec['stage_target'], self._stage_outputs
         return block
+
+    def grade_rows(self, grade, steps: int) -> np.ndarray:
+        """The resistance's coefficients (steps, 8) on the road grade ``grade`` (rad, one per step or one).
+
+        Rolling resistance m·g·f·cos θ and grade force m·g·sin θ per step, as
+        :meth:`~truck_drivetrain.model.elements.Resistance.from_values` has them for ``alpha``.
+        """
+        if steps == 0:
+            return self._rc1
+        th = np.broadcast_to(np.asarray(grade, float), (steps,))
+        bad = ~(np.isfinite(th) & (np.abs(th) < math.pi / 4))
+        if np.any(bad):
+            k = int(np.flatnonzero(bad)[0])
+            raise HybridError(f'grade input {th[k]!r} rad at t = {self._t(k):g} s; expected a finite road '
+                              'inclination, |grade| < pi/4 rad (100 %)')
+        rows = np.repeat(self._rc1, steps, axis=0)
+        rows[:, 0] = self._mgf * np.cos(th)
+        rows[:, 1] = self._mg * np.sin(th)
+        return rows
 
     def _actuate(self, c: int, command: np.ndarray) -> np.ndarray:
         # the commanded engagement (clamped to 0..1) through the actuator's first-order lag, exact
@@ -1270,7 +1305,7 @@ class HybridEngine:
         u = np.ones(self.Cm) if inputs is None else np.asarray(inputs, float)[:self.Cm]
         u = np.concatenate([u, self.sync_on.astype(float)])
         tmax = np.where(u > 0, u * self.cl_cap, 0.0)
-        return float(_preview(self.arow, self.brow, self.slot_of, self.rc, self.n, float(m_in), self.dz_reg,
+        return float(_preview(self.arow, self.brow, self.slot_of, self.rc_now, self.n, float(m_in), self.dz_reg,
                               self.dz_alpha, self.cl_mode, tmax, self.cl_sp, self.tw, self.tf, self.tl, self.z,
                               self.ms_on, self.ms_off))
 

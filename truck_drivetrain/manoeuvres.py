@@ -352,15 +352,18 @@ def from_csv(path: str | Path) -> Manoeuvre:
 
 #: The optional columns of a profile CSV: name -> (what it is, held from its row on).
 PROFILE_INPUTS = {'clutch': ('clutch engagement 0 (open) ... 1 (closed)', False),
-                  'gear': ('requested gear, a whole number (0 neutral)', True)}
+                  'gear': ('requested gear, a whole number (0 neutral)', True),
+                  'brake': ('service brake 0 (released) ... 1 (full)', False),
+                  'grade': ('road grade in rad (the inclination, uphill positive, |grade| < pi/4)', False)}
 
 
 def profile_inputs(path: str | Path) -> dict:
     """The run inputs of the profile CSV at ``path``'s optional columns: name -> Manoeuvre (empty: none).
 
-    ``clutch`` (0..1) is piecewise linear like the torque; ``gear`` (a whole
-    number) holds each row's value from its time on. An empty cell keeps
-    the column's previous value.
+    ``clutch`` (0..1), ``brake`` (0..1) and ``grade`` (rad, in place of the
+    parameter ``alpha``) are piecewise linear like the torque; ``gear`` (a
+    whole number) holds each row's value from its time on. An empty cell
+    keeps the column's previous value.
     """
     times, cols = _read_profile(path)
     out = {}
@@ -371,6 +374,14 @@ def profile_inputs(path: str | Path) -> dict:
         if name == 'clutch' and np.any((values < 0) | (values > 1)):
             k = int(np.flatnonzero((values < 0) | (values > 1))[0])
             raise ManoeuvreError(f'{path}: clutch = {values[k]:g} at {times[k]:g} s; expected 0 (open) ... 1 (closed)')
+        if name == 'brake' and np.any((values < 0) | (values > 1)):
+            k = int(np.flatnonzero((values < 0) | (values > 1))[0])
+            raise ManoeuvreError(f'{path}: brake = {values[k]:g} at {times[k]:g} s; expected 0 (released) ... 1 '
+                                 '(full)')
+        if name == 'grade' and np.any(np.abs(values) >= math.pi / 4):
+            k = int(np.flatnonzero(np.abs(values) >= math.pi / 4)[0])
+            raise ManoeuvreError(f'{path}: grade = {values[k]:g} rad at {times[k]:g} s; expected a road '
+                                 'inclination in rad, |grade| < pi/4 (0.01 is a 1 % hill)')
         if name == 'gear' and np.any(values != np.round(values)):
             k = int(np.flatnonzero(values != np.round(values))[0])
             raise ManoeuvreError(f'{path}: gear = {values[k]:g} at {times[k]:g} s; expected a whole number '

@@ -224,6 +224,7 @@ DRIVELINE_SPECS: tuple[ParamSpec, ...] = (
     _S('sync_torque_nm', 400.0, 'N·m', 'synchroniser capacity, at the stage input', 'positive'),
     _S('sync_tolerance', 0.5, 'rad/s', "a stage engages once its slip (at its input) is within this",
        'positive'),
+    _S('brake_torque_nm', 0.0, 'N·m', 'service brake capacity at the wheels at full brake input (0 = none)', 'nonneg'),
 )
 del _S
 

@@ -112,6 +112,10 @@ GEARBOX_FIELDS = ('gear', 'gear_requested', 'stage_engaged', 'stage_ratio', 'sta
                   'stage_mesh', 'stage_offset')
 
 
+#: The run input of the road's inclination (rad, in place of ``alpha``; the hybrid engine's ``grade``).
+GRADE = 'grade'
+
+
 def _prepare(run: Run, params: Params | None, model: DrivetrainModel | None, dissipation: bool = False):
     # Everything that can refuse the run, before anything is run or written.
     run.offline()
@@ -121,14 +125,15 @@ def _prepare(run: Run, params: Params | None, model: DrivetrainModel | None, dis
         Sensors(model.params, run.rate)
     if run.initial_state is not None:
         given_state(model, run)
-    if uses_hybrid(model):
-        # switching elements (friction clutches, several dead zones): the hybrid engine, exact per mode
+    if uses_hybrid(model) or GRADE in dict(run.inputs or ()):
+        # switching elements (friction clutches, several dead zones), or a road grade over time (the
+        # resistance as an input per step): the hybrid engine, exact per mode
         if run.adaptive or run.integrator != 'exact':
             raise ParameterError(f"integrator = '{run.integrator}'{' (adaptive)' if run.adaptive else ''} with "
                                  f"switching elements ({' and '.join(model.nonlinear)}); they run 'exact' at a "
                                  'fixed step (each mode\'s exact discretisation, mode changes located)')
         engine = HybridEngine(model, run.step, dissipation=dissipation)
-        run.element_inputs(engine.inputs, 0)   # refuses an input no element reads
+        run.element_inputs(engine.inputs + (GRADE,), 0)   # refuses an input no element reads
         return model, engine
     if run.inputs:
         run.element_inputs((), 0)
@@ -193,14 +198,18 @@ def _hybrid_blocks(run: Run, model: DrivetrainModel, engine: HybridEngine, block
     if engine.lag:
         z0[2 * model.n] = m0
     spr, n_rec = run.steps_per_record, run.n_records
-    inputs = run.element_inputs(engine.inputs, defaults=engine.input_defaults)
+    inputs = run.element_inputs(engine.inputs + (GRADE,), defaults=engine.input_defaults + (engine.grade0,))
+    # the road grade only when given: without it the engine keeps alpha's one row (the same numbers)
+    grade = inputs[-1] if GRADE in dict(run.inputs or ()) else None
+    inputs = inputs[:-1]
     engine.reset(z0, m0, inputs[:, 0] if inputs.shape[1] else None)
     for r0 in range(0, n_rec, block_records):
         count = min(block_records, n_rec - r0)
         k0 = r0 * spr
         t_steps = (k0 + np.arange(count * spr)) * run.step
         cmd = profile(t_steps + run.step * 1e-6)
-        b = engine.run(cmd, spr, inputs[:, k0:k0 + count * spr])
+        b = engine.run(cmd, spr, inputs[:, k0:k0 + count * spr],
+                       grade=None if grade is None else grade[k0:k0 + count * spr])
         r = np.arange(r0, r0 + count)
         yield Block(r / run.rate, np.round(r * (1e9 / run.rate)).astype(np.int64), b.states[:, :2 * model.n],
                     b.torque_applied, b.acceleration, cmd[::spr].copy(), b.events, b.clutch_modes,

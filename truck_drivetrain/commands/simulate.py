@@ -69,7 +69,7 @@ def run_from_args(args, **fields) -> Run:
     """The Run of the parsed options ``args`` and any other ``fields`` (checked; errors name the flags)."""
     given = {'model': args.model, 'manoeuvre': manoeuvre_from_args(args)}
     if args.profile not in (None, 'paper') and not args.manoeuvre:
-        inputs = profile_inputs(args.profile)   # the CSV's clutch and gear columns, if any
+        inputs = profile_inputs(args.profile)   # the CSV's clutch, gear, brake and grade columns, if any
         if inputs:
             given['inputs'] = inputs
     for f in ('step', 'rate', 'duration'):

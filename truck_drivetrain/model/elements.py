@@ -187,6 +187,8 @@ class FrictionClutch:
     lag : float
         The actuator's first-order time constant between the commanded u and
         the u that acts, s (0: none; the hybrid engine applies it).
+    input_default : float
+        u where a run gives none: 1 (a clutch engaged), 0 for a brake (released).
     """
 
     name: str
@@ -197,6 +199,7 @@ class FrictionClutch:
     mu_scale: tuple = (1.0,)
     input: str = ''
     lag: float = 0.0
+    input_default: float = 1.0
 
     def __post_init__(self):
         what = f"friction clutch '{self.name}'"
@@ -234,14 +237,14 @@ class FrictionClutch:
 
 
 def friction_clutch(name: str, coeffs: Mapping[str, Any], capacity, peak=1.0, mu_slope: float = 0.0,
-                    table=None, input: str = '', lag: float = 0.0) -> FrictionClutch:
+                    table=None, input: str = '', lag: float = 0.0, input_default: float = 1.0) -> FrictionClutch:
     """A :class:`FrictionClutch` named ``name`` slipping at Δω = Σ coeffs[j]·q_j'.
 
     ``capacity`` T_c (N·m at input 1), ``peak`` (>= 1), and the slip dependence
     of μ either as ``mu_slope`` (1/(rad/s): φ = max(0, 1 + slope·|Δω|), MODEL.md's
     ``clutch_mu_slope``) or as ``table`` = (slip speeds rad/s, φ values).
     ``input``: the run input carrying u(t) (default: ``name``); ``lag``: the
-    actuator's time constant, s.
+    actuator's time constant, s; ``input_default``: u where a run gives none.
     """
     if table is not None:
         if mu_slope:
@@ -253,7 +256,7 @@ def friction_clutch(name: str, coeffs: Mapping[str, Any], capacity, peak=1.0, mu
         w, f = (0.0, 1e6), (1.0, 1.0 + mu_slope * 1e6)
     else:
         w, f = (0.0,), (1.0,)
-    return FrictionClutch(name, tuple(coeffs.items()), capacity, peak, w, f, input, lag)
+    return FrictionClutch(name, tuple(coeffs.items()), capacity, peak, w, f, input, lag, input_default)
 
 
 @njit

@@ -157,7 +157,7 @@ PLANT_OFF = {'backlash': 0.0, 'engine_lag': 0.0, 'engine_delay': 0.0, 'engine_sp
 DRIVELINE_OFF = {'clutch_torque_nm': 0.0, 'clutch_disc_inertia': 0.1, 'clutch_peak': 1.25,
                  'clutch_mu_slope': 0.0, 'clutch_lag': 0.05, 'gearbox_i1': (), 'gearbox_i2': (),
                  'gearbox_i3': (), 'gear': 1, 'shift_release_torque': 50.0, 'sync_torque_nm': 400.0,
-                 'sync_tolerance': 0.5}
+                 'sync_tolerance': 0.5, 'brake_torque_nm': 0.0}
 
 
 def _refuse_plant(v: Mapping[str, Any], model: str) -> None:
@@ -229,6 +229,11 @@ def _series(v: Mapping[str, Any]) -> Layout:
     ]
     if disc:
         elements.append(_clutch(v))
+    T_b = float(np.real(v.get('brake_torque_nm', 0.0)))
+    if T_b > 0:
+        # the service brake: Coulomb friction between the wheel and ground (stuck holds the truck at
+        # rest, which a viscous brake cannot), its run input 'brake' released unless given
+        elements.append(friction_clutch('brake', {'wheel': 1.0}, T_b, 1.0, input='brake', input_default=0.0))
     # Meshes on the tooth deflection δ = r_i q_i + r_{i+1} q_{i+1}: the driven gear's radius is
     # given, the pinion's is r_{i+1}/i_k (reduction gears); damping from zeta_mesh on the pair's m_eq.
     for pinion, driven, i, r_driven in (('gear3', 'gear4', i1, v['r4']), ('gear5', 'gear6', i2, v['r6']),
