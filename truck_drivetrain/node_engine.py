@@ -168,6 +168,36 @@ def _sensor_acceleration(cls, serialize, st, frame_id):
     return write
 
 
+def _clutch(cls, serialize, st, frame_id):
+    two = [0.0, 0.0]
+    pk = _stamped(cls, serialize, cls(name=['clutch', 'mode'], position=two, velocity=two, effort=two), frame_id)
+    op, ov, oe = pk.offset('position', 2), pk.offset('velocity', 2), pk.offset('effort', 2)
+
+    def write(r):
+        u, slip, torque, mode = r.st.clutch_state()
+        pk.stamp(r.t)
+        pk.put_doubles(op, (u, mode))
+        pk.put_doubles(ov, (slip, 0.0))
+        pk.put_doubles(oe, (torque, 0.0))
+        return ((r.t, pk.bytes()),)
+    return write
+
+
+def _gearbox(cls, serialize, st, frame_id):
+    five = [0.0] * 5
+    pk = _stamped(cls, serialize, cls(name=['gear', 'requested', 'splitter', 'main', 'range'], position=five,
+                                      velocity=five, effort=five), frame_id)
+    op, ov = pk.offset('position', 5), pk.offset('velocity', 5)
+
+    def write(r):
+        gear, requested, engaged, slip = r.st.gearbox_state()
+        pk.stamp(r.t)
+        pk.put_doubles(op, (gear, requested, *engaged))
+        pk.put_doubles(ov, (0.0, 0.0, *slip))
+        return ((r.t, pk.bytes()),)
+    return write
+
+
 @dataclass(frozen=True)
 class Output:
     """One published topic of the simulator (see the module docstring).
@@ -217,6 +247,14 @@ def _has_sensors(st, mode) -> bool:
     return st.sensors is not None
 
 
+def _has_clutch(st, mode) -> bool:
+    return st.clutch_index is not None
+
+
+def _has_gearbox(st, mode) -> bool:
+    return st.has_gearbox
+
+
 #: Every topic the simulator publishes from a tick (the contract: shared/INTERFACE.md).
 OUTPUTS = (
     Output('joint_states', 'drivetrain/joint_states', 'sensor_msgs/msg/JointState', STATE, _joint_states,
@@ -231,6 +269,9 @@ OUTPUTS = (
            active=_has_sensors),
     Output('sensor_acceleration', 'sensors/acceleration', 'geometry_msgs/msg/AccelStamped', AFTER,
            _sensor_acceleration, active=_has_sensors),
+    # the clutch and the gearbox at the state's instant (the modes and the lag where the last tick left them)
+    Output('clutch', 'drivetrain/clutch', 'sensor_msgs/msg/JointState', AFTER, _clutch, active=_has_clutch),
+    Output('gearbox', 'drivetrain/gearbox', 'sensor_msgs/msg/JointState', AFTER, _gearbox, active=_has_gearbox),
     Output('torque_applied', 'engine/torque_applied', 'std_msgs/msg/Float64', APPLIED, _torque_applied,
            recorded='row'),
 )
@@ -424,6 +465,8 @@ class Engine:
                 out.emit(AFTER, st.stamp_ns, st.x, a_next, row=r)
             out.emit(APPLIED, t, x, math.nan, M_d)
         self.applied = M_d
+        for line in st.take_log():   # the plant's own account (a shift requested under load waits, and says so)
+            self.emit('info', f'plant: {line}')
 
     def _record(self, t: int, x, M_e: float, a, M_d: float) -> None:
         if self.record_row is None:

@@ -35,7 +35,7 @@ from .params import SPEC_BY_NAME, ParameterError, Params
 from .plant import Plant, uses_plant
 from .realtime import stamp_ns
 from .run import Run
-from .simulation import given_state
+from .simulation import GRADE, given_state
 
 __all__ = ['CLOCK_MODES', 'NODE_NAMES', 'NodeConfig', 'Candidate', 'Stepper', 'params_key', 'ModelCache',
            'MODEL_CACHE']
@@ -206,9 +206,16 @@ class Stepper:
         self.k = 0
         self.models = ModelCache()   # candidates built (parameter changes), by parameter set
         self._last_request = self.initial_torque
-        #: The switching elements' inputs (a clutch's u, 0..1), by name, held until set again.
-        self.input_names = self.engine.inputs if self.engine is not None else ()
-        self._inputs = np.ones(len(self.input_names))
+        engine = self.engine
+        #: The run inputs the node takes, by name, each held until set again: the switching elements'
+        #: (a clutch's u 0..1, the brake's, the requested gear) and, with the hybrid engine, the road
+        #: grade (rad, in place of ``alpha``).
+        self.input_names = engine.inputs + (GRADE,) if engine is not None else ()
+        # before any command each input is the engine's default (a clutch closed, the brake released,
+        # the start gear), not 1
+        self._inputs = np.array(engine.input_defaults, float) if engine is not None else np.zeros(0)
+        self._grade = None   # None: alpha (the engine's one resistance row, the same numbers as without)
+        self._block = None   # the hybrid engine's block of the last tick
         self._a_rec = math.nan
         self.sensors = None
         if params.sensors:
@@ -229,18 +236,102 @@ class Stepper:
         return integ if isinstance(integ, HybridEngine) and not isinstance(integ, Plant) else None
 
     def set_input(self, name: str, value: float) -> float:
-        """Hold ``value`` (a clutch's engagement, 0 open … 1 closed; clamped) on input ``name`` from the next tick.
+        """Hold ``value`` on input ``name`` from the next tick; returns the value applied.
 
-        Returns the value applied. NaN or infinity is refused (ParameterError).
+        A clutch's or the brake's engagement (0 … 1, clamped); the requested
+        ``gear``, a whole number 0 (neutral) … n, refused otherwise (never
+        clamped: a gear out of range is a wrong command, not a saturated one);
+        the road ``grade`` (rad, |grade| < π/2). NaN or infinity is refused.
+        Refusals raise ParameterError and leave the input as it was.
         """
         if name not in self.input_names:
             raise ParameterError(f"input '{name}': no element of the '{self.model.variant}' model reads it; "
                                  f"expected one of {', '.join(self.input_names) or 'none'}")
-        if not math.isfinite(value):
-            raise ParameterError(f"input '{name}' = {value!r}; expected a finite number 0 … 1")
-        v = min(max(float(value), 0.0), 1.0)
+        if name == 'gear':
+            n = self.engine.gearbox.n_gears
+            if not (math.isfinite(value) and value == round(value) and 0 <= value <= n):
+                raise ParameterError(f'gear {value!r} refused; expected a whole number 0 (neutral) … {n}')
+            v = float(value)
+        elif name == GRADE:
+            if not (math.isfinite(value) and abs(value) < math.pi / 2):
+                raise ParameterError(f'grade = {value!r} rad; expected a finite angle, |grade| < π/2')
+            self._grade = None if float(value) == self.engine.grade0 else float(value)
+            return float(value)
+        else:
+            if not math.isfinite(value):
+                raise ParameterError(f"input '{name}' = {value!r}; expected a finite number 0 … 1")
+            v = min(max(float(value), 0.0), 1.0)
         self._inputs[self.input_names.index(name)] = v
         return v
+
+    def input_value(self, name: str) -> float:
+        """The value input ``name`` holds now (the grade: ``alpha`` until one is given)."""
+        if name == GRADE:
+            return self.engine.grade0 if self._grade is None else self._grade
+        return float(self._inputs[self.input_names.index(name)])
+
+    # -- the switching elements' state, at the current instant ------------------------------
+    @property
+    def clutch_index(self) -> int | None:
+        """The index of the friction clutch named ``clutch`` (with its disc) among the engine's clutches, or None."""
+        eng = self.engine
+        if eng is None or 'clutch_disc' not in self.model.joints:
+            return None
+        names = [el.input_name for el, _ in self.model.clutches]
+        return names.index('clutch') if 'clutch' in names else None
+
+    @property
+    def has_gearbox(self) -> bool:
+        """The model has the gearbox tables (a requested ``gear`` input)."""
+        return self.engine is not None and self.engine.gearbox is not None
+
+    def clutch_state(self) -> tuple[float, float, float, float]:
+        """(u after its lag, slip q1' − q2' rad/s, torque transmitted N·m, mode code) of the clutch at x_k.
+
+        The mode and the lag's output stand where the last tick left them; the
+        torque is the friction while sliding, the holding torque while stuck
+        (the constraint's force at x_k in the current mode), as the hybrid
+        engine's records compute it.
+        """
+        from .hybrid import _inputs, _key, _lam, q11
+        eng, c, m = self.engine, self.clutch_index, self.model
+        z = eng.z
+        slip = float(z[m.n + m.flywheel] - z[m.n + m.joints.index('clutch_disc')])
+        u_all = np.concatenate([np.asarray(eng.lag_u, float), eng.sync_on.astype(float)])
+        tmax = np.where(u_all > 0, u_all * eng.cl_cap, 0.0)
+        mode = int(eng.cl_mode[c])
+        key = _key(eng.dz_reg, eng.cl_mode, eng.ms_on)
+        if eng.slot_of[key] < 0:   # a mode no step has run in yet (the start): its matrices now
+            eng._add(int(key))
+        slot = eng.slot_of[key]
+        torque = math.nan
+        if slot >= 0:
+            u = np.empty(eng.nu)
+            _inputs(u, eng.delivered(self._last_request), q11(z, eng.rc_now), eng.dz_reg, eng.dz_alpha, eng.cl_mode,
+                    tmax, eng.cl_sp, eng.tw, eng.tf, eng.tl, z, eng.n, eng.ms_on, eng.ms_off)
+            torque = float(_lam(eng.Lx, eng.Lu, slot, c, z, u) if mode == 0 else u[2 + eng.D + c])
+        return float(eng.lag_u[c]), slip, torque, float(mode)
+
+    def gearbox_state(self) -> tuple[float, float, tuple, tuple]:
+        """(gear engaged (0 while changing), gear requested, each stage's 1/0 engaged, each stage's slip rad/s) at x_k."""
+        eng = self.engine
+        mesh = np.array(eng.st_mesh, np.int64)
+        target = np.where(mesh >= 0, mesh, np.array(eng.st_target, np.int64))
+        offset = np.array([eng.ms_off[k] if k >= 0 else 0.0 for k in mesh])
+        slip, _ = eng._stage_outputs(eng.z[None], target[None], mesh[None], offset[None])
+        return (float(eng.engaged_gear), float(eng.requested), tuple(float(k >= 0) for k in mesh),
+                tuple(float(v) for v in slip[0]))
+
+    def take_log(self) -> list[str]:
+        """The engine's new log lines since the last call (a shift waiting under load, ...)."""
+        eng = self.engine
+        if eng is None:
+            return []
+        seen = getattr(self, '_log_seen', 0)
+        if seen > len(eng.log):   # the engine was reset (a new model, ~/reset)
+            seen = 0
+        self._log_seen = len(eng.log)
+        return eng.log[seen:]
 
     def recorded_state(self, x: np.ndarray) -> np.ndarray:
         """x_k as the record has it, once tick k is advanced from its state ``x``.
@@ -266,7 +357,8 @@ class Stepper:
         if self.engine is not None:
             import copy
             probe = copy.deepcopy(self.engine)
-            probe.run(np.full(self.spr, self.initial_torque), self.spr, np.ones((len(self.input_names), self.spr)))
+            probe.run(np.full(self.spr, self.initial_torque), self.spr,
+                      np.repeat(self._inputs[:, None], self.spr, axis=1))
             return
         if self.plant is not None:
             import copy
@@ -363,7 +455,9 @@ class Stepper:
         self._last_request = float(M_e)
         integ = self.integrator
         if self.engine is not None:
-            b = integ.run(self._torque_buf, self.spr, np.repeat(self._inputs[:, None], self.spr, axis=1))
+            b = integ.run(self._torque_buf, self.spr, np.repeat(self._inputs[:, None], self.spr, axis=1),
+                          grade=self._grade)
+            self._block = b
             self._a_rec = b.acceleration[0]
             self._x_rec = b.states[0, :2 * self.model.n]
             x = integ.z[:2 * self.model.n].copy()

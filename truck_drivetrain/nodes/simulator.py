@@ -66,7 +66,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rclpy.qos_overriding_options import QoSOverridingOptions, QoSPolicyKind
 from rclpy.serialization import serialize_message
 from rclpy.subscription import Subscription
-from std_msgs.msg import Float64
+from std_msgs.msg import Float64, Int32
 from std_srvs.srv import SetBool, Trigger
 
 from ..command_input import THROTTLE, TORQUE, CommandGate, validate_torque_limits
@@ -90,6 +90,20 @@ NODE_NAME = 'truck_drivetrain_sim'
 FRAME_ID = 'base_link'
 DIAGNOSTICS_PERIOD_S = 1.0
 _DRAIN_MAX = 2000   # commands taken per wake-up, at most
+
+#: The run inputs whose topic is not ``<input>/command`` (Float64): (topic, message type).
+INPUT_TOPICS = {'gear': ('gearbox/command', Int32), 'grade': ('road/grade', Float64)}
+
+
+def _input_type(name: str):
+    return INPUT_TOPICS.get(name, (None, Float64))[1]
+
+
+def _int32_of(data: bytes) -> float:
+    # std_msgs/Int32.data from its CDR bytes (4-byte encapsulation, then the int32); NaN if malformed
+    if len(data) < 8:
+        return math.nan
+    return float(int.from_bytes(data[4:8], 'little' if data[1] & 1 else 'big', signed=True))
 
 # Run parameters (shared/INTERFACE.md): name -> (default, description with unit,
 # read_only, floating-point range or None, additional constraints).
@@ -138,6 +152,10 @@ START_PARAMETERS = {
     'wait_for_subscribers': (0, "'fast' and 'lockstep': wait until this many subscribers match "
                              'vehicle/acceleration before the first step (a late use_sim_time '
                              'node then gets /clock from t = 0); 0: start at once', (0, 10_000)),
+    'pair_inputs': ('', "'lockstep': the inputs (comma-separated names: clutch, gear, brake, grade; 'all': "
+                    'every one the model takes) of which each tick takes exactly one message beside its '
+                    'torque command, waiting for the set to be complete (DDS keeps no order across '
+                    'topics); empty: inputs are taken as they come, just before a tick', None),
     'foxglove_port': (0, 'TCP port of a Foxglove WebSocket server serving every published topic '
                       'live (ros2msg schemas, cdr); 0: no server', (0, 65535)),
     'foxglove_host': ('127.0.0.1', 'address the Foxglove server listens on (0.0.0.0: every '
@@ -534,9 +552,13 @@ class SimulatorNode(Node):
         if names and self.mode == 'realtime':
             raise ParameterError(f"clock_mode 'realtime' does not take the inputs of the model's switching "
                                  f"elements ({', '.join(names)}) yet; use 'fast' or 'lockstep'")
+        self._paired = self._pair_inputs_parameter(names)
+        self._pending = {name: deque() for name in self._paired}   # paired inputs taken, not applied yet
+        self._pending_cmds = deque()   # torque commands waiting for their paired inputs
         for name in names:
+            topic, kind = INPUT_TOPICS.get(name, (f'{name}/command', Float64))
             self._input_subs[name] = sub = self.create_subscription(
-                Float64, f'{name}/command', lambda data, info=None, name=name: self._queue_input(name, data),
+                kind, topic, lambda data, info=None, name=name: self._queue_input(name, data),
                 cmd_qos(), raw=True, callback_group=self._listener_group, qos_overriding_options=QOS_OVERRIDES)
             ents.append(sub)
         if self.mode == 'lockstep' and self._listener_group is not None:
@@ -549,11 +571,25 @@ class SimulatorNode(Node):
         ents.append(self.create_service(SetBool, '~/pause', self._srv_pause))
         ents.append(self.create_service(Trigger, '~/step', self._srv_step))
 
+    def _pair_inputs_parameter(self, names) -> tuple:
+        text = str(self.get_parameter('pair_inputs').value).strip()
+        if not text:
+            return ()
+        if self.mode != 'lockstep':
+            raise ParameterError(f"pair_inputs = '{text}' pairs inputs with the commands of a lockstep tick; "
+                                 f"clock_mode is '{self.mode}' (leave it empty)")
+        paired = tuple(names) if text == 'all' else tuple(n.strip() for n in text.split(',') if n.strip())
+        bad = [n for n in paired if n not in names]
+        if bad:
+            raise ParameterError(f"pair_inputs: '{bad[0]}' is not an input of this model; it takes "
+                                 f"{', '.join(names) or 'none'}")
+        return paired
+
     def _make_engine(self) -> Engine:
         """fast, lockstep: the engine this node's loop thread runs (realtime: nodes/rt_loop.py's)."""
         eng = Engine(self.stepper, self.gate, self.outputs, self.mode, self.n_ticks, self._log, self._emit_log,
                      paused=self._start_paused)
-        eng.before_tick = self._take_inputs if self._input_subs else None
+        eng.before_tick = self._before_tick if self._input_subs else None
         rec = self.records
         if rec is not None:
             eng.record_row = rec.put_state
@@ -654,29 +690,74 @@ class SimulatorNode(Node):
     def _queue_input(self, name: str, data: bytes) -> None:
         # the executor's path (rclpy's public API only): the loop applies them before its next tick
         with self._cond:
-            self._input_queue.append((name, tp.float64_of(data)))
+            if name in self._pending:
+                self._pending[name].append(data)
+                self._cond.notify_all()
+            else:
+                self._input_queue.append((name, data))
+        if name in self._pending:
+            self._wake_loop()
 
     def _take_inputs(self, t_ns: int = 0) -> None:
-        """Apply every input command waiting, in arrival order per input (the loop thread, before a tick)."""
+        """Apply every (unpaired) input command waiting, in arrival order per input (the loop thread, before a tick)."""
         if self._listener_group is not None:
             for name, sub in self._input_subs.items():
+                if name in self._pending:
+                    continue
                 for _ in range(_DRAIN_MAX):
-                    taken = rclpy_adapter.take_raw(sub, Float64)
+                    taken = rclpy_adapter.take_raw(sub, _input_type(name))
                     if taken is None:
                         break
-                    self._apply_input(name, tp.float64_of(taken[0]))
+                    self._apply_input(name, taken[0])
         with self._cond:
             queued, self._input_queue = self._input_queue, []
-        for name, value in queued:
-            self._apply_input(name, value)
+        for name, data in queued:
+            self._apply_input(name, data)
 
-    def _apply_input(self, name: str, value: float) -> None:
-        if self.records is not None:
-            self.records.put_command(self._input_subs[name].topic_name, self._sim_now_ns(), value)
+    def _before_tick(self, t_ns: int = 0) -> None:
+        self._take_inputs(t_ns)
+
+    def _take_paired(self) -> None:
+        """lockstep, internals path: every paired input message waiting, into its queue (not applied yet)."""
+        for name in self._paired:
+            sub = self._input_subs[name]
+            for _ in range(_DRAIN_MAX):
+                taken = rclpy_adapter.take_raw(sub, _input_type(name))
+                if taken is None:
+                    break
+                with self._cond:
+                    self._pending[name].append(taken[0])
+
+    def _complete_ticks(self) -> None:
+        """Tick on every complete set: a torque command and one message of each paired input, in order."""
+        eng = self.engine
+        while self._pending_cmds and not eng.paused and not self._stop.is_set():
+            with self._cond:
+                if not all(self._pending[name] for name in self._paired):
+                    return
+                taken = [(name, self._pending[name].popleft()) for name in self._paired]
+            for name, data in taken:
+                self._apply_input(name, data)
+            cmd = self._pending_cmds.popleft()
+            # stamped as the tick it acts on, as an unpaired command is when it arrives
+            eng.handle(tp.Command(*self._received(cmd[0], cmd[1])))
+
+    def _apply_input(self, name: str, data: bytes) -> None:
+        """Apply input ``name`` from its message's CDR bytes (the gear an Int32, the others Float64); recorded as received."""
+        topic = self._input_subs[name].topic_name
+        if _input_type(name) is Int32:
+            value = _int32_of(data)
+            if self.records is not None:
+                self.records.put_serialized(topic, 'std_msgs/msg/Int32', self._sim_now_ns(), bytes(data))
+        else:
+            value = tp.float64_of(data)
+            if self.records is not None:
+                self.records.put_command(topic, self._sim_now_ns(), value)
         try:
             self.stepper.set_input(name, value)
         except ParameterError as exc:
-            self._log.log('input', 'warn', f'{name}/command rejected: {exc}')
+            # refused, never clamped into range: the input keeps its value (rate-limited, per input)
+            self._log.log(f'input-{name}', 'warn', f'{topic} rejected: {exc}')
 
     def _on_command(self, topic: str, value: float) -> None:
         payload = self._received(topic, value)
@@ -995,7 +1076,8 @@ class SimulatorNode(Node):
             self._await_acks()
         ws = None
         if self._listener_group is not None:   # rclpy_adapter: commands and requests in one wait
-            ws = rclpy_adapter.RawWaitSet(self.context, list(self._subs.values()), [self._wake])
+            ws = rclpy_adapter.RawWaitSet(self.context, list(self._subs.values())
+                                          + [self._input_subs[name] for name in self._paired], [self._wake])
         while not self._done():
             if ws is None:   # the public path: the executor's callbacks queue the commands
                 with self._cond:
@@ -1005,7 +1087,12 @@ class SimulatorNode(Node):
                 if not items:
                     self._clock_again()
                 for req in items:
-                    eng.handle(req)
+                    if self._paired and type(req) is tp.Command:
+                        self._pending_cmds.append((req.topic, req.value))
+                    else:
+                        eng.handle(req)
+                if self._paired:
+                    self._complete_ticks()
             else:
                 try:
                     ready = ws.wait(100_000_000)   # 0.1 s: how long a stop may wait
@@ -1016,13 +1103,22 @@ class SimulatorNode(Node):
                     self._clock_again()
                 for req in items:
                     eng.handle(req)
+                if self._paired:
+                    # a tick on a complete set only: its torque and one message of each paired input
+                    self._take_paired()
                 for topic, sub in self._subs.items():
                     # One command each, taken and ticked here: the closed loop's path has no
                     # hand-over; if more are waiting, the next wait returns at once.
                     if sub in ready:
                         taken = rclpy_adapter.take_raw(sub, Float64)
-                        if taken is not None:
+                        if taken is None:
+                            continue
+                        if self._paired:
+                            self._pending_cmds.append((topic, tp.float64_of(taken[0])))
+                        else:
                             eng.handle(tp.Command(*self._received(topic, tp.float64_of(taken[0]))))
+                if self._paired:
+                    self._complete_ticks()
             self._diagnostics()
             if self.records is not None and self.records.backlog > self.records.max_rows:
                 self.records.wait_for_room()
