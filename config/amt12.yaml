@@ -79,9 +79,9 @@
     clutch_peak: 1.25       # -; static over kinetic friction of the clutch (>= 1)
     clutch_mu_slope: 0.0    # 1/(rad/s); slip dependence of the clutch friction, φ = max(0, 1 + slope·|Δω|) (< 0: judder)
     clutch_lag: 0.05        # s; clutch actuator first-order time constant (0 = none)
-    gearbox_i1: [1.27, 1, 1.27, 1, 1.27, 1, 1.27, 1, 1.27, 1, 1.27, 1]  # -; splitter ratio (gears 3-4) of each forward gear, gear 1 first ([] = the fixed i1)
-    gearbox_i2: [2.7, 2.7, 1.63, 1.63, 1, 1, 2.7, 2.7, 1.63, 1.63, 1, 1]  # -; main box ratio (gears 5-6) of each forward gear ([] = the fixed i2)
-    gearbox_i3: [4.35, 4.35, 4.35, 4.35, 4.35, 4.35, 1, 1, 1, 1, 1, 1]  # -; range ratio (gears 7-8) of each forward gear ([] = the fixed i3)
+    gearbox_i1: [1.27, 1.0, 1.27, 1.0, 1.27, 1.0, 1.27, 1.0, 1.27, 1.0, 1.27, 1.0]  # -; splitter ratio (gears 3-4) of each forward gear, gear 1 first ([] = the fixed i1)
+    gearbox_i2: [2.7, 2.7, 1.63, 1.63, 1.0, 1.0, 2.7, 2.7, 1.63, 1.63, 1.0, 1.0]  # -; main box ratio (gears 5-6) of each forward gear ([] = the fixed i2)
+    gearbox_i3: [4.35, 4.35, 4.35, 4.35, 4.35, 4.35, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0]  # -; range ratio (gears 7-8) of each forward gear ([] = the fixed i3)
     gear: 1                 # -; the gear engaged at the start, 0 (neutral) ... n (1 without tables)
     shift_release_torque: 50.0 # N·m; a changing stage disengages once the torque at its input is below this
     sync_torque_nm: 400.0   # N·m; synchroniser capacity, at the stage input
