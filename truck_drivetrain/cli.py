@@ -31,6 +31,7 @@ COMMANDS = {
     'comfort': 'comfort',
     'run': 'run',
     'hil': 'hil',
+    'drive': 'drive',
     'fmu': 'fmu',
 }
 

@@ -426,7 +426,15 @@ class Stepper:
     def acceleration(self, M_e: float, x: np.ndarray | None = None) -> float:
         """a_k = r_d·q11''(x_k) under M_e (N·m), m/s² (eq 20); of state ``x`` if given."""
         if self.engine is not None and (x is None or x is self.x):
-            return self.engine.preview_acceleration(self.engine.delivered(M_e), self._inputs)
+            eng = self.engine
+            a = eng.preview_acceleration(eng.delivered(M_e), self._inputs)
+            if math.isnan(a):   # a mode no step has run in yet (the start): its matrices, then a
+                from .hybrid import _key
+                key = int(_key(eng.dz_reg, eng.cl_mode, eng.ms_on))
+                if eng.slot_of[key] < 0:
+                    eng._add(key)
+                    a = eng.preview_acceleration(eng.delivered(M_e), self._inputs)
+            return a
         return float(self.model.acceleration(self.x if x is None else x, M_e))
 
     def torque_applied(self, M_e: float, throttle: float | None = None) -> float:

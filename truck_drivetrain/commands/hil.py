@@ -134,6 +134,8 @@ def _value_text(value) -> str:
     """A parameter value as ``-p name:=TEXT`` that the node parses back to the same type."""
     if isinstance(value, bool):
         return 'true' if value else 'false'
+    if isinstance(value, (list, tuple)):   # a YAML sequence of the items' own texts (an array parameter)
+        return '[' + ', '.join(_value_text(v) for v in value) + ']'
     if isinstance(value, float):
         text = repr(value)
         return text if any(c in text for c in '.en') else text + '.0'

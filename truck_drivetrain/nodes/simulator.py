@@ -71,7 +71,7 @@ from std_srvs.srv import SetBool, Trigger
 
 from ..command_input import THROTTLE, TORQUE, CommandGate, validate_torque_limits
 from ..integrators import UnstableStepError
-from ..params import PARAM_SPECS, SPEC_BY_NAME, NodeParameter, ParameterError, Params, node_parameters, validate_value
+from ..params import DRIVELINE_SPECS, PARAM_SPECS, SPEC_BY_NAME, NodeParameter, ParameterError, Params, node_parameters, validate_value
 from ..ratelimit import RateLimitedLog
 from ..realtime import DEFAULT_RT_PRIORITY, DEFAULT_SPIN_NS, keep_process_off, set_timer_slack
 from ..record_queue import RecordQueue
@@ -391,6 +391,10 @@ class SimulatorNode(Node):
     def _read_parameters(self) -> tuple[Params, NodeConfig]:
         values = {s.name: self.get_parameter(s.name).value for s in PARAM_SPECS}
         values.update(plant_values(self))
+        # the clutch and the gearbox (declared with the rest, node_parameters)
+        for spec in DRIVELINE_SPECS:
+            v = self.get_parameter(spec.name).value
+            values[spec.name] = list(v or ()) if spec.kind == 'list' else v
         params = Params.from_mapping(values, source='parameters')
         config = NodeConfig.from_parameters({n: self.get_parameter(n).value for n in (
             'model', 'integrator', 'step', 'publish_rate', 'duration', 'initial_torque', 'initial_speed',

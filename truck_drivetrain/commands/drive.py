@@ -1,0 +1,215 @@
+"""`truck-drivetrain drive`: a drive over DDS (simulator, driver, amt_controller, comfort_monitor) in lockstep.
+
+The same processes as ``launch/drive.launch.py``, for a pip install where
+there is no ``ros2 launch``: each is ``truck-drivetrain run NAME --ros-args
+...`` in a child process (commands/hil.py's supervisor). :func:`drive_set`
+is the one definition of the set.
+
+Wiring (docs/drivetrain_control.md)::
+
+    driver --driver/pedal--> amt_controller --gearbox/command, clutch/command, engine/torque--> simulator
+      |  ^                                                                                       |
+      |  `------------- drivetrain/joint_states (sensors/speeds), drivetrain/gearbox <-----------'
+      `--road/grade--> simulator
+    comfort_monitor <-- vehicle/acceleration, drivetrain/{gearbox,joint_states,clutch}
+
+With ``--comfort`` the AMT's torque goes to ``driver/torque`` and
+comfort_controller commands ``engine/torque``. In lockstep every node
+pairs the n-th sample with the n-th input, and the simulator ticks on a
+complete set only (``pair_inputs``: the torque, the clutch, the gear and
+the grade of that tick; DDS keeps no order across topics), so two drives
+are the same to the bit.
+
+Writes into ``--out DIR``: ``drive.mcap`` (the simulator's record),
+``shifts.csv`` (:func:`truck_drivetrain.comfort.shift_metrics` on the
+record, one row per shift and launch), ``shifts.png``
+(:func:`truck_drivetrain.plots.shift_figure`) and ``report.json`` (the
+speed error outside the shifts, the table's summary, the exit codes).
+
+Exit codes: 0 the drive ran and was reported; 1 a process failed; 2 bad input.
+"""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+from .hil import PUBLISH_RATE, HilProcess, _supervise, controller_settings
+
+__all__ = ['drive_set', 'read_drive', 'report', 'register', 'run', 'PAIRED_INPUTS']
+
+#: What a lockstep tick of the drive takes beside its torque, one message each (the simulator's pair_inputs).
+PAIRED_INPUTS = 'clutch,gear,grade'
+
+
+def _default_params_file() -> str:
+    return str(Path(__file__).resolve().parents[2] / 'config' / 'amt12.yaml')
+
+
+def drive_set(record_path: str, duration: float, profile: str = 'builtin', comfort: bool = False,
+              params_file: str | None = None) -> list[HilProcess]:
+    """The drive's processes in start order: simulator, comfort_monitor, [comfort_controller], amt_controller, driver.
+
+    Parameters
+    ----------
+    record_path : str
+        MCAP file the simulator records to.
+    duration : float
+        Simulated time after which the simulator stops, s.
+    profile : str
+        ``builtin`` or a speed CSV ``time_s,speed_mps[,grade_rad]`` for the driver.
+    comfort : bool
+        comfort_controller between the AMT and the engine.
+    params_file : str, optional
+        The truck (ROS 2 params YAML); default config/amt12.yaml.
+    """
+    truck = params_file or _default_params_file()
+    # the AMT and the driver take what they need of the truck as parameters of their own (rcl's params
+    # file reader refuses a list that mixes 1 and 1.27, as amt12.yaml's tables do)
+    know = truck_parameters(truck)
+    amt_truck = {k: know[k] for k in ('gearbox_i1', 'gearbox_i2', 'gearbox_i3', 'i4')}
+    procs = [
+        HilProcess('simulator', {'model': 'series', 'clock_mode': 'lockstep', 'publish_rate': PUBLISH_RATE,
+                                 'duration': float(duration), 'record_path': str(record_path),
+                                 'pair_inputs': PAIRED_INPUTS}, params_file=truck,
+                   remaps={}),
+        HilProcess('comfort_monitor', {'sample_rate': PUBLISH_RATE}),
+    ]
+    amt_remaps = {'sensors/speeds': 'drivetrain/joint_states'}
+    if comfort:
+        procs.append(HilProcess('comfort_controller', {'pair_driver': True,
+                                                       **controller_settings('series', truck)}))
+        amt_remaps['engine/torque'] = 'driver/torque'
+    procs.append(HilProcess('amt_controller', {'pair_inputs': True, **amt_truck}, amt_remaps))
+    procs.append(HilProcess('driver', {'profile': str(profile), 'pair_inputs': True, 'r_d': know['r_d']},
+                            {'sensors/speeds': 'drivetrain/joint_states'}))
+    return procs
+
+
+def truck_parameters(params_file: str) -> dict:
+    """The truck's values the AMT and the driver read (stage tables as lists of floats, ``i4``, ``r_d``)."""
+    from ..params import load_params
+    p = load_params(params_file)
+    return {'gearbox_i1': [float(v) for v in p.gearbox_i1], 'gearbox_i2': [float(v) for v in p.gearbox_i2],
+            'gearbox_i3': [float(v) for v in p.gearbox_i3], 'i4': float(p.i4), 'r_d': float(p.r_d)}
+
+
+def _stamp(msg) -> int:
+    s = msg.header.stamp
+    return int(s.sec) * 1_000_000_000 + int(s.nanosec)
+
+
+def read_drive(bag_path) -> dict:
+    """The drive's signals from the simulator's record, on the stamps every one of them has (arrays, SI)."""
+    import numpy as np
+
+    from ..recording import BagReader
+    with BagReader(bag_path) as bag:
+        def joints(topic, fields):
+            out = {}
+            for _, _, m in bag.messages(topic):
+                names = list(m.name)
+                out[_stamp(m)] = [getattr(m, f)[names.index(j)] for j, f in fields]
+            return out
+        states = joints('/drivetrain/joint_states', (('flywheel', 'velocity'), ('wheel', 'velocity')))
+        gear = joints('/drivetrain/gearbox', (('gear', 'position'), ('requested', 'position')))
+        clutch = joints('/drivetrain/clutch', (('clutch', 'velocity'), ('clutch', 'effort')))
+        acc = {_stamp(m): m.accel.linear.x for _, _, m in bag.messages('/vehicle/acceleration')}
+    stamps = sorted(set(states) & set(gear) & set(clutch) & set(acc))
+    arr = lambda d: np.array([d[s] for s in stamps], float)   # noqa: E731
+    st, gb, cl = arr(states), arr(gear), arr(clutch)
+    return {'t': np.array(stamps, np.int64) * 1e-9, 'w_e': st[:, 0], 'w_w': st[:, 1], 'gear': gb[:, 0],
+            'requested': gb[:, 1], 'slip': cl[:, 0], 'clutch_torque': cl[:, 1], 'acc': arr(acc)}
+
+
+def report(bag_path, out_dir, profile: str = 'builtin', params_file: str | None = None) -> dict:
+    """shifts.csv, shifts.png and report.json in ``out_dir`` from the drive recorded in ``bag_path``; the report."""
+    import numpy as np
+
+    from .. import comfort
+    from ..driver import builtin_drive, load_profile
+    from ..params import load_params
+    out_dir = Path(out_dir)
+    sig = read_drive(bag_path)
+    params = load_params(params_file or _default_params_file())
+    rows = comfort.shift_metrics(sig['t'], sig['gear'], sig['w_e'], sig['w_w'], sig['acc'],
+                                 requested=sig['requested'], clutch_slip=sig['slip'],
+                                 clutch_torque=sig['clutch_torque'])
+    comfort.write_shift_table(out_dir / 'shifts.csv', rows)
+    from .. import plots
+    fig = plots.shift_figure(sig['t'], sig['gear'], sig['w_e'], sig['acc'], clutch_slip=sig['slip'],
+                             requested=sig['requested'], events=rows)
+    fig.savefig(out_dir / 'shifts.png', dpi=110)
+    prof = builtin_drive() if profile == 'builtin' else load_profile(profile)
+    ref = np.array([prof.speed(t) for t in sig['t']])
+    # outside the shifts: a gear engaged and none asked for that differs (the launch's slip included)
+    outside = (sig['gear'] != 0) & (sig['gear'] == sig['requested'])
+    err_kmh = (ref - sig['w_w'] * params.r_d)[outside] * 3.6
+    done = [r for r in rows if r['complete']]
+    shifts = [r for r in done if r['kind'] != 'launch']
+    finite = lambda v: [x for x in v if isinstance(x, (int, float)) and math.isfinite(x)]  # noqa: E731
+    jerk = finite([r['peak_jerk'] for r in shifts])
+    times = finite([r['shift_time_s'] for r in shifts])
+    rep = {'record': str(bag_path), 'samples': int(len(sig['t'])), 'duration_s': float(sig['t'][-1] - sig['t'][0]),
+           'speed_rms_error_kmh': float(math.sqrt(np.mean(err_kmh ** 2))) if len(err_kmh) else float('nan'),
+           'speed_max_error_kmh': float(np.max(np.abs(err_kmh))) if len(err_kmh) else float('nan'),
+           'final_gear': int(sig['gear'][-1]),
+           'events': [{k: (None if isinstance(v, float) and math.isnan(v) else
+                           (v.item() if hasattr(v, 'item') else v)) for k, v in r.items()} for r in rows],
+           'shifts': len(shifts), 'launches': sum(r['kind'] == 'launch' for r in done),
+           'peak_jerk_max': max(jerk) if jerk else None,
+           'peak_jerk_mean': float(np.mean(jerk)) if jerk else None,
+           'shift_time_mean_s': float(np.mean(times)) if times else None}
+    (out_dir / 'report.json').write_text(json.dumps(rep, indent=1, default=str))
+    return rep
+
+
+def register(sub):
+    """Add the ``drive`` subcommand to ``sub`` (the CLI's subparsers)."""
+    p = sub.add_parser('drive', help='a drive over DDS in lockstep: simulator (amt12), driver, amt_controller, '
+                       'comfort_monitor; the per-shift table and figure',
+                       description=__doc__.split('\n\n')[0])
+    p.add_argument('--profile', default='builtin', metavar='SPEED.csv',
+                   help="the speed profile (time_s,speed_mps[,grade_rad]); default the built-in drive "
+                        '(0 -> 80 km/h -> stop over a 1 %% hill, 230 s)')
+    p.add_argument('--comfort', action='store_true', help='comfort_controller between the AMT and the engine')
+    p.add_argument('--params-file', metavar='YAML', default=None,
+                   help='the truck (ROS 2 params YAML); default config/amt12.yaml')
+    p.add_argument('--duration', type=float, default=None, metavar='S',
+                   help="simulated seconds (default: the profile's length)")
+    p.add_argument('--out', required=True, metavar='DIR', help='directory for drive.mcap, shifts.csv, '
+                   'shifts.png and report.json (created; must not hold a drive.mcap)')
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from ..cli import InputError
+    from ..driver import DriverError, builtin_drive, load_profile
+    profile = args.profile if args.profile == 'builtin' else str(Path(args.profile).resolve())
+    try:
+        prof = builtin_drive() if profile == 'builtin' else load_profile(profile)
+    except (DriverError, OSError) as exc:
+        raise InputError(f'--profile {args.profile}: {exc}') from None
+    duration = prof.duration if args.duration is None else float(args.duration)
+    if not (math.isfinite(duration) and duration > 0):
+        raise InputError(f'--duration {duration!r}: expected a positive number of seconds')
+    duration = round(duration * PUBLISH_RATE) / PUBLISH_RATE   # a whole number of publish periods
+    params_file = str(Path(args.params_file).resolve()) if args.params_file else None
+    if params_file and not Path(params_file).is_file():
+        raise InputError(f'--params-file {args.params_file}: no such file')
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    bag = out / 'drive.mcap'
+    if bag.exists():
+        raise InputError(f'--out {out}: {bag} exists already (the simulator never overwrites a recording)')
+    procs = drive_set(str(bag.resolve()), duration, profile, args.comfort, params_file)
+    code = _supervise(procs, str(bag))
+    if code != 0:
+        return code
+    rep = report(bag, out, profile, params_file)
+    from ..comfort import shift_table_text
+    rows = [{k: (math.nan if v is None else v) for k, v in r.items()} for r in rep['events']]
+    print(shift_table_text(rows) if rows else 'drive: no shift or launch in the record')
+    print(f"drive: speed error outside the shifts {rep['speed_rms_error_kmh']:.3f} km/h r.m.s.; "
+          f"{rep['shifts']} shifts, {rep['launches']} launches; wrote {out / 'report.json'}")
+    return 0
