@@ -155,11 +155,14 @@ class AnalyserNode(Node):
             self.get_logger().error(f'analysis of {bag or "(no bag)"} failed: {msg}')
             st = DiagnosticStatus(level=DiagnosticStatus.ERROR, name=f'{NODE_NAME}: {Path(bag).name}',
                                   message=msg, hardware_id=bag)
+            # the verdict stands before anyone can hear it: a SIGINT on receipt must not make it 1
+            self.exit_code = 2
             self._publish(st)
             return 2
         for w in self.report.get('warnings', []):
             self.get_logger().warning(w)
         st = summary_status(self.report)
+        self.exit_code = 0
         self._publish(st)
         self.get_logger().info(f'{st.message}; report in {self.report["files"]["report"]}')
         return 0
