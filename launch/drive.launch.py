@@ -6,8 +6,9 @@
 Wiring (docs/drivetrain_control.md)::
 
     driver --driver/pedal--> amt_controller --gearbox/command, clutch/command, engine/torque--> simulator
-      ^                                                                                           |
-      `---------------- sensors/speeds, drivetrain/gearbox <-------------------------------------'
+      |  ^                                                                                        |
+      |  `------------- sensors/speeds, drivetrain/gearbox <-------------------------------------'
+      `--road/grade--> simulator
     comfort_monitor <-- vehicle/acceleration, drivetrain/{gearbox,joint_states,clutch,backlash}
 
 With ``comfort:=true`` the AMT's torque goes to ``driver/torque`` and
@@ -20,11 +21,13 @@ the AMT (its gearbox tables, ``i4``, ``clutch_torque_nm``) and the driver
 input, so a run is reproducible to the bit. The launch ends when the
 simulator stops (after ``duration`` s of simulated time).
 
-A skeleton until the simulator publishes ``drivetrain/gearbox`` and
-``drivetrain/clutch`` and takes ``clutch/command`` and ``gearbox/command``
-(then the AMT shifts; before, it launches and drives in one gear).
-test/test_amt.py checks what it starts against the nodes (ast: launch_ros is
-not on PyPI).
+In lockstep the simulator ticks on a complete set only (``pair_inputs``:
+the tick's torque and one message each of ``clutch/command``,
+``gearbox/command`` and the driver's ``road/grade``; DDS keeps no order
+across topics). ``truck-drivetrain drive`` starts the same set without
+launch (truck_drivetrain/commands/drive.py) and reports the shifts.
+test/test_amt.py checks what this file starts against the nodes (ast:
+launch_ros is not on PyPI).
 """
 from launch import LaunchDescription
 from launch.actions import DeclareLaunchArgument, OpaqueFunction, Shutdown
@@ -35,6 +38,8 @@ from launch_ros.substitutions import FindPackageShare
 PACKAGE = 'truck_drivetrain'
 #: The simulator's publish rate, and so the rate of every node of the loop, Hz.
 PUBLISH_RATE = 100.0
+#: What a lockstep tick takes beside its torque, one message each (as commands/drive.py's PAIRED_INPUTS).
+PAIRED_INPUTS = 'clutch,gear,grade'
 
 
 def _nodes(context):
@@ -49,7 +54,8 @@ def _nodes(context):
     nodes = [
         Node(package=PACKAGE, executable='simulator', name='truck_drivetrain_sim', output='screen',
              parameters=truck + [{'model': 'series', 'clock_mode': clock_mode, 'publish_rate': PUBLISH_RATE,
-                                  'duration': duration, 'record_path': record_path, 'sensors': True}],
+                                  'duration': duration, 'record_path': record_path, 'sensors': True,
+                                  'pair_inputs': PAIRED_INPUTS if lockstep else ''}],
              on_exit=[Shutdown(reason='the simulator stopped')]),
         Node(package=PACKAGE, executable='comfort_monitor', name='comfort_monitor', output='screen',
              parameters=[{'sample_rate': PUBLISH_RATE}]),

@@ -250,7 +250,7 @@ class Stepper:
         if name == 'gear':
             n = self.engine.gearbox.n_gears
             if not (math.isfinite(value) and value == round(value) and 0 <= value <= n):
-                raise ParameterError(f'gear {value!r} refused; expected a whole number 0 (neutral) … {n}')
+                raise ParameterError(f'gear {value:g} refused; expected a whole number 0 (neutral) … {n}')
             v = float(value)
         elif name == GRADE:
             if not (math.isfinite(value) and abs(value) < math.pi / 2):

@@ -9,7 +9,7 @@ Wiring (docs/drivetrain_control.md)::
 
     driver --driver/pedal--> amt_controller --gearbox/command, clutch/command, engine/torque--> simulator
       |  ^                                                                                       |
-      |  `------------- drivetrain/joint_states (sensors/speeds), drivetrain/gearbox <-----------'
+      |  `------------- sensors/speeds, drivetrain/gearbox <-------------------------------------'
       `--road/grade--> simulator
     comfort_monitor <-- vehicle/acceleration, drivetrain/{gearbox,joint_states,clutch}
 
@@ -71,18 +71,16 @@ def drive_set(record_path: str, duration: float, profile: str = 'builtin', comfo
     procs = [
         HilProcess('simulator', {'model': 'series', 'clock_mode': 'lockstep', 'publish_rate': PUBLISH_RATE,
                                  'duration': float(duration), 'record_path': str(record_path),
-                                 'pair_inputs': PAIRED_INPUTS}, params_file=truck,
-                   remaps={}),
+                                 'sensors': True, 'pair_inputs': PAIRED_INPUTS}, params_file=truck),
         HilProcess('comfort_monitor', {'sample_rate': PUBLISH_RATE}),
     ]
-    amt_remaps = {'sensors/speeds': 'drivetrain/joint_states'}
+    amt_remaps = {}
     if comfort:
         procs.append(HilProcess('comfort_controller', {'pair_driver': True,
                                                        **controller_settings('series', truck)}))
         amt_remaps['engine/torque'] = 'driver/torque'
     procs.append(HilProcess('amt_controller', {'pair_inputs': True, **amt_truck}, amt_remaps))
-    procs.append(HilProcess('driver', {'profile': str(profile), 'pair_inputs': True, 'r_d': know['r_d']},
-                            {'sensors/speeds': 'drivetrain/joint_states'}))
+    procs.append(HilProcess('driver', {'profile': str(profile), 'pair_inputs': True, 'r_d': know['r_d']}))
     return procs
 
 
