@@ -29,7 +29,15 @@ simulator's publish rate): :func:`loop_spectral_radius` says whether a gain
 is stable for a rate and a delay in samples. At 100 Hz, k_d = 100 N·m·s/rad
 is stable with up to one sample of delay, 200 only without; a low-pass on Δω
 destabilises the undamped 14.9 Hz clutch mode (its phase lag there exceeds
-90°), so there is none. One gear, a locked clutch, no backlash.
+90°), so there is none. A locked clutch, no backlash.
+
+Through shifts (``ratios``, the total ratio i1·i2·i3·i4 of each gear): the
+twist rate is taken at the ratio of the gear engaged, ``update(..., gear=g)``,
+so the damper is right in every gear (the shuffle runs at 1.6 Hz in first,
+8 Hz in a direct gear). While the gearbox changes (g = 0) there is no ratio
+and ω1 − i·ω11 is not a twist: the damping term is held at its last value
+and the shaped request passes (the AMT's governor and torque ramps go
+through), and the gear's new ratio takes over once it is engaged.
 
 Units: N·m, N·m/s, rad/s, N·m·s/rad, Hz, s.
 """
@@ -43,7 +51,7 @@ import numpy as np
 from .discretize import zoh
 from .errors import TruckDrivetrainError
 
-__all__ = ['ComfortControlLaw', 'ControllerError', 'speed_ratio', 'shuffle_mode',
+__all__ = ['ComfortControlLaw', 'ControllerError', 'speed_ratio', 'shuffle_mode', 'gear_ratios',
            'loop_spectral_radius', 'simulate_loop']
 
 
@@ -60,6 +68,26 @@ def speed_ratio(model) -> float:
     faster than the engine, same sense (four reversals), and i = 1/121.5.
     """
     return model.speed_ratio
+
+
+def gear_ratios(i1, i2, i3, i4) -> tuple[float, ...]:
+    """Total ratio ω1/ω11 of each gear from the plant's stage tables (gear 1 first) and final drive i4, -.
+
+    The product in the plant's order (``speed_ratio`` of the series model in
+    that gear): i1[g]·i2[g]·i3[g]·i4. Tables of unequal length, empty ones or
+    a ratio <= 0 are refused.
+    """
+    tables = [tuple(i1), tuple(i2), tuple(i3)]
+    if not tables[0] or len({len(t) for t in tables}) != 1:
+        raise ControllerError(f'gearbox tables of {", ".join(str(len(t)) for t in tables)} gears; expected '
+                              'three tables of one length >= 1 (gearbox_i1, gearbox_i2, gearbox_i3)')
+    out = []
+    for g, (a, b, c) in enumerate(zip(*tables), start=1):
+        for name, v in (('gearbox_i1', a), ('gearbox_i2', b), ('gearbox_i3', c), ('i4', i4)):
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+                raise ControllerError(f'{name} = {v!r} in gear {g}; expected a ratio > 0')
+        out.append(float(a) * float(b) * float(c) * float(i4))
+    return tuple(out)
 
 
 def _feedback_row(model) -> np.ndarray:
@@ -165,6 +193,9 @@ class ComfortControlLaw:
     play_torque : float
         Centre of the band, N·m: the engine torque at which the driveline
         carries no load (0; a little above with the rolling resistance).
+    ratios : tuple of float
+        Total ratio of each forward gear, gear 1 first (:func:`gear_ratios`);
+        used when :meth:`update` is given the gear engaged. Empty: ``ratio`` only.
 
     Examples
     --------
@@ -183,6 +214,7 @@ class ComfortControlLaw:
     play_band: float = 0.0
     play_rate: float = 100.0
     play_torque: float = 0.0
+    ratios: tuple = ()
 
     def __post_init__(self):
         self.ratio = _number('ratio', self.ratio, '(-)')
@@ -197,6 +229,9 @@ class ComfortControlLaw:
         if self.play_rate <= 0:
             raise ControllerError(f'play_rate = {self.play_rate!r} N·m/s; expected a rate > 0')
         self.play_torque = _number('play_torque', self.play_torque, 'N·m')
+        self.ratios = tuple(_number(f'ratios[{g}]', r, '(-)') for g, r in enumerate(self.ratios))
+        if any(r <= 0 for r in self.ratios):
+            raise ControllerError(f'ratios = {list(self.ratios)}; expected positive speed ratios, gear 1 first')
         if not self.torque_min < self.torque_max:
             raise ControllerError(f'torque limits [{self.torque_min}, {self.torque_max}] N·m; '
                                   'expected torque_min < torque_max')
@@ -208,22 +243,31 @@ class ComfortControlLaw:
         self.reference = None      #: the shaped request M_ref, N·m
         self.command = None        #: the last commanded torque, N·m
         self.saturated = False     #: whether the clamp cut the last command
+        self.damping = 0.0         #: the last damping term k_d·Δω, N·m (held while the gear changes)
 
     @property
     def last_time(self) -> float | None:
         """Time of the last update, s (None before the first)."""
         return self._t
 
-    def update(self, t: float, M_d: float, omega_1: float, omega_11: float) -> float:
+    def update(self, t: float, M_d: float, omega_1: float, omega_11: float, gear: int | None = None) -> float:
         """The engine torque command M_e (N·m) for time t (s).
 
         ``M_d`` is the driver's request (N·m), ``omega_1`` the flywheel and
-        ``omega_11`` the wheel speed (rad/s) at t. Time must not go back; a
-        repeated time returns the previous command.
+        ``omega_11`` the wheel speed (rad/s) at t. ``gear``: the gear engaged
+        (0 while changing: the damping term held), its ratio from ``ratios``;
+        None: the fixed ``ratio``. Time must not go back; a repeated time
+        returns the previous command.
         """
         for name, v in (('t', t), ('M_d', M_d), ('omega_1', omega_1), ('omega_11', omega_11)):
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
                 raise ControllerError(f'{name} = {v!r}; expected a finite number')
+        ratio = self.ratio
+        if gear is not None:
+            if isinstance(gear, bool) or not isinstance(gear, (int, np.integer)) or not 0 <= gear <= len(self.ratios):
+                raise ControllerError(f'gear = {gear!r}; expected a whole number 0 (changing) ... '
+                                      f'{len(self.ratios)} (the gears of ratios)')
+            ratio = self.ratios[gear - 1] if gear else None
         target = min(max(float(M_d), self.torque_min), self.torque_max)
         if self._t is None:
             self.reference = target
@@ -240,7 +284,9 @@ class ComfortControlLaw:
                 step = self._through_the_play(step, dt)
             self.reference += step
         self._t = float(t)
-        raw = self.reference - self.k_d * (omega_1 - self.ratio * omega_11)
+        if ratio is not None:
+            self.damping = self.k_d * (omega_1 - ratio * omega_11)
+        raw = self.reference - self.damping
         cmd = min(max(raw, self.torque_min), self.torque_max)
         self.saturated = cmd != raw
         self.command = cmd

@@ -6,7 +6,12 @@ A thin layer around :class:`truck_drivetrain.controllers.ComfortControlLaw`
 Subscribes
     ``driver/torque`` (std_msgs/Float64, N·m): the driver's torque request;
     ``drivetrain/joint_states`` (sensor_msgs/JointState): the velocities of
-    the joints named by ``flywheel_joint`` and ``wheel_joint``, rad/s.
+    the joints named by ``flywheel_joint`` and ``wheel_joint``, rad/s;
+    ``drivetrain/gearbox`` (sensor_msgs/JointState, joint ``gear``: the gear
+    engaged, 0 while changing) with ``gearbox_state`` true: the damping runs
+    at the engaged gear's total ratio, from the plant's ``gearbox_i1``,
+    ``gearbox_i2``, ``gearbox_i3`` tables and ``i4`` (the simulator's params
+    file, e.g. config/amt12.yaml), and is held while the gear changes.
 Publishes
     ``engine/torque`` (std_msgs/Float64, N·m): the command, one per joint
     state received, computed from that state (so a lockstep simulator,
@@ -27,7 +32,10 @@ How states and requests are paired (``pair_driver``):
   command, so the request always belongs to the state it is used with
   and a run is reproducible to the bit. Without the pairing the
   simulator and controller race ahead of the profile (it is not in the
-  loop), and the request arrives late by a varying number of samples. ``enabled:=false`` passes the driver's request
+  loop), and the request arrives late by a varying number of samples.
+  With ``gearbox_state`` the n-th state is also paired with the n-th gear
+  report (the simulator publishes one of each per period); without pairing
+  the latest gear report is used. ``enabled:=false`` passes the driver's request
 through unchanged (the open loop, through the same node). ``k_d``,
 ``rate_limit`` and ``enabled`` may be changed while running.
 """
@@ -44,7 +52,7 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64
 
-from ..controllers import ComfortControlLaw, ControllerError
+from ..controllers import ComfortControlLaw, ControllerError, gear_ratios
 from ._main import run_node
 from ._node_params import NodeInputError, check, coerce_integers, declare, subscribe_when_published
 
@@ -84,10 +92,18 @@ class ComfortControllerNode(Node):
         self.pair_driver = d('pair_driver', False, 'answer the n-th joint state with the n-th driver '
                              'request (lockstep with a torque_profile); false: with the latest',
                              read_only=True)
+        self.gearbox_state = d('gearbox_state', False, 'read drivetrain/gearbox and damp at the engaged '
+                               "gear's ratio (from gearbox_i1..3 and i4); false: the fixed ratio",
+                               read_only=True)
+        from .amt_controller import declare_list
+        stages = [declare_list(self, f'gearbox_i{k}', [], f"the plant's stage-{k} ratio of each gear "
+                               '(with gearbox_state)', '-') for k in (1, 2, 3)]
+        i4 = d('i4', 2.0, 'final drive ratio (with gearbox_state)', '-', low=1e-9, read_only=True)
         try:
+            ratios = gear_ratios(*stages, i4) if self.gearbox_state else ()
             self.law = ComfortControlLaw(ratio=ratio, k_d=k_d, rate_limit=rate_limit,
                                          torque_min=t_min, torque_max=t_max, play_band=play_band,
-                                         play_rate=play_rate, play_torque=play_torque)
+                                         play_rate=play_rate, play_torque=play_torque, ratios=ratios)
         except ControllerError as exc:
             raise NodeInputError(str(exc)) from None
         self.add_pre_set_parameters_callback(lambda ps: coerce_integers(self, ps))
@@ -101,6 +117,11 @@ class ComfortControllerNode(Node):
         self._subs = [subscribe_when_published(self, Float64, 'driver/torque', self._on_driver, 100),
                       subscribe_when_published(self, JointState, 'drivetrain/joint_states',
                                                self._on_state, 1)]
+        if self.gearbox_state:
+            self._subs.append(subscribe_when_published(self, JointState, 'drivetrain/gearbox',
+                                                       self._on_gearbox, 1000))
+        self._gear = None             # the latest gear report
+        self._gears = deque()         # gear reports not paired yet (pair_driver)
         self._msg = Float64()
         self._driver = None
         self._pending = deque()       # (t, ω1, ω11) of states not answered yet
@@ -113,7 +134,9 @@ class ComfortControllerNode(Node):
         self.saturated = 0
         self._warned = set()
         self.get_logger().info(
-            f'k_d = {k_d:g} N·m·s/rad, rate limit {rate_limit:g} N·m/s, ratio {ratio:g}, '
+            f'k_d = {k_d:g} N·m·s/rad, rate limit {rate_limit:g} N·m/s, '
+            + (f'ratio of the gear engaged ({len(ratios)} gears, '
+               f'{ratios[0]:g} ... {ratios[-1]:g}), ' if ratios else f'ratio {ratio:g}, ')
             + (f'play band ±{play_band:g} N·m about {play_torque:g} N·m at {play_rate:g} N·m/s, '
                if play_band > 0 else '') +
             f'torque [{t_min:g}, {t_max:g}] N·m; {self.pub.topic_name} from driver/torque and '
@@ -150,7 +173,22 @@ class ComfortControllerNode(Node):
             self._answer()
             return
         self._driver = float(msg.data)
-        while self._pending:
+        while self._pending and (self._gear is not None or not self.gearbox_state):
+            self._command(*self._pending.popleft())
+
+    def _on_gearbox(self, msg: JointState):
+        try:
+            gear = int(round(msg.position[list(msg.name).index('gear')]))
+        except (ValueError, IndexError):
+            self._warn_once('gear-joint', f"drivetrain/gearbox without a 'gear' joint position (names: "
+                            f"{', '.join(msg.name)}); the gear report ignored")
+            return
+        if self.pair_driver:
+            self._gears.append(gear)
+            self._answer()
+            return
+        self._gear = gear
+        while self._pending and self._driver is not None:
             self._command(*self._pending.popleft())
 
     def _on_state(self, msg: JointState):
@@ -172,15 +210,17 @@ class ComfortControllerNode(Node):
         if self.pair_driver:
             self._pending.append(state)
             self._answer()
-        elif self._driver is None:
+        elif self._driver is None or (self.gearbox_state and self._gear is None):
             self._pending.clear()     # only the latest state is worth answering
             self._pending.append(state)
         else:
             self._command(*state)
 
     def _answer(self):
-        while self._pending and self._requests:
+        while self._pending and self._requests and (self._gears or not self.gearbox_state):
             self._driver = self._requests.popleft()
+            if self.gearbox_state:
+                self._gear = self._gears.popleft()
             self._command(*self._pending.popleft())
 
     def _command(self, t: float, omega_1: float, omega_11: float):
@@ -188,7 +228,7 @@ class ComfortControllerNode(Node):
             self.get_logger().info(f'time went back to {t:.3f} s (a reset): the law starts afresh')
             self.law.reset()
         try:
-            M_e = self.law.update(t, self._driver, omega_1, omega_11)
+            M_e = self.law.update(t, self._driver, omega_1, omega_11, self._gear if self.gearbox_state else None)
         except ControllerError as exc:
             self._warn_once('law', f'no command: {exc}')
             return

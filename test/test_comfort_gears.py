@@ -1,0 +1,117 @@
+"""The comfort controller's damping at the ratio of the gear engaged, on the amt12 plant offline.
+
+The law (truck_drivetrain.controllers.ComfortControlLaw) closed on the
+hybrid engine of config/amt12.yaml, 10 ms at a time (the node's period in
+lockstep), the speeds the true flywheel and wheel speeds, the gear the
+engine's ``engaged_gear``. A tip-in in gears 1, 6 and 12 (shuffle about
+1.6 ... 8 Hz): the damper cuts the shuffle in each and leaves the steady
+torque alone; one fixed ratio cannot (it commands nonsense in any other gear).
+Through a 1 -> 2 shift the damping term is held while the gear reads 0.
+"""
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import truck_drivetrain as td
+from truck_drivetrain.controllers import ComfortControlLaw, ControllerError, gear_ratios
+
+AMT12 = Path(__file__).resolve().parents[1] / 'config' / 'amt12.yaml'
+TICK = 10   # steps of 1 ms per controller sample (100 Hz)
+
+
+@pytest.fixture(scope='module')
+def amt12():
+    return td.load_params(AMT12)
+
+
+def _closed(p, law, request, duration, v0, gear_in=None, clutch_in=None):
+    """(t, a, command, gear) of the loop on amt12 from the rolling equilibrium at v0 m/s under request(0)."""
+    model = td.DrivetrainModel(p, 'series')
+    eng = td.HybridEngine(model, 1e-3)
+    n = model.n
+    z = np.zeros(eng.nz)
+    z[:2 * n] = model.equilibrium(request(0.0), v0)
+    eng.reset(z, request(0.0))
+    rows = []
+    for k in range(int(round(duration * 100))):
+        t = k * 0.01
+        g = int(eng.engaged_gear)
+        w1, w11 = float(eng.z[n + model.flywheel]), float(eng.z[n + model.wheel])
+        M = request(t) if law is None else law.update(t, request(t), w1, w11, g if law.ratios else None)
+        u = np.array([[float(clutch_in(t)) if clutch_in else 1.0] * TICK,
+                      [float(gear_in(t) if gear_in else p.gear)] * TICK])
+        b = eng.run(np.full(TICK, M), TICK, u)
+        rows.append((t, float(b.acceleration[0]), M, g))
+    return tuple(np.array(c) for c in zip(*rows))
+
+
+def _shuffle(t, a, t0):
+    # the oscillation left after the tip-in: a minus its straight-line trend, r.m.s.
+    sel = t >= t0
+    fit = np.polyval(np.polyfit(t[sel], a[sel], 1), t[sel])
+    return float(np.sqrt(np.mean((a[sel] - fit) ** 2)))
+
+
+def test_gear_ratios_from_the_stage_tables(amt12):
+    r = gear_ratios(amt12.gearbox_i1, amt12.gearbox_i2, amt12.gearbox_i3, amt12.i4)
+    assert len(r) == 12 and r[-1] == 2.0
+    for g in (1, 6, 12):
+        assert r[g - 1] == pytest.approx(td.DrivetrainModel(amt12.replace(gear=g), 'series').speed_ratio, rel=1e-15)
+    with pytest.raises(ControllerError, match='tables of 2, 1, 1 gears'):
+        gear_ratios((1, 1), (1,), (1,), 2.0)
+    with pytest.raises(ControllerError, match='gearbox_i2 = 0'):
+        gear_ratios((1,), (0,), (1,), 2.0)
+    law = ComfortControlLaw(ratios=r)
+    with pytest.raises(ControllerError, match='gear = 13'):
+        law.update(0.0, 100.0, 10.0, 1.0, 13)
+    with pytest.raises(ControllerError, match='expected positive speed ratios'):
+        ComfortControlLaw(ratios=(1.0, -2.0))
+
+
+@pytest.mark.parametrize('gear, v0', [(1, 1.5), (6, 6.0), (12, 20.0)])
+def test_the_damper_at_the_gears_ratio_cuts_the_shuffle_in_every_gear(amt12, gear, v0):
+    p = amt12.replace(gear=gear)
+    ratios = gear_ratios(p.gearbox_i1, p.gearbox_i2, p.gearbox_i3, p.i4)
+    tip = td.manoeuvres.from_knots([0, 0.5, 0.5, 4.0], [150, 150, 600, 600])
+    t, a0, m0, _ = _closed(p, None, tip, 4.0, v0)
+    law = ComfortControlLaw(ratios=ratios, k_d=100.0, rate_limit=0.0)
+    t, a1, m1, g = _closed(p, law, tip, 4.0, v0)
+    s0, s1 = _shuffle(t, a0, 0.6), _shuffle(t, a1, 0.6)
+    steady = abs(np.mean(m1[-50:]) - 600.0)
+    print(f'gear {gear} (ratio {ratios[gear - 1]:.3g}): shuffle r.m.s. {s0:.4f} -> {s1:.4f} m/s² '
+          f'({s1 / s0:.2f}); command at the end {np.mean(m1[-50:]):.2f} N·m')
+    assert np.all(g == gear) and s1 < 0.5 * s0 and steady < 0.01 * 600.0
+    # one fixed ratio (the paper's 121.5) is wrong in this gear: its "twist rate" is mostly the speed,
+    # and the command sits at a clamp (825 N·m below 121.5, 0 above)
+    fixed = ComfortControlLaw(k_d=100.0, rate_limit=0.0)
+    _, _, m2, _ = _closed(p, fixed, tip, 1.0, v0)
+    assert m2[-1] in (0.0, 825.0) and fixed.saturated
+
+
+def test_the_damping_is_held_while_the_gear_changes(amt12):
+    # a 1 -> 2 as the AMT's: torque ramped out, the clutch opened, gear 2 asked for, the clutch closed, torque
+    # back; the gear reads 0 in between and the law holds its term
+    p = amt12.replace(gear=1)
+    ratios = gear_ratios(p.gearbox_i1, p.gearbox_i2, p.gearbox_i3, p.i4)
+    req = td.manoeuvres.from_knots([0, 0.5, 0.7, 3.0, 3.3, 5.0], [300, 300, 0, 0, 300, 300])
+    law = ComfortControlLaw(ratios=ratios, k_d=100.0, rate_limit=0.0, torque_min=-100.0)
+    terms = []
+    orig = law.update
+
+    def update(t, M_d, w1, w11, gear=None):
+        out = orig(t, M_d, w1, w11, gear)
+        terms.append((gear, law.damping, out, M_d))
+        return out
+    law.update = update
+    clutch = td.manoeuvres.from_knots([0, 0.7, 0.75, 2.5, 2.8, 5.0], [1, 1, 0, 0, 1, 1])
+    t, a, m, g = _closed(p, law, req, 5.0, 2.0, gear_in=lambda t: 1 if t < 0.9 else 2, clutch_in=clutch)
+    print('gear 0 from', t[g == 0][0], 'to', t[g == 0][-1], 's')
+    changing = [i for i, r in enumerate(terms) if r[0] == 0]
+    assert changing and g[-1] == 2 and g[0] == 1
+    held = terms[changing[0] - 1][1]
+    assert all(terms[i][1] == held for i in changing)
+    assert all(terms[i][2] == min(max(terms[i][3] - held, -100.0), 825.0) for i in changing)
+    # in gear 2 the term is live again at gear 2's ratio
+    after = [r for r in terms[changing[-1] + 1:]]
+    assert after and after[0][0] == 2 and len({r[1] for r in after}) > 1
