@@ -115,3 +115,61 @@ def test_the_damping_is_held_while_the_gear_changes(amt12):
     # in gear 2 the term is live again at gear 2's ratio
     after = [r for r in terms[changing[-1] + 1:]]
     assert after and after[0][0] == 2 and len({r[1] for r in after}) > 1
+
+
+# -- the node over DDS: the gear report paired with each state, as the offline law -------------------------
+
+def _stamped(msg, k):
+    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(k * 10_000_000, 1_000_000_000)
+    return msg
+
+
+def test_the_node_damps_at_the_reported_gears_ratio_as_the_offline_law_to_the_bit(amt12):
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64
+
+    from nodetools import DISCOVERY_TIMEOUT_S, STARTUP_TIMEOUT_S, NodeProcess, RosHarness
+
+    ratios = gear_ratios(amt12.gearbox_i1, amt12.gearbox_i2, amt12.gearbox_i3, amt12.i4)
+    rows = []   # (k, ω1, ω11, request, gear): a twist ringing in gear 2, a change (0), then gear 3
+    for k in range(200):
+        gear = 2 if k < 80 else (0 if k < 110 else 3)
+        w11 = 5.0 + 0.01 * k
+        w1 = w11 * ratios[(gear or 2) - 1] + 3.0 * np.sin(0.7 * k)
+        rows.append((k, float(w1), w11, 300.0 + (200.0 if k >= 90 else 0.0), gear))
+    offline = ComfortControlLaw(ratios=ratios)
+    stamp = lambda k: (lambda sn: sn[0] + sn[1] * 1e-9)(divmod(k * 10_000_000, 1_000_000_000))  # noqa: E731
+    expected = [offline.update(stamp(k), M, w1, w11, g) for k, w1, w11, M, g in rows]
+    assert len(set(expected[80:110])) > 1 and len(set(expected)) > 100   # the request moves through the change
+    params = {'pair_driver': True, 'gearbox_state': True, 'gearbox_i1': list(amt12.gearbox_i1),
+              'gearbox_i2': list(amt12.gearbox_i2), 'gearbox_i3': list(amt12.gearbox_i3), 'i4': amt12.i4}
+    node = NodeProcess('comfort_controller', params=params).start()
+    try:
+        with RosHarness('comfort_gears_probe') as ros:
+            torque = ros.subscribe('/engine/torque', Float64, 1000, keep=lambda m: m.data)
+            p_state = ros.publisher('/drivetrain/joint_states', JointState, 1000)
+            p_driver = ros.publisher('/driver/torque', Float64, 1000)
+            p_gear = ros.publisher('/drivetrain/gearbox', JointState, 1000)
+            for p in (p_state, p_driver, p_gear):
+                ros.wait_for_subscribers(p, timeout=STARTUP_TIMEOUT_S)
+            for k, w1, w11, M, g in rows:
+                # one sample per answer, as a lockstep simulator does
+                assert torque.wait_for(k, timeout=DISCOVERY_TIMEOUT_S), (k, len(torque), node.output[-2000:])
+                p_gear.publish(_stamped(JointState(name=['gear', 'requested'], position=[float(g), 3.0]), k))
+                p_driver.publish(Float64(data=M))
+                p_state.publish(_stamped(JointState(name=['flywheel', 'wheel'], velocity=[w1, w11]), k))
+            assert torque.wait_for(len(rows), timeout=DISCOVERY_TIMEOUT_S), (len(torque), node.output[-2000:])
+            assert torque.snapshot() == expected
+    finally:
+        assert node.stop() == 0, node.output[-2000:]
+    assert 'ratio of the gear engaged (12 gears' in node.output
+
+
+def test_the_node_refuses_gearbox_state_without_tables():
+    from nodetools import STARTUP_TIMEOUT_S, NodeProcess
+
+    bad = NodeProcess('comfort_controller', params={'gearbox_state': True}).start()
+    assert bad.wait_exit(timeout=STARTUP_TIMEOUT_S) == 2
+    assert bad.output.strip().splitlines()[-1] == (
+        'comfort_controller: error: gearbox tables of 0, 0, 0 gears; expected three tables of one length >= 1 '
+        '(gearbox_i1, gearbox_i2, gearbox_i3)')
