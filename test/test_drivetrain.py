@@ -666,3 +666,31 @@ def test_a_grade_input_equal_to_alpha_is_alpha(amt12):
     scale = np.max(np.abs(a.states))
     assert np.max(np.abs(a.states - b.states)) < 1e-12 * scale
     assert np.max(np.abs(c.states - d.states)) < 1e-12 * scale and np.max(np.abs(a.states - d.states)) > 1e-3
+
+
+def test_simulate_takes_brake_and_grade_columns_from_the_csv(tmp_path, amt12):
+    from truck_drivetrain.recording.reader import BagReader
+    cfg = tmp_path / 'amt12_brake.yaml'
+    text = AMT12.read_text()
+    assert '    brake_torque_nm: 0.0 ' in text
+    cfg.write_text(text.replace('    brake_torque_nm: 0.0 ', f'    brake_torque_nm: {BRAKE_NM} ', 1))
+    csv = tmp_path / 'hill_stop.csv'
+    csv.write_text('time_s,torque_nm,clutch,brake,grade\n0,600,0.6,0,0\n1,600,,,0.01\n3,600,,0,\n3.2,0,,,\n'
+                   '3.3,0,0,,\n3.4,0,,1,\n8,0,,1,\n')
+    bag = tmp_path / 'h.mcap'
+    out = _cli('simulate', '--model', 'series', '--config', str(cfg), '--profile', str(csv), '--duration', '8',
+               '--initial-speed', '2', '--out', str(bag))
+    assert out.returncode == 0, out.stderr
+    with BagReader(bag) as r:
+        js = [m for _, _, m in r.messages('drivetrain/joint_states')]
+    wheel = np.array([m.velocity[list(m.name).index('wheel')] for m in js])
+    p = amt12.replace(brake_torque_nm=BRAKE_NM)
+    res = td.simulate(td.Run(model='series', duration=8.0, manoeuvre=from_csv(csv), inputs=profile_inputs(csv),
+                             initial_speed=2.0), params=p)
+    np.testing.assert_array_equal(wheel, res.states[:, res.model.n + res.model.wheel])
+    print(f'wheel speed at 3.3 s {wheel[330]:.3f} rad/s, at 8 s {wheel[-1]!r}')
+    assert wheel[330] > 1.0 and wheel[-1] == 0.0   # braked to rest on the hill and held
+    csv.write_text('time_s,torque_nm,grade\n0,0,0.9\n')
+    out = _cli('simulate', '--model', 'series', '--config', str(cfg), '--profile', str(csv), '--duration', '1',
+               '--out', str(tmp_path / 'never.mcap'))
+    assert out.returncode != 0 and 'grade = 0.9 rad at 0 s' in out.stderr.strip().splitlines()[-1]
