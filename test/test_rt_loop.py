@@ -16,7 +16,7 @@ from geometry_msgs.msg import AccelStamped
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64
 
-from nodetools import STARTUP_TIMEOUT_S, RosHarness, SimulatorProcess, lockstep_controller, stamp_ns
+from nodetools import STARTUP_TIMEOUT_S, Collector, RosHarness, SimulatorProcess, lockstep_controller, stamp_ns
 from truck_drivetrain.nodes import rclpy_adapter
 from truck_drivetrain.transport import COMMAND, STATE, Ring
 from truck_drivetrain.realtime import LatenessHistogram
@@ -256,3 +256,118 @@ def test_a_pinned_loop_keeps_the_node_process_off_its_cpu():
         return
     assert got['said'].startswith('the node process (') and got['said'].endswith(f'on CPU {",".join(map(str, rest))}')
     assert len(got['cpus']) >= 3 and all(cpus == rest for cpus in got['cpus'].values()), got
+
+
+# -- a clutch and a gearbox in realtime --------------------------------------------------------------
+def test_a_message_goes_through_the_ring_as_its_very_bytes_and_one_too_long_is_refused():
+    from truck_drivetrain.transport import BYTES
+    ring = Ring(bytearray(Ring.nbytes(4, 3)), 4, 3)
+    # a signalling NaN's bits, a length not a multiple of 8, and the empty message
+    msgs = [bytes.fromhex('000100000000f47f'), bytes(range(1, 24)), b'']
+    for k, data in enumerate(msgs):
+        ring.put_bytes(10 * k, 7 + k, data)
+    ints, floats = ring.take()
+    assert ints[:, 0].tolist() == [BYTES] * 3 and ints[:, 1].tolist() == [0, 10, 20] and ints[:, 2].tolist() == [7, 8, 9]
+    assert [Ring.row_bytes(i, f) for i, f in zip(ints, floats)] == msgs
+    with pytest.raises(ValueError, match='25 bytes does not fit a ring row of 24'):
+        ring.put_bytes(0, 0, bytes(25))
+
+
+AMT12 = {'model': 'series', 'clock_mode': 'realtime', 'publish_rate': 100.0}
+
+
+def _bag_messages(path, topic):
+    from mcap.reader import make_reader
+    with open(path, 'rb') as f:
+        return [(m.log_time, m.data) for _s, _c, m in make_reader(f).iter_messages(topics=[topic])]
+
+
+# (on rclpy's public API only the node cannot read amt12.yaml yet: rclpy applies its empty lists as unset)
+@pytest.mark.parametrize('name', ['process'])
+def test_realtime_on_amt12_opens_the_clutch_shifts_1_to_2_and_records_what_it_published(tmp_path, name):
+    """clutch/command and gearbox/command taken by the loop's process, drivetrain/clutch and
+    drivetrain/gearbox published by it and recorded byte for byte; refused inputs recorded as received."""
+    from rclpy.serialization import deserialize_message
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Int32
+    path = tmp_path / 'amt12.mcap'
+    sim = SimulatorProcess(params={**AMT12, 'record_path': str(path)}, params_file='config/amt12.yaml',
+                           env=ARRANGEMENTS[name]).start()
+    period = 10_000_000
+    try:
+        with RosHarness('amt12_probe') as ros:
+            reliable = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+            got = {}
+            for key in ('clutch', 'gearbox'):
+                got[key] = col = Collector(keep=bytes)
+                ros.node.create_subscription(JointState, f'/drivetrain/{key}', col, reliable, raw=True)
+            mode = lambda data: deserialize_message(data, JointState).position[1]  # noqa: E731 - clutch: u, mode
+            gear = lambda data: deserialize_message(data, JointState).position[0]  # noqa: E731 - gearbox: engaged
+            clutch = ros.publisher('/clutch/command', Float64, 10)
+            shift = ros.publisher('/gearbox/command', Int32, 10)
+            sim.wait_ready(ros, timeout=STARTUP_TIMEOUT_S)
+            ros.wait_for_subscribers(clutch, timeout=30)
+            ros.wait_for_subscribers(shift, timeout=30)
+            # the start: in first, the clutch stuck
+            assert got['gearbox'].wait_for(where=lambda d: gear(d) == 1.0, timeout=20), sim.output[-3000:]
+            assert got['clutch'].wait_for(where=lambda d: mode(d) == 0.0, timeout=20), sim.output[-3000:]
+            # refused, said, recorded as received, and nothing changes
+            shift.publish(Int32(data=13))
+            clutch.publish(Float64(data=math.nan))
+            assert ros.wait_until(lambda: '/gearbox/command rejected' in sim.output
+                                  and '/clutch/command rejected' in sim.output, 20), sim.output[-3000:]
+            n = len(got['clutch'])
+            clutch.publish(Float64(data=0.0))   # open: through its lag the clutch slips, then is free (2)
+            assert got['clutch'].wait_for(where=lambda d: mode(d) == 2.0, start=n, timeout=20), sim.output[-3000:]
+            n = len(got['gearbox'])
+            shift.publish(Int32(data=2))
+            assert got['gearbox'].wait_for(where=lambda d: gear(d) == 2.0, start=n, timeout=20), sim.output[-3000:]
+            n = len(got['clutch'])
+            clutch.publish(Float64(data=1.0))   # closed again: it sticks in second
+            assert got['clutch'].wait_for(where=lambda d: mode(d) == 0.0, start=n, timeout=20), sim.output[-3000:]
+            assert sim.stop() == 0, sim.output[-3000:]
+            received = {key: col.snapshot() for key, col in got.items()}
+    finally:
+        sim.stop()
+    states = [t for t, _ in _bag_messages(path, '/drivetrain/joint_states')]
+    assert states and np.all(np.diff(states) == period) and states[0] == 0   # each tick once, in order
+    rec = {key: _bag_messages(path, f'/drivetrain/{key}') for key in ('clutch', 'gearbox')}
+    for key, msgs in rec.items():
+        # one message a tick, stamped as its state, and every one the probe got is one recorded, in order
+        assert [t for t, _ in msgs] == states, key
+        assert all(stamp_ns(deserialize_message(d, JointState)) == t for t, d in msgs), key
+        recorded = [d for _, d in msgs]
+        at = [recorded.index(d) for d in received[key]]
+        assert at == sorted(set(at)) and len(at) > 3, key
+    # every command as received, in order (the refused ones too)
+    cmds = [(t, deserialize_message(d, Float64).data) for t, d in _bag_messages(path, '/clutch/command')]
+    gears = [(t, deserialize_message(d, Int32).data) for t, d in _bag_messages(path, '/gearbox/command')]
+    assert [v for _, v in gears] == [13, 2]
+    assert math.isnan(cmds[0][1]) and [v for _, v in cmds[1:]] == [0.0, 1.0]
+    # the record: stuck until the opening command, free (2) before the closing one (it may slip and
+    # stick on the way: the lag), stuck (0) again after it, to the end; first gear until the shift is
+    # asked, then second; the gear asked for never 13
+    modes = [(t, deserialize_message(d, JointState).position[1]) for t, d in rec['clutch']]
+    box = [(t, deserialize_message(d, JointState).position) for t, d in rec['gearbox']]
+    t_open, t_shift, t_close = cmds[1][0], gears[1][0], cmds[2][0]
+    assert all(m == 0.0 for t, m in modes if t <= t_open)
+    t_free = next(t for t, m in modes if m == 2.0)
+    t_stuck = next(t for t, m in modes if t > t_free and m == 0.0)
+    assert t_open < t_free < t_close < t_stuck and modes[-1][1] == 0.0
+    assert all(m in (-1.0, 0.0, 1.0, 2.0) for _, m in modes)
+    assert all(p[0] == 1.0 and p[1] == 1.0 for t, p in box if t <= t_shift)
+    t_second = next(t for t, p in box if p[0] == 2.0)
+    assert t_shift < t_second and all(p[0] in (0.0, 2.0) and p[1] == 2.0 for t, p in box if t > t_second - period)
+    assert all(p[1] in (1.0, 2.0) for _, p in box)
+
+
+def test_realtime_with_the_loop_in_a_thread_refuses_a_clutch_model_in_one_line(tmp_path):
+    sim = SimulatorProcess(params=AMT12, params_file='config/amt12.yaml',
+                           env={'TRUCK_DRIVETRAIN_RT_LOOP': 'thread'}).start()
+    try:
+        code = sim.wait_exit(timeout=STARTUP_TIMEOUT_S)
+    finally:
+        sim.stop()
+    assert code == 2, sim.output[-3000:]
+    assert "takes the inputs of the model's switching elements (clutch, gear" in sim.output
+    assert "TRUCK_DRIVETRAIN_RT_LOOP = 'thread' does not" in sim.output

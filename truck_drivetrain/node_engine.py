@@ -34,7 +34,7 @@ from .packets import Packet, joint_state_packet
 from .stepper import ModelCache
 
 __all__ = ['Output', 'OUTPUTS', 'OUTPUT_BY_KEY', 'STATE', 'AFTER', 'APPLIED', 'OutputSet', 'Engine',
-           'message_class', 'emitter']
+           'message_class', 'emitter', 'INPUT_TOPICS', 'model_inputs']
 
 STATE, AFTER, APPLIED = 'state', 'after', 'applied'
 
@@ -55,6 +55,21 @@ def message_class(type_name: str):
     """The message class of ``type_name`` (``pkg/msg/Name``)."""
     pkg, kind, name = type_name.split('/')
     return getattr(importlib.import_module(f'{pkg}.{kind}'), name)
+
+
+#: The run inputs whose topic is not ``<input>/command`` (std_msgs/msg/Float64): (topic, message type).
+INPUT_TOPICS = {'gear': ('gearbox/command', 'std_msgs/msg/Int32'), 'grade': ('road/grade', 'std_msgs/msg/Float64')}
+
+
+def model_inputs(stepper) -> tuple:
+    """(input name, relative topic, message type) of each run input ``stepper``'s model takes, in its order.
+
+    The one list every clock mode subscribes from; the values are checked
+    (NaN refused, an engagement clamped, a gear out of range refused) by
+    ``stepper.set_input``.
+    """
+    return tuple((name, *INPUT_TOPICS.get(name, (f'{name}/command', 'std_msgs/msg/Float64')))
+                 for name in stepper.input_names)
 
 
 class _Row:
@@ -222,6 +237,10 @@ class Output:
         under ``topic``) or '' (not recorded).
     qos : str
         'state' (the state QoS, qos_overrides apply) or 'clock' (depth 1, reliable).
+    engine_state : bool
+        Written from the engine's state beyond the row (the switching elements'
+        modes and lags): in realtime only the loop can write it; it hands the
+        bytes it published back to the node, which records them.
     """
 
     key: str
@@ -232,11 +251,12 @@ class Output:
     active: Callable = lambda st, mode: True
     recorded: str = 'bytes'
     qos: str = 'state'
+    engine_state: bool = False
 
     @property
     def in_loop(self) -> bool:
         """realtime: published by the loop on time (else made by the node from the loop's rows)."""
-        return self.when != AFTER
+        return self.when != AFTER or self.engine_state
 
 
 def _has_dead_zone(st, mode) -> bool:
@@ -270,8 +290,10 @@ OUTPUTS = (
     Output('sensor_acceleration', 'sensors/acceleration', 'geometry_msgs/msg/AccelStamped', AFTER,
            _sensor_acceleration, active=_has_sensors),
     # the clutch and the gearbox at the state's instant (the modes and the lag where the last tick left them)
-    Output('clutch', 'drivetrain/clutch', 'sensor_msgs/msg/JointState', AFTER, _clutch, active=_has_clutch),
-    Output('gearbox', 'drivetrain/gearbox', 'sensor_msgs/msg/JointState', AFTER, _gearbox, active=_has_gearbox),
+    Output('clutch', 'drivetrain/clutch', 'sensor_msgs/msg/JointState', AFTER, _clutch, active=_has_clutch,
+           engine_state=True),
+    Output('gearbox', 'drivetrain/gearbox', 'sensor_msgs/msg/JointState', AFTER, _gearbox, active=_has_gearbox,
+           engine_state=True),
     Output('torque_applied', 'engine/torque_applied', 'std_msgs/msg/Float64', APPLIED, _torque_applied,
            recorded='row'),
 )

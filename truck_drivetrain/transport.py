@@ -20,7 +20,7 @@ import numpy as np
 
 __all__ = ['Reset', 'Pause', 'Step', 'InitialTorque', 'GateSettings', 'NewModel', 'Command', 'Commands',
            'Stop', 'Status', 'Ready', 'Stepped', 'Finished', 'REQUESTS', 'REPLIES', 'Waiters', 'Ring', 'float64_of',
-           'STATE', 'COMMAND', 'PARAMS', 'GC']
+           'int32_of', 'value_of', 'STATE', 'COMMAND', 'PARAMS', 'GC', 'BYTES']
 
 
 # ------------------------------------------------------------------------------------ requests
@@ -135,6 +135,18 @@ def float64_of(data: bytes) -> float:
     return (_LE_DOUBLE if data[1] & 1 else _BE_DOUBLE).unpack_from(data, 4)[0]
 
 
+def int32_of(data: bytes) -> float:
+    """std_msgs/Int32.data from its CDR bytes (4-byte encapsulation, then the int32), as a float; NaN if malformed."""
+    if len(data) < 8:
+        return math.nan
+    return float(int.from_bytes(data[4:8], 'little' if data[1] & 1 else 'big', signed=True))
+
+
+def value_of(type_name: str, data: bytes) -> float:
+    """The ``data`` field of a std_msgs message of ``type_name`` (Float64 or Int32) from its CDR bytes (NaN if malformed)."""
+    return int32_of(data) if type_name == 'std_msgs/msg/Int32' else float64_of(data)
+
+
 class Waiters:
     """Callers waiting for a :class:`Stepped` reply, by request id (any thread)."""
 
@@ -172,6 +184,8 @@ STATE = 0     # a = lateness ns, b = wake time (monotonic ns), c = the previous 
 COMMAND = 1   # a = topic index (0 torque, 1 throttle), b = reception (monotonic ns); values[0] = value
 PARAMS = 2    # a = request id, b = start of the change (monotonic ns); values[0] = its duration ns
 GC = 3        # a = generation, b = start (monotonic ns); values[0] = duration ns
+BYTES = 4     # a = channel (the loop's spec['channels']), b = length; the floats hold a message's CDR
+#               bytes as they are (an output only the loop can write, an integer input as received)
 
 
 class Ring:
@@ -210,6 +224,21 @@ class Ring:
         """
         if (self._pending and not self._flush_pending()) or not self._write(kind, stamp, a, b, values, extra, c, d):
             self._pending.append((kind, stamp, a, b, None if values is None else np.array(values), extra, c, d))
+
+    def put_bytes(self, stamp: int, channel: int, data: bytes) -> None:
+        """Append a :data:`BYTES` row: ``data`` (at most 8·width bytes) on ``channel``."""
+        n = len(data)
+        if n > 8 * self.width:
+            raise ValueError(f'a message of {n} bytes does not fit a ring row of {8 * self.width}')
+        buf = bytearray(8 * ((n + 7) // 8))
+        buf[:n] = data
+        # float64 copies move the bits as they are: the bytes come back unchanged (row_bytes)
+        self.put(BYTES, stamp, channel, n, np.frombuffer(bytes(buf), np.float64))
+
+    @staticmethod
+    def row_bytes(ints_row, floats_row) -> bytes:
+        """The message of a :data:`BYTES` row (of :meth:`take`'s copies)."""
+        return np.ascontiguousarray(floats_row).view(np.uint8)[:int(ints_row[3])].tobytes()
 
     def _write(self, kind, stamp, a, b, values, extra, c=0, d=0) -> bool:
         w = self._written

@@ -74,11 +74,13 @@ import numpy as np
 from .. import transport as tp
 from ..command_input import THROTTLE, TORQUE, CommandCounters, CommandGate
 from ..errors import TruckDrivetrainError
+from ..node_engine import OUTPUTS
+from ..params import ParameterError
 from ..ratelimit import RateLimitedLog
 from ..realtime import (DEFAULT_SPIN_NS, DeadlineSchedule, LatenessHistogram, normal_priority,
                         lock_memory, set_timer_slack, try_realtime_priority)
 from ..stepper import ModelCache
-from ..transport import COMMAND, GC, PARAMS, STATE, Ring
+from ..transport import BYTES, COMMAND, GC, PARAMS, STATE, Ring
 from . import rclpy_adapter
 
 __all__ = ['RtLoop', 'RtLoopHost', 'loop_arrangement', 'ARRANGEMENT_ENV', 'CPUS_ENV']
@@ -93,6 +95,22 @@ DDS_PRIORITY_ENV = 'TRUCK_DRIVETRAIN_RT_DDS_PRIORITY'
 
 _TOPICS = (TORQUE, THROTTLE)
 _DIAG_STATUS_S = 0.1    # the loop sends its counters this often
+_BYTES_WIDTH = 48       # floats a ring row holds where messages go as bytes (384 B: drivetrain/gearbox is ~250)
+
+
+def _channels(spec: dict) -> list:
+    """(topic, type name, how recorded, key) of each :data:`~truck_drivetrain.transport.BYTES` channel.
+
+    The same list on both sides of the ring (from the spec): the outputs
+    only the loop can write (node_engine.Output.engine_state), then the run
+    inputs the loop subscribes to (a Float64 recorded as a command, as the
+    other clock modes do; an Int32 as its bytes).
+    """
+    topics = spec['topics']
+    outs = [(topics[o.key][0], o.type_name, 'bytes', o.key) for o in OUTPUTS if o.engine_state and o.key in topics]
+    ins = [(topic, type_name, 'command' if type_name == 'std_msgs/msg/Float64' else 'bytes', name)
+           for name, topic, type_name, _qos in spec.get('inputs', ())]
+    return outs + ins
 
 
 def loop_arrangement() -> str:
@@ -150,7 +168,9 @@ class _Intake:
     """
 
     def __init__(self, subs, msg_type, executor=None):
-        self.subs, self.msg_type = subs, msg_type
+        # one message type for all, or one per subscription (the run inputs: Float64 or Int32)
+        self.subs = subs
+        self.types = list(msg_type) if isinstance(msg_type, (list, tuple)) else [msg_type] * len(subs)
         ok, self.how = rclpy_adapter.internals_available()
         self.take_path = ok
         self.executor = None if ok else executor
@@ -164,7 +184,7 @@ class _Intake:
         if self.take_path:
             for i, sub in enumerate(self.subs):
                 while True:
-                    got = rclpy_adapter.take_raw(sub, self.msg_type)
+                    got = rclpy_adapter.take_raw(sub, self.types[i])
                     if got is None:
                         break
                     yield (i, *got)
@@ -203,9 +223,13 @@ class RtLoop:
         Requests in (truck_drivetrain.transport), replies and status out.
     """
 
-    def __init__(self, engine, intake: _Intake, ring: Ring, conn, spin_ns=DEFAULT_SPIN_NS, scheduling=''):
+    def __init__(self, engine, intake: _Intake, ring: Ring, conn, spin_ns=DEFAULT_SPIN_NS, scheduling='',
+                 inputs: _Intake | None = None, input_specs=(), input_channel0: int = 0):
         self.eng, self.st, self.gate = engine, engine.st, engine.gate
         self.intake, self.ring, self.conn = intake, ring, conn
+        # the run inputs (a clutch's engagement, the gear, ...): (name, topic, type name) per subscription,
+        # handed back on BYTES channels from input_channel0 on
+        self.inputs, self.input_specs, self.input_channel0 = inputs, tuple(input_specs), int(input_channel0)
         self.spin_ns = int(spin_ns)
         self.scheduling = scheduling
         self.sched = DeadlineSchedule(self.st.rate)
@@ -287,7 +311,18 @@ class RtLoop:
         held = self._held
         while held and held[0][2] <= t:
             index, value, stamp = held.popleft()
-            self.eng.offer(_TOPICS[index], value, stamp)
+            if index < len(_TOPICS):
+                self.eng.offer(_TOPICS[index], value, stamp)
+            else:   # a run input: its message's bytes
+                self._apply_input(index - len(_TOPICS), value)
+
+    def _apply_input(self, i: int, data: bytes) -> None:
+        """Hold input ``i`` from the next tick (checked by Stepper.set_input: NaN and a gear out of range refused)."""
+        name, topic, type_name = self.input_specs[i]
+        try:
+            self.st.set_input(name, tp.value_of(type_name, data))
+        except ParameterError as exc:   # the input keeps its value; said at most once a second per input
+            self.eng.log.log(f'input-{name}', 'warn', f'{topic} rejected: {exc}')
 
     def _row(self, t: int, x, a: float, M_d: float) -> None:
         switches = _preemptions()
@@ -353,6 +388,25 @@ class RtLoop:
                 self._held.append((index, value, stamp))
             else:
                 eng.offer(_TOPICS[index], value, stamp)
+        if self.inputs is not None and items is None:
+            self._take_inputs()
+
+    def _take_inputs(self) -> None:
+        """The run inputs waiting, stamped and applied (or held) as the commands are; handed back as received."""
+        eng, st = self.eng, self.st
+        for index, data, received_wall, _key in self.inputs.drain():
+            now = time.monotonic_ns()
+            if eng.paused:
+                stamp = st.stamp_ns
+            else:
+                mono = received_wall - self.wall_minus_mono if received_wall > 0 else now
+                stamp = max(eng.out.stamp, min(mono, now) - self.sched.anchor_ns, 0)
+            data = bytes(data)
+            self.ring.put_bytes(stamp, self.input_channel0 + index, data)
+            if stamp > st.stamp_ns or self._held:
+                self._held.append((len(_TOPICS) + index, data, stamp))
+            else:
+                self._apply_input(index, data)
 
     def _between_ticks(self, wait: float = 0.0) -> None:
         """Requests, GC events, status: after the tick's messages are out."""
@@ -403,6 +457,8 @@ def _build_and_run(spec: dict, conn, ring: Ring, in_thread: bool, node=None, sub
     from rclpy.serialization import serialize_message
     from std_msgs.msg import Float64
 
+    from rclpy.event_handler import SubscriptionEventCallbacks
+
     from ..node_engine import OUTPUT_BY_KEY, Engine, OutputSet, emitter, message_class
     from ..stepper import Stepper
 
@@ -452,11 +508,35 @@ def _build_and_run(spec: dict, conn, ring: Ring, in_thread: bool, node=None, sub
     else:
         intake = _Intake(subs, Float64, None)   # executor path: the node's own executor feeds it
         intake_ref.append(intake)
+    channels = _channels(spec)
+    n_out = len(channels) - len(spec.get('inputs', ()))   # the outputs' channels come first
+    inputs, input_specs = None, []
+    if spec.get('inputs'):
+        if not owned:   # the node refuses this before it starts the loop (simulator.py)
+            raise LoopSettingError('the run inputs of a switching element are taken in the loop\'s own process only')
+        # the run inputs (node_engine.model_inputs, as the node resolved them): taken before each tick
+        input_subs, types, input_ref = [], [], []
+        for i, (name, topic, type_name, qos) in enumerate(spec['inputs']):
+            cls = message_class(type_name)
+            cb = (lambda data, info, i=i: input_ref[0].on_raw(i, data, info))
+            input_subs.append(node.create_subscription(
+                cls, topic, cb, rclpy_adapter.qos_from_dict(qos), raw=True,
+                event_callbacks=SubscriptionEventCallbacks(use_default_callbacks=False)))
+            types.append(cls)
+            input_specs.append((name, topic, type_name))
+        inputs = _Intake(input_subs, types, executor)
+        input_ref.append(inputs)
     emit = emitter(node.get_logger())
+    channel_of = {c[3]: i for i, c in enumerate(channels[:n_out])}
 
     def sinks_for(o):
         pub = pubs.get(o.key) if o.in_loop else None
-        return [] if pub is None else [lambda data, stamp, publish=pub.publish: publish(data)]
+        if pub is None:
+            return []
+        sinks = [lambda data, stamp, publish=pub.publish: publish(data)]
+        if o.engine_state:   # the node records the very bytes published (only this engine can write them)
+            sinks.append(lambda data, stamp, ch=channel_of[o.key]: ring.put_bytes(stamp, ch, data))
+        return sinks
     outputs = OutputSet(st, 'realtime', serialize_message, spec['frame_id'], sinks_for)
     engine = Engine(st, gate, outputs, 'realtime', spec['n_ticks'], RateLimitedLog(emit, 1.0), emit,
                     paused=spec['paused'])
@@ -469,7 +549,8 @@ def _build_and_run(spec: dict, conn, ring: Ring, in_thread: bool, node=None, sub
             scheduling += ', ' + lock_memory()[1]   # its own process: the node's memory is not locked
     where = f'thread of pid {os.getpid()}' if in_thread else f'process pid {os.getpid()}'
     scheduling = f'{where}, {scheduling}, commands: {intake.how if intake.take_path else "executor (public API)"}'
-    loop = RtLoop(engine, intake, ring, conn, spin_ns=spec['spin_ns'], scheduling=scheduling)
+    loop = RtLoop(engine, intake, ring, conn, spin_ns=spec['spin_ns'], scheduling=scheduling,
+                  inputs=inputs, input_specs=input_specs, input_channel0=n_out)
     emit('info', f'real-time loop: {scheduling}')
     if not in_thread:
         # Everything built so far lives as long as the process: frozen, the
@@ -551,9 +632,12 @@ class RtLoopHost:
     arrangement : 'process' or 'thread'
     """
 
-    def __init__(self, n_joints: int, rate: float, arrangement: str = 'process'):
+    def __init__(self, n_joints: int, rate: float, arrangement: str = 'process', message_bytes: bool = False):
         self.arrangement = arrangement
-        self.width = width = 2 * int(n_joints) + 2
+        self.n2 = 2 * int(n_joints)   # a state row: x (2n), acceleration, torque
+        # message_bytes: rows carry messages as bytes too (transport.BYTES: a clutch or gearbox, run inputs)
+        self.width = width = max(self.n2 + 2, _BYTES_WIDTH if message_bytes else 0)
+        self.channels: list = []
         self.capacity = capacity = 1 << 15   # 16 s at 1 kHz with a 1 kHz controller
         self.period_ns = 1e9 / rate
         self.histogram = LatenessHistogram()
@@ -632,6 +716,7 @@ class RtLoopHost:
         ``on_finished(reason, exit_code)``, called from the reader thread.
         """
         self.spec = {**spec, 'width': self.width, 'capacity': self.capacity}
+        self.channels = _channels(self.spec)
         self.records = records
         self.parameter_event = parameter_event
         self.command_topics = tuple(command_topics)
@@ -775,7 +860,7 @@ class RtLoopHost:
         ints, floats = got
         rec = self.records
         kinds = ints[:, 0]
-        n2 = self.spec['width'] - 2
+        n2 = self.n2
         # Consecutive state rows go to the writer as one block; the rest in their place.
         i, count = 0, len(kinds)
         while i < count:
@@ -805,6 +890,14 @@ class RtLoopHost:
                 self._events.append((start, start + dur, f'parameter change ({dur / 1e6:.2f} ms to apply)'))
                 if rec is not None and changes is not None:
                     rec.put_message('/parameter_events', self.parameter_event(changes, int(row[1])), int(row[1]))
+            elif kind == BYTES:
+                topic, type_name, how, _key = self.channels[int(row[2])]
+                if rec is not None:
+                    data = Ring.row_bytes(row, vals)
+                    if how == 'command':
+                        rec.put_command(topic, int(row[1]), tp.value_of(type_name, data))
+                    else:
+                        rec.put_serialized(topic, type_name, int(row[1]), data)
             elif kind == GC:
                 start, dur = int(row[3]), int(vals[0])
                 self._events.append((start, start + dur, f'garbage collection in the loop (generation '

@@ -75,14 +75,15 @@ from ..params import DRIVELINE_SPECS, PARAM_SPECS, SPEC_BY_NAME, NodeParameter, 
 from ..ratelimit import RateLimitedLog
 from ..realtime import DEFAULT_RT_PRIORITY, DEFAULT_SPIN_NS, keep_process_off, set_timer_slack
 from ..record_queue import RecordQueue
-from ..node_engine import OUTPUTS, Engine, Output, OutputSet, emitter, message_class
+from ..node_engine import INPUT_TOPICS as NE_INPUT_TOPICS
+from ..node_engine import OUTPUTS, Engine, Output, OutputSet, emitter, message_class, model_inputs
 from ..stepper import NodeConfig, Stepper
 from .. import transport as tp
 from . import rclpy_adapter
 from ._main import run_node
 from ._node_params import as_declared
 from ._plant_io import plant_values
-from .rt_loop import RtLoopHost, loop_arrangement
+from .rt_loop import ARRANGEMENT_ENV, RtLoopHost, loop_arrangement
 
 __all__ = ['NODE_NAME', 'SimulatorNode', 'main', 'RUN_PARAMETERS']
 
@@ -91,19 +92,16 @@ FRAME_ID = 'base_link'
 DIAGNOSTICS_PERIOD_S = 1.0
 _DRAIN_MAX = 2000   # commands taken per wake-up, at most
 
-#: The run inputs whose topic is not ``<input>/command`` (Float64): (topic, message type).
-INPUT_TOPICS = {'gear': ('gearbox/command', Int32), 'grade': ('road/grade', Float64)}
+#: The run inputs whose topic is not ``<input>/command`` (Float64): (topic, message class); one list,
+#: node_engine.INPUT_TOPICS (the realtime loop's process subscribes from it too).
+INPUT_TOPICS = {name: (topic, message_class(type_name)) for name, (topic, type_name) in NE_INPUT_TOPICS.items()}
 
 
 def _input_type(name: str):
     return INPUT_TOPICS.get(name, (None, Float64))[1]
 
 
-def _int32_of(data: bytes) -> float:
-    # std_msgs/Int32.data from its CDR bytes (4-byte encapsulation, then the int32); NaN if malformed
-    if len(data) < 8:
-        return math.nan
-    return float(int.from_bytes(data[4:8], 'little' if data[1] & 1 else 'big', signed=True))
+_int32_of = tp.int32_of
 
 # Run parameters (shared/INTERFACE.md): name -> (default, description with unit,
 # read_only, floating-point range or None, additional constraints).
@@ -316,7 +314,9 @@ class SimulatorNode(Node):
         if self.mode == 'realtime':
             # Its process starts now and imports while this node builds the rest
             # (it ends by itself if this one never starts it).
-            self._rt = RtLoopHost(self.stepper.n, self.stepper.rate, loop_arrangement())
+            self._rt = RtLoopHost(self.stepper.n, self.stepper.rate, loop_arrangement(),
+                                  message_bytes=bool(self._rt_inputs or any(
+                                      o.engine_state and o.active(self.stepper, self.mode) for o in OUTPUTS)))
         self.records = None
         if self.record_path is not None:
             self._open_recording()
@@ -494,6 +494,8 @@ class SimulatorNode(Node):
     def _sinks_for(self, o: Output) -> list:
         """Where output ``o``'s bytes go from this process: its publisher, the recording, Foxglove."""
         sinks = []
+        if self.mode == 'realtime' and o.engine_state:
+            return sinks   # the loop writes it from its engine and hands the bytes back (RtLoopHost records them)
         if not (self.mode == 'realtime' and o.in_loop):   # realtime: the loop publishes those on time
             publish = self._publisher(o).publish
             sinks.append(lambda data, stamp: publish(data))
@@ -553,9 +555,17 @@ class SimulatorNode(Node):
         self._input_subs = {}
         self._input_queue = []
         names = self.stepper.input_names
+        self._rt_inputs = []   # realtime: (input, topic, type, QoS) as resolved here; the loop's process subscribes
         if names and self.mode == 'realtime':
-            raise ParameterError(f"clock_mode 'realtime' does not take the inputs of the model's switching "
-                                 f"elements ({', '.join(names)}) yet; use 'fast' or 'lockstep'")
+            if loop_arrangement() != 'process':
+                raise ParameterError(f"clock_mode 'realtime' takes the inputs of the model's switching elements "
+                                     f"({', '.join(names)}) in the loop's own process only; "
+                                     f"{ARRANGEMENT_ENV} = 'thread' does not (unset it, or use 'fast' or 'lockstep')")
+            for name, topic, type_name in model_inputs(self.stepper):
+                resolved = self.resolve_topic_name(topic)
+                self._rt_inputs.append((name, resolved, type_name, rclpy_adapter.overridden_qos(
+                    self, resolved, cmd_qos(), QOS_OVERRIDES, 'subscription')))
+            names = ()   # pair_inputs still refused outside lockstep
         self._paired = self._pair_inputs_parameter(names)
         self._pending = {name: deque() for name in self._paired}   # paired inputs taken, not applied yet
         self._pending_cmds = deque()   # torque commands waiting for their paired inputs
@@ -897,6 +907,8 @@ class SimulatorNode(Node):
             'namespace': self.get_namespace(), 'domain_id': self.context.get_domain_id(),
             'rt_priority': self._rt_priority, 'cpus': _rt_cpus(self.get_logger()),
             'paused': self._paused, 'n_ticks': self.n_ticks, 'spin_ns': DEFAULT_SPIN_NS,
+            'inputs': [(name, topic, type_name, rclpy_adapter.qos_to_dict(qos))
+                       for name, topic, type_name, qos in self._rt_inputs],
         }
         parts = None
         if arrangement == 'process':
