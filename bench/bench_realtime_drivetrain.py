@@ -1,0 +1,187 @@
+"""Benchmark of issue 18 "Speed": the node at 100 Hz real time on the amt12 plant, beside the linear model.
+
+    python bench/bench_realtime_drivetrain.py [--seconds 120] [--shift-every 4] [--khz-seconds 0]
+
+Each run is the simulator in realtime mode in its own process over real DDS
+(localhost), 1 ms step, recording to MCAP, with an engine/torque stream
+from this process (``--command-rate``, 100 Hz by default: a controller at the
+publish rate) and, every ``--shift-every`` s, a shift: clutch/command 0
+(open), 0.6 s later gearbox/command the next gear (1 -> 2 -> 3 -> 2 -> 1 ...),
+0.6 s later clutch/command 1 (closed). Measured from the node's own
+/diagnostics (lateness of every tick against its absolute deadline; missed
+deadline = a tick more than one period late) after a 2 s warm-up.
+
+Runs, in this order, the same seconds each:
+
+``linear``  the linear series model (model 'series', the built-in parameters: no clutch, no
+            gearbox), the same command and shift streams (nobody takes the shifts);
+``amt12``   model 'series' with config/amt12.yaml: the 1300 N·m friction clutch and the 12-speed
+            gearbox, every tick through the hybrid engine, drivetrain/clutch and
+            drivetrain/gearbox published and recorded;
+``amt12-1khz`` with ``--khz-seconds S`` > 0: amt12 at 1 kHz publish (S seconds).
+
+Beside every run, for the same seconds: bench/floor.c (bench_realtime.FloorBeside), the
+cyclictest-like C loop at 1 kHz: what the machine gives any loop in those minutes. A
+100 Hz loop misses a deadline when it wakes more than 10 ms late; the floor's count of
+ticks more than 10 ms late is printed beside it, and every max lateness as a ratio of
+the floor's. The load average is printed beside every figure (the machine is shared).
+
+Target (issue 18): amt12 at 100 Hz, no missed deadline.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+sys.path.insert(0, str(HERE.parent / 'test'))
+os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+os.environ.setdefault('ROS_DOMAIN_ID', str(150 + os.getpid() % 80))
+
+import psutil  # noqa: E402
+
+import bench_realtime as br  # noqa: E402
+from nodetools import RosHarness, SimulatorProcess  # noqa: E402
+
+ROOT = HERE.parent
+GEARS = (1, 2, 3, 2)   # the cycle of shifts (a gear a shift)
+
+
+class ShiftStream(br._Background):
+    """Every ``every`` s: clutch open, the next gear 0.6 s later, clutch closed 0.6 s after that."""
+
+    def __init__(self, ros: RosHarness, every: float):
+        from std_msgs.msg import Float64, Int32
+        self.clutch = ros.publisher('/clutch/command', Float64, 10)
+        self.gear = ros.publisher('/gearbox/command', Int32, 10)
+        self.Float64, self.Int32 = Float64, Int32
+        self.every = every
+        self.shifts = 0
+        self._make_thread()
+
+    def _run(self):
+        k = 0
+        while not self.stop.wait(self.every - 1.2):
+            self.clutch.publish(self.Float64(data=0.0))
+            if self.stop.wait(0.6):
+                break
+            k += 1
+            self.gear.publish(self.Int32(data=GEARS[k % len(GEARS)]))
+            self.shifts += 1
+            if self.stop.wait(0.6):
+                break
+            self.clutch.publish(self.Float64(data=1.0))
+
+
+def run(name: str, rate: float, seconds: float, params_file: str | None, command_rate: float,
+        shift_every: float) -> dict:
+    """One realtime run of the simulator; the node's lateness counters and the floor's beside them."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    from sensor_msgs.msg import JointState
+    tmp = Path(tempfile.mkdtemp(prefix='bench_rt_dt_'))
+    params = {'model': 'series', 'clock_mode': 'realtime', 'publish_rate': rate,
+              'record_path': str(tmp / 'run.mcap')}
+    sim = SimulatorProcess(params=params, params_file=params_file, cwd=str(ROOT)).start()
+    gears_seen = []
+    try:
+        with RosHarness('bench_rt_dt_probe') as ros:
+            def ours(m):
+                for s in m.status:
+                    if s.name.endswith('simulator'):
+                        return {kv.key: kv.value for kv in s.values}
+            diag = ros.subscribe('/diagnostics', DiagnosticArray, keep=ours)
+
+            def engaged(m):   # the gear engaged, each change (proof the shifts happen)
+                g = m.position[0]
+                if not gears_seen or gears_seen[-1] != g:
+                    gears_seen.append(g)
+            ros.node.create_subscription(JointState, '/drivetrain/gearbox', engaged, 100)
+            sim.wait_ready(ros, timeout=180)
+            stream = br.CommandStream(ros, command_rate)
+            ros.wait_for_subscribers(stream.pub, timeout=30)
+            shifts = ShiftStream(ros, shift_every)
+            if params_file:
+                ros.wait_for_subscribers(shifts.clutch, timeout=30)
+                ros.wait_for_subscribers(shifts.gear, timeout=30)
+            with stream, shifts:
+                time.sleep(2.0)   # warm-up
+                diag.wait_for(len(diag) + 1, timeout=5)
+                first = diag.last()
+                load0 = os.getloadavg()[0]
+                beside = br.FloorBeside(seconds, br._loop_priority(None))
+                steal0 = br.steal_ticks()
+                cpu = br.cpu_percent(psutil.Process(sim.pid), seconds)
+                steal = br.steal_text(steal0, br.steal_ticks(), seconds)
+                floor = beside.result()
+                load1 = os.getloadavg()[0]
+            diag.wait_for(len(diag) + 1, timeout=5)
+            d = diag.last()
+        rc = sim.stop()
+    finally:
+        sim.stop()
+    f = lambda key: float(d.get(key, 'nan'))  # noqa: E731
+    return {'name': name, 'rate_hz': rate, 'seconds': seconds, 'cpu_percent': cpu,
+            'p50_ms': f('late_step_p50_total_ms'), 'p99_ms': f('late_step_p99_total_ms'),
+            'p999_ms': f('late_step_p999_total_ms'), 'max_ms': f('late_step_max_total_ms'),
+            'missed': int(d['step_overruns']) - int(first['step_overruns']),
+            'ticks': int(d['publish_ticks']) - int(first['publish_ticks']),
+            'commands': int(d['commands_received']) - int(first['commands_received']),
+            'shifts_sent': shifts.shifts, 'gears_seen': gears_seen, 'stall': d.get('longest_stall_coincided_with'),
+            'scheduling': d.get('loop_scheduling', '?'), 'load': (load0 + load1) / 2, 'exit_code': rc,
+            'floor': floor, 'steal': steal}
+
+
+def show(r: dict) -> str:
+    fl = r['floor'] or {}
+    late_floor = fl.get('over_10ms' if r['rate_hz'] <= 100 else 'over_1ms')
+    period = 1000.0 / r['rate_hz']
+    seen = '' if not r['gears_seen'] else f'; gears engaged in turn {"-".join(str(int(g)) for g in r["gears_seen"])}'
+    text = (f'{r["name"]:11s} {r["rate_hz"]:6g} Hz, {r["seconds"]:g} s: missed {r["missed"]} of {r["ticks"]} '
+            f'ticks; lateness p50 {r["p50_ms"]:.4f} ms, p99 {r["p99_ms"]:.4f} ms, p99.9 {r["p999_ms"]:.4f} ms, '
+            f'max {r["max_ms"]:.3f} ms; CPU {r["cpu_percent"]:.1f} %; {r["commands"]} torque commands, '
+            f'{r["shifts_sent"]} shifts sent{seen}; load {r["load"]:.2f}; exit {r["exit_code"]}\n'
+            f'            longest stall with: {r["stall"]}\n            {br.floor_text(r["floor"])}; {r["steal"]}')
+    if fl:
+        text += (f'\n            vs the floor: max {r["max_ms"] / max(fl["max_ms"], 1e-6):.2f}x its '
+                 f'{fl["max_ms"]:.3f} ms; missed {r["missed"]} beside its {late_floor} ticks > {period:g} ms late')
+    return text
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument('--seconds', type=float, default=120.0, help='per 100 Hz run')
+    ap.add_argument('--shift-every', type=float, default=4.0, help='s between shifts')
+    ap.add_argument('--command-rate', type=float, default=100.0, help='engine/torque stream, Hz')
+    ap.add_argument('--khz-seconds', type=float, default=0.0, help='amt12 at 1 kHz for this long (0: not)')
+    args = ap.parse_args(argv)
+    if args.shift_every < 2.0:
+        ap.error('--shift-every: at least 2 s (a shift takes 1.2 s)')
+    print(f'machine: {os.cpu_count()} cores, {br.load()} at start', flush=True)
+    amt = str(ROOT / 'config' / 'amt12.yaml')
+    results = []
+    for name, rate, seconds, pf in (('linear', 100.0, args.seconds, None), ('amt12', 100.0, args.seconds, amt),
+                                    ('amt12-1khz', 1000.0, args.khz_seconds, amt)):
+        if seconds <= 0:
+            continue
+        r = run(name, rate, seconds, pf, args.command_rate, args.shift_every)
+        results.append(r)
+        print(show(r), flush=True)
+    lin, amt12 = results[0], results[1]
+    ratio = lambda key: amt12[key] / max(lin[key], 1e-6)  # noqa: E731
+    print(f'ratio amt12 / linear at 100 Hz: max lateness {ratio("max_ms"):.2f}x, p99 {ratio("p99_ms"):.2f}x, '
+          f'CPU {ratio("cpu_percent"):.2f}x; missed {amt12["missed"]} against {lin["missed"]}')
+    print(f'{br.load()} at end')
+    ok = amt12['missed'] == 0
+    print(f'target (issue 18): amt12 at 100 Hz with no missed deadline: {amt12["missed"]} of {amt12["ticks"]} '
+          f'{br.verdict(ok)}')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
