@@ -10,15 +10,16 @@ Wiring (docs/drivetrain_control.md)::
     driver --driver/pedal--> amt_controller --gearbox/command, clutch/command, engine/torque--> simulator
       |  ^                                                                                       |
       |  `------------- sensors/speeds, drivetrain/gearbox <-------------------------------------'
-      `--road/grade--> simulator
+      `--brake/command, road/grade--> simulator
     comfort_monitor <-- vehicle/acceleration, drivetrain/{gearbox,joint_states,clutch}
 
 With ``--comfort`` the AMT's torque goes to ``driver/torque`` and
 comfort_controller commands ``engine/torque``. In lockstep every node
 pairs the n-th sample with the n-th input, and the simulator ticks on a
-complete set only (``pair_inputs``: the torque, the clutch, the gear and
-the grade of that tick; DDS keeps no order across topics), so two drives
-are the same to the bit.
+complete set only (``pair_inputs``: the torque, the clutch, the gear, the
+brake and the grade of that tick; DDS keeps no order across topics), so
+two drives are the same to the bit. The simulator has the service brake
+(:data:`BRAKE_TORQUE_NM`) the driver's stop needs.
 
 Writes into ``--out DIR``: ``drive.mcap`` (the simulator's record),
 ``shifts.csv`` (:func:`truck_drivetrain.comfort.shift_metrics` on the
@@ -39,7 +40,10 @@ from .hil import PUBLISH_RATE, HilProcess, _supervise, controller_settings
 __all__ = ['drive_set', 'read_drive', 'report', 'register', 'run', 'PAIRED_INPUTS']
 
 #: What a lockstep tick of the drive takes beside its torque, one message each (the simulator's pair_inputs).
-PAIRED_INPUTS = 'clutch,gear,grade'
+PAIRED_INPUTS = 'clutch,gear,brake,grade'
+#: The service brake the drive's simulator has (N·m at the wheels: 40 kN at r_d 0.5 m, 2 m/s² on the
+#: 18.9 t truck), which the driver's stop needs; config/amt12.yaml leaves it off.
+BRAKE_TORQUE_NM = 20000.0
 
 
 def _default_params_file() -> str:
@@ -71,7 +75,8 @@ def drive_set(record_path: str, duration: float, profile: str = 'builtin', comfo
     procs = [
         HilProcess('simulator', {'model': 'series', 'clock_mode': 'lockstep', 'publish_rate': PUBLISH_RATE,
                                  'duration': float(duration), 'record_path': str(record_path),
-                                 'sensors': True, 'pair_inputs': PAIRED_INPUTS}, params_file=truck),
+                                 'sensors': True, 'brake_torque_nm': BRAKE_TORQUE_NM,
+                                 'pair_inputs': PAIRED_INPUTS}, params_file=truck),
         HilProcess('comfort_monitor', {'sample_rate': PUBLISH_RATE}),
     ]
     amt_remaps = {}
