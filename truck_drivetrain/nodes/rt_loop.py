@@ -439,6 +439,51 @@ class RtLoop:
 
 
 # ---------------------------------------------------------------------------------------- child side
+# Each (gear, clutch) mode the hybrid engine meets first is discretised in the tick that meets it: 10-90 ms
+# on amt12 (a shift's modes, bench/bench_realtime_drivetrain.py), a missed deadline at 100 Hz. So the
+# loop's process drives a copy of its engine through them before the first tick.
+_WARM_HOLD_S = (0.3, 1.0, 0.8)   # clutch open in the old gear, open in the new one, closed
+
+
+def _warm_modes(st) -> str:
+    """Discretise the modes a drive goes through before the run (the loop's process; says what it did).
+
+    A copy of the stepper's hybrid engine is driven from the start state
+    through every gear up and back down and into neutral, the clutch opened
+    and closed around each shift (the inputs a model has of these), and
+    the mode tables it built are adopted: they depend on the mode alone,
+    never on the state. Only where the engine does not hold every mode from
+    the start (more combinations than its cache's slots).
+    """
+    import copy
+    eng = st.engine
+    if eng is None or eng.n_keys <= eng.slots or not eng.inputs:
+        return ''
+    t0 = time.monotonic()
+    probe = copy.deepcopy(eng)
+    names, base = eng.inputs, np.array(eng.input_defaults, float)
+    gb = getattr(eng, 'gearbox', None)
+    n = gb.n_gears if gb is not None and 'gear' in names else 0
+    gears = (list(range(1, n + 1)) + list(range(n - 1, 0, -1)) + [0, 1]) if n else [None] * 2
+    spr = st.spr
+    g0 = int(base[names.index('gear')]) if n else None
+
+    def hold(seconds, u, gear):
+        steps = max(spr, int(round(seconds * st.rate)) * spr)
+        ins = np.repeat(base[:, None], steps, axis=1)
+        for i, name in enumerate(names):   # every engagement input open or closed together
+            ins[i] = gear if name == 'gear' else u
+        probe.run(np.full(steps, st.initial_torque), spr, ins)
+    for g in gears:
+        for seconds, u, gear in zip(_WARM_HOLD_S, (0.0, 0.0, 1.0), (g0, g, g)):
+            hold(seconds, u, gear)
+        g0 = g
+    # adopt the probe's mode tables (the kernel is handed them at every run)
+    for attr in ('AdT', 'BdT', 'Lx', 'Lu', 'Pj', 'arow', 'brow', 'Wq', 'Tw', 'slot_of', '_lru', 'exponentials'):
+        setattr(eng, attr, getattr(probe, attr))
+    return f'{len(eng._lru)} modes discretised before the run ({time.monotonic() - t0:.1f} s)'
+
+
 def _apply_scheduling(priority: int, cpus) -> str:
     parts = []
     if cpus:
@@ -463,6 +508,7 @@ def _build_and_run(spec: dict, conn, ring: Ring, in_thread: bool, node=None, sub
     from ..stepper import Stepper
 
     st = Stepper(spec['params'], spec['config'])
+    warmed = _warm_modes(st)
     g = spec['gate']
     gate = CommandGate(g['M_emin'], g['M_emax'], tuple(g['torque_limits']), g['command_timeout'],
                        g['initial'])
@@ -552,6 +598,8 @@ def _build_and_run(spec: dict, conn, ring: Ring, in_thread: bool, node=None, sub
     loop = RtLoop(engine, intake, ring, conn, spin_ns=spec['spin_ns'], scheduling=scheduling,
                   inputs=inputs, input_specs=input_specs, input_channel0=n_out)
     emit('info', f'real-time loop: {scheduling}')
+    if warmed:
+        emit('info', f'real-time loop: {warmed}')
     if not in_thread:
         # Everything built so far lives as long as the process: frozen, the
         # collector never walks it again (a full collection of it took 45 ms).
