@@ -8,13 +8,13 @@ Wiring (docs/drivetrain_control.md)::
     driver --driver/pedal--> amt_controller --gearbox/command, clutch/command, engine/torque--> simulator
       |  ^                                                                                        |
       |  `------------- sensors/speeds, drivetrain/gearbox <-------------------------------------'
-      `--road/grade--> simulator
+      `--brake/command, road/grade--> simulator
     comfort_monitor <-- vehicle/acceleration, drivetrain/{gearbox,joint_states,clutch,backlash}
 
 With ``comfort:=true`` the AMT's torque goes to ``driver/torque`` and
 comfort_controller, between it and the engine, commands ``engine/torque``
-(its ``ratio`` is one fixed value today: until it follows the gear, its
-damping acts on the right twist in one gear only).
+(``gearbox_state``: its damping at the engaged gear's ratio, from the
+params file's stage tables, held while the gear changes).
 The params file (the 12-speed truck by default) is given to the simulator,
 the AMT (its gearbox tables, ``i4``, ``clutch_torque_nm``) and the driver
 (``r_d``). In lockstep every node pairs the n-th sample with the n-th
@@ -23,8 +23,8 @@ simulator stops (after ``duration`` s of simulated time).
 
 In lockstep the simulator ticks on a complete set only (``pair_inputs``:
 the tick's torque and one message each of ``clutch/command``,
-``gearbox/command`` and the driver's ``road/grade``; DDS keeps no order
-across topics). ``truck-drivetrain drive`` starts the same set without
+``gearbox/command`` and the driver's ``brake/command`` and ``road/grade``;
+DDS keeps no order across topics). ``truck-drivetrain drive`` starts the same set without
 launch (truck_drivetrain/commands/drive.py) and reports the shifts.
 test/test_amt.py checks what this file starts against the nodes (ast:
 launch_ros is not on PyPI).
@@ -39,7 +39,9 @@ PACKAGE = 'truck_drivetrain'
 #: The simulator's publish rate, and so the rate of every node of the loop, Hz.
 PUBLISH_RATE = 100.0
 #: What a lockstep tick takes beside its torque, one message each (as commands/drive.py's PAIRED_INPUTS).
-PAIRED_INPUTS = 'clutch,gear,grade'
+PAIRED_INPUTS = 'clutch,gear,brake,grade'
+#: The service brake the driver's stop needs, N·m at the wheels (amt12.yaml leaves it off; as commands/drive.py).
+BRAKE_TORQUE_NM = 20000.0
 
 
 def _nodes(context):
@@ -55,6 +57,7 @@ def _nodes(context):
         Node(package=PACKAGE, executable='simulator', name='truck_drivetrain_sim', output='screen',
              parameters=truck + [{'model': 'series', 'clock_mode': clock_mode, 'publish_rate': PUBLISH_RATE,
                                   'duration': duration, 'record_path': record_path, 'sensors': True,
+                                  'brake_torque_nm': BRAKE_TORQUE_NM,
                                   'pair_inputs': PAIRED_INPUTS if lockstep else ''}],
              on_exit=[Shutdown(reason='the simulator stopped')]),
         Node(package=PACKAGE, executable='comfort_monitor', name='comfort_monitor', output='screen',
@@ -65,7 +68,7 @@ def _nodes(context):
     if comfort:
         nodes += [
             Node(package=PACKAGE, executable='comfort_controller', name='comfort_controller',
-                 output='screen', parameters=[{'pair_driver': lockstep}]),
+                 output='screen', parameters=truck + [{'pair_driver': lockstep, 'gearbox_state': True}]),
             Node(package=PACKAGE, executable='amt_controller', name='amt_controller', output='screen',
                  parameters=truck + [{'pair_inputs': lockstep}],
                  remappings=[('engine/torque', 'driver/torque')]),

@@ -54,7 +54,7 @@ def test_a_drive_twice_is_the_same_to_the_bit(two_drives):
     ma, mb = _messages(a / 'drive.mcap'), _messages(b / 'drive.mcap')
     for topic in ('/drivetrain/joint_states', '/vehicle/acceleration', '/engine/torque_applied',
                   '/drivetrain/clutch', '/drivetrain/gearbox', '/engine/torque', '/clutch/command',
-                  '/gearbox/command', '/road/grade'):
+                  '/gearbox/command', '/brake/command', '/road/grade'):
         assert topic in ma, f'{topic} not recorded; the record has {sorted(ma)}'
     assert sorted(ma) == sorted(mb)
     for topic in ma:
@@ -64,7 +64,7 @@ def test_a_drive_twice_is_the_same_to_the_bit(two_drives):
     # one state per tick over the 40 s, and one command of each paired input per tick
     n = len(ma['/drivetrain/joint_states'])
     assert n == 4000
-    for topic in ('/engine/torque', '/clutch/command', '/gearbox/command', '/road/grade'):
+    for topic in ('/engine/torque', '/clutch/command', '/gearbox/command', '/brake/command', '/road/grade'):
         assert len(ma[topic]) == n, topic
 
 

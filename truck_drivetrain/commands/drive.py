@@ -81,8 +81,9 @@ def drive_set(record_path: str, duration: float, profile: str = 'builtin', comfo
     ]
     amt_remaps = {}
     if comfort:
-        procs.append(HilProcess('comfort_controller', {'pair_driver': True,
-                                                       **controller_settings('series', truck)}))
+        # its damping at the engaged gear's ratio (the stage tables), held while the gear changes
+        procs.append(HilProcess('comfort_controller', {'pair_driver': True, 'gearbox_state': True,
+                                                       **controller_settings('series', truck), **amt_truck}))
         amt_remaps['engine/torque'] = 'driver/torque'
     procs.append(HilProcess('amt_controller', {'pair_inputs': True, **amt_truck}, amt_remaps))
     procs.append(HilProcess('driver', {'profile': str(profile), 'pair_inputs': True, 'r_d': know['r_d']}))
