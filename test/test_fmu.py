@@ -20,10 +20,10 @@ fmpy = pytest.importorskip('fmpy', reason='fmpy (extras "test") runs the FMU')
 pytest.importorskip('pythonfmu', reason='pythonfmu builds the FMU')
 
 from truck_drivetrain.cli import main  # noqa: E402
-from truck_drivetrain.fmu import build_fmu, fmi_unit  # noqa: E402
+from truck_drivetrain.fmu import build_fmu, fmi_name, fmi_unit  # noqa: E402
 from truck_drivetrain.integrators import Integrator  # noqa: E402
 from truck_drivetrain.model import DrivetrainModel  # noqa: E402
-from truck_drivetrain.params import PARAM_SPECS, Params, runner_specs  # noqa: E402
+from truck_drivetrain.params import PARAM_SPECS, Params, load_params, runner_specs  # noqa: E402
 from truck_drivetrain.manoeuvres import paper as paper_pulse  # noqa: E402
 from truck_drivetrain.simulation import simulate  # noqa: E402
 
@@ -39,6 +39,36 @@ CLUTCHES = 'coupled_clutches:COUPLED_CLUTCHES'
 CLUTCH_INPUTS = ('clutch1', 'clutch2', 'clutch3')
 #: The built-in series truck with its friction clutch (a clutch of 1500 N·m), engaged at 0.3 from 1 s to 2 s
 SERIES_CLUTCH = {'clutch_torque_nm': 1500.0}
+#: The 12-speed truck (its clutch, its gearbox's tables), built with model 'series'
+AMT12 = os.path.join(os.path.dirname(EXAMPLES), 'config', 'amt12.yaml')
+#: A launch from rest (the clutch open, the engine spun up, the clutch closed slipping until it locks), then
+#: a 1 -> 2 shift (torque down, clutch open, gear 2 asked for at 3.35 s, clutch closed, torque up): a profile
+#: for simulate, the FMU's inputs the same numbers step by step
+LAUNCH_SHIFT = """time_s,torque_nm,clutch,gear
+0,150,0,1
+0.5,150,0,
+1.0,600,0.3,
+2.0,600,1,
+3.0,600,1,
+3.2,0,1,
+3.3,0,0,
+3.35,0,0,2
+4.35,0,0,
+4.55,0,1,
+4.75,600,1,
+6.0,600,1,
+"""
+#: amt12 with its service brake, rolling at 5 m/s: the road turns to a 1 % hill, then the brake goes on
+BRAKE_NM, BRAKE_SPEED = 20000.0, 5.0
+HILL_BRAKE = """time_s,torque_nm,brake,grade
+0,150,0,0
+0.5,150,0,0.01
+1.0,150,0,0.01
+1.5,150,0.5,0.01
+3.0,150,0.5,0.01
+"""
+AMT12_OUT = ['clutch_slip', 'clutch_torque']
+AMT12_INT_OUT = ['clutch_mode', 'gear_engaged', 'gear_requested']
 
 # The FMU runs of the tests, in a child process. Inputs are fmpy signals
 # (M_e steps at the paper's instants); each job stores its outputs or its error.
@@ -65,17 +95,35 @@ RUNNER = textwrap.dedent('''
                 vr = {v.name: v.valueReference for v in md.modelVariables}
                 fmu = FMU2Slave(guid=md.guid, unzipDirectory=extract(job['fmu']),
                                 modelIdentifier=md.coSimulation.modelIdentifier, instanceName='exact')
-                fmu.instantiate()
+                if job.get('log'):   # the FMU's messages into this job's log, as simulate_fmu's logger has them
+                    from ctypes import byref
+                    from fmpy import calloc, free
+                    from fmpy.fmi2 import (fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
+                                           fmi2CallbackFunctions, fmi2CallbackLoggerTYPE)
+                    from fmpy.logging import addLoggerProxy
+                    callbacks = fmi2CallbackFunctions()
+                    callbacks.logger = fmi2CallbackLoggerTYPE(lambda *a: logs.append(a[4]))
+                    callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
+                    callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
+                    addLoggerProxy(byref(callbacks))
+                    fmu.instantiate(callbacks=callbacks, loggingOn=True)
+                else:
+                    fmu.instantiate()
                 fmu.setupExperiment(startTime=0.0)
                 fmu.enterInitializationMode()
                 torque = job['torque']
                 inputs = job.get('inputs', {})   # the switching elements' inputs, step by step
+                int_inputs = job.get('int_inputs', {})   # Integer ones (a gearbox's gear)
                 fmu.setReal([vr['M_e']], [torque[0]])
                 for key, column in inputs.items():
                     fmu.setReal([vr[key]], [column[0]])
+                for key, column in int_inputs.items():
+                    fmu.setInteger([vr[key]], [column[0]])
                 fmu.exitInitializationMode()
-                refs = [vr[n] for n in OUT]
-                rows = [fmu.getReal(refs)]
+                real_out = OUT + job.get('real_out', [])
+                int_out = job.get('int_out', [])
+                refs, irefs = [vr[n] for n in real_out], [vr[n] for n in int_out]
+                rows, irows = [fmu.getReal(refs)], [fmu.getInteger(irefs) if irefs else []]
                 h = job['interval']
                 retune = job.get('retune')  # [k, name, value]: set a tunable parameter before step k
                 for k in range(1, len(torque)):
@@ -84,11 +132,17 @@ RUNNER = textwrap.dedent('''
                     fmu.setReal([vr['M_e']], [torque[k - 1]])
                     for key, column in inputs.items():
                         fmu.setReal([vr[key]], [column[k - 1]])
+                    for key, column in int_inputs.items():
+                        fmu.setInteger([vr[key]], [column[k - 1]])
                     fmu.doStep(currentCommunicationPoint=(k - 1) * h, communicationStepSize=h)
                     rows.append(fmu.getReal(refs))
+                    if irefs:
+                        irows.append(fmu.getInteger(irefs))
                 fmu.terminate()
                 fmu.freeInstance()
-                for key, column in zip(OUT, np.array(rows).T):
+                for key, column in zip(real_out, np.array(rows).T):
+                    out[f'{name}:{key}'] = column
+                for key, column in zip(int_out, np.array(irows).T):
                     out[f'{name}:{key}'] = column
             else:
                 sig = job.get('input')
@@ -203,8 +257,11 @@ def fmus(tmp_path_factory):
     finally:
         sys.path.remove(EXAMPLES)
     series_clutch = build_fmu(folder / 'SERIES_CLUTCH.fmu', params=Params(**SERIES_CLUTCH), variant='series')
+    amt12 = build_fmu(folder / 'AMT12.fmu', params=load_params(AMT12), variant='series')
+    braked = build_fmu(folder / 'AMT12_BRAKE.fmu', params=load_params(AMT12).replace(brake_torque_nm=BRAKE_NM),
+                       variant='series', initial_speed=BRAKE_SPEED)
     return {'paper': paper, 'series': series, 'clutches': clutches, 'series_clutch': series_clutch,
-            'folder': folder}
+            'amt12': amt12, 'braked': braked, 'folder': folder}
 
 
 def _series_clutch_reference():
@@ -214,6 +271,29 @@ def _series_clutch_reference():
     run = Run(model='series', duration=3.0, step=0.001, rate=1000.0, manoeuvre=mv.tip_in(0.5, 150.0, 825.0),
               inputs={'clutch': mv.tip_in_out(1.0, 2.0, 1.0, 0.3)})
     return simulate(run, params=Params(**SERIES_CLUTCH)), run.element_inputs(('clutch',))
+
+
+def _amt12_reference(folder):
+    """simulate's launch and 1 -> 2 shift of amt12 (LAUNCH_SHIFT at 1 ms), and its inputs step by step."""
+    from truck_drivetrain.manoeuvres import from_csv, profile_inputs
+    from truck_drivetrain.run import Run
+    csv = folder / 'launch_shift.csv'
+    csv.write_text(LAUNCH_SHIFT)
+    run = Run(model='series', duration=6.0, step=0.001, rate=1000.0, manoeuvre=from_csv(csv),
+              inputs=profile_inputs(csv))
+    return simulate(run, params=load_params(AMT12)), run.element_inputs(('clutch', 'gear'))
+
+
+def _hill_brake_reference(folder):
+    """simulate's amt12 with its brake on the hill (HILL_BRAKE at 1 ms), and the brake and grade inputs."""
+    from truck_drivetrain.manoeuvres import from_csv, profile_inputs
+    from truck_drivetrain.run import Run
+    csv = folder / 'hill_brake.csv'
+    csv.write_text(HILL_BRAKE)
+    run = Run(model='series', duration=3.0, step=0.001, rate=1000.0, manoeuvre=from_csv(csv),
+              inputs=profile_inputs(csv), initial_speed=BRAKE_SPEED)
+    return (simulate(run, params=load_params(AMT12).replace(brake_torque_nm=BRAKE_NM)),
+            run.element_inputs(('brake', 'grade')))
 
 
 def _clutch_reference():
@@ -238,6 +318,11 @@ def runs(fmus):
     paper, series, clutches = str(fmus['paper']), str(fmus['series']), str(fmus['clutches'])
     clutch_ref, clutch_u = _clutch_reference()
     sc_ref, sc_u = _series_clutch_reference()
+    amt_ref, amt_u = _amt12_reference(fmus['folder'])
+    amt12 = str(fmus['amt12'])
+    hb_ref, hb_u = _hill_brake_reference(fmus['folder'])
+    n_short = 101   # 0.1 s at 1 ms: a gear out of range asked for at 0.05 s, a NaN clutch at 0.03 s
+    short = {'fmu': amt12, 'exact_loop': True, 'interval': 0.001, 'log': True, 'torque': [150.0] * n_short}
     jobs = [
         {'name': 'paper', 'fmu': paper, 'stop': 40.96, 'interval': 0.01, 'input': [*pulse, 'M_e']},
         {'name': 'series', 'fmu': series, 'stop': TIP_IN_DURATION, 'interval': 0.01,
@@ -269,6 +354,20 @@ def runs(fmus):
          'torque': sc_ref.torque.tolist(), 'inputs': {'clutch': sc_u[0, :len(sc_ref.torque)].tolist()}},
         {'name': 'clutch_on_later', 'fmu': series, 'stop': 0.1, 'interval': 0.01,
          'start_values': {'clutch_torque_nm': 1500.0}},
+        {'name': 'amt12', 'fmu': amt12, 'exact_loop': True, 'interval': 0.001, 'torque': amt_ref.torque.tolist(),
+         'inputs': {'clutch': amt_u[0, :len(amt_ref.torque)].tolist()},
+         'int_inputs': {'gear': amt_u[1, :len(amt_ref.torque)].astype(int).tolist()},
+         'real_out': AMT12_OUT, 'int_out': AMT12_INT_OUT},
+        {'name': 'hill_brake', 'fmu': str(fmus['braked']), 'exact_loop': True, 'interval': 0.001,
+         'torque': hb_ref.torque.tolist(),
+         'inputs': {k: hb_u[i, :len(hb_ref.torque)].tolist() for i, k in enumerate(('brake', 'grade'))},
+         'real_out': ['brake_slip', 'brake_torque'], 'int_out': ['brake_mode', 'clutch_mode', 'gear_engaged']},
+        {'name': 'bad_gear', **short, 'int_inputs': {'gear': [1] * 50 + [13] * (n_short - 50)}},
+        {'name': 'nan_clutch', **short, 'inputs': {'clutch': [1.0] * 30 + [float('nan')] * (n_short - 30)}},
+        {'name': 'bad_count', 'fmu': amt12, 'stop': 0.1, 'interval': 0.01, 'start_values': {'gearbox_gears': 13}},
+        {'name': 'bad_ratio', 'fmu': amt12, 'stop': 0.1, 'interval': 0.01,
+         'start_values': {'gearbox_i2[3]': -1.0}},
+        {'name': 'gear_start', 'fmu': amt12, 'stop': 0.1, 'interval': 0.01, 'start_values': {'gear_start': 13}},
     ]
     folder = fmus['folder']
     (folder / 'runner.py').write_text(RUNNER)
@@ -414,7 +513,10 @@ def test_the_series_truck_with_its_clutch_takes_the_clutch_input_and_runs_as_sim
     from fmpy import read_model_description
     md = read_model_description(str(fmus['series_clutch']))
     by_name = {v.name: v for v in md.modelVariables}
-    assert {v.name for v in md.modelVariables if v.causality == 'input'} == {'M_e', 'throttle', 'clutch'}
+    # the truck on its road: the road grade an input too (the hybrid engine runs it)
+    assert {v.name for v in md.modelVariables if v.causality == 'input'} == {'M_e', 'throttle', 'clutch', 'grade'}
+    assert {'clutch_slip', 'clutch_torque', 'clutch_mode'} <= {u.variable.name for u in md.outputs}
+    assert 'gear' not in by_name and 'gear_engaged' not in by_name   # no gearbox: no gear input nor outputs
     assert float(by_name['clutch_torque_nm'].start) == SERIES_CLUTCH['clutch_torque_nm']
     _no_error(runs, 'series_clutch')
     ref, _ = _series_clutch_reference()
@@ -424,6 +526,88 @@ def test_the_series_truck_with_its_clutch_takes_the_clutch_input_and_runs_as_sim
     assert len(ref.engine.events) >= 2   # the clutch slipped and locked again
 
 
+def test_the_amt12_truck_launches_and_shifts_through_the_fmu_as_simulate(runs, fmus):
+    # The FMU of config/amt12.yaml: the clutch a Real input, the gear an Integer one, the tables arrays
+    from fmpy import read_model_description
+    from fmpy.validation import validate_fmu
+    assert validate_fmu(str(fmus['amt12'])) == []
+    md = read_model_description(str(fmus['amt12']), validate=True)
+    by_name = {v.name: v for v in md.modelVariables}
+    assert {v.name for v in md.modelVariables if v.causality == 'input'} == {'M_e', 'throttle', 'clutch', 'gear',
+                                                                            'grade'}
+    assert (by_name['gear'].type, by_name['gear'].min, by_name['gear'].max) == ('Integer', '0', '12')
+    assert (by_name['clutch'].type, by_name['clutch'].min, by_name['clutch'].max) == ('Real', '0', '1')
+    p = load_params(AMT12)
+    for table in ('gearbox_i1', 'gearbox_i2', 'gearbox_i3'):
+        assert [float(by_name[f'{table}[{g}]'].start) for g in range(1, 13)] == list(getattr(p, table))
+        assert by_name[f'{table}[1]'].variability == 'fixed'
+    assert f'{table}[13]' not in by_name and by_name['gearbox_gears'].start == '12'
+    assert by_name['gear_start'].start == '1' and float(by_name['clutch_torque_nm'].start) == p.clutch_torque_nm
+    outputs = {u.variable.name: u.variable for u in md.outputs}
+    assert {*AMT12_OUT, *AMT12_INT_OUT} <= set(outputs) and outputs['clutch_torque'].unit == 'N.m'
+    assert all(outputs[n].type == 'Integer' for n in AMT12_INT_OUT)
+
+    _no_error(runs, 'amt12')
+    ref, u = _amt12_reference(fmus['folder'])
+    model, eng = ref.model, ref.engine
+    # the states, through the launch's slip and lock and the shift: simulate's to the bit
+    for out, joint in (('engine_speed', model.flywheel), ('wheel_speed', model.wheel)):
+        assert np.array_equal(runs[('amt12', out)], ref.states[:, model.n + joint]), out
+    assert np.array_equal(runs[('amt12', 'wheel_angle')], ref.states[:, model.wheel])
+    disc = model.joints.index('clutch_disc')
+    slip = ref.states[:, model.n + model.flywheel] - ref.states[:, model.n + disc]
+    np.testing.assert_allclose(runs[('amt12', 'clutch_slip')], slip, rtol=0, atol=1e-12 * np.max(np.abs(slip)))
+    # the story: the clutch free, slipping, stuck; gear 1, 0 while changing, 2
+    mode, gear = runs[('amt12', 'clutch_mode')], runs[('amt12', 'gear_engaged')]
+    assert [int(m) for m in mode[np.r_[0, np.flatnonzero(np.diff(mode)) + 1]]][:3] == [2, -1, 0]
+    assert [int(g) for g in gear[np.r_[0, np.flatnonzero(np.diff(gear)) + 1]]] == [1, 0, 2]
+    # simulate's record k holds the inputs at t_k (a gear asked for then is already in it); the FMU's
+    # outputs at t_k are the state the step to t_k left, before the inputs at t_k act
+    req = runs[('amt12', 'gear_requested')]
+    assert np.array_equal(req[1:], ref.gear_requested[:-1]) and req[0] == 1
+    asked = np.r_[False, np.diff(ref.gear_requested) != 0]
+    assert asked.sum() == 1
+    assert np.array_equal(gear[~asked], ref.gear[~asked]) and np.array_equal(gear[asked], ref.gear[:-1][asked[1:]])
+    # the clutch's mode and torque as the record of the next step has them, the inputs held: they differ
+    # only where an input changes in that step (a mode change it commands), or where the holding torque
+    # follows the engine torque the next step is given (a stuck clutch carries at most that change)
+    ref_mode, ref_tq = ref.clutch_modes[:, 0], ref.clutch_torque[:, 0]
+    dm = np.abs(np.diff(ref.torque, prepend=ref.torque[0]))
+    same = mode == ref_mode
+    assert np.count_nonzero(~same) <= len([e for e in eng.events if e.element == 'clutch_friction'])
+    tq = runs[('amt12', 'clutch_torque')]
+    err = np.abs(tq - ref_tq)[same]
+    assert np.all(err <= dm[same] + 1e-9 * p.clutch_torque_nm), np.max(err - dm[same])
+    held = same & (dm == 0)
+    assert held.sum() > 3000 and np.max(np.abs(tq - ref_tq)[held]) <= 1e-9 * p.clutch_torque_nm
+
+
+def test_the_brake_and_the_road_grade_are_inputs_and_run_as_simulate(runs, fmus):
+    from fmpy import read_model_description
+    md = read_model_description(str(fmus['braked']))
+    assert {v.name for v in md.modelVariables if v.causality == 'input'} == {'M_e', 'throttle', 'clutch', 'brake',
+                                                                            'gear', 'grade'}
+    assert {'brake_slip', 'brake_torque', 'brake_mode'} <= {u.variable.name for u in md.outputs}
+    _no_error(runs, 'hill_brake')
+    ref, u = _hill_brake_reference(fmus['folder'])
+    model = ref.model
+    for out, joint in (('engine_speed', model.flywheel), ('wheel_speed', model.wheel)):
+        assert np.array_equal(runs[('hill_brake', out)], ref.states[:, model.n + joint]), out
+    # the hill slows the truck before the brake acts, the brake (sliding) then more
+    v = ref.states[:, model.n + model.wheel]
+    assert v[1500] < v[500] and (v[2999] - v[1500]) < (v[1500] - v[500])
+    ib = ref.engine.elements.index('brake') - ref.engine.D
+    mode = runs[('hill_brake', 'brake_mode')]
+    assert mode[900] == 2 and np.all(mode[1100:] != 2) and np.all(runs[('hill_brake', 'gear_engaged')] == 1)
+    # the torque as the next step's record has it where the brake input holds over that step (the brake
+    # has no actuator lag: the record takes the input at t, the FMU's output the one before)
+    tq = runs[('hill_brake', 'brake_torque')]
+    brake = u[0, :len(tq)]
+    held = (mode == ref.clutch_modes[:, ib]) & (np.diff(brake, prepend=brake[0]) == 0)
+    assert held.sum() > 2000 and np.ptp(ref.clutch_torque[held, ib]) > 0.4 * BRAKE_NM
+    np.testing.assert_allclose(tq[held], ref.clutch_torque[held, ib], rtol=0, atol=1e-9 * BRAKE_NM)
+
+
 @pytest.mark.parametrize('job, expected', [
     ('bad_model', "parameter model = 'bogus'; expected one of paper, series"),
     ('clutch_on_later', "model = 'series' reads the inputs (clutch), but the FMU was built with (none)"),
@@ -431,6 +615,12 @@ def test_the_series_truck_with_its_clutch_takes_the_clutch_input_and_runs_as_sim
     ('bad_step', 'communication step = 0.0015 s is not a whole number of internal steps of 0.001 s'),
     ('unstable', "integrator 'rk4' with step 0.002 s is unstable for the 'series' model"),
     ('bad_param', "parameter 'c_s' = -1.0; a stiffness must be > 0"),
+    ('bad_gear', 'input gear = 13 at t = 0.05 s is out of range; expected 0 (neutral) ... 12 (the gearbox has 12 '
+                 'forward gears); refused, not clamped'),
+    ('nan_clutch', 'input clutch = nan at t = 0.03 s; expected a finite number'),
+    ('bad_count', 'parameter gearbox_gears = 13; expected 1 ... 12'),
+    ('bad_ratio', 'gearbox_i2 = [2.7, 2.7, -1.0, 1.63'),
+    ('gear_start', 'parameter gear_start = 13 (the start gear) is out of range; expected 0 (neutral) ... 12'),
 ])
 def test_bad_input_is_refused_with_a_message(runs, job, expected):
     assert (job, 'error') in runs, f'{job} was not refused'
@@ -491,8 +681,11 @@ def test_model_description_passes_fmpys_checks_and_declares_every_parameter(fmus
     by_name = {v.name: v for v in md.modelVariables}
     scalar = [s for s in PARAM_SPECS if isinstance(s.default, (bool, int, float))]  # FMI 2.0 has no lists
     assert len(scalar) >= 50
-    # the plant's that name the FMU in the spec table too, with their kind's inclusive bounds
-    assert {'backlash', 'engine_lag', 'engine_delay'} <= {s.name for s in runner_specs('fmu')} <= set(by_name)
+    # the plant's that name the FMU in the spec table too, with their kind's inclusive bounds (the start gear
+    # as gear_start; the gearbox tables are arrays of the tables' length, none here: the amt12 test has them)
+    carried = {fmi_name(s.name) for s in runner_specs('fmu') if s.type != 'double_array'}
+    assert {'backlash', 'engine_lag', 'engine_delay', 'gear_start'} <= carried <= set(by_name)
+    assert not any(n.startswith('gearbox_i') for n in by_name) and 'gearbox_gears' not in by_name
     assert float(by_name['backlash'].min) == 0.0 and by_name['eta_u'].max == '1' and by_name['c_s'].min is None
     for spec in scalar:
         v = by_name[spec.name]

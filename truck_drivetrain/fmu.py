@@ -44,15 +44,17 @@ from pythonfmu.enums import Fmi2Initial, Fmi2Status
 
 from . import __version__
 from .errors import TruckDrivetrainError
-from .hybrid import HybridEngine, uses_hybrid
+from .hybrid import FREE, HybridEngine, _inputs as _hybrid_inputs, _key as _mode_key, _lam, uses_hybrid
 from .integrators import METHODS, Integrator
 from .model import VARIANTS, DrivetrainModel
+from .model.elements import q11
 from .model.variants import get as get_variant
 from .params import Params, runner_specs
 from .plant import Plant, uses_plant
 
 __all__ = ['TruckDrivetrain', 'FmuError', 'build_fmu', 'fmi_unit', 'hold_namespace', 'MODEL_IDENTIFIER',
-           'INPUTS', 'OUTPUTS', 'RUN_PARAMETERS', 'CONFIG_FILE']
+           'INPUTS', 'OUTPUTS', 'RUN_PARAMETERS', 'CONFIG_FILE', 'GEARBOX_TABLES', 'GEAR_COUNT', 'GRADE_INPUT',
+           'element_inputs']
 
 #: The FMU's model identifier (binary name) and model name.
 MODEL_IDENTIFIER = 'TruckDrivetrain'
@@ -88,6 +90,38 @@ RUN_PARAMETERS = {
     'use_throttle': ('', 'true: the throttle input drives the engine, false: the M_e input does'),
     'initial_speed': ('m/s', "vehicle speed at t = 0 ('series' only; 0 starts at rest)"),
 }
+
+
+#: The gearbox's ratio tables (lists in params.py): FMI arrays of Real parameters NAME[1] ... NAME[n],
+#: n the gears of the tables the FMU was built with (FMI 2.0 has no list; its structured naming
+#: convention, which pythonfmu declares, makes them arrays a tool shows as such).
+GEARBOX_TABLES = ('gearbox_i1', 'gearbox_i2', 'gearbox_i3')
+#: The fixed Integer parameter that says how many of the arrays' n entries are the tables (1 ... n).
+GEAR_COUNT = 'gearbox_gears'
+#: params.py name -> FMI name where the two differ: the start gear beside the input ``gear``.
+FMI_NAMES = {'gear': 'gear_start'}
+#: The road grade input (rad, in place of the parameter alpha), on a model the hybrid engine runs.
+GRADE_INPUT = ('rad', "road inclination (uphill positive), in place of the parameter alpha while set; held over "
+                      'each communication step; |grade| < pi/4')
+#: The gearbox's outputs (Integer): name -> description.
+GEAR_OUTPUTS = {
+    'gear_engaged': 'the gear engaged at the end of the step (0 in neutral or while changing)',
+    'gear_requested': 'the gear the gearbox is changing to or in (the gear input as the last step took it)',
+}
+#: Each friction element's outputs, NAME_slip, NAME_torque, NAME_mode (NAME its input): suffix -> (unit, description).
+ELEMENT_OUTPUTS = {
+    'slip': ('rad/s', "slip of element '{name}': its driving side's speed minus its driven side's (q1' - q2' "
+                      'for the clutch, as drivetrain/clutch publishes)'),
+    'torque': ('N·m', "torque element '{name}' transmits to its driven side (the friction while sliding, the "
+                      'holding torque while stuck), in the modes the next step starts in if the inputs hold'),
+    'mode': ('', "mode of element '{name}' in Modelica's codes: +1/-1 sliding (the sign of driven minus driving "
+                 'speed), 0 stuck, 2 free (open)'),
+}
+
+
+def fmi_name(name: str) -> str:
+    """The FMI variable name of the params.py parameter ``name`` (the start ``gear`` is ``gear_start``)."""
+    return FMI_NAMES.get(name, name)
 
 
 class FmuError(TruckDrivetrainError, ValueError):
@@ -130,9 +164,18 @@ def _param_range(spec) -> tuple[float | None, float | None]:
 
 
 def _model_param_specs():
-    """The parameters the FMU carries (params.runner_specs('fmu'): the truck's, and the plant's that
-    name the FMU); an FMI 2.0 scalar each, so no list (the engine map)."""
+    """The scalar parameters the FMU carries (params.runner_specs('fmu'): the truck's, and the plant's
+    and the driveline's that name the FMU), an FMI 2.0 scalar each."""
     return [s for s in runner_specs('fmu') if s.type != 'double_array']
+
+
+def _table_specs():
+    """The list parameters the FMU carries as arrays (the gearbox tables; the engine map is not one)."""
+    return [s for s in runner_specs('fmu') if s.type == 'double_array']
+
+
+def _carried() -> set[str]:
+    return {s.name for s in _model_param_specs() + _table_specs()}
 
 
 #: A switching element's input as an FMI input: (unit, description).
@@ -141,23 +184,27 @@ ELEMENT_INPUT = ('-', "input '{name}' of the model's switching elements (a frict
                       'communication step; {default:g} unless set')
 
 
+def _probe_engine(variant: str, params: Params, step: float) -> HybridEngine | None:
+    # the hybrid engine the FMU will run, or None (no switching elements, or a set that cannot be built:
+    # the FMU then refuses it at initialisation, saying why)
+    try:
+        model = DrivetrainModel(params, variant)
+        return HybridEngine(model, step) if uses_hybrid(model) else None
+    except ValueError:
+        return None
+
+
 def element_inputs(variant: str, params: Params, step: float) -> dict[str, float]:
     """The inputs of the switching elements of ``variant`` (a clutch's u, by name), FMI inputs of the FMU.
 
     ``params`` the truck, ``step`` the internal step (s). Returns name ->
     the value the input holds unless set (the hybrid engine's default: a
-    clutch engaged, a gearbox's start gear). Empty for a variant without
-    switching elements, and for one that cannot be built (the FMU then
-    refuses it at initialisation, saying why).
+    clutch engaged, a brake released, a gearbox's start gear). Empty for a
+    variant without switching elements, and for one that cannot be built
+    (the FMU then refuses it at initialisation, saying why).
     """
-    try:
-        model = DrivetrainModel(params, variant)
-        if not uses_hybrid(model):
-            return {}
-        engine = HybridEngine(model, step)
-    except ValueError:
-        return {}
-    return dict(zip(engine.inputs, map(float, engine.input_defaults)))
+    engine = _probe_engine(variant, params, step)
+    return {} if engine is None else dict(zip(engine.inputs, map(float, engine.input_defaults)))
 
 
 # -- the slave ---------------------------------------------------------------------------------
@@ -198,11 +245,35 @@ class TruckDrivetrain(Fmi2Slave):
             'initial_speed': float(config.get('initial_speed', 0.0)),
         }
         for spec in _model_param_specs():
-            self._values[spec.name] = getattr(base, spec.name)
+            self._values[fmi_name(spec.name)] = getattr(base, spec.name)
+        #: the gears of the tables built in: each table an array of that many Real parameters
+        self._n_gears = len(base.gearbox_i1)
+        for spec in _table_specs():
+            for g, ratio in enumerate(getattr(base, spec.name), start=1):
+                self._values[f'{spec.name}[{g}]'] = float(ratio)
+        if self._n_gears:
+            self._values[GEAR_COUNT] = self._n_gears
         #: the switching elements' inputs, FMI inputs beside M_e and throttle (1: as simulate without one)
-        self._element_inputs = element_inputs(self._values['model'], base, self._values['step'])
+        probe = _probe_engine(self._values['model'], base, self._values['step'])
+        self._element_inputs = {} if probe is None else dict(zip(probe.inputs, map(float, probe.input_defaults)))
+        if 'gear' in self._element_inputs:
+            self._element_inputs['gear'] = int(self._element_inputs['gear'])
+        #: the friction elements the model has (a clutch, a brake), by input name, with outputs of their own
+        self._frictions = tuple(probe.inputs[:probe.Cm]) if probe is not None else ()
+        #: the road grade's value unless set (alpha), on a model the hybrid engine runs that has a road (a
+        #: rolling, grade or drag force: not a test rig's shafts); None: no such input
+        road = probe is not None and bool(np.any(probe.rc[:3] != 0))
+        self._grade0 = probe.grade0 if road else None
+        self._grade_set = False     # simulate's rows of a grade input only once the master sets it
         self._inputs = {'M_e': float(base.M_emin), 'throttle': 0.0, **self._element_inputs}
+        if self._grade0 is not None:
+            self._inputs['grade'] = self._grade0
         self._outputs = {name: 0.0 for name in OUTPUTS}
+        for name in self._frictions:
+            self._outputs.update({f'{name}_slip': 0.0, f'{name}_torque': 0.0, f'{name}_mode': FREE})
+        if 'gear' in self._element_inputs:
+            self._outputs.update(gear_engaged=0, gear_requested=0)
+        self._warned: set[str] = set()
         self._initialized = False
         self._dirty = True           # a model parameter changed since the model was built
         self._model: DrivetrainModel | None = None
@@ -223,23 +294,52 @@ class TruckDrivetrain(Fmi2Slave):
 
     # -- variables ---------------------------------------------------------------------------
     def _register(self):
-        taken = {*INPUTS, *OUTPUTS, *RUN_PARAMETERS, *(s.name for s in _model_param_specs())}
-        clash = [n for n in self._element_inputs if n in taken]
+        taken = {*INPUTS, *OUTPUTS, *RUN_PARAMETERS, *(fmi_name(s.name) for s in _model_param_specs()),
+                 *GEAR_OUTPUTS, GEAR_COUNT}
+        added = [*self._element_inputs, *(['grade'] if self._grade0 is not None else []),
+                 *(n for n in self._outputs if n not in OUTPUTS and n not in GEAR_OUTPUTS)]
+        clash = sorted({n for n in added if n in taken} | {n for n in added if added.count(n) > 1})
         if clash:
-            raise FmuError(f"the switching element input(s) {', '.join(clash)} of model = "
+            raise FmuError(f"the switching element input(s) or output(s) {', '.join(clash)} of model = "
                            f"{self._values['model']!r} have the name of another FMU variable; rename the element")
         described = {**{n: d for n, (_, d, _, _) in INPUTS.items()},
-                     **{n: ELEMENT_INPUT[1].format(name=n, default=d) for n, d in self._element_inputs.items()}}
+                     **{n: ELEMENT_INPUT[1].format(name=n, default=d) for n, d in self._element_inputs.items()
+                        if n != 'gear'}}
+        if self._grade0 is not None:
+            described['grade'] = GRADE_INPUT[1]
         for name, desc in described.items():
             self.register_variable(Real(name, causality=Fmi2Causality.input,
                                         variability=Fmi2Variability.continuous, description=desc,
                                         getter=lambda n=name: self._inputs[n],
                                         setter=lambda v, n=name: self._set_input(n, v)))
+        if 'gear' in self._element_inputs:
+            self.register_variable(Integer('gear', causality=Fmi2Causality.input,
+                                           variability=Fmi2Variability.discrete,
+                                           description=f'the gear requested, 0 (neutral) ... {self._n_gears}, '
+                                                       'held over each communication step; out of range refused '
+                                                       'at the doStep that gets it (never clamped); the start '
+                                                       'gear unless set',
+                                           getter=lambda: self._inputs['gear'],
+                                           setter=lambda v: self._set_gear(v)))
         for name, (_, desc) in OUTPUTS.items():
             self.register_variable(Real(name, causality=Fmi2Causality.output,
                                         variability=Fmi2Variability.continuous,
                                         initial=Fmi2Initial.calculated, description=desc,
                                         getter=lambda n=name: self._outputs[n]))
+        for element in self._frictions:
+            for suffix, (_, desc) in ELEMENT_OUTPUTS.items():
+                name = f'{element}_{suffix}'
+                kind, variability = ((Integer, Fmi2Variability.discrete) if suffix == 'mode'
+                                     else (Real, Fmi2Variability.continuous))
+                self.register_variable(kind(name, causality=Fmi2Causality.output, variability=variability,
+                                            initial=Fmi2Initial.calculated, description=desc.format(name=element),
+                                            getter=lambda n=name: self._outputs[n]))
+        if 'gear' in self._element_inputs:
+            for name, desc in GEAR_OUTPUTS.items():
+                self.register_variable(Integer(name, causality=Fmi2Causality.output,
+                                               variability=Fmi2Variability.discrete,
+                                               initial=Fmi2Initial.calculated, description=desc,
+                                               getter=lambda n=name: self._outputs[n]))
         for name, (_, desc) in RUN_PARAMETERS.items():
             kind = {'model': String, 'integrator': String, 'use_throttle': Boolean}.get(name, Real)
             self.register_variable(kind(name, causality=Fmi2Causality.parameter,
@@ -249,14 +349,37 @@ class TruckDrivetrain(Fmi2Slave):
         for spec in _model_param_specs():
             kind = {'bool': Boolean, 'integer': Integer}.get(spec.type, Real)
             unit = f' [{spec.unit}]' if spec.unit not in ('', '-') else ''
-            self.register_variable(kind(spec.name, causality=Fmi2Causality.parameter,
+            name = fmi_name(spec.name)
+            self.register_variable(kind(name, causality=Fmi2Causality.parameter,
                                         variability=Fmi2Variability.tunable,
                                         description=spec.description + unit,
-                                        getter=lambda n=spec.name: self._values[n],
-                                        setter=lambda v, n=spec.name: self._set_tunable(n, v)))
+                                        getter=lambda n=name: self._values[n],
+                                        setter=lambda v, n=name: self._set_tunable(n, v)))
+        if self._n_gears:
+            # fixed: the gearbox's meshes and synchronisers are built from the tables at initialisation
+            n = self._n_gears
+            self.register_variable(Integer(GEAR_COUNT, causality=Fmi2Causality.parameter,
+                                           variability=Fmi2Variability.fixed,
+                                           description=f'how many entries of the gearbox_i1/i2/i3 arrays are '
+                                                       f'the forward gears, 1 ... {n} (the first ones)',
+                                           getter=lambda: self._values[GEAR_COUNT],
+                                           setter=lambda v: self._set_fixed(GEAR_COUNT, v)))
+            for spec in _table_specs():
+                for g in range(1, n + 1):
+                    name = f'{spec.name}[{g}]'
+                    self.register_variable(Real(name, causality=Fmi2Causality.parameter,
+                                                variability=Fmi2Variability.fixed,
+                                                description=f'{spec.description}: gear {g}, > 0',
+                                                getter=lambda k=name: self._values[k],
+                                                setter=lambda v, k=name: self._set_fixed(k, v)))
 
     def _set_input(self, name: str, value: float):
         self._inputs[name] = float(value)
+        if name == 'grade':
+            self._grade_set = True
+
+    def _set_gear(self, value: int):
+        self._inputs['gear'] = int(value)   # checked at the doStep that takes it (the range is the model's)
 
     def _set_fixed(self, name: str, value):
         if self._initialized:
@@ -271,8 +394,19 @@ class TruckDrivetrain(Fmi2Slave):
 
     # -- the model ---------------------------------------------------------------------------
     def _params(self) -> Params:
-        return Params.from_mapping({s.name: self._values[s.name] for s in _model_param_specs()},
-                                   source='FMU parameters')
+        values = {s.name: self._values[fmi_name(s.name)] for s in _model_param_specs()}
+        if self._n_gears:
+            count = self._values[GEAR_COUNT]
+            if not (isinstance(count, (int, np.integer)) and 1 <= count <= self._n_gears):
+                raise FmuError(f'parameter {GEAR_COUNT} = {count!r}; expected 1 ... {self._n_gears} (the gears '
+                               'of the arrays gearbox_i1/i2/i3 the FMU was built with)')
+            for spec in _table_specs():
+                values[spec.name] = [self._values[f'{spec.name}[{g}]'] for g in range(1, count + 1)]
+            gear = values['gear']
+            if isinstance(gear, (int, np.integer)) and not 0 <= gear <= count:
+                raise FmuError(f"parameter {fmi_name('gear')} = {gear!r} (the start gear) is out of range; expected "
+                               f'0 (neutral) ... {count} (gearbox_gears)')
+        return Params.from_mapping(values, source='FMU parameters')
 
     def _build(self):
         """(Re)build model and integrator from the current parameters; raise FmuError if refused."""
@@ -318,12 +452,37 @@ class TruckDrivetrain(Fmi2Slave):
         return engine
 
     def _element_values(self) -> np.ndarray:
-        """The switching elements' inputs now, in the engine's order; refused if one is not finite."""
+        """The switching elements' inputs now, in the engine's order; refused if one is not finite,
+        or a gear out of the gearbox's range (never clamped); a clutch's outside 0..1 warned once (the
+        engine clamps it, as simulate and the node do)."""
         u = np.array([self._inputs[n] for n in self._element_inputs], float)
         bad = [n for n, x in zip(self._element_inputs, u) if not math.isfinite(x)]
+        t = self._t0 + self._k * self._values['step']
         if bad:
-            raise FmuError(f'input {bad[0]} = {self._inputs[bad[0]]!r}; expected a finite number')
+            raise FmuError(f'input {bad[0]} = {self._inputs[bad[0]]!r} at t = {t:.6g} s; expected a finite '
+                           'number (0 open ... 1 closed)')
+        for name, x in zip(self._element_inputs, u):
+            if name == 'gear':
+                n = getattr(self._integrator, 'gearbox', None)
+                n = n.n_gears if n is not None else self._n_gears
+                if not 0 <= x <= n:
+                    raise FmuError(f'input gear = {int(x)} at t = {t:.6g} s is out of range; expected 0 '
+                                   f'(neutral) ... {n} (the gearbox has {n} forward gears); refused, not clamped')
+            elif not 0.0 <= x <= 1.0 and name not in self._warned:
+                self.log(f'input {name} = {x!r} at t = {t:.6g} s clamped to [0, 1]', Fmi2Status.warning)
+                self._warned.add(name)
         return u
+
+    def _grade(self):
+        """The road grade input for the next steps (rad), or None: the parameter alpha's own numbers."""
+        if self._grade0 is None or not self._grade_set:
+            return None
+        g = self._inputs['grade']
+        if not (math.isfinite(g) and abs(g) < math.pi / 4):
+            t = self._t0 + self._k * self._values['step']
+            raise FmuError(f'input grade = {g!r} rad at t = {t:.6g} s; expected a finite road inclination, '
+                           '|grade| < pi/4 rad (100 %)')
+        return g
 
     def _torque(self) -> float:
         """The engine torque the inputs ask for, N·m."""
@@ -359,6 +518,48 @@ class TruckDrivetrain(Fmi2Slave):
         self._outputs['wheel_speed'] = float(x[model.n + model.wheel])
         self._outputs['engine_speed'] = float(x[model.n + model.flywheel])
         self._outputs['M_e_applied'] = float(m_e)
+        engine = self._integrator
+        if self._frictions and isinstance(engine, HybridEngine):
+            slip, torque, mode = self._friction_outputs(engine, m_e)
+            for c, name in enumerate(self._frictions):
+                self._outputs.update({f'{name}_slip': float(slip[c]), f'{name}_torque': float(torque[c]),
+                                      f'{name}_mode': int(mode[c])})
+        if 'gear' in self._element_inputs and isinstance(engine, HybridEngine):
+            self._outputs['gear_engaged'] = int(engine.engaged_gear)
+            self._outputs['gear_requested'] = int(engine.requested)
+
+    def _friction_outputs(self, engine: HybridEngine, m_in: float):
+        """Each friction element's slip (rad/s), torque (N·m) and mode at the present state.
+
+        As the record of a step starting now has them (HybridBlock.clutch_torque, the kernel's own
+        functions) if the inputs hold: each element's engagement the one its actuator reached, the
+        commanded mode changes at a step's start applied (<= 0 frees, > 0 engages a free element that
+        slips); a stuck element breaking away, or one engaging at zero slip, shows at the next step.
+        """
+        n, C, Cm, z = engine.n, engine.C, engine.Cm, engine.z
+        held = np.clip(self._element_values()[:Cm], 0.0, 1.0)
+        u_el = engine.lag_u.copy()
+        at_end = ((held == 0.0) | (held == 1.0)) & (np.abs(u_el - held) < 1e-3)   # the actuator's end stops
+        u_el[at_end] = held[at_end]
+        u = np.concatenate([u_el, engine.sync_on.astype(float)])
+        tmax = np.where(u > 0, u * engine.cl_cap, 0.0)
+        w = engine.slip(z)
+        mode = engine.cl_mode.copy()
+        for c in range(C):
+            if tmax[c] <= 0.0:
+                mode[c] = FREE
+            elif mode[c] == FREE and w[c] != 0.0:
+                mode[c] = 1 if w[c] > 0 else -1
+        key = int(_mode_key(engine.dz_reg, mode, engine.ms_on))
+        if engine.slot_of[key] < 0:
+            engine._add(key)   # the mode's matrices, as the next step would add them
+        slot = int(engine.slot_of[key])
+        uu = np.empty(engine.nu)
+        _hybrid_inputs(uu, float(m_in), q11(z, engine.rc_now), engine.dz_reg, engine.dz_alpha, mode, tmax,
+                       engine.cl_sp, engine.tw, engine.tf, engine.tl, z, n, engine.ms_on, engine.ms_off)
+        torque = np.array([_lam(engine.Lx, engine.Lu, slot, c, z, uu) if mode[c] == 0 else uu[2 + engine.D + c]
+                           for c in range(Cm)])
+        return -w[:Cm], torque, mode[:Cm]
 
     # -- FMI calls ---------------------------------------------------------------------------
     def setup_experiment(self, start_time: float, stop_time=None, tolerance=None):
@@ -381,6 +582,7 @@ class TruckDrivetrain(Fmi2Slave):
                 z0[:2 * self._model.n] = self._model.equilibrium(m_e, self._values['initial_speed'])
                 if engine.lag:
                     z0[2 * self._model.n] = m_e
+                self._k = 0
                 engine.reset(z0, m_e, self._element_values())
                 self._x = engine.z.copy()
             else:
@@ -437,7 +639,11 @@ class TruckDrivetrain(Fmi2Slave):
             integ.run(np.full(n, m_e), n)      # the plant's compiled loop, as simulate runs it
             x = integ.z.copy()
         elif isinstance(integ, HybridEngine):
-            integ.run(np.full(n, m_e), n, np.repeat(self._element_values()[:, None], n, axis=1))
+            u, grade = self._element_values(), self._grade()
+            try:
+                integ.run(np.full(n, m_e), n, np.repeat(u[:, None], n, axis=1), grade=grade)
+            except ValueError as exc:   # HybridError: the engine's own refusals, named
+                raise FmuError(f'at t = {t_now:.6g} s: {exc}') from None
             x = integ.z.copy()
         else:
             # The compiled loop of `simulate`: one record of n steps with the torque held.
@@ -600,14 +806,15 @@ def build_fmu(out, params: Params | None = None, variant: str = 'paper', method:
     if out.is_dir():
         raise FmuError(f'{out} is a directory; expected a file name like TRUCK.fmu')
     params = params if params is not None else Params()
-    dropped = {k: v for k, v in params.plant_changes.items() if k not in {s.name for s in _model_param_specs()}}
+    dropped = {k: v for k, v in params.plant_changes.items() if k not in _carried()}
     if dropped:
         raise FmuError('the FMU does not carry ' + ', '.join(f'{k} = {v!r}' for k, v in dropped.items())
-                       + ' (not a parameter of its own: a list, a sensor or a setting of the node); build it '
-                       'without them')
+                       + ' (not a parameter of its own: the engine map, a sensor or a setting of the node); '
+                       'build it without them')
     config = {'model': variant, 'integrator': method, 'step': float(step),
               'use_throttle': bool(use_throttle), 'initial_speed': float(initial_speed),
-              'params': {s.name: getattr(params, s.name) for s in _model_param_specs()},
+              'params': {**{s.name: getattr(params, s.name) for s in _model_param_specs()},
+                         **{s.name: list(getattr(params, s.name)) for s in _table_specs()}},
               'truck_drivetrain_version': __version__}
     with tempfile.TemporaryDirectory(prefix='truck_fmu_') as tmp:
         tmp = Path(tmp)
@@ -618,12 +825,13 @@ def build_fmu(out, params: Params | None = None, variant: str = 'paper', method:
             probe._model.equilibrium(probe._inputs['M_e'], initial_speed)
         except ValueError as exc:
             raise FmuError(str(exc)) from None
+        attrs = _slave_attributes(probe)
         script = tmp / 'src' / 'truck_drivetrain_fmu_slave.py'
         script.parent.mkdir()
         script.write_text(_SLAVE_SCRIPT.format(version=__version__))
         out.parent.mkdir(parents=True, exist_ok=True)
         built = FmuBuilder.build_FMU(script, dest=out, project_files=[tmp / CONFIG_FILE])
-    _complete_model_description(Path(built))
+    _complete_model_description(Path(built), attrs)
     return Path(built)
 
 
@@ -633,7 +841,7 @@ def _write_config(folder: Path, config: Mapping) -> Path:
 
 
 def _variable_attributes() -> dict[str, dict]:
-    """name -> {unit, min, max} for every variable that has a unit or a range."""
+    """name -> {unit, min, max} for every variable that has a unit or a range (the variables every FMU has)."""
     attrs: dict[str, dict] = {}
     for name, (unit, _, lo, hi) in INPUTS.items():
         attrs[name] = {'unit': unit, 'min': lo, 'max': hi}
@@ -641,8 +849,30 @@ def _variable_attributes() -> dict[str, dict]:
         attrs[name] = {'unit': unit}
     for spec in _model_param_specs():
         lo, hi = _param_range(spec)
-        attrs[spec.name] = {'unit': spec.unit, 'min': lo, 'max': hi}
+        attrs[fmi_name(spec.name)] = {'unit': spec.unit, 'min': lo, 'max': hi}
     return attrs
+
+
+def _slave_attributes(slave: 'TruckDrivetrain') -> dict[str, dict]:
+    """:func:`_variable_attributes` and this instance's own: its elements' inputs and outputs, the tables."""
+    attrs = _variable_attributes()
+    n = slave._n_gears
+    for name in slave._element_inputs:
+        attrs[name] = {'min': 0, 'max': n} if name == 'gear' else {'unit': '-', 'min': 0.0, 'max': 1.0}
+    if slave._grade0 is not None:
+        attrs['grade'] = {'unit': GRADE_INPUT[0], 'min': -math.pi / 4, 'max': math.pi / 4}
+    for element in slave._frictions:
+        for suffix, (unit, _) in ELEMENT_OUTPUTS.items():
+            attrs[f'{element}_{suffix}'] = {'unit': unit}
+    for name in GEAR_OUTPUTS:
+        attrs[name] = {'min': 0, 'max': n}
+    attrs[fmi_name('gear')] = {'min': 0, 'max': n} if n else {'min': 1, 'max': 1}
+    if n:
+        attrs[GEAR_COUNT] = {'min': 1, 'max': n}
+        for spec in _table_specs():   # a ratio > 0 (strict): checked at initialisation
+            attrs.update({f'{spec.name}[{g}]': {'unit': spec.unit} for g in range(1, n + 1)})
+    return attrs
+
 
 
 def _fmt(x: float) -> str:
@@ -651,7 +881,7 @@ def _fmt(x: float) -> str:
     return f'{x:.17g}'
 
 
-def _complete_model_description(fmu: Path) -> None:
+def _complete_model_description(fmu: Path, attrs: dict[str, dict] | None = None) -> None:
     """Add units, ranges, INF, output dependencies and initial unknowns to the FMU's modelDescription.xml.
 
     pythonfmu writes none of them; FMI 2.0 wants the unit names declared in
@@ -664,7 +894,7 @@ def _complete_model_description(fmu: Path) -> None:
     with zipfile.ZipFile(fmu) as z:
         entries = {i.filename: z.read(i.filename) for i in z.infolist()}
     root = ET.fromstring(entries['modelDescription.xml'])
-    attrs = _variable_attributes()
+    attrs = attrs if attrs is not None else _variable_attributes()
     units: dict[str, dict | None] = {}
     variables = root.find('ModelVariables')
     outputs, index = [], {}
@@ -676,9 +906,14 @@ def _complete_model_description(fmu: Path) -> None:
         typ = sv[0]
         if typ.get('start', '').lower() in ('inf', '-inf'):
             typ.set('start', 'INF' if typ.get('start').lower() == 'inf' else '-INF')
+        a = attrs.get(name, {})
+        if typ.tag == 'Integer':   # no unit in FMI 2.0, a range
+            for key in ('min', 'max'):
+                if a.get(key) is not None:
+                    typ.set(key, str(int(a[key])))
+            continue
         if typ.tag != 'Real':
             continue
-        a = attrs.get(name, {})
         unit_name, exps = fmi_unit(a.get('unit', ''))
         if unit_name:
             typ.set('unit', unit_name)

@@ -214,17 +214,17 @@ DRIVELINE_SPECS: tuple[ParamSpec, ...] = (
     _S('clutch_lag', 0.05, 's', 'clutch actuator first-order time constant (0 = none)', 'nonneg', False,
        ('sweep', 'fmu')),
     _S('gearbox_i1', (), '-', 'splitter ratio (gears 3-4) of each forward gear, gear 1 first '
-       '([] = the fixed i1)', 'list'),
-    _S('gearbox_i2', (), '-', 'main box ratio (gears 5-6) of each forward gear ([] = the fixed i2)', 'list'),
-    _S('gearbox_i3', (), '-', 'range ratio (gears 7-8) of each forward gear ([] = the fixed i3)', 'list'),
+       '([] = the fixed i1)', 'list', False, ('fmu',)),
+    _S('gearbox_i2', (), '-', 'main box ratio (gears 5-6) of each forward gear ([] = the fixed i2)', 'list', False, ('fmu',)),
+    _S('gearbox_i3', (), '-', 'range ratio (gears 7-8) of each forward gear ([] = the fixed i3)', 'list', False, ('fmu',)),
     _S('gear', 1, '-', 'the gear engaged at the start, 0 (neutral) ... n (1 without tables)', 'count', False,
-       ('sweep',)),
+       ('sweep', 'fmu')),
     _S('shift_release_torque', 50.0, 'N·m', 'a changing stage disengages once the torque at its input is '
-       'below this', 'positive'),
-    _S('sync_torque_nm', 400.0, 'N·m', 'synchroniser capacity, at the stage input', 'positive'),
+       'below this', 'positive', False, ('fmu',)),
+    _S('sync_torque_nm', 400.0, 'N·m', 'synchroniser capacity, at the stage input', 'positive', False, ('fmu',)),
     _S('sync_tolerance', 0.5, 'rad/s', "a stage engages once its slip (at its input) is within this",
-       'positive'),
-    _S('brake_torque_nm', 0.0, 'N·m', 'service brake capacity at the wheels at full brake input (0 = none)', 'nonneg'),
+       'positive', False, ('fmu',)),
+    _S('brake_torque_nm', 0.0, 'N·m', 'service brake capacity at the wheels at full brake input (0 = none)', 'nonneg', False, ('fmu',)),
 )
 del _S
 
