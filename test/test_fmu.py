@@ -721,6 +721,13 @@ def test_the_config_and_variant_become_the_start_values(tmp_path):
     assert (start['model'], float(start['step'])) == ('series', 0.0005)
 
 
+def test_cli_builds_the_amt12_fmu_and_names_its_inputs_and_outputs(tmp_path, capsys):
+    assert main(['fmu', '--config', AMT12, '--model', 'series', '--out', str(tmp_path / 'A.fmu')]) == 0
+    line = capsys.readouterr().out.splitlines()[0]
+    assert 'inputs M_e, throttle, clutch, grade, gear;' in line
+    assert line.endswith('clutch_slip, clutch_torque, clutch_mode, gear_engaged, gear_requested)')
+
+
 @pytest.mark.parametrize('argv, message', [
     (['--step', '0'], '--step = 0; expected a positive number'),
     (['--integrator', 'rk4', '--step', '0.01'], "integrator 'rk4' with step 0.01 s is unstable"),

@@ -54,7 +54,7 @@ from .plant import Plant, uses_plant
 
 __all__ = ['TruckDrivetrain', 'FmuError', 'build_fmu', 'fmi_unit', 'hold_namespace', 'MODEL_IDENTIFIER',
            'INPUTS', 'OUTPUTS', 'RUN_PARAMETERS', 'CONFIG_FILE', 'GEARBOX_TABLES', 'GEAR_COUNT', 'GRADE_INPUT',
-           'element_inputs']
+           'element_inputs', 'interface']
 
 #: The FMU's model identifier (binary name) and model name.
 MODEL_IDENTIFIER = 'TruckDrivetrain'
@@ -833,6 +833,16 @@ def build_fmu(out, params: Params | None = None, variant: str = 'paper', method:
         built = FmuBuilder.build_FMU(script, dest=out, project_files=[tmp / CONFIG_FILE])
     _complete_model_description(Path(built), attrs)
     return Path(built)
+
+
+def interface(fmu) -> tuple[list[str], list[str]]:
+    """The input and output names of the FMU file ``fmu``, from its model description, in its order."""
+    with zipfile.ZipFile(fmu) as z:
+        root = ET.fromstring(z.read('modelDescription.xml'))
+    by = {'input': [], 'output': []}
+    for sv in root.iter('ScalarVariable'):
+        by.get(sv.get('causality'), []).append(sv.get('name'))
+    return by['input'], by['output']
 
 
 def _write_config(folder: Path, config: Mapping) -> Path:

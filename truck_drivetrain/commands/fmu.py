@@ -46,7 +46,7 @@ def run(args) -> int:
     initial_speed = _number('--initial-speed', args.initial_speed)
     params = params_from_args(args)
     try:
-        from ..fmu import FmuError, build_fmu
+        from ..fmu import FmuError, build_fmu, interface
     except ModuleNotFoundError as exc:
         if exc.name == 'pythonfmu':
             raise InputError('building an FMU needs pythonfmu, which this Python cannot import: '
@@ -58,7 +58,8 @@ def run(args) -> int:
                          use_throttle=args.use_throttle, initial_speed=initial_speed)
     except FmuError as exc:
         raise InputError(str(exc)) from None
+    inputs, outputs = interface(path)   # what this FMU has (a clutch's, a gearbox's beside M_e and throttle)
     print(f"built {path} (FMI 2.0 co-simulation, model {args.model}, {args.integrator} at "
-          f"{step * 1e3:g} ms; inputs M_e, throttle; outputs a, wheel_angle, wheel_speed, engine_speed)")
+          f"{step * 1e3:g} ms; inputs {', '.join(inputs)}; outputs {', '.join(outputs)})")
     print('the importing side needs a Python 3.10+ with truck_drivetrain installed: see docs/fmu.md')
     return 0
