@@ -554,6 +554,8 @@ def test_the_amt12_truck_launches_and_shifts_through_the_fmu_as_simulate(runs, f
     for out, joint in (('engine_speed', model.flywheel), ('wheel_speed', model.wheel)):
         assert np.array_equal(runs[('amt12', out)], ref.states[:, model.n + joint]), out
     assert np.array_equal(runs[('amt12', 'wheel_angle')], ref.states[:, model.wheel])
+    # a too, at the start and through the gearbox's changes between steps (whose modes the FMU makes first)
+    assert np.array_equal(runs[('amt12', 'a')], ref.acceleration)
     disc = model.joints.index('clutch_disc')
     slip = ref.states[:, model.n + model.flywheel] - ref.states[:, model.n + disc]
     np.testing.assert_allclose(runs[('amt12', 'clutch_slip')], slip, rtol=0, atol=1e-12 * np.max(np.abs(slip)))
@@ -579,7 +581,7 @@ def test_the_amt12_truck_launches_and_shifts_through_the_fmu_as_simulate(runs, f
     err = np.abs(tq - ref_tq)[same]
     assert np.all(err <= dm[same] + 1e-9 * p.clutch_torque_nm), np.max(err - dm[same])
     held = same & (dm == 0)
-    assert held.sum() > 3000 and np.max(np.abs(tq - ref_tq)[held]) <= 1e-9 * p.clutch_torque_nm
+    assert held.sum() > 3000 and np.array_equal(tq[held], ref_tq[held])
 
 
 def test_the_brake_and_the_road_grade_are_inputs_and_run_as_simulate(runs, fmus):

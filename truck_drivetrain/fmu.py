@@ -510,8 +510,13 @@ class TruckDrivetrain(Fmi2Slave):
     def _update_outputs(self, m_e: float):
         model, x = self._model, self._x[:2 * self._model.n]
         if isinstance(self._integrator, HybridEngine) and not isinstance(self._integrator, Plant):
-            # the clutches' torques enter a: the engine's own, in its present modes
-            self._outputs['a'] = self._integrator.preview_acceleration(m_e, self._element_values())
+            # the clutches' torques enter a: the engine's own, in its present modes, whose matrices a
+            # gearbox's change between steps (or the start) may not have made yet (the preview's nan)
+            engine = self._integrator
+            key = int(_mode_key(engine.dz_reg, engine.cl_mode, engine.ms_on))
+            if engine.slot_of[key] < 0:
+                engine._add(key)
+            self._outputs['a'] = engine.preview_acceleration(m_e, self._element_values())
         else:
             self._outputs['a'] = float(model.acceleration(x, m_e))
         self._outputs['wheel_angle'] = float(x[model.wheel])
