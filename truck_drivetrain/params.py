@@ -242,6 +242,8 @@ RUN_KEYS = frozenset({
     'start_at_rest', 'initial_speed', 'initial_state',
     # the node's start gating and live view
     'start_paused', 'wait_for_subscribers', 'foxglove_port', 'foxglove_host',
+    # lockstep: the input topics a tick waits for, one message of each
+    'pair_inputs',
 })
 
 # -- the node's parameters, as plain data (the node makes its rclpy descriptors of them; no rclpy here)
