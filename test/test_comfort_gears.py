@@ -173,3 +173,73 @@ def test_the_node_refuses_gearbox_state_without_tables():
     assert bad.output.strip().splitlines()[-1] == (
         'comfort_controller: error: gearbox tables of 0, 0, 0 gears; expected three tables of one length >= 1 '
         '(gearbox_i1, gearbox_i2, gearbox_i3)')
+
+
+# -- through launch and shifts: the clutch's slip is not a twist ---------------------------------------------
+
+SLIP = dict(slip_threshold=15.0, lock_threshold=1.0, fade_time=0.3)
+
+
+def test_a_launch_passes_the_request_while_the_clutch_slips_and_damps_after_lock(amt12):
+    # engine at 100 rad/s, truck at rest, the clutch slipping down to lock over 2 s; then a ringing twist
+    ratios = gear_ratios(amt12.gearbox_i1, amt12.gearbox_i2, amt12.gearbox_i3, amt12.i4)
+    law = ComfortControlLaw(ratios=ratios, k_d=100.0, rate_limit=0.0, **SLIP)
+    old = ComfortControlLaw(ratios=ratios, k_d=100.0, rate_limit=0.0)    # without: the slip damped
+    rows = []
+    for k in range(400):
+        t = 0.01 * k
+        w11 = 0.05 * t
+        slip = max(100.0 - 50.0 * t, 0.0) + (0.5 * np.sin(7.0 * t) if t >= 2.0 else 0.0)
+        w1 = ratios[0] * w11 + slip
+        rows.append((t, law.update(t, 400.0, w1, w11, 1), law.slipping, law.damping, law.weight,
+                     old.update(t, 400.0, w1, w11, 1)))
+    t, cmd, slipping, damp, weight, cmd_old = (np.array(c) for c in zip(*rows))
+    assert np.all(cmd_old[:150] == 0.0)              # the old law held the engine at its clamp: no start
+    assert slipping[0] and np.all(cmd[slipping] == 400.0) and np.all(damp[slipping] == 0.0)
+    lock = int(np.flatnonzero(~slipping)[0])
+    assert np.all(~slipping[lock:]) and 1.9 < t[lock] < 2.1
+    # the weight rises 0 -> 1 over fade_time after lock, the term live and small at first: no step
+    assert weight[lock] == pytest.approx(0.01 / 0.3) and weight[lock + 30] == 1.0
+    assert np.all(np.diff(weight[lock:]) >= 0.0)
+    assert abs(damp[lock]) <= weight[lock] * 100.0 * 1.0
+    assert np.max(np.abs(np.diff(cmd[lock - 1:]))) < 0.05 * 400.0
+    assert np.ptp(damp[lock + 30:]) > 50.0          # the damper works on the twist after the fade
+
+
+def test_through_a_shift_the_damping_fades_out_on_the_slip_and_back_in_without_a_step(amt12):
+    # the 1 -> 2 of the test above, the law told the clutch's slip from |ω1 − i·ω11|
+    p = amt12.replace(gear=1)
+    ratios = gear_ratios(p.gearbox_i1, p.gearbox_i2, p.gearbox_i3, p.i4)
+    req = td.manoeuvres.from_knots([0, 0.5, 0.7, 3.0, 3.3, 5.0], [300, 300, 0, 0, 300, 300])
+    law = ComfortControlLaw(ratios=ratios, k_d=100.0, rate_limit=0.0, torque_min=-100.0,
+                            recovery_time=1.0, recovery_rate=400.0, **SLIP)
+    terms = []
+    orig = law.update
+
+    def update(t, M_d, w1, w11, gear=None):
+        out = orig(t, M_d, w1, w11, gear)
+        terms.append((t, gear, law.slipping, law.damping, law.weight, law.reference, out, M_d))
+        return out
+    law.update = update
+    clutch = td.manoeuvres.from_knots([0, 0.7, 0.75, 2.5, 2.8, 5.0], [1, 1, 0, 0, 1, 1])
+    _closed(p, law, req, 5.0, 2.0, gear_in=lambda t: 1 if t < 0.9 else 2, clutch_in=clutch)
+    t, gear, slipping, damp, weight, ref, cmd, M_d = (np.array(c, float) for c in zip(*terms))
+    slipping = slipping.astype(bool)
+    s0 = int(np.flatnonzero(slipping)[0])
+    lock = s0 + int(np.flatnonzero(~slipping[s0:])[0])
+    print(f'slipping from {t[s0]:.2f} s, locked at {t[lock]:.2f} s (gear {gear[lock]:.0f})')
+    assert np.all(slipping[s0:lock]) and np.all(~slipping[lock:]) and gear[lock] == 2
+    assert np.all(gear[slipping] != 1) or t[s0] < 0.95      # the slip begins at the clutch's opening
+    # faded out from its last value, monotone, to zero; the request passes while slipping
+    out = damp[s0 - 1:lock]
+    assert np.all(np.diff(np.abs(out)) <= 0.0) and out[-1] == 0.0
+    assert np.all(ref[s0:lock] == np.clip(M_d[s0:lock], -100.0, 825.0))
+    # back in after lock: the weight from 0, no step in the term
+    assert np.all(np.diff(weight[lock:]) >= 0.0) and weight[-1] == 1.0
+    # (the term at lock is at most weight·k_d·lock_threshold; what follows is the damper on the twist)
+    assert damp[lock - 1] == 0.0 and abs(damp[lock]) <= weight[lock] * 100.0 * 1.0 + 1e-12
+    assert weight[lock] == pytest.approx(0.01 / 0.3) and np.ptp(damp[lock:]) > 10.0
+    # the recovery: the request's rise limited for recovery_time after lock, free after it
+    rec = (t[lock:] - t[lock]) < 1.0
+    assert np.all(np.diff(ref[lock:][rec]) <= 400.0 * 0.01 + 1e-9)
+    assert ref[-1] == 300.0

@@ -39,6 +39,24 @@ and ω1 − i·ω11 is not a twist: the damping term is held at its last value
 and the shaped request passes (the AMT's governor and torque ramps go
 through), and the gear's new ratio takes over once it is engaged.
 
+Through launch and shifts (``slip_threshold`` > 0): while the clutch slips
+(a launch, a shift's opening and closing) ω1 − i·ω11 is the clutch's slip,
+tens of rad/s, not a twist; damping it holds the engine at a clamp (on the
+amt12 drive the truck did not start). The slip is told from the signals the
+law already has, the twist estimate at the gear's ratio: |Δω| above
+``slip_threshold`` (or the gear reading 0) is a slipping clutch, |Δω| below
+``lock_threshold`` again is a locked one (a hysteresis: a shuffle's twist
+rate, a few rad/s at most, never reads as a slip). No extra topic, no
+clutch model in the controller; the cost is that a slip below
+``slip_threshold`` is taken for a twist, which only delays the hold by the
+samples the slip takes to grow past it. While slipping the damping term is
+faded out from its last value and the request passes unshaped (the clutch,
+not the engine torque, loads the driveline: the AMT's speed governor and
+launch control need their torque); once locked the term fades back in over
+``fade_time`` (weight 0 -> 1, live Δω: no step) and the request's recovery
+is rate limited at ``recovery_rate`` for ``recovery_time`` (the torque
+build-up after the clutch closes is what excites the shuffle).
+
 Units: N·m, N·m/s, rad/s, N·m·s/rad, Hz, s.
 """
 from __future__ import annotations
@@ -196,6 +214,20 @@ class ComfortControlLaw:
     ratios : tuple of float
         Total ratio of each forward gear, gear 1 first (:func:`gear_ratios`);
         used when :meth:`update` is given the gear engaged. Empty: ``ratio`` only.
+    slip_threshold : float
+        |ω1 − i·ω11| above which the clutch is taken as slipping, rad/s (0: never;
+        the law of the locked clutch).
+    lock_threshold : float
+        |ω1 − i·ω11| below which a slipping clutch is taken as locked again, rad/s
+        (< slip_threshold).
+    fade_time : float
+        Time over which the damping term fades out on a slip and back in after lock, s
+        (0: at once).
+    recovery_time : float
+        Time after lock during which the shaped request rises at ``recovery_rate``
+        at most, s (0: none).
+    recovery_rate : float
+        Rate limit of the request's rise after lock, N·m/s (> 0).
 
     Examples
     --------
@@ -215,6 +247,11 @@ class ComfortControlLaw:
     play_rate: float = 100.0
     play_torque: float = 0.0
     ratios: tuple = ()
+    slip_threshold: float = 0.0
+    lock_threshold: float = 1.0
+    fade_time: float = 0.3
+    recovery_time: float = 0.0
+    recovery_rate: float = 500.0
 
     def __post_init__(self):
         self.ratio = _number('ratio', self.ratio, '(-)')
@@ -232,6 +269,16 @@ class ComfortControlLaw:
         self.ratios = tuple(_number(f'ratios[{g}]', r, '(-)') for g, r in enumerate(self.ratios))
         if any(r <= 0 for r in self.ratios):
             raise ControllerError(f'ratios = {list(self.ratios)}; expected positive speed ratios, gear 1 first')
+        self.slip_threshold = _number('slip_threshold', self.slip_threshold, 'rad/s', 0.0)
+        self.lock_threshold = _number('lock_threshold', self.lock_threshold, 'rad/s', 0.0)
+        if self.slip_threshold > 0 and not self.lock_threshold < self.slip_threshold:
+            raise ControllerError(f'lock_threshold = {self.lock_threshold!r} rad/s; expected less than '
+                                  f'slip_threshold = {self.slip_threshold!r} rad/s')
+        self.fade_time = _number('fade_time', self.fade_time, 's', 0.0)
+        self.recovery_time = _number('recovery_time', self.recovery_time, 's', 0.0)
+        self.recovery_rate = _number('recovery_rate', self.recovery_rate, 'N·m/s', 0.0)
+        if self.recovery_rate <= 0:
+            raise ControllerError(f'recovery_rate = {self.recovery_rate!r} N·m/s; expected a rate > 0')
         if not self.torque_min < self.torque_max:
             raise ControllerError(f'torque limits [{self.torque_min}, {self.torque_max}] N·m; '
                                   'expected torque_min < torque_max')
@@ -244,6 +291,11 @@ class ComfortControlLaw:
         self.command = None        #: the last commanded torque, N·m
         self.saturated = False     #: whether the clamp cut the last command
         self.damping = 0.0         #: the last damping term k_d·Δω, N·m (held while the gear changes)
+        self.slipping = False      #: whether the clutch is taken as slipping (slip_threshold > 0)
+        self.weight = 1.0          #: the damping term's weight, 0 (slipping) ... 1 (locked, faded in)
+        self.locked_at = None      #: time the clutch was last taken as locked after a slip, s
+        self._held = 0.0           # the term when the slip began, faded out from there
+        self._w0 = 1.0             # the weight when the slip began
 
     @property
     def last_time(self) -> float | None:
@@ -269,28 +321,55 @@ class ComfortControlLaw:
                                       f'{len(self.ratios)} (the gears of ratios)')
             ratio = self.ratios[gear - 1] if gear else None
         target = min(max(float(M_d), self.torque_min), self.torque_max)
-        if self._t is None:
-            self.reference = target
+        dt = 0.0 if self._t is None else t - self._t
+        if dt < 0:
+            raise ControllerError(f'time went back from {self._t!r} s to {t!r} s')
+        if self._t is not None and dt == 0:
+            return self.command
+        if self.slip_threshold > 0:
+            self._track_slip(t, dt, omega_1, omega_11, ratio)
+        if self._t is None or self.slipping:
+            self.reference = target       # slipping: the clutch, not this torque, loads the driveline
         else:
-            dt = t - self._t
-            if dt < 0:
-                raise ControllerError(f'time went back from {self._t!r} s to {t!r} s')
-            if dt == 0:
-                return self.command
             step = target - self.reference
             if self.rate_limit > 0:
                 step = min(max(step, -self.rate_limit * dt), self.rate_limit * dt)
+            if self.recovery_time > 0 and self.locked_at is not None and t - self.locked_at < self.recovery_time:
+                step = min(step, self.recovery_rate * dt)
             if self.play_band > 0:
                 step = self._through_the_play(step, dt)
             self.reference += step
         self._t = float(t)
-        if ratio is not None:
+        if self.slip_threshold > 0:
+            if self.slipping:
+                self.damping = self._held * (self.weight / self._w0) if self._w0 > 0 else 0.0
+            else:
+                self.damping = self.weight * self.k_d * (omega_1 - ratio * omega_11)
+        elif ratio is not None:
             self.damping = self.k_d * (omega_1 - ratio * omega_11)
         raw = self.reference - self.damping
         cmd = min(max(raw, self.torque_min), self.torque_max)
         self.saturated = cmd != raw
         self.command = cmd
         return cmd
+
+    def _track_slip(self, t, dt, omega_1, omega_11, ratio):
+        """Whether the clutch slips (the hysteresis on |Δω|), and the damping term's weight."""
+        slip = math.inf if ratio is None else abs(omega_1 - ratio * omega_11)
+        if self._t is None:
+            self.slipping = slip > self.slip_threshold
+            self.weight = 0.0 if self.slipping else 1.0
+            self._held = 0.0
+            return
+        if not self.slipping and slip > self.slip_threshold:
+            # faded out from where it is (weight and term together): no step
+            self.slipping, self._held, self._w0 = True, self.damping, self.weight
+        elif self.slipping and slip < self.lock_threshold:
+            self.slipping, self.locked_at = False, float(t)
+        rate = math.inf if self.fade_time == 0 else dt / self.fade_time
+        self.weight = max(self.weight - rate, 0.0) if self.slipping else min(self.weight + rate, 1.0)
+        if self.slipping and self.weight == 0.0:
+            self._held = 0.0
 
     def _through_the_play(self, step: float, dt: float) -> float:
         """The reference's move over dt when its path [ref, ref + step] meets the play band.

@@ -41,6 +41,11 @@ __all__ = ['drive_set', 'read_drive', 'report', 'register', 'run', 'PAIRED_INPUT
 
 #: What a lockstep tick of the drive takes beside its torque, one message each (the simulator's pair_inputs).
 PAIRED_INPUTS = 'clutch,gear,brake,grade'
+#: comfort_controller through launch and shifts (docs/comfort.md): the clutch taken as slipping above 15 rad/s
+#: of |ω_flywheel − ratio·ω_wheel| and as locked below 1 rad/s, the damping faded over 0.3 s, the request's
+#: rise after lock limited to 500 N·m/s for 1 s.
+COMFORT_THROUGH_SHIFTS = {'slip_threshold': 15.0, 'lock_threshold': 1.0, 'fade_time': 0.3,
+                          'recovery_time': 1.0, 'recovery_rate': 500.0}
 #: The service brake the drive's simulator has (N·m at the wheels: 40 kN at r_d 0.5 m, 2 m/s² on the
 #: 18.9 t truck), which the driver's stop needs; config/amt12.yaml leaves it off.
 BRAKE_TORQUE_NM = 20000.0
@@ -83,7 +88,8 @@ def drive_set(record_path: str, duration: float, profile: str = 'builtin', comfo
     if comfort:
         # its damping at the engaged gear's ratio (the stage tables), held while the gear changes
         procs.append(HilProcess('comfort_controller', {'pair_driver': True, 'gearbox_state': True,
-                                                       **controller_settings('series', truck), **amt_truck}))
+                                                       **controller_settings('series', truck), **amt_truck,
+                                                       **COMFORT_THROUGH_SHIFTS}))
         amt_remaps['engine/torque'] = 'driver/torque'
     procs.append(HilProcess('amt_controller', {'pair_inputs': True, **amt_truck}, amt_remaps))
     procs.append(HilProcess('driver', {'profile': str(profile), 'pair_inputs': True, 'r_d': know['r_d']}))

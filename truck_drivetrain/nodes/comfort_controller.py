@@ -35,7 +35,10 @@ How states and requests are paired (``pair_driver``):
   loop), and the request arrives late by a varying number of samples.
   With ``gearbox_state`` the n-th state is also paired with the n-th gear
   report (the simulator publishes one of each per period); without pairing
-  the latest gear report is used. ``enabled:=false`` passes the driver's request
+  the latest gear report is used. With ``slip_threshold`` > 0 the
+  clutch's slip is told from the twist estimate (the law's hysteresis on
+  |ω_flywheel − ratio·ω_wheel|, docs/comfort.md): damping faded out while
+  it slips, back in after lock, the recovery rate limited. ``enabled:=false`` passes the driver's request
 through unchanged (the open loop, through the same node). ``k_d``,
 ``rate_limit`` and ``enabled`` may be changed while running.
 """
@@ -99,11 +102,25 @@ class ComfortControllerNode(Node):
         stages = [declare_list(self, f'gearbox_i{k}', [], f"the plant's stage-{k} ratio of each gear "
                                '(with gearbox_state)', '-') for k in (1, 2, 3)]
         i4 = d('i4', 2.0, 'final drive ratio (with gearbox_state)', '-', low=1e-9, read_only=True)
+        # through launch and shifts: the clutch's slip told from |ω_flywheel − ratio·ω_wheel|
+        slip = {'slip_threshold': d('slip_threshold', 0.0, '|ω_flywheel − ratio·ω_wheel| above which the '
+                                    'clutch is taken as slipping (damping faded out, the request passed); '
+                                    '0: never', 'rad/s', low=0.0, read_only=True),
+                'lock_threshold': d('lock_threshold', 1.0, '|ω_flywheel − ratio·ω_wheel| below which a '
+                                    'slipping clutch is taken as locked again', 'rad/s', low=0.0,
+                                    read_only=True),
+                'fade_time': d('fade_time', 0.3, 'the damping fades out on a slip and back in after lock '
+                               'over this time', 's', low=0.0, read_only=True),
+                'recovery_time': d('recovery_time', 0.0, 'time after lock during which the request rises '
+                                   'at recovery_rate at most; 0: none', 's', low=0.0, read_only=True),
+                'recovery_rate': d('recovery_rate', 500.0, "rate limit of the request's rise after lock",
+                                   'N·m/s', low=1e-9, read_only=True)}
         try:
             ratios = gear_ratios(*stages, i4) if self.gearbox_state else ()
             self.law = ComfortControlLaw(ratio=ratio, k_d=k_d, rate_limit=rate_limit,
                                          torque_min=t_min, torque_max=t_max, play_band=play_band,
-                                         play_rate=play_rate, play_torque=play_torque, ratios=ratios)
+                                         play_rate=play_rate, play_torque=play_torque, ratios=ratios,
+                                         **slip)
         except ControllerError as exc:
             raise NodeInputError(str(exc)) from None
         self.add_pre_set_parameters_callback(lambda ps: coerce_integers(self, ps))
@@ -138,7 +155,10 @@ class ComfortControllerNode(Node):
             + (f'ratio of the gear engaged ({len(ratios)} gears, '
                f'{ratios[0]:g} ... {ratios[-1]:g}), ' if ratios else f'ratio {ratio:g}, ')
             + (f'play band ±{play_band:g} N·m about {play_torque:g} N·m at {play_rate:g} N·m/s, '
-               if play_band > 0 else '') +
+               if play_band > 0 else '')
+            + (f"clutch slip above {slip['slip_threshold']:g} rad/s (locked below {slip['lock_threshold']:g}): "
+               f"damping faded over {slip['fade_time']:g} s, recovery at {slip['recovery_rate']:g} N·m/s for "
+               f"{slip['recovery_time']:g} s, " if slip['slip_threshold'] > 0 else '') +
             f'torque [{t_min:g}, {t_max:g}] N·m; {self.pub.topic_name} from driver/torque and '
             'drivetrain/joint_states' + ('' if self.enabled else ' (disabled: pass-through)'))
 
