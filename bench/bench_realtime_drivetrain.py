@@ -42,9 +42,15 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 sys.path.insert(0, str(HERE.parent / 'test'))
 os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
-os.environ.setdefault('ROS_DOMAIN_ID', str(150 + os.getpid() % 80))
 
 import psutil  # noqa: E402
+
+from conftest import DomainLease  # noqa: E402
+
+# A domain of its own, leased as the tests lease theirs: on a shared machine another run's
+# simulator on the same domain would answer this probe (its gearbox, its diagnostics).
+_LEASE = DomainLease.any()
+os.environ['ROS_DOMAIN_ID'] = str(_LEASE.domain)
 
 import bench_realtime as br  # noqa: E402
 from nodetools import RosHarness, SimulatorProcess  # noqa: E402
@@ -141,14 +147,15 @@ def show(r: dict) -> str:
     fl = r['floor'] or {}
     late_floor = fl.get('over_10ms' if r['rate_hz'] <= 100 else 'over_1ms')
     period = 1000.0 / r['rate_hz']
-    seen = '' if not r['gears_seen'] else f'; gears engaged in turn {"-".join(str(int(g)) for g in r["gears_seen"])}'
+    g = [str(int(v)) for v in r['gears_seen']]   # 0 while a shift is under way
+    seen = '' if not g else f'; gear engaged {len(g) - 1} changes: {"-".join(g[:13])}{"-..." if len(g) > 13 else ""}'
     text = (f'{r["name"]:11s} {r["rate_hz"]:6g} Hz, {r["seconds"]:g} s: missed {r["missed"]} of {r["ticks"]} '
             f'ticks; lateness p50 {r["p50_ms"]:.4f} ms, p99 {r["p99_ms"]:.4f} ms, p99.9 {r["p999_ms"]:.4f} ms, '
             f'max {r["max_ms"]:.3f} ms; CPU {r["cpu_percent"]:.1f} %; {r["commands"]} torque commands, '
             f'{r["shifts_sent"]} shifts sent{seen}; load {r["load"]:.2f}; exit {r["exit_code"]}\n'
-            f'            longest stall with: {r["stall"]}\n            {br.floor_text(r["floor"])}; {r["steal"]}')
+            f'| longest stall with: {r["stall"]}\n| {br.floor_text(r["floor"])}; {r["steal"]}')
     if fl:
-        text += (f'\n            vs the floor: max {r["max_ms"] / max(fl["max_ms"], 1e-6):.2f}x its '
+        text += (f'\n| vs the floor: max {r["max_ms"] / max(fl["max_ms"], 1e-6):.2f}x its '
                  f'{fl["max_ms"]:.3f} ms; missed {r["missed"]} beside its {late_floor} ticks > {period:g} ms late')
     return text
 
@@ -162,7 +169,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.shift_every < 2.0:
         ap.error('--shift-every: at least 2 s (a shift takes 1.2 s)')
-    print(f'machine: {os.cpu_count()} cores, {br.load()} at start', flush=True)
+    print(f'machine: {os.cpu_count()} cores, {br.load()} at start; ROS domain {_LEASE.domain} (leased)', flush=True)
     amt = str(ROOT / 'config' / 'amt12.yaml')
     results = []
     for name, rate, seconds, pf in (('linear', 100.0, args.seconds, None), ('amt12', 100.0, args.seconds, amt),
