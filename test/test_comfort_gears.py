@@ -243,3 +243,26 @@ def test_through_a_shift_the_damping_fades_out_on_the_slip_and_back_in_without_a
     rec = (t[lock:] - t[lock]) < 1.0
     assert np.all(np.diff(ref[lock:][rec]) <= 400.0 * 0.01 + 1e-9)
     assert ref[-1] == 300.0
+
+
+def test_the_measured_clutch_slip_tells_a_launch_the_twist_estimate_cannot(amt12):
+    # the drive's start: engine and truck at rest, the clutch locked, then opened while the engine runs up
+    # to idle. On |ω1 − i·ω11| the damper holds the engine below slip_threshold (its term grows with the
+    # slip: M_ref/k_d = 4 rad/s here), so the slip never reads as one; the measured slip does.
+    ratios = gear_ratios(amt12.gearbox_i1, amt12.gearbox_i2, amt12.gearbox_i3, amt12.i4)
+    twist = ComfortControlLaw(ratios=ratios, k_d=100.0, rate_limit=0.0, slip_threshold=15.0, lock_threshold=1.0)
+    measured = ComfortControlLaw(ratios=ratios, k_d=100.0, rate_limit=0.0, slip_threshold=0.5, lock_threshold=0.05)
+    w = {id(twist): 0.0, id(measured): 0.0}
+    for k in range(100):
+        t = 0.01 * k
+        for law in (twist, measured):
+            w1 = w[id(law)]
+            m = law.update(t, 400.0, w1, 0.0, 1, clutch_slip=w1 if law is measured and t > 0 else (
+                0.0 if law is measured else None))
+            w[id(law)] = w1 + 0.01 * m / 4.0        # a free engine, 4 kg·m² (the clutch open)
+    assert not twist.slipping and twist.command < 1.0 and w[id(twist)] < 4.1
+    assert measured.slipping and measured.command == 400.0 and w[id(measured)] > 90.0
+    with pytest.raises(ControllerError, match='clutch_slip'):
+        measured.update(2.0, 400.0, 1.0, 0.0, 1, clutch_slip=float('nan'))
+    with pytest.raises(ControllerError, match='lock_threshold'):
+        ComfortControlLaw(slip_threshold=1.0, lock_threshold=1.0)

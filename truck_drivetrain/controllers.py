@@ -302,16 +302,20 @@ class ComfortControlLaw:
         """Time of the last update, s (None before the first)."""
         return self._t
 
-    def update(self, t: float, M_d: float, omega_1: float, omega_11: float, gear: int | None = None) -> float:
+    def update(self, t: float, M_d: float, omega_1: float, omega_11: float, gear: int | None = None,
+               clutch_slip: float | None = None) -> float:
         """The engine torque command M_e (N·m) for time t (s).
 
         ``M_d`` is the driver's request (N·m), ``omega_1`` the flywheel and
         ``omega_11`` the wheel speed (rad/s) at t. ``gear``: the gear engaged
         (0 while changing: the damping term held), its ratio from ``ratios``;
-        None: the fixed ``ratio``. Time must not go back; a repeated time
-        returns the previous command.
+        None: the fixed ``ratio``. ``clutch_slip``: the clutch's measured slip
+        speed (rad/s), which the slip thresholds then apply to instead of the
+        twist estimate. Time must not go back; a repeated time returns the
+        previous command.
         """
-        for name, v in (('t', t), ('M_d', M_d), ('omega_1', omega_1), ('omega_11', omega_11)):
+        for name, v in (('t', t), ('M_d', M_d), ('omega_1', omega_1), ('omega_11', omega_11)) + (
+                (('clutch_slip', clutch_slip),) if clutch_slip is not None else ()):
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
                 raise ControllerError(f'{name} = {v!r}; expected a finite number')
         ratio = self.ratio
@@ -327,7 +331,7 @@ class ComfortControlLaw:
         if self._t is not None and dt == 0:
             return self.command
         if self.slip_threshold > 0:
-            self._track_slip(t, dt, omega_1, omega_11, ratio)
+            self._track_slip(t, dt, omega_1, omega_11, ratio, clutch_slip)
         if self._t is None or self.slipping:
             self.reference = target       # slipping: the clutch, not this torque, loads the driveline
         else:
@@ -353,9 +357,12 @@ class ComfortControlLaw:
         self.command = cmd
         return cmd
 
-    def _track_slip(self, t, dt, omega_1, omega_11, ratio):
-        """Whether the clutch slips (the hysteresis on |Δω|), and the damping term's weight."""
-        slip = math.inf if ratio is None else abs(omega_1 - ratio * omega_11)
+    def _track_slip(self, t, dt, omega_1, omega_11, ratio, clutch_slip):
+        """Whether the clutch slips (the hysteresis on |slip| or |Δω|), and the damping term's weight."""
+        if ratio is None:
+            slip = math.inf
+        else:
+            slip = abs(clutch_slip) if clutch_slip is not None else abs(omega_1 - ratio * omega_11)
         if self._t is None:
             self.slipping = slip > self.slip_threshold
             self.weight = 0.0 if self.slipping else 1.0

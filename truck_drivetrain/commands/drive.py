@@ -41,10 +41,10 @@ __all__ = ['drive_set', 'read_drive', 'report', 'register', 'run', 'PAIRED_INPUT
 
 #: What a lockstep tick of the drive takes beside its torque, one message each (the simulator's pair_inputs).
 PAIRED_INPUTS = 'clutch,gear,brake,grade'
-#: comfort_controller through launch and shifts (docs/comfort.md): the clutch taken as slipping above 15 rad/s
-#: of |ω_flywheel − ratio·ω_wheel| and as locked below 1 rad/s, the damping faded over 0.3 s, the request's
-#: rise after lock limited to 500 N·m/s for 1 s.
-COMFORT_THROUGH_SHIFTS = {'slip_threshold': 15.0, 'lock_threshold': 1.0, 'fade_time': 0.3,
+#: comfort_controller through launch and shifts (docs/comfort.md): the clutch's slip read from drivetrain/clutch
+#: (the simulator's, what a TCU sends an engine ECU), slipping above 0.5 rad/s and locked again below 0.05 rad/s;
+#: the damping faded over 0.3 s, the request's rise after lock limited to 500 N·m/s for 1 s.
+COMFORT_THROUGH_SHIFTS = {'clutch_state': True, 'slip_threshold': 0.5, 'lock_threshold': 0.05, 'fade_time': 0.3,
                           'recovery_time': 1.0, 'recovery_rate': 500.0}
 #: The service brake the drive's simulator has (N·m at the wheels: 40 kN at r_d 0.5 m, 2 m/s² on the
 #: 18.9 t truck), which the driver's stop needs; config/amt12.yaml leaves it off.

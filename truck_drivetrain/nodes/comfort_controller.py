@@ -38,7 +38,10 @@ How states and requests are paired (``pair_driver``):
   the latest gear report is used. With ``slip_threshold`` > 0 the
   clutch's slip is told from the twist estimate (the law's hysteresis on
   |ω_flywheel − ratio·ω_wheel|, docs/comfort.md): damping faded out while
-  it slips, back in after lock, the recovery rate limited. ``enabled:=false`` passes the driver's request
+  it slips, back in after lock, the recovery rate limited. With
+  ``clutch_state`` the thresholds apply to the clutch's slip read from
+  ``drivetrain/clutch`` (joint ``clutch``, velocity, rad/s; the n-th
+  report paired with the n-th state as the gear's). ``enabled:=false`` passes the driver's request
 through unchanged (the open loop, through the same node). ``k_d``,
 ``rate_limit`` and ``enabled`` may be changed while running.
 """
@@ -102,6 +105,9 @@ class ComfortControllerNode(Node):
         stages = [declare_list(self, f'gearbox_i{k}', [], f"the plant's stage-{k} ratio of each gear "
                                '(with gearbox_state)', '-') for k in (1, 2, 3)]
         i4 = d('i4', 2.0, 'final drive ratio (with gearbox_state)', '-', low=1e-9, read_only=True)
+        self.clutch_state = d('clutch_state', False, "read drivetrain/clutch (joint 'clutch', its velocity the "
+                              'slip) and apply slip_threshold/lock_threshold to that slip; false: to '
+                              '|ω_flywheel − ratio·ω_wheel|', read_only=True)
         # through launch and shifts: the clutch's slip told from |ω_flywheel − ratio·ω_wheel|
         slip = {'slip_threshold': d('slip_threshold', 0.0, '|ω_flywheel − ratio·ω_wheel| above which the '
                                     'clutch is taken as slipping (damping faded out, the request passed); '
@@ -137,6 +143,11 @@ class ComfortControllerNode(Node):
         if self.gearbox_state:
             self._subs.append(subscribe_when_published(self, JointState, 'drivetrain/gearbox',
                                                        self._on_gearbox, 1000))
+        if self.clutch_state:
+            self._subs.append(subscribe_when_published(self, JointState, 'drivetrain/clutch',
+                                                       self._on_clutch, 1000))
+        self._slip = None             # the latest clutch slip
+        self._slips = deque()         # clutch reports not paired yet (pair_driver)
         self._gear = None             # the latest gear report
         self._gears = deque()         # gear reports not paired yet (pair_driver)
         self._msg = Float64()
@@ -193,7 +204,7 @@ class ComfortControllerNode(Node):
             self._answer()
             return
         self._driver = float(msg.data)
-        while self._pending and (self._gear is not None or not self.gearbox_state):
+        while self._pending and self._ready():
             self._command(*self._pending.popleft())
 
     def _on_gearbox(self, msg: JointState):
@@ -208,8 +219,27 @@ class ComfortControllerNode(Node):
             self._answer()
             return
         self._gear = gear
-        while self._pending and self._driver is not None:
+        while self._pending and self._ready():
             self._command(*self._pending.popleft())
+
+    def _on_clutch(self, msg: JointState):
+        try:
+            slip = float(msg.velocity[list(msg.name).index('clutch')])
+        except (ValueError, IndexError):
+            self._warn_once('clutch-joint', f"drivetrain/clutch without a 'clutch' joint velocity (names: "
+                            f"{', '.join(msg.name)}); the clutch report ignored")
+            return
+        if self.pair_driver:
+            self._slips.append(slip)
+            self._answer()
+            return
+        self._slip = slip
+        while self._pending and self._ready():
+            self._command(*self._pending.popleft())
+
+    def _ready(self) -> bool:
+        return (self._driver is not None and (self._gear is not None or not self.gearbox_state)
+                and (self._slip is not None or not self.clutch_state))
 
     def _on_state(self, msg: JointState):
         names = tuple(msg.name)
@@ -230,17 +260,20 @@ class ComfortControllerNode(Node):
         if self.pair_driver:
             self._pending.append(state)
             self._answer()
-        elif self._driver is None or (self.gearbox_state and self._gear is None):
+        elif not self._ready():
             self._pending.clear()     # only the latest state is worth answering
             self._pending.append(state)
         else:
             self._command(*state)
 
     def _answer(self):
-        while self._pending and self._requests and (self._gears or not self.gearbox_state):
+        while (self._pending and self._requests and (self._gears or not self.gearbox_state)
+               and (self._slips or not self.clutch_state)):
             self._driver = self._requests.popleft()
             if self.gearbox_state:
                 self._gear = self._gears.popleft()
+            if self.clutch_state:
+                self._slip = self._slips.popleft()
             self._command(*self._pending.popleft())
 
     def _command(self, t: float, omega_1: float, omega_11: float):
@@ -248,7 +281,8 @@ class ComfortControllerNode(Node):
             self.get_logger().info(f'time went back to {t:.3f} s (a reset): the law starts afresh')
             self.law.reset()
         try:
-            M_e = self.law.update(t, self._driver, omega_1, omega_11, self._gear if self.gearbox_state else None)
+            M_e = self.law.update(t, self._driver, omega_1, omega_11, self._gear if self.gearbox_state else None,
+                                  self._slip if self.clutch_state else None)
         except ControllerError as exc:
             self._warn_once('law', f'no command: {exc}')
             return
