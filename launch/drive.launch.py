@@ -70,10 +70,10 @@ def _nodes(context):
             Node(package=PACKAGE, executable='comfort_controller', name='comfort_controller',
                  output='screen', parameters=truck + [{
                      'pair_driver': lockstep, 'gearbox_state': True,
-                     # through launch and shifts (as commands/drive.py's COMFORT_THROUGH_SHIFTS): slipping
-                     # above 15 rad/s of |ω_flywheel − ratio·ω_wheel|, locked below 1 rad/s, damping faded
-                     # over 0.3 s, the request's rise after lock limited to 500 N·m/s for 1 s
-                     'slip_threshold': 15.0, 'lock_threshold': 1.0, 'fade_time': 0.3,
+                     # through launch and shifts (as commands/drive.py's COMFORT_THROUGH_SHIFTS): the clutch's
+                     # measured slip (drivetrain/clutch), slipping above 0.5 rad/s, locked below 0.05 rad/s,
+                     # damping faded over 0.3 s, the request's rise after lock limited to 500 N·m/s for 1 s
+                     'clutch_state': True, 'slip_threshold': 0.5, 'lock_threshold': 0.05, 'fade_time': 0.3,
                      'recovery_time': 1.0, 'recovery_rate': 500.0}]),
             Node(package=PACKAGE, executable='amt_controller', name='amt_controller', output='screen',
                  parameters=truck + [{'pair_inputs': lockstep}],
