@@ -42,14 +42,15 @@ through), and the gear's new ratio takes over once it is engaged.
 Through launch and shifts (``slip_threshold`` > 0): while the clutch slips
 (a launch, a shift's opening and closing) ω1 − i·ω11 is the clutch's slip,
 tens of rad/s, not a twist; damping it holds the engine at a clamp (on the
-amt12 drive the truck did not start). The slip is told from the signals the
-law already has, the twist estimate at the gear's ratio: |Δω| above
-``slip_threshold`` (or the gear reading 0) is a slipping clutch, |Δω| below
-``lock_threshold`` again is a locked one (a hysteresis: a shuffle's twist
-rate, a few rad/s at most, never reads as a slip). No extra topic, no
-clutch model in the controller; the cost is that a slip below
-``slip_threshold`` is taken for a twist, which only delays the hold by the
-samples the slip takes to grow past it. While slipping the damping term is
+amt12 drive the truck did not start). A hysteresis tells it: |slip| above
+``slip_threshold`` (or the gear reading 0) is a slipping clutch, below
+``lock_threshold`` a locked one. The slip is the clutch's measured slip
+speed when :meth:`update` is given it (what a transmission controller tells
+an engine ECU), else the twist estimate |Δω|. Prefer the measured slip: on
+|Δω| the damper defeats its detector, since from a standstill with the clutch
+locked (Δω = 0) the term k_d·Δω holds the growing slip at M_ref/k_d, below
+any threshold above a shuffle's twist rate (several rad/s), and the truck
+does not start. While slipping the damping term is
 faded out from its last value and the request passes unshaped (the clutch,
 not the engine torque, loads the driveline: the AMT's speed governor and
 launch control need their torque); once locked the term fades back in over
