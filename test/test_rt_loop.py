@@ -306,10 +306,12 @@ def test_realtime_on_amt12_opens_the_clutch_shifts_1_to_2_and_records_what_it_pu
             clutch = ros.publisher('/clutch/command', Float64, 10)
             shift = ros.publisher('/gearbox/command', Int32, 10)
             sim.wait_ready(ros, timeout=STARTUP_TIMEOUT_S)
+            # the start, in first: the loop's process subscribes once it has built its engine and
+            # discretised the drive's modes (seconds, more under load), so this is the startup's wait
+            assert got['gearbox'].wait_for(where=lambda d: gear(d) == 1.0, timeout=STARTUP_TIMEOUT_S), \
+                sim.output[-3000:]
             ros.wait_for_subscribers(clutch, timeout=30)
             ros.wait_for_subscribers(shift, timeout=30)
-            # the start: in first, the clutch stuck
-            assert got['gearbox'].wait_for(where=lambda d: gear(d) == 1.0, timeout=20), sim.output[-3000:]
             assert got['clutch'].wait_for(where=lambda d: mode(d) == 0.0, timeout=20), sim.output[-3000:]
             # refused, said, recorded as received, and nothing changes
             shift.publish(Int32(data=13))
