@@ -180,8 +180,8 @@ def test_bad_gear_and_clutch_columns_are_refused(tmp_path, amt12):
     bad.write_text('time_s,torque_nm,clutch\n0,0,1\n1,0,1.5\n')
     with pytest.raises(ManoeuvreError, match=r'clutch = 1.5 at 1 s'):
         profile_inputs(bad)
-    bad.write_text('time_s,torque_nm,brake\n0,0,1\n')
-    with pytest.raises(ManoeuvreError, match=r"column\(s\) 'brake'"):
+    bad.write_text('time_s,torque_nm,retarder\n0,0,1\n')   # (brake and grade are columns now)
+    with pytest.raises(ManoeuvreError, match=r"column\(s\) 'retarder'"):
         profile_inputs(bad)
     bad.write_text('time_s,torque_nm,clutch\n0,0,1\n1,0,nan\n')
     with pytest.raises(ManoeuvreError, match=r"line 3: clutch = 'nan'; expected a finite number"):
