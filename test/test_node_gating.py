@@ -84,10 +84,14 @@ def test_start_paused_takes_no_step_until_resumed(tmp_path):
     assert a.t_ns[0] == 0 and np.all(np.diff(a.t_ns) == PERIOD_NS) and len(a.t_ns) == 100
 
 
-def test_start_paused_in_realtime_starts_the_clock_at_the_resume():
+def test_start_paused_in_realtime_starts_the_clock_at_the_resume(tmp_path):
     # Resumed after 2 s paused, the loop runs from t = 0 at the wall clock's pace:
     # it does not owe (and catch up) the 2 s it waited.
-    with SimulatorProcess(params={'clock_mode': 'realtime', 'start_paused': True}) as sim, \
+    # (what the probe receives first may miss the writer's first samples, matched on its side a
+    # little later: the record says where the loop started, the probe when it ran)
+    path = tmp_path / 'paused_rt.mcap'
+    with SimulatorProcess(params={'clock_mode': 'realtime', 'start_paused': True,
+                                  'record_path': str(path)}) as sim, \
             RosHarness('pause_probe_rt') as ros:
         acc = ros.subscribe('/vehicle/acceleration', AccelStamped, keep=stamp_ns, qos=QoSProfile(depth=1000))
         sim.wait_ready(ros)
@@ -100,7 +104,10 @@ def test_start_paused_in_realtime_starts_the_clock_at_the_resume():
         assert sim.stop() == 0, sim.output
         stamps = np.array(acc.snapshot())
         times = np.array(acc.times())
-    assert stamps[0] == 0 and np.all(np.diff(stamps) == PERIOD_NS)
+    assert np.all(np.diff(stamps) == PERIOD_NS)
+    with BagReader(path) as bag:
+        recorded = bag.read_signal('/vehicle/acceleration').t_ns
+    assert recorded[0] == 0 and np.all(np.diff(recorded) == PERIOD_NS)
     # 1 s after the resume the loop stands near t = 1 s, not near 3 s
     ahead = stamps[times - resumed <= 1_000_000_000]
     assert ahead[-1] <= 1_300_000_000, ahead[-1]

@@ -120,10 +120,11 @@ class ComfortMonitorNode(Node):
         self._shift_rows: list[dict] = []
         if self.shifts:
             self._shift_subs = [
-                subscribe_when_published(self, JointState, 'drivetrain/gearbox', self._on_gearbox, 1000),
-                subscribe_when_published(self, JointState, 'drivetrain/joint_states', self._on_states, 1000),
-                subscribe_when_published(self, JointState, 'drivetrain/clutch', self._on_clutch, 1000),
-                subscribe_when_published(self, JointState, 'drivetrain/backlash', self._on_backlash, 1000)]
+                subscribe_when_published(self, JointState, 'drivetrain/gearbox', self._on_gearbox, 1000)]
+            # The shift table's other inputs only once a gearbox is published: on a plant without
+            # one, a 100 Hz joint-state stream more made the monitor fall behind the acceleration
+            # stream under load (samples lost from the comfort metrics).
+            self._partners_timer = self.create_timer(0.05, self._subscribe_partners)
         # A deep queue: samples are taken in blocks, none should be lost between them.
         self._sub = subscribe_when_published(self, AccelStamped, 'vehicle/acceleration',
                                              self._on_accel, 1000)
@@ -143,6 +144,16 @@ class ComfortMonitorNode(Node):
         self.create_timer(period, self._publish)
         self.get_logger().info(f'weighting {self._topic()} with Wd; {self.pub.topic_name} every '
                                f'{period:g} s')
+
+    def _subscribe_partners(self):
+        if not self.get_publishers_info_by_topic(self.resolve_topic_name('drivetrain/gearbox')):
+            return
+        self._partners_timer.cancel()
+        self.destroy_timer(self._partners_timer)
+        self._shift_subs += [
+            subscribe_when_published(self, JointState, 'drivetrain/joint_states', self._on_states, 1000),
+            subscribe_when_published(self, JointState, 'drivetrain/clutch', self._on_clutch, 1000),
+            subscribe_when_published(self, JointState, 'drivetrain/backlash', self._on_backlash, 1000)]
 
     def _topic(self):
         return self.resolve_topic_name('vehicle/acceleration')
