@@ -165,7 +165,7 @@ class NodeProcess:
         self.executable = executable
         self.argv = [PYTHON, '-m', f'truck_drivetrain.nodes.{executable}', *args,
                      *ros_args(params, params_file, namespace, remaps, log_level)]
-        self.env = {**os.environ, 'PYTHONUNBUFFERED': '1', **(env or {})}
+        self.env = {**os.environ, 'PYTHONUNBUFFERED': '1', 'PYTHONFAULTHANDLER': '1', **(env or {})}
         self.cwd = cwd
         self.namespace = namespace
         self.proc: subprocess.Popen | None = None

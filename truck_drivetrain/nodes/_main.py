@@ -10,7 +10,13 @@ through small hooks, so the start-up and shut-down sequence is written once:
    parameter rclpy refuses, a file it cannot open) prints
    ``prog: error: <first line of the reason>`` on stderr, exit 2.
 3. The executor spins here, or in a thread while ``work`` runs here.
-4. KeyboardInterrupt / ExternalShutdownException end it cleanly.
+4. SIGINT and SIGTERM are handled here, in Python, on the main thread: they
+   set the node's ``finished`` event (or the node's own ``on_signal``), and a
+   node without one gets a KeyboardInterrupt. rclpy's own handlers are never
+   installed: they shut the context down from a thread of their own while the
+   main thread may be destroying the node (a comfort_controller stopped in
+   CI died of SIGSEGV that way). KeyboardInterrupt / ExternalShutdownException
+   end it cleanly.
 5. Always: ``close`` (the node's files), the signal handlers given back, the
    executor shut down, the node destroyed, the context shut down.
 
@@ -62,6 +68,15 @@ def _wait_until_finished(node, executor, spinning_here: bool) -> None:
             threading.Event().wait(0.1)
 
 
+def _default_on_signal(node, signum) -> None:
+    finished = getattr(node, 'finished', None)
+    if finished is not None:
+        finished.set()
+    elif not getattr(node, '_interrupted', False):
+        node._interrupted = True   # once: a second signal must not break the shutdown under way
+        raise KeyboardInterrupt
+
+
 def _spin(executor, thread_start, node) -> None:
     if thread_start is not None:
         thread_start(node)
@@ -103,10 +118,10 @@ def run_node(factory: Callable, argv=None, prog: str = '', *,
     thread_start : callable, optional
         ``thread_start(node)`` runs first in that thread (e.g. to raise its priority).
     on_signal : callable, optional
-        ``on_signal(node, signum)`` handles SIGINT and SIGTERM instead of
-        rclpy, whose handlers would shut the context down under a node that
+        ``on_signal(node, signum)`` handles SIGINT and SIGTERM, for a node that
         must first stop its own loop and close its files; the node then ends
-        by setting ``finished``.
+        by setting ``finished``. Default: set the node's ``finished`` event,
+        or raise KeyboardInterrupt once if it has none.
     close : callable, optional
         ``close(node)`` on the way out, before the executor stops; default
         the node's ``close()`` method if it has one.
@@ -124,7 +139,8 @@ def run_node(factory: Callable, argv=None, prog: str = '', *,
             module = sys.modules.get(getattr(factory, '__module__', ''), None)
             print(((module.__doc__ if module else None) or prog).strip())
         return 0
-    rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO if on_signal else None)
+    rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
+    on_signal = on_signal or _default_on_signal
     node = executor = spinner = None
     old_handlers = {}
     code = None
@@ -134,9 +150,8 @@ def run_node(factory: Callable, argv=None, prog: str = '', *,
         except bad_input as exc:
             print(f'{prog}: error: {_reason(exc)}', file=sys.stderr)
             return 2
-        if on_signal is not None:
-            old_handlers = {s: signal.signal(s, lambda signum, frame: on_signal(node, signum))
-                            for s in (signal.SIGINT, signal.SIGTERM)}
+        old_handlers = {s: signal.signal(s, lambda signum, frame: on_signal(node, signum))
+                        for s in (signal.SIGINT, signal.SIGTERM)}
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         if spin_in_thread:
