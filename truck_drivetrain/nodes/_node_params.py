@@ -1,4 +1,4 @@
-"""What the small nodes (torque_profile, comfort_controller, comfort_monitor) share.
+"""What the small nodes (torque_profile, comfort_controller, comfort_monitor, amt_controller) share.
 
 Declaring parameters with descriptors that state the unit and range, taking
 ``-p k_d:=100`` (an integer on the command line) for a double parameter,
@@ -18,7 +18,7 @@ from ..errors import TruckDrivetrainError
 from ..params import coerce
 from . import rclpy_adapter
 
-__all__ = ['NodeInputError', 'declare', 'coerce_integers', 'subscribe_when_published']
+__all__ = ['NodeInputError', 'declare', 'coerce_integers', 'subscribe_when_published', 'JointSpeeds']
 
 _TYPES = {bool: Parameter.Type.BOOL, int: Parameter.Type.INTEGER, float: Parameter.Type.DOUBLE,
           str: Parameter.Type.STRING}
@@ -118,3 +118,33 @@ def subscribe_when_published(node, msg_type, topic: str, callback, depth: int = 
 
     holder['timer'] = node.create_timer(0.05, poll, clock=Clock(clock_type=ClockType.STEADY_TIME))
     return holder
+
+
+class JointSpeeds:
+    """The stamp and two joints' velocities of a JointState, the joints' indices kept per name list.
+
+    ``what`` names the stream in the warnings (``speeds``, ``joint states``);
+    ``warn_once(key, text)`` is the node's. A message without either joint or
+    without velocities gives None and a warning, once per key.
+    """
+
+    def __init__(self, first: str, second: str, what: str):
+        self.first, self.second, self.what = first, second, what
+        self._index = None      # (names tuple, i_first, i_second)
+
+    def __call__(self, msg, warn_once):
+        names = tuple(msg.name)
+        if self._index is None or self._index[0] != names:
+            try:
+                self._index = (names, names.index(self.first), names.index(self.second))
+            except ValueError:
+                warn_once('joints', f"{self.what} without '{self.first}' and '{self.second}' "
+                          f"(names: {', '.join(names)}); no command")
+                self._index = None
+                return None
+        _, i, j = self._index
+        if len(msg.velocity) <= max(i, j):
+            warn_once('velocity', f'{self.what} without velocities; no command')
+            return None
+        t = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+        return t, float(msg.velocity[i]), float(msg.velocity[j])

@@ -59,7 +59,7 @@ from std_msgs.msg import Float64, Int32
 
 from ..amt import SETTING_UNITS, Amt, AmtError, AmtSensors, AmtSettings
 from ._main import run_node
-from ._node_params import NodeInputError, coerce_integers, declare, subscribe_when_published
+from ._node_params import JointSpeeds, NodeInputError, coerce_integers, declare, subscribe_when_published
 
 __all__ = ['NODE_NAME', 'AmtControllerNode', 'main', 'declare_list']
 
@@ -139,7 +139,7 @@ class AmtControllerNode(Node):
         self._gears = deque()      # gear reports not paired yet (pair_inputs)
         self._pedal = None
         self._gear = None
-        self._index = None
+        self._speeds = JointSpeeds(self.flywheel_joint, self.wheel_joint, 'speeds')
         self._unsent = deque()
         self._last_phase = None
         self._faults_told = 0
@@ -187,21 +187,9 @@ class AmtControllerNode(Node):
         self._answer()
 
     def _on_speeds(self, msg: JointState):
-        names = tuple(msg.name)
-        if self._index is None or self._index[0] != names:
-            try:
-                self._index = (names, names.index(self.flywheel_joint), names.index(self.wheel_joint))
-            except ValueError:
-                self._warn_once('joints', f"speeds without '{self.flywheel_joint}' and '{self.wheel_joint}' "
-                                f"(names: {', '.join(names)}); no command")
-                self._index = None
-                return
-        _, i_e, i_w = self._index
-        if len(msg.velocity) <= max(i_e, i_w):
-            self._warn_once('velocity', 'speeds without velocities; no command')
+        state = self._speeds(msg, self._warn_once)
+        if state is None:
             return
-        t = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
-        state = (t, float(msg.velocity[i_e]), float(msg.velocity[i_w]))
         if not self.pair_inputs and self._pedal is None:
             self._states.clear()    # only the latest sample is worth answering
         self._states.append(state)

@@ -60,7 +60,7 @@ from std_msgs.msg import Float64
 
 from ..controllers import ComfortControlLaw, ControllerError, gear_ratios
 from ._main import run_node
-from ._node_params import NodeInputError, check, coerce_integers, declare, subscribe_when_published
+from ._node_params import JointSpeeds, NodeInputError, check, coerce_integers, declare, subscribe_when_published
 
 __all__ = ['NODE_NAME', 'ComfortControllerNode', 'main']
 
@@ -154,7 +154,7 @@ class ComfortControllerNode(Node):
         self._driver = None
         self._pending = deque()       # (t, ω1, ω11) of states not answered yet
         self._requests = deque()      # driver requests not paired yet (pair_driver)
-        self._index = None            # (names tuple, i_flywheel, i_wheel)
+        self._speeds = JointSpeeds(self.flywheel_joint, self.wheel_joint, 'joint states')
         self.commands = 0
         self._unsent = None
         from rclpy.clock import Clock, ClockType
@@ -242,21 +242,9 @@ class ComfortControllerNode(Node):
                 and (self._slip is not None or not self.clutch_state))
 
     def _on_state(self, msg: JointState):
-        names = tuple(msg.name)
-        if self._index is None or self._index[0] != names:
-            try:
-                self._index = (names, names.index(self.flywheel_joint), names.index(self.wheel_joint))
-            except ValueError:
-                self._warn_once('joints', f"joint states without '{self.flywheel_joint}' and "
-                                f"'{self.wheel_joint}' (names: {', '.join(names)}); no command")
-                self._index = None
-                return
-        _, i1, i11 = self._index
-        if len(msg.velocity) <= max(i1, i11):
-            self._warn_once('velocity', 'joint states without velocities; no command')
+        state = self._speeds(msg, self._warn_once)
+        if state is None:
             return
-        t = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
-        state = (t, float(msg.velocity[i1]), float(msg.velocity[i11]))
         if self.pair_driver:
             self._pending.append(state)
             self._answer()
