@@ -7,10 +7,11 @@ this module. So the importing side needs a Python 3.10+ runtime with
 truck_drivetrain installed (docs/fmu.md); nothing of the model is copied into
 the FMU, it runs the installed package.
 
-Each ``doStep`` advances the same stepper ``truck-drivetrain simulate`` uses:
-:class:`~truck_drivetrain.integrators.Integrator` (its compiled loop,
-:meth:`Integrator.run`) on a :class:`~truck_drivetrain.model.DrivetrainModel`,
-the engine torque held over the communication step. A communication step
+Each ``doStep`` advances the simulator node's
+:class:`~truck_drivetrain.stepper.Stepper` (whichever of the linear model, the
+HIL plant or the hybrid engine the model needs, behind its one interface; the
+compiled loops ``truck-drivetrain simulate`` runs), the engine torque and the
+switching elements' inputs held over the communication step. A communication step
 must be a whole number of internal steps; anything else is refused. The
 run starts in the equilibrium ``simulate`` starts from, at the torque input
 present when initialisation ends.
@@ -26,6 +27,7 @@ from __future__ import annotations
 import _ctypes
 import atexit
 import ctypes
+import dataclasses
 import functools
 import json
 import math
@@ -45,12 +47,14 @@ from pythonfmu.enums import Fmi2Initial, Fmi2Status
 from . import __version__
 from .errors import TruckDrivetrainError
 from .hybrid import FREE, HybridEngine, _inputs as _hybrid_inputs, _key as _mode_key, _lam, uses_hybrid
-from .integrators import METHODS, Integrator
+from .integrators import METHODS
 from .model import VARIANTS, DrivetrainModel
 from .model.elements import q11
 from .model.variants import get as get_variant
 from .params import Params, runner_specs
-from .plant import Plant, uses_plant
+from .run import Run
+from .simulation import GRADE
+from .stepper import Stepper
 
 __all__ = ['TruckDrivetrain', 'FmuError', 'build_fmu', 'fmi_unit', 'hold_namespace', 'MODEL_IDENTIFIER',
            'INPUTS', 'OUTPUTS', 'RUN_PARAMETERS', 'CONFIG_FILE', 'GEARBOX_TABLES', 'GEAR_COUNT', 'GRADE_INPUT',
@@ -276,9 +280,7 @@ class TruckDrivetrain(Fmi2Slave):
         self._warned: set[str] = set()
         self._initialized = False
         self._dirty = True           # a model parameter changed since the model was built
-        self._model: DrivetrainModel | None = None
-        self._integrator: Integrator | Plant | HybridEngine | None = None
-        self._x: np.ndarray | None = None
+        self._stepper: Stepper | None = None   # the one stepper simulate's runners use, built at initialisation
         self._k = 0                  # internal steps since the start time
         self._t0 = 0.0
         self._clamped_warned = False
@@ -409,7 +411,7 @@ class TruckDrivetrain(Fmi2Slave):
         return Params.from_mapping(values, source='FMU parameters')
 
     def _build(self):
-        """(Re)build model and integrator from the current parameters; raise FmuError if refused."""
+        """(Re)build the stepper from the current parameters; raise FmuError if refused."""
         v = self._values
         try:
             get_variant(v['model'])
@@ -423,33 +425,44 @@ class TruckDrivetrain(Fmi2Slave):
         if not (math.isfinite(h) and h > 0):
             raise FmuError(f'parameter step = {h!r} s; expected a positive number of seconds')
         try:
-            params = self._params()
-            model = DrivetrainModel(params, v['model'])
-            # switching elements (friction clutches) and the HIL plant (backlash, engine lag and delay)
-            # step as simulate steps them; else the Integrator, which refuses an unstable explicit step
-            if uses_hybrid(model):
-                integ = self._hybrid(model, h)
-            elif uses_plant(model):
-                integ = Plant(model, h, v['integrator'])
-            else:
-                integ = Integrator(model, v['integrator'], h)
+            # the stepper simulate's runners share, one record per internal step: a communication step
+            # is a whole number of them (refusals: the hybrid engine's integrator, an unstable step, ...)
+            run = Run(model=v['model'], integrator=v['integrator'], step=h, rate=1.0 / h, duration=0.0,
+                      initial_speed=v['initial_speed'])
+            stepper = Stepper(self._params(), run)
         except ValueError as exc:        # ParameterError, UnstableStepError, HybridError
             raise FmuError(str(exc)) from None
-        if not np.all(np.isfinite(model.A)):
-            raise FmuError('the parameters give a model with non-finite coefficients')
-        self._model, self._integrator, self._dirty = model, integ, False
-
-    def _hybrid(self, model: DrivetrainModel, h: float) -> HybridEngine:
-        # the hybrid engine, as simulate runs switching elements: exact per mode, inputs as the FMU has them
-        if self._values['integrator'] != 'exact':
-            raise FmuError(f"integrator = {self._values['integrator']!r} with switching elements "
-                           f"({' and '.join(model.nonlinear)}); they run 'exact' (each mode's exact steps)")
-        engine = HybridEngine(model, h)
-        if engine.inputs != tuple(self._element_inputs):
-            raise FmuError(f"model = {self._values['model']!r} reads the inputs ({', '.join(engine.inputs)}), "
+        reads = tuple(n for n in stepper.input_names if n != GRADE)
+        if reads != tuple(self._element_inputs):
+            raise FmuError(f"model = {v['model']!r} reads the inputs ({', '.join(reads)}), "
                            f"but the FMU was built with ({', '.join(self._element_inputs) or 'none'}); build "
                            'the FMU for this model')
-        return engine
+        self._stepper, self._dirty = stepper, False
+
+    @property
+    def _model(self) -> DrivetrainModel:
+        return self._stepper.model
+
+    def _retune(self):
+        """A tunable parameter changed between steps: the stepper takes the new model, the state carries over."""
+        st = self._stepper
+        why = st.carry_over_refusal()   # before building anything
+        if why is None:
+            params = self._params()
+            changes = {f.name: getattr(params, f.name) for f in dataclasses.fields(params)
+                       if getattr(params, f.name) != getattr(st.params, f.name)}
+            if not changes:   # set to the value it had: nothing to rebuild
+                self._dirty = False
+                return
+            try:
+                cand = st.candidate(changes)
+            except ValueError as exc:    # ParameterError, UnstableStepError
+                raise FmuError(str(exc)) from None
+            why = st.carry_over_refusal(cand)
+        if why is not None:
+            raise FmuError(f'a tunable parameter changed after initialisation {why}; set it before initialisation')
+        st.apply(cand)
+        self._dirty = False
 
     def _element_values(self) -> np.ndarray:
         """The switching elements' inputs now, in the engine's order; refused if one is not finite,
@@ -463,8 +476,7 @@ class TruckDrivetrain(Fmi2Slave):
                            'number (0 open ... 1 closed)')
         for name, x in zip(self._element_inputs, u):
             if name == 'gear':
-                n = getattr(self._integrator, 'gearbox', None)
-                n = n.n_gears if n is not None else self._n_gears
+                n = self._stepper.engine.gearbox.n_gears
                 if not 0 <= x <= n:
                     raise FmuError(f'input gear = {int(x)} at t = {t:.6g} s is out of range; expected 0 '
                                    f'(neutral) ... {n} (the gearbox has {n} forward gears); refused, not clamped')
@@ -502,36 +514,35 @@ class TruckDrivetrain(Fmi2Slave):
             raise FmuError(f'input M_e = {m_e!r} N·m; expected a finite torque')
         return m_e
 
-    def _applied(self, m_e: float) -> float:
-        """The torque on the flywheel over the next step, N·m: the plant's delivered one, else M_e."""
-        integ = self._integrator
-        return integ.delivered(m_e) if isinstance(integ, HybridEngine) else m_e
+    def _push_inputs(self):
+        """The switching elements' inputs (and the grade, once set) into the stepper, for the next step."""
+        st = self._stepper
+        for name, x in zip(self._element_inputs, self._element_values()):
+            st.set_input(name, x)
+        grade = self._grade()
+        if grade is not None:
+            st.set_input(GRADE, grade)
 
     def _update_outputs(self, m_e: float):
-        model, x = self._model, self._x[:2 * self._model.n]
-        if isinstance(self._integrator, HybridEngine) and not isinstance(self._integrator, Plant):
-            # the clutches' torques enter a: the engine's own, in its present modes, whose matrices a
-            # gearbox's change between steps (or the start) may not have made yet (the preview's nan)
-            engine = self._integrator
-            key = int(_mode_key(engine.dz_reg, engine.cl_mode, engine.ms_on))
-            if engine.slot_of[key] < 0:
-                engine._add(key)
-            self._outputs['a'] = engine.preview_acceleration(m_e, self._element_values())
-        else:
-            self._outputs['a'] = float(model.acceleration(x, m_e))
+        """The outputs at the present state, ``m_e`` (N·m) the torque the inputs ask for."""
+        st = self._stepper
+        model, x = st.model, st.x
+        applied = st.torque_applied(m_e)   # the plant's delivered torque, else M_e
+        # a as the node has it: with switching elements the engine's own, in its present modes
+        self._outputs['a'] = st.acceleration(m_e)
         self._outputs['wheel_angle'] = float(x[model.wheel])
         self._outputs['wheel_speed'] = float(x[model.n + model.wheel])
         self._outputs['engine_speed'] = float(x[model.n + model.flywheel])
-        self._outputs['M_e_applied'] = float(m_e)
-        engine = self._integrator
-        if self._frictions and isinstance(engine, HybridEngine):
-            slip, torque, mode = self._friction_outputs(engine, m_e)
+        self._outputs['M_e_applied'] = float(applied)
+        # the outputs the FMU declared for the model's friction elements and gearbox (the hybrid engine's)
+        if self._frictions:
+            slip, torque, mode = self._friction_outputs(st.engine, applied)
             for c, name in enumerate(self._frictions):
                 self._outputs.update({f'{name}_slip': float(slip[c]), f'{name}_torque': float(torque[c]),
                                       f'{name}_mode': int(mode[c])})
-        if 'gear' in self._element_inputs and isinstance(engine, HybridEngine):
-            self._outputs['gear_engaged'] = int(engine.engaged_gear)
-            self._outputs['gear_requested'] = int(engine.requested)
+        if 'gear' in self._element_inputs:
+            self._outputs['gear_engaged'] = int(st.engine.engaged_gear)
+            self._outputs['gear_requested'] = int(st.engine.requested)
 
     def _friction_outputs(self, engine: HybridEngine, m_in: float):
         """Each friction element's slip (rad/s), torque (N·m) and mode at the present state.
@@ -575,28 +586,16 @@ class TruckDrivetrain(Fmi2Slave):
         """Build the model and start in the equilibrium of the torque input present now."""
         self._build()
         m_e = self._torque()
+        self._push_inputs()
         try:
-            if isinstance(self._integrator, Plant):
-                # the play closed on the side M_e pushes, the delay line full of it (as simulate starts)
-                self._x = self._integrator.equilibrium(m_e, self._values['initial_speed'])
-                self._integrator.reset(self._x, m_e)
-            elif isinstance(self._integrator, HybridEngine):
-                # the equilibrium simulate starts from, each element's mode from it and its input now
-                engine = self._integrator
-                z0 = np.zeros(engine.nz)
-                z0[:2 * self._model.n] = self._model.equilibrium(m_e, self._values['initial_speed'])
-                if engine.lag:
-                    z0[2 * self._model.n] = m_e
-                self._k = 0
-                engine.reset(z0, m_e, self._element_values())
-                self._x = engine.z.copy()
-            else:
-                self._x = self._model.equilibrium(m_e, self._values['initial_speed'])
+            # the start simulate has: the equilibrium under the torque input now (the plant's play closed
+            # on the side it pushes, its delay line full of it), each element's mode from it and its input
+            self._stepper.reset(m_e)
         except ValueError as exc:
             raise FmuError(str(exc)) from None
         self._k = 0
         self._initialized = True
-        self._update_outputs(self._applied(m_e))
+        self._update_outputs(m_e)
 
     def do_step(self, current_time: float, step_size: float) -> bool:
         """Advance ``step_size`` s from ``current_time`` (s) with the inputs held.
@@ -619,48 +618,18 @@ class TruckDrivetrain(Fmi2Slave):
                 f'{h:g} s ({step_size / h:.6g} steps); expected a multiple of {h:g} s such as '
                 f'{h * max(1, round(step_size / h)):g} s, or rebuild the FMU with a --step that divides it')
         if self._dirty:
-            old = self._integrator
-            if isinstance(old, HybridEngine) and not isinstance(old, Plant):
-                raise FmuError('a tunable parameter changed after initialisation of a model with switching '
-                               f"elements ({' and '.join(self._model.nonlinear)}): their modes cannot carry "
-                               'over to a rebuilt model; set it before initialisation')
-            self._build()   # a tunable parameter changed: the state carries over
-            new = self._integrator
-            if isinstance(new, HybridEngine) and not isinstance(new, Plant):
-                raise FmuError('a tunable parameter changed after initialisation gives the model switching '
-                               f"elements ({' and '.join(new.model.nonlinear)}); set it before initialisation")
-            if isinstance(old, Plant) != isinstance(new, Plant) or isinstance(old, Plant) and (
-                    (old.nz, old.delay_steps, old.has_dz) != (new.nz, new.delay_steps, new.has_dz)):
-                raise FmuError('a parameter change that turns a part of the HIL plant on or off, or '
-                               'changes engine_delay (backlash, engine_lag or engine_delay from or to 0) '
-                               'cannot carry the state over; set it before initialisation')
-            if isinstance(old, Plant):   # the delay line and the contact state carry over too
-                plant = self._integrator
-                plant.reset(old.z, 0.0)
-                plant.buf_cmd, plant.buf_thr, plant.head = old.buf_cmd, old.buf_thr, old.head
+            self._retune()   # a tunable parameter changed: the state carries over
         m_e = self._torque()
-        integ = self._integrator
-        if isinstance(integ, Plant):
-            integ.run(np.full(n, m_e), n)      # the plant's compiled loop, as simulate runs it
-            x = integ.z.copy()
-        elif isinstance(integ, HybridEngine):
-            u, grade = self._element_values(), self._grade()
-            try:
-                integ.run(np.full(n, m_e), n, np.repeat(u[:, None], n, axis=1), grade=grade)
-            except ValueError as exc:   # HybridError: the engine's own refusals, named
-                raise FmuError(f'at t = {t_now:.6g} s: {exc}') from None
-            x = integ.z.copy()
-        else:
-            # The compiled loop of `simulate`: one record of n steps with the torque held.
-            for _ in integ.run(self._x, np.full(n, m_e), n, block_records=1):
-                pass
-            x = integ.final_state
-        if not np.all(np.isfinite(x)):
+        self._push_inputs()
+        try:
+            self._stepper.advance(m_e, records=n)   # simulate's compiled loop, n steps with the inputs held
+        except FloatingPointError:
             raise FmuError(f'the state became non-finite at t = {t_now + n * h:.6g} s '
-                           f'(M_e = {m_e!r} N·m); the FMU stops rather than return it')
-        self._x = x
+                           f'(M_e = {m_e!r} N·m); the FMU stops rather than return it') from None
+        except ValueError as exc:   # the engine's own refusals (HybridError), named
+            raise FmuError(f'at t = {t_now:.6g} s: {exc}') from None
         self._k += n
-        self._update_outputs(self._applied(m_e))
+        self._update_outputs(m_e)
         return True
 
 

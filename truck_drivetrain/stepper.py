@@ -452,38 +452,42 @@ class Stepper:
             return plant.delivered(throttle, True)
         return plant.delivered(M_e)
 
-    def advance(self, M_e: float, throttle: float | None = None) -> np.ndarray:
-        """Hold M_e (N·m) over one publish period: x_k -> x_{k+1}, k += 1; returns x_{k+1}.
+    def advance(self, M_e: float, throttle: float | None = None, records: int = 1) -> np.ndarray:
+        """Hold M_e (N·m) over ``records`` publish periods: x_k -> x_{k+records}, k += records; returns the new x.
 
         ``throttle`` (0..1, optional): the throttle command behind M_e; the HIL
         plant's engine map takes it instead of M_e (without a map it is ignored:
-        M_e already is M_emin + u·(M_emax − M_emin)).
+        M_e already is M_emin + u·(M_emax − M_emin)). ``records`` > 1 (an FMU's
+        communication step): the periods run as one stretch of steps, the
+        inputs held; :meth:`recorded_state` and :meth:`recorded_acceleration`
+        are then those of tick k.
         """
-        self._torque_buf[:] = M_e
+        steps = self.spr * records
+        buf = self._torque_buf if records == 1 else np.empty(steps)
+        buf[:] = M_e
         self._last_request = float(M_e)
         integ = self.integrator
         if self.engine is not None:
-            b = integ.run(self._torque_buf, self.spr, np.repeat(self._inputs[:, None], self.spr, axis=1),
-                          grade=self._grade)
+            b = integ.run(buf, steps, np.repeat(self._inputs[:, None], steps, axis=1), grade=self._grade)
             self._block = b
             self._a_rec = b.acceleration[0]
             self._x_rec = b.states[0, :2 * self.model.n]
             x = integ.z[:2 * self.model.n].copy()
         elif self.plant is not None:
             if throttle is not None and integ.has_map:
-                integ.run(np.full(self.spr, float(throttle)), self.spr, throttle=True)
+                integ.run(np.full(steps, float(throttle)), steps, throttle=True)
             else:
-                integ.run(self._torque_buf, self.spr)
+                integ.run(buf, steps)
             x = integ.z[:2 * self.model.n].copy()
         else:
-            x = integ.advance(self.x, self._torque_buf, self.spr, self._record_buf)
+            x = integ.advance(self.x, buf, steps, self._record_buf)
         # one sum for a dozen values (a finite state cannot sum to NaN; only an overflow to inf, checked)
         if not math.isfinite(x.sum()) and not np.all(np.isfinite(x)):
             raise FloatingPointError(
-                f'the state became non-finite at t = {self.stamp_of(self.k + 1) / 1e9:.6g} s '
+                f'the state became non-finite at t = {self.stamp_of(self.k + records) / 1e9:.6g} s '
                 f'(M_e = {M_e!r} N·m); the simulation stops rather than publish it')
         self.x = x
-        self.k += 1
+        self.k += records
         return x
 
     # -- parameter changes ------------------------------------------------------
@@ -516,6 +520,29 @@ class Stepper:
         cand = Candidate(params, model, integ, dict(changes), key)
         self.models.put(key, cand)
         return cand
+
+    def carry_over_refusal(self, cand: Candidate | None = None) -> str | None:
+        """Why the state would not carry over to ``cand`` exactly, or None where it does.
+
+        :meth:`apply` takes any candidate (each switching element's mode taken
+        again from the state); a runner that promises the same run as one built
+        with the new parameters (the FMU) refuses where this says why. Without
+        ``cand``: the current model's side only (its switching elements).
+        """
+        if self.engine is not None:
+            return (f"of a model with switching elements ({' and '.join(self.model.nonlinear)}): their modes "
+                    'cannot carry over to a rebuilt model')
+        if cand is None:
+            return None
+        new = cand.integrator
+        if isinstance(new, HybridEngine) and not isinstance(new, Plant):
+            return f"that gives the model switching elements ({' and '.join(cand.model.nonlinear)})"
+        # the HIL plant's z, delay line and contact state carry over only into a plant of the same shape
+        shape = [(i.nz, i.delay_steps, i.has_dz) if isinstance(i, Plant) else None for i in (self.integrator, new)]
+        if shape[0] != shape[1]:
+            return ('that turns a part of the HIL plant on or off, or changes engine_delay (backlash, engine_lag '
+                    'or engine_delay from or to 0): the state cannot carry over')
+        return None
 
     def apply(self, cand: Candidate) -> None:
         """Swap in a validated model between ticks; the state carries over (same coordinates)."""
