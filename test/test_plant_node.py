@@ -1,4 +1,6 @@
 """The HIL plant in the simulator node: lockstep over DDS, recorded, validated at start and at run time."""
+from pathlib import Path
+
 import numpy as np
 from mcap.reader import make_reader
 from mcap_ros2.reader import read_ros2_messages
@@ -6,8 +8,10 @@ from sensor_msgs.msg import JointState
 
 from nodetools import (DISCOVERY_TIMEOUT_S, STARTUP_TIMEOUT_S, RosHarness, SimulatorProcess, lockstep_controller,
                        stamp_ns)
+from truck_drivetrain.nodes.rclpy_adapter import PUBLIC_ONLY_ENV
 from truck_drivetrain.sensors import edge_count_speed
 
+AMT12 = Path(__file__).resolve().parent.parent / 'config' / 'amt12.yaml'
 PLANT = {'model': 'series', 'initial_speed': 1.0, 'backlash': 0.01, 'engine_lag': 0.1, 'engine_delay': 0.02,
          'wheel_speed_teeth': 60, 'sensors': True, 'sensor_noise_rad_s': 0.05, 'accel_noise': 0.01, 'seed': 7}
 
@@ -135,3 +139,20 @@ def test_realtime_publishes_and_records_the_plant_topics_from_the_loop_rows(tmp_
     q = np.array([m.position[wheel] for _, m in joints])
     measured = np.array([m.velocity[0] for _, m in got['/sensors/speeds']])
     assert np.array_equal(measured[1:], edge_count_speed(q[1:], q[:-1], 60, 0.01))
+
+
+def test_the_amt12_params_file_loads_on_rclpys_public_api_only(tmp_path):
+    # config/amt12.yaml has empty engine map lists: on the public API rclpy applies the file's
+    # overrides itself, and rcl reads `[]` as "not set" (a None value the node must take as [])
+    path = tmp_path / 'amt12_public.mcap'
+    sim = SimulatorProcess(params_file=AMT12, env={PUBLIC_ONLY_ENV: '1'},
+                           params={'model': 'series', 'clock_mode': 'fast', 'duration': 0.1,
+                                   'record_path': str(path)}).start()
+    try:
+        assert sim.wait_exit(timeout=STARTUP_TIMEOUT_S) == 0, sim.output[-3000:]
+    finally:
+        sim.stop()
+    got = raw_messages(path)
+    # the file's gearbox and clutch ran: their state topics recorded, one per tick
+    for topic in ('/drivetrain/gearbox', '/drivetrain/clutch'):
+        assert len(got.get(topic, ())) == 10, (topic, sorted(got))
