@@ -17,15 +17,13 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
-
-import numpy as np
 
 import truck_drivetrain as td
 from truck_drivetrain.hybrid import HybridEngine
 from truck_drivetrain.integrators import Integrator
 from truck_drivetrain.manoeuvres import from_knots, held_knots
+from _common import best_times  # bench/, the folder this script runs from
 
 H = 1e-3
 TARGET = 1000.0
@@ -83,14 +81,7 @@ def main() -> int:
         for _ in integ.run(x0, cmd, 10, block_records=n // 10):
             pass
     runs = {'linear series (baseline)': linear, 'amt12 clutch + gearbox': amt}
-    for go in runs.values():   # kernels loaded from numba's cache, the mode combinations met once
-        go()
-    best = {name: np.inf for name in runs}
-    for _ in range(a.rounds):
-        for name, go in runs.items():
-            t0 = time.perf_counter()
-            go()
-            best[name] = min(best[name], time.perf_counter() - t0)
+    best = best_times(runs, a.rounds)
     base = best['linear series (baseline)']
     for name, wall in best.items():
         print(f'{name:>26}: {duration:7.1f} s simulated in {wall * 1e3:8.2f} ms = {duration / wall:10,.0f}x real '

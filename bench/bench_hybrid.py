@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -30,6 +29,7 @@ import truck_drivetrain as td
 from truck_drivetrain.hybrid import HybridEngine
 from truck_drivetrain.integrators import Integrator
 from truck_drivetrain.plant import Plant
+from _common import best_times  # bench/, the folder this script runs from
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / 'examples'))
 import coupled_clutches as cc  # noqa: E402
@@ -96,14 +96,7 @@ def main() -> int:
     cl, cl_state = _clutches(a.seconds)
     pl, pl_state = _plant(a.seconds)
     runs = {'linear series (baseline)': _linear(a.seconds), 'coupled clutches': cl, 'HIL plant': pl}
-    for go in runs.values():   # compile / load the kernels from numba's cache
-        go()
-    best = {name: np.inf for name in runs}
-    for _ in range(a.rounds):
-        for name, go in runs.items():
-            t0 = time.perf_counter()
-            go()
-            best[name] = min(best[name], time.perf_counter() - t0)
+    best = best_times(runs, a.rounds)
     base = best['linear series (baseline)']
     secs = {'linear series (baseline)': a.seconds, 'coupled clutches': np.ceil(a.seconds / 1.5) * 1.5,
             'HIL plant': a.seconds}

@@ -519,3 +519,20 @@ def lockstep_controller(ros: RosHarness, answer: Callable[[Any], float], *, sim:
     sub = ros.node.create_subscription(state_type or AccelStamped, state_topic, seen, latest)
     wait_for_match(sub, 1, timeout)
     return seen
+
+
+def probe_node(ros: RosHarness, listen: Mapping[str, Any], send: Mapping[str, Any], depth: int = 1000,
+               timeout: float = STARTUP_TIMEOUT_S) -> tuple[dict[str, Collector], dict[str, Any]]:
+    """Stand in for a node's neighbours: collect what it sends, publish what it reads.
+
+    ``listen``: topic -> message type of each output (a Float64 or Int32: its
+    ``data`` is collected); ``send``: topic -> message type of each input.
+    Both with ``depth``-deep queues, so that a sample per answer never drops
+    one. Returns (collectors, publishers) by topic, each publisher matched
+    with the node's reader (within ``timeout``: the node may still be coming up).
+    """
+    got = {topic: ros.subscribe(topic, kind, depth, keep=lambda m: m.data) for topic, kind in listen.items()}
+    pubs = {topic: ros.publisher(topic, kind, depth) for topic, kind in send.items()}
+    for pub in pubs.values():
+        ros.wait_for_subscribers(pub, timeout=timeout)
+    return got, pubs

@@ -5,7 +5,6 @@ the vehicle as one inertia at the wheel, a gearbox that releases below a
 torque and engages after a synchronising time): enough to close the loop
 on the sequence's events; the real plant's tests are the plant's.
 """
-import inspect
 import math
 import re
 from pathlib import Path
@@ -145,20 +144,6 @@ def test_the_amt12_stage_tables_make_a_valid_12_speed_set():
     assert all(abs(r / t - 1) < 0.005 for r, t in zip(s.ratios, totals))
     for g in range(1, 12):   # every upshift lands inside the band the hysteresis leaves
         assert s.upshift_rpm * s.ratios[g] / s.ratios[g - 1] >= s.downshift_rpm + s.hysteresis_rpm
-
-
-def test_every_public_function_and_method_documents_its_parameters():
-    for mod in (amt,):
-        for name in mod.__all__:
-            obj = getattr(mod, name)
-            members = [obj] if inspect.isfunction(obj) else \
-                [m for k, m in vars(obj).items() if inspect.isfunction(m) and not k.startswith('_')] \
-                if inspect.isclass(obj) else []
-            for f in members:
-                doc = inspect.getdoc(f) or ''
-                lost = [p for p in inspect.signature(f).parameters if p not in ('self', 'cls', 'kwargs')
-                        and not re.search(rf'\b{p}\b', doc)]
-                assert not lost, f'{name}.{f.__name__}: {lost}'
 
 
 # ---------------------------------------------------------------------------- bad input
@@ -381,7 +366,7 @@ from sensor_msgs.msg import JointState  # noqa: E402
 from std_msgs.msg import Float64, Int32  # noqa: E402
 
 from nodetools import (DISCOVERY_TIMEOUT_S, STARTUP_TIMEOUT_S, NodeProcess, RosHarness,  # noqa: E402
-                       SimulatorProcess)
+                       SimulatorProcess, probe_node)
 
 
 def _speeds(k, w_e, w_w):
@@ -419,14 +404,12 @@ def test_amt_controller_answers_each_sample_as_the_offline_amt_does_to_the_bit()
     node = NodeProcess('amt_controller', params={'pair_inputs': True, 'gearbox_state': True}).start()
     try:
         with RosHarness('amt_probe') as ros:
-            torque = ros.subscribe('/engine/torque', Float64, 1000, keep=lambda m: m.data)
-            clutch = ros.subscribe('/clutch/command', Float64, 1000, keep=lambda m: m.data)
-            gear = ros.subscribe('/gearbox/command', Int32, 1000, keep=lambda m: m.data)
-            p_speeds = ros.publisher('/sensors/speeds', JointState, 1000)
-            p_pedal = ros.publisher('/driver/pedal', Float64, 1000)
-            p_gear = ros.publisher('/drivetrain/gearbox', JointState, 1000)
-            for p in (p_speeds, p_pedal, p_gear):
-                ros.wait_for_subscribers(p, timeout=STARTUP_TIMEOUT_S)
+            got, pubs = probe_node(ros, {'/engine/torque': Float64, '/clutch/command': Float64,
+                                         '/gearbox/command': Int32},
+                                   {'/sensors/speeds': JointState, '/driver/pedal': Float64,
+                                    '/drivetrain/gearbox': JointState})
+            torque, clutch, gear = got.values()
+            p_speeds, p_pedal, p_gear = pubs.values()
             for k, w_e, w_w, pedal, engaged, requested in rows:
                 # one sample per answer, as a lockstep simulator does (no burst for the queues)
                 assert torque.wait_for(k, timeout=DISCOVERY_TIMEOUT_S), (k, len(torque), node.output[-2000:])

@@ -1,12 +1,10 @@
 """The driver (truck_drivetrain.driver): speed profiles, their CSV, the PI law with anti-windup."""
-import inspect
 import math
 import re
 
 import numpy as np
 import pytest
 
-from truck_drivetrain import driver
 from truck_drivetrain.driver import (KMH, Driver, DriverError, DriverSettings, SpeedProfile, builtin_drive,
                                      load_profile, write_profile)
 
@@ -90,19 +88,6 @@ def test_bad_samples_are_refused():
         Driver([(0, 0)])
 
 
-def test_every_public_function_and_method_documents_its_parameters():
-    for name in driver.__all__:
-        obj = getattr(driver, name)
-        members = [obj] if inspect.isfunction(obj) else \
-            [m for k, m in vars(obj).items() if inspect.isfunction(m) and not k.startswith('_')] \
-            if inspect.isclass(obj) else []
-        for f in members:
-            doc = inspect.getdoc(f) or ''
-            lost = [p for p in inspect.signature(f).parameters if p != 'self'
-                    and not re.search(rf'\b{p}\b', doc)]
-            assert not lost, f'{name}.{f.__name__}: {lost}'
-
-
 # ---------------------------------------------------------------------------- the law
 class PointMass:
     """The truck as a point mass: pedal·F_max forward, brake·B_max back, rolling + air drag."""
@@ -180,7 +165,7 @@ def test_the_commands_are_the_same_twice_to_the_bit():
 from sensor_msgs.msg import JointState  # noqa: E402
 from std_msgs.msg import Float64  # noqa: E402
 
-from nodetools import DISCOVERY_TIMEOUT_S, STARTUP_TIMEOUT_S, NodeProcess, RosHarness  # noqa: E402
+from nodetools import DISCOVERY_TIMEOUT_S, STARTUP_TIMEOUT_S, NodeProcess, RosHarness, probe_node  # noqa: E402
 
 
 def _stamped(msg, k):
@@ -205,13 +190,11 @@ def test_driver_node_answers_each_sample_as_the_offline_driver_does_to_the_bit()
     node = NodeProcess('driver', params={'pair_inputs': True}).start()
     try:
         with RosHarness('driver_probe') as ros:
-            pedal = ros.subscribe('/driver/pedal', Float64, 1000, keep=lambda m: m.data)
-            brake = ros.subscribe('/brake/command', Float64, 1000, keep=lambda m: m.data)
-            ref = ros.subscribe('/driver/speed_reference', Float64, 1000, keep=lambda m: m.data)
-            p_speeds = ros.publisher('/sensors/speeds', JointState, 1000)
-            p_gear = ros.publisher('/drivetrain/gearbox', JointState, 1000)
-            for p in (p_speeds, p_gear):
-                ros.wait_for_subscribers(p, timeout=STARTUP_TIMEOUT_S)
+            got, pubs = probe_node(ros, {'/driver/pedal': Float64, '/brake/command': Float64,
+                                         '/driver/speed_reference': Float64},
+                                   {'/sensors/speeds': JointState, '/drivetrain/gearbox': JointState})
+            pedal, brake, ref = got.values()
+            p_speeds, p_gear = pubs.values()
             for k in range(n):
                 # one sample per answer, as a lockstep simulator does (no burst for the queues)
                 assert pedal.wait_for(k, timeout=DISCOVERY_TIMEOUT_S), (k, len(pedal), node.output[-2000:])

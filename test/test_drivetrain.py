@@ -43,6 +43,17 @@ def _cli(*args):
                           cwd=ROOT, timeout=900)
 
 
+def _simulated_bag(bag, config, csv, duration: str, *topics):
+    """`simulate` of the series truck of ``config`` on the profile ``csv`` from 2 m/s, recorded to ``bag``:
+    the messages of each of ``topics``."""
+    from truck_drivetrain.recording.reader import BagReader
+    out = _cli('simulate', '--model', 'series', '--config', str(config), '--profile', str(csv), '--duration', duration,
+               '--initial-speed', '2', '--out', str(bag))
+    assert out.returncode == 0, out.stderr
+    with BagReader(bag) as r:
+        return [[m for _, _, m in r.messages(topic)] for topic in topics]
+
+
 # -- an independent assembly of the series model (MODEL.md), clutch locked ----------------------
 
 def _series_matrices(p: td.Params, ratios, clutch_locked=True):
@@ -436,15 +447,8 @@ def test_a_shift_under_load_waits_and_says_so(tmp_path, amt12):
 
 
 def test_simulate_records_a_shift_from_the_csv(tmp_path, shifts):
-    from truck_drivetrain.recording.reader import BagReader
     csv, res = shifts['123']
-    bag = tmp_path / 's.mcap'
-    out = _cli('simulate', '--model', 'series', '--config', str(AMT12), '--profile', str(csv), '--duration', '12.5',
-               '--initial-speed', '2', '--out', str(bag))
-    assert out.returncode == 0, out.stderr
-    with BagReader(bag) as r:
-        gb = [m for _, _, m in r.messages('drivetrain/gearbox')]
-        cl = [m for _, _, m in r.messages('drivetrain/clutch')]
+    gb, cl = _simulated_bag(tmp_path / 's.mcap', AMT12, csv, '12.5', 'drivetrain/gearbox', 'drivetrain/clutch')
     assert len(gb) == len(cl) == 1250
     assert list(gb[0].name) == ['gear', 'requested', 'splitter', 'main', 'range']
     assert list(cl[0].name) == ['clutch', 'mode']
@@ -669,7 +673,6 @@ def test_a_grade_input_equal_to_alpha_is_alpha(amt12):
 
 
 def test_simulate_takes_brake_and_grade_columns_from_the_csv(tmp_path, amt12):
-    from truck_drivetrain.recording.reader import BagReader
     cfg = tmp_path / 'amt12_brake.yaml'
     text = AMT12.read_text()
     assert '    brake_torque_nm: 0.0 ' in text
@@ -677,12 +680,7 @@ def test_simulate_takes_brake_and_grade_columns_from_the_csv(tmp_path, amt12):
     csv = tmp_path / 'hill_stop.csv'
     csv.write_text('time_s,torque_nm,clutch,brake,grade\n0,600,0.6,0,0\n1,600,,,0.01\n3,600,,0,\n3.2,0,,,\n'
                    '3.3,0,0,,\n3.4,0,,1,\n8,0,,1,\n')
-    bag = tmp_path / 'h.mcap'
-    out = _cli('simulate', '--model', 'series', '--config', str(cfg), '--profile', str(csv), '--duration', '8',
-               '--initial-speed', '2', '--out', str(bag))
-    assert out.returncode == 0, out.stderr
-    with BagReader(bag) as r:
-        js = [m for _, _, m in r.messages('drivetrain/joint_states')]
+    js, = _simulated_bag(tmp_path / 'h.mcap', cfg, csv, '8', 'drivetrain/joint_states')
     wheel = np.array([m.velocity[list(m.name).index('wheel')] for m in js])
     p = amt12.replace(brake_torque_nm=BRAKE_NM)
     res = td.simulate(td.Run(model='series', duration=8.0, manoeuvre=from_csv(csv), inputs=profile_inputs(csv),

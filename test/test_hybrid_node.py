@@ -29,6 +29,17 @@ import coupled_clutches as cc  # noqa: E402
 RATE = 1000.0
 
 
+def answer_each_state(ros, msg_type, topic, answer):
+    """``answer`` called on each state the node publishes on ``topic``, from the first: matched on return.
+
+    The subscription keeps the latest state for a late joiner (depth 1,
+    reliable, transient local), as a lockstep simulator offers it.
+    """
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    latest = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    wait_for_match(ros.node.create_subscription(msg_type, topic, answer, latest))
+
+
 def _messages(path, topic):
     with open(path, 'rb') as f:
         return [(m.log_time, m.data) for _s, c, m in make_reader(f).iter_messages(topics=[topic])]
@@ -38,7 +49,6 @@ def _messages(path, topic):
 
 def test_coupled_clutches_in_lockstep_record_what_simulate_records(tmp_path):
     from geometry_msgs.msg import AccelStamped
-    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
     from std_msgs.msg import Float64
     bag = tmp_path / 'node.mcap'
     env = {'PYTHONPATH': os.pathsep.join([str(EXAMPLES), os.environ.get('PYTHONPATH', '')]).rstrip(os.pathsep)}
@@ -63,10 +73,7 @@ def test_coupled_clutches_in_lockstep_record_what_simulate_records(tmp_path):
                     inputs[name].publish(Float64(data=float(m(t))))
                 torque.publish(Float64(data=float(base.manoeuvre(t))))
 
-            latest = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                                durability=DurabilityPolicy.TRANSIENT_LOCAL)
-            sub = ros.node.create_subscription(AccelStamped, '/vehicle/acceleration', answer, latest)
-            wait_for_match(sub)
+            answer_each_state(ros, AccelStamped, '/vehicle/acceleration', answer)
             assert sim.wait_exit(timeout=600) == 0, sim.output
     finally:
         sim.stop()
@@ -106,7 +113,6 @@ def test_amt12_in_lockstep_ticks_on_complete_sets_refuses_a_bad_gear_and_says_a_
     defaults (the start gear, the clutch closed); drivetrain/clutch and
     drivetrain/gearbox are published each period and recorded.
     """
-    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64, Int32
     bag = tmp_path / 'amt12.mcap'
@@ -141,10 +147,7 @@ def test_amt12_in_lockstep_ticks_on_complete_sets_refuses_a_bad_gear_and_says_a_
                 clutch.publish(Float64(data=u))
                 gear.publish(Int32(data=g))
 
-            latest = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                                durability=DurabilityPolicy.TRANSIENT_LOCAL)
-            sub = ros.node.create_subscription(JointState, '/drivetrain/gearbox', answer, latest)
-            wait_for_match(sub)
+            answer_each_state(ros, JointState, '/drivetrain/gearbox', answer)
             assert sim.wait_exit(timeout=300) == 0, sim.output
     finally:
         sim.stop()
