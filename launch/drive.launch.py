@@ -74,10 +74,14 @@ def _nodes(context):
                      # measured slip (drivetrain/clutch), slipping above 0.5 rad/s, locked below 0.05 rad/s,
                      # damping faded over 0.3 s, the request's rise after lock limited to 500 N·m/s for 1 s
                      'clutch_state': True, 'slip_threshold': 0.5, 'lock_threshold': 0.05, 'fade_time': 0.3,
-                     'recovery_time': 1.0, 'recovery_rate': 500.0}]),
+                     'recovery_time': 1.0, 'recovery_rate': 500.0,
+                     # the engagement after a gear change matched (COMFORT_ENGAGEMENT): the AMT's clutch
+                     # command through it; engine_inertia and clutch_capacity at their defaults, amt12's
+                     # I_z and clutch_torque_nm
+                     'clutch_command': True, 'match_gain': 10.0, 'engage_fraction': 0.7, 'match_rate': 1000.0}]),
             Node(package=PACKAGE, executable='amt_controller', name='amt_controller', output='screen',
                  parameters=truck + [{'pair_inputs': lockstep}],
-                 remappings=[('engine/torque', 'driver/torque')]),
+                 remappings=[('engine/torque', 'driver/torque'), ('clutch/command', 'driver/clutch')]),
         ]
     else:
         nodes.append(Node(package=PACKAGE, executable='amt_controller', name='amt_controller',

@@ -486,7 +486,7 @@ def test_the_drive_launch_file_starts_nodes_that_declare_what_it_sets():
         ['simulator', 'comfort_monitor', 'driver', 'comfort_controller', 'amt_controller'])
     assert all(n['package'] == 'truck_drivetrain' and n['executable'] in EXECUTABLES for n in nodes)
     amt_remaps = [n['remaps'] for n in nodes if n['executable'] == 'amt_controller']
-    assert {} in amt_remaps and {'engine/torque': 'driver/torque'} in amt_remaps
+    assert {} in amt_remaps and {'engine/torque': 'driver/torque', 'clutch/command': 'driver/clutch'} in amt_remaps
     procs = []
     try:
         for executable in sorted({n['executable'] for n in nodes}):

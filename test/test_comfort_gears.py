@@ -266,3 +266,175 @@ def test_the_measured_clutch_slip_tells_a_launch_the_twist_estimate_cannot(amt12
         measured.update(2.0, 400.0, 1.0, 0.0, 1, clutch_slip=float('nan'))
     with pytest.raises(ControllerError, match='lock_threshold'):
         ComfortControlLaw(slip_threshold=1.0, lock_threshold=1.0)
+
+
+# -- the engagement after a gear change matched: the clutch capped, the engine torque brought to the clutch's ---
+
+MATCH = dict(slip_threshold=0.5, lock_threshold=0.05, fade_time=0.3, recovery_time=1.0, recovery_rate=500.0,
+             match_gain=10.0, engine_inertia=3.73, clutch_capacity=1300.0)
+
+
+def _engagement_rows(ratios):
+    # in gear 2 at 400 N·m, the gear changing (0), gear 3 engaged with the clutch closing on a slip that
+    # decays to lock as the clutch torque rises, then locked: (k, ω1, ω11, request, gear, slip, torque, u)
+    rows = []
+    for k in range(160):
+        w11 = 5.0 + 0.002 * k
+        if k < 20:
+            gear, slip, torque, u, req = 2, 0.0, 400.0, 1.0, 400.0
+        elif k < 60:
+            gear, slip, torque, u, req = 0, 0.0, 0.0, 0.0, 0.0
+        elif k < 110:
+            x = (k - 60) / 50.0
+            gear, slip, torque, u, req = 3, 30.0 * (1.0 - x) ** 2, min(1300.0 * x, 400.0), min(2.0 * x, 1.0), 0.0
+        else:
+            gear, slip, torque, u, req = 3, 0.0, 400.0, 1.0, min(400.0, 20.0 * (k - 110))
+        w1 = w11 * ratios[(gear or 3) - 1] + slip
+        rows.append((k, float(w1), w11, req, gear, slip, torque, u))
+    return rows
+
+
+def test_a_matched_engagement_caps_the_clutch_and_meets_its_torque_at_lock(amt12):
+    ratios = gear_ratios(amt12.gearbox_i1, amt12.gearbox_i2, amt12.gearbox_i3, amt12.i4)
+    law = ComfortControlLaw(ratios=ratios, **MATCH)
+    out = []
+    for k, w1, w11, M, g, slip, torque, u in _engagement_rows(ratios):
+        m = law.update(0.01 * k, M, w1, w11, g, clutch_slip=slip, clutch_torque=torque, clutch_request=u)
+        out.append((m, law.clutch_command, law.matching, u, torque, slip))
+    m, c, matching, u, torque, slip = (np.array(x, float) for x in zip(*out))
+    matching = matching.astype(bool)
+    assert matching.any() and not matching[:60].any() and not matching[110:].any()
+    # the clutch capped at the torque before the change (400 N·m of 1300), the request passed elsewhere
+    assert np.all(c[matching] <= 400.0 / 1300.0 + 1e-15) and np.all(c[~matching] == u[~matching])
+    # the engine torque is the clutch's less J·k·slip, clamped: it meets the clutch's as the slip decays
+    expect = np.clip(torque - 3.73 * 10.0 * slip, 0.0, 825.0)
+    assert np.all(m[matching] == expect[matching])
+    last = int(np.flatnonzero(matching)[-1])
+    assert abs(m[last] - torque[last]) < 0.05 * 400.0
+    # after the lock the torque goes to the request at recovery_rate at most either way: no step down to the
+    # AMT's ramp, which restarts from zero
+    assert abs(m[last + 1] - m[last]) < 0.05 * 400.0
+    assert np.all(np.abs(np.diff(m[last + 1:])) <= 500.0 * 0.01 + 1e-9) and m[last + 5] > 300.0
+    # without match_gain the law is as before: the engagement not matched, the clutch request passed
+    old = ComfortControlLaw(ratios=ratios, **{**MATCH, 'match_gain': 0.0})
+    for k, w1, w11, M, g, slip, torque, u in _engagement_rows(ratios):
+        old.update(0.01 * k, M, w1, w11, g, clutch_slip=slip, clutch_torque=torque, clutch_request=u)
+        assert not old.matching and old.clutch_command == u
+    with pytest.raises(ControllerError, match='clutch_torque'):
+        law.update(2.0, 0.0, 1.0, 0.0, 3, clutch_slip=0.0, clutch_torque=float('nan'), clutch_request=1.0)
+    with pytest.raises(ControllerError, match='match_gain'):
+        ComfortControlLaw(match_gain=10.0)
+
+
+def test_the_node_passes_the_matched_clutch_and_torque_as_the_offline_law_to_the_bit(amt12):
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64
+
+    from nodetools import DISCOVERY_TIMEOUT_S, STARTUP_TIMEOUT_S, NodeProcess, RosHarness
+
+    ratios = gear_ratios(amt12.gearbox_i1, amt12.gearbox_i2, amt12.gearbox_i3, amt12.i4)
+    rows = _engagement_rows(ratios)
+    offline = ComfortControlLaw(ratios=ratios, **MATCH)
+    stamp = lambda k: (lambda sn: sn[0] + sn[1] * 1e-9)(divmod(k * 10_000_000, 1_000_000_000))  # noqa: E731
+    expected, clutch_expected = [], []
+    for k, w1, w11, M, g, slip, torque, u in rows:
+        expected.append(offline.update(stamp(k), M, w1, w11, g, slip, torque, u))
+        clutch_expected.append(offline.clutch_command)
+    assert any(c != r[7] for c, r in zip(clutch_expected, rows))    # the clutch was capped somewhere
+    params = {'pair_driver': True, 'gearbox_state': True, 'clutch_state': True, 'clutch_command': True,
+              'gearbox_i1': list(amt12.gearbox_i1), 'gearbox_i2': list(amt12.gearbox_i2),
+              'gearbox_i3': list(amt12.gearbox_i3), 'i4': amt12.i4, **MATCH}
+    node = NodeProcess('comfort_controller', params=params).start()
+    try:
+        with RosHarness('comfort_match_probe') as ros:
+            torque_sub = ros.subscribe('/engine/torque', Float64, 1000, keep=lambda m: m.data)
+            clutch_sub = ros.subscribe('/clutch/command', Float64, 1000, keep=lambda m: m.data)
+            pubs = {name: ros.publisher(topic, kind, 1000) for name, topic, kind in (
+                ('state', '/drivetrain/joint_states', JointState), ('driver', '/driver/torque', Float64),
+                ('gear', '/drivetrain/gearbox', JointState), ('clutch', '/drivetrain/clutch', JointState),
+                ('request', '/driver/clutch', Float64))}
+            for p in pubs.values():
+                ros.wait_for_subscribers(p, timeout=STARTUP_TIMEOUT_S)
+            for k, w1, w11, M, g, slip, torque, u in rows:
+                # one sample per answer, as the lockstep simulator (the clutch is depth 1: each one taken first)
+                assert torque_sub.wait_for(k, timeout=DISCOVERY_TIMEOUT_S), (k, len(torque_sub), node.output[-2000:])
+                assert clutch_sub.wait_for(k, timeout=DISCOVERY_TIMEOUT_S), (k, len(clutch_sub), node.output[-2000:])
+                pubs['gear'].publish(_stamped(JointState(name=['gear', 'requested'], position=[float(g), 3.0]), k))
+                pubs['clutch'].publish(_stamped(JointState(name=['clutch', 'mode'], position=[u, 0.0],
+                                                           velocity=[slip, 0.0], effort=[torque, 0.0]), k))
+                pubs['request'].publish(Float64(data=u))
+                pubs['driver'].publish(Float64(data=M))
+                pubs['state'].publish(_stamped(JointState(name=['flywheel', 'wheel'], velocity=[w1, w11]), k))
+            assert torque_sub.wait_for(len(rows), timeout=DISCOVERY_TIMEOUT_S), (len(torque_sub), node.output[-2000:])
+            assert clutch_sub.wait_for(len(rows), timeout=DISCOVERY_TIMEOUT_S), (len(clutch_sub), node.output[-2000:])
+            assert torque_sub.snapshot() == expected
+            assert clutch_sub.snapshot() == clutch_expected
+    finally:
+        assert node.stop() == 0, node.output[-2000:]
+
+
+def test_the_node_refuses_match_gain_without_the_clutch_and_gear_states():
+    from nodetools import STARTUP_TIMEOUT_S, NodeProcess
+
+    bad = NodeProcess('comfort_controller', params={'slip_threshold': 0.5, 'lock_threshold': 0.05,
+                                                    'match_gain': 10.0}).start()
+    assert bad.wait_exit(timeout=STARTUP_TIMEOUT_S) == 2
+    assert bad.output.strip().splitlines()[-1].startswith(
+        'comfort_controller: error: match_gain > 0 needs clutch_state, clutch_command and gearbox_state true')
+
+
+def _upshifts_on_amt12(law, T=14.0):
+    """A launch at 80 % pedal and upshifts 1 -> 4 on amt12's hybrid engine with the AMT and ``law`` in the loop
+    (the clutch's slip and torque as drivetrain/clutch publishes them with each state); per sample
+    (t, gear, slip, clutch torque, engine torque, acceleration) and the AMT's events."""
+    from truck_drivetrain.amt import Amt, AmtSensors, AmtSettings
+    from truck_drivetrain.run import Run
+    from truck_drivetrain.stepper import Stepper
+
+    p = td.load_params(AMT12)
+    st = Stepper(p, Run(model='series', duration=T, start_at_rest=True))
+    eng, n, spr = st.engine, st.n, st.spr
+    amt = Amt(AmtSettings.from_stages(p.gearbox_i1, p.gearbox_i2, p.gearbox_i3, p.i4))
+    slip, torque, rows = 0.0, 0.0, []
+    for k in range(int(round(T * 100))):
+        t = k * 0.01
+        x = eng.z[:2 * n]
+        w_e, w_w, ge = float(x[n]), float(x[2 * n - 1]), int(eng.engaged_gear)
+        cmd = amt.step(t, AmtSensors(w_e, w_w, 0.0 if t < 1.0 else 0.8, ge))
+        m_e = law.update(t, cmd.engine_torque, w_e, w_w, ge, clutch_slip=slip, clutch_torque=torque,
+                         clutch_request=cmd.clutch)
+        u = np.array([[law.clutch_command if name == 'clutch' else cmd.gear] * spr for name in eng.inputs], float)
+        b = eng.run(np.full(spr, m_e), spr, u)
+        rows.append((t, ge, slip, torque, m_e, float(b.acceleration[0])))
+        slip, torque = float(eng.z[n] - eng.z[n + 1]), float(b.clutch_torque[0, 0])
+    return [e for e in amt.events if e.kind == 'upshift' and e.t_end is not None], \
+        {c: np.array(v) for c, v in zip(('t', 'gear', 'slip', 'torque', 'M_e', 'a'), zip(*rows))}
+
+
+def test_on_amt12_the_matched_engagement_locks_without_the_torque_step(amt12):
+    # the clutch's lock after each upshift: the torque the clutch carries just before it against the engine's.
+    # Without the matching the AMT holds the engine at zero while the clutch closes, so the lock drops the
+    # clutch's whole torque (the peak jerk that was left); with it the engine meets the clutch
+    ratios = gear_ratios(amt12.gearbox_i1, amt12.gearbox_i2, amt12.gearbox_i3, amt12.i4)
+    settings = dict(ratios=ratios, **{k: v for k, v in MATCH.items() if k != 'match_gain'})
+    steps, jerk = {}, {}
+    for name, gain in (('off', 0.0), ('matched', 10.0)):
+        ups, r = _upshifts_on_amt12(ComfortControlLaw(**settings, match_gain=gain))
+        assert [e.to_gear for e in ups][:3] == [2, 3, 4]
+        steps[name], jerk[name] = [], []
+        for e in ups[:3]:
+            after = np.flatnonzero((r['t'] >= e.phases['close']) & (r['gear'] == e.to_gear))
+            # the lock: the first report of a slip below the law's lock threshold once the new gear is in
+            lock = int(after[np.flatnonzero(np.abs(r['slip'][after]) < MATCH['lock_threshold'])[0]])
+            before = lock - 1
+            steps[name].append((r['torque'][before], r['torque'][before] - r['M_e'][before]))
+            sel = (r['t'] >= r['t'][lock] - 0.5) & (r['t'] <= r['t'][lock] + 1.0)
+            jerk[name].append(float(np.max(np.abs(np.diff(r['a'][sel]))) / 0.01))
+    # (the peak jerk about the lock is printed, not asserted: at this pedal in gears 1-4 what is left of it
+    # is the torque cut's and the clutch's torque rise, docs/comfort.md)
+    print('clutch torque and its excess over the engine torque before lock (N·m):', steps,
+          'peak jerk about the lock (m/s³):', jerk)
+    for (m_c, excess) in steps['off']:
+        assert m_c > 200.0 and excess > 0.8 * m_c          # the lock takes the whole clutch torque away
+    for (m_c, excess) in steps['matched']:
+        assert m_c > 200.0 and abs(excess) < 0.25 * m_c    # the engine torque met the clutch's

@@ -253,6 +253,13 @@ class ComfortControlLaw:
     fade_time: float = 0.3
     recovery_time: float = 0.0
     recovery_rate: float = 500.0
+    match_gain: float = 0.0
+    engine_inertia: float = 3.73
+    clutch_capacity: float = 1300.0
+    engage_torque_min: float = 150.0
+    engage_fraction: float = 1.0
+    match_rate: float = 0.0
+    rest_speed: float = 0.2
 
     def __post_init__(self):
         self.ratio = _number('ratio', self.ratio, '(-)')
@@ -280,6 +287,22 @@ class ComfortControlLaw:
         self.recovery_rate = _number('recovery_rate', self.recovery_rate, 'N·m/s', 0.0)
         if self.recovery_rate <= 0:
             raise ControllerError(f'recovery_rate = {self.recovery_rate!r} N·m/s; expected a rate > 0')
+        self.match_gain = _number('match_gain', self.match_gain, '1/s', 0.0)
+        self.engine_inertia = _number('engine_inertia', self.engine_inertia, 'kg·m²', 0.0)
+        self.clutch_capacity = _number('clutch_capacity', self.clutch_capacity, 'N·m', 0.0)
+        self.engage_torque_min = _number('engage_torque_min', self.engage_torque_min, 'N·m', 0.0)
+        self.engage_fraction = _number('engage_fraction', self.engage_fraction, '(-)', 0.0)
+        if not 0 < self.engage_fraction <= 1:
+            raise ControllerError(f'engage_fraction = {self.engage_fraction!r}; expected a fraction in (0, 1]')
+        self.match_rate = _number('match_rate', self.match_rate, 'N·m/s', 0.0)
+        self.rest_speed = _number('rest_speed', self.rest_speed, 'rad/s', 0.0)
+        if self.match_gain > 0:
+            if self.slip_threshold <= 0:
+                raise ControllerError(f'match_gain = {self.match_gain!r} 1/s needs slip_threshold > 0 '
+                                      '(the engagement is told by the clutch slip)')
+            if self.engine_inertia <= 0 or self.clutch_capacity <= 0:
+                raise ControllerError(f'match_gain > 0 needs engine_inertia > 0 and clutch_capacity > 0; got '
+                                      f'{self.engine_inertia!r} kg·m², {self.clutch_capacity!r} N·m')
         if not self.torque_min < self.torque_max:
             raise ControllerError(f'torque limits [{self.torque_min}, {self.torque_max}] N·m; '
                                   'expected torque_min < torque_max')
@@ -297,6 +320,12 @@ class ComfortControlLaw:
         self.locked_at = None      #: time the clutch was last taken as locked after a slip, s
         self._held = 0.0           # the term when the slip began, faded out from there
         self._w0 = 1.0             # the weight when the slip began
+        self.clutch_command = None  #: the clutch command passed on, 0..1 (None: no clutch request given)
+        self.matching = False      #: whether the engine torque is matched to the clutch's (match_gain > 0)
+        self.shifted = False       #: a gear change seen since the last lock (the next engagement is matched)
+        self.engage_torque = 0.0   #: the clutch torque the engagement aims at, N·m
+        self._pre = 0.0            # the request before the gear change, N·m
+        self._matched_lock = False  # the last lock ended a matched engagement
 
     @property
     def last_time(self) -> float | None:
@@ -304,7 +333,8 @@ class ComfortControlLaw:
         return self._t
 
     def update(self, t: float, M_d: float, omega_1: float, omega_11: float, gear: int | None = None,
-               clutch_slip: float | None = None) -> float:
+               clutch_slip: float | None = None, clutch_torque: float | None = None,
+               clutch_request: float | None = None) -> float:
         """The engine torque command M_e (N·m) for time t (s).
 
         ``M_d`` is the driver's request (N·m), ``omega_1`` the flywheel and
@@ -312,11 +342,16 @@ class ComfortControlLaw:
         (0 while changing: the damping term held), its ratio from ``ratios``;
         None: the fixed ``ratio``. ``clutch_slip``: the clutch's measured slip
         speed (rad/s), which the slip thresholds then apply to instead of the
-        twist estimate. Time must not go back; a repeated time returns the
-        previous command.
+        twist estimate. ``clutch_torque`` (N·m, what the clutch transmits) and
+        ``clutch_request`` (the AMT's clutch command, 0..1): with ``match_gain``
+        > 0 and both given with the slip, the engagement after a gear change
+        is matched (:attr:`clutch_command` is the clutch command to pass on;
+        without ``clutch_request`` it stays None). Time must not go back; a
+        repeated time returns the previous command.
         """
-        for name, v in (('t', t), ('M_d', M_d), ('omega_1', omega_1), ('omega_11', omega_11)) + (
-                (('clutch_slip', clutch_slip),) if clutch_slip is not None else ()):
+        for name, v in (('t', t), ('M_d', M_d), ('omega_1', omega_1), ('omega_11', omega_11)) + tuple(
+                (n, x) for n, x in (('clutch_slip', clutch_slip), ('clutch_torque', clutch_torque),
+                                    ('clutch_request', clutch_request)) if x is not None):
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
                 raise ControllerError(f'{name} = {v!r}; expected a finite number')
         ratio = self.ratio
@@ -331,16 +366,30 @@ class ComfortControlLaw:
             raise ControllerError(f'time went back from {self._t!r} s to {t!r} s')
         if self._t is not None and dt == 0:
             return self.command
+        was_matching = self.matching
         if self.slip_threshold > 0:
             self._track_slip(t, dt, omega_1, omega_11, ratio, clutch_slip)
-        if self._t is None or self.slipping:
+        self.clutch_command = None if clutch_request is None else float(clutch_request)
+        if self.match_gain > 0 and clutch_slip is not None and clutch_request is not None:
+            self._engagement(gear, omega_11, clutch_slip, clutch_torque, target)
+        else:
+            self.matching = False
+        if self.locked_at == float(t):
+            self._matched_lock = was_matching    # this lock ended a matched engagement
+        if self.matching:
+            pass                          # self.reference: the clutch's torque, matched (_engagement)
+        elif self._t is None or self.slipping:
             self.reference = target       # slipping: the clutch, not this torque, loads the driveline
         else:
             step = target - self.reference
             if self.rate_limit > 0:
                 step = min(max(step, -self.rate_limit * dt), self.rate_limit * dt)
             if self.recovery_time > 0 and self.locked_at is not None and t - self.locked_at < self.recovery_time:
-                step = min(step, self.recovery_rate * dt)
+                # after a matched lock the torque starts at the clutch's: it goes to the request slowly
+                # either way (the AMT's ramp restarts from zero)
+                rate = (self.match_rate or self.recovery_rate) if self._matched_lock else self.recovery_rate
+                lo = -rate * dt if self._matched_lock else -math.inf
+                step = min(max(step, lo), rate * dt)
             if self.play_band > 0:
                 step = self._through_the_play(step, dt)
             self.reference += step
@@ -357,6 +406,34 @@ class ComfortControlLaw:
         self.saturated = cmd != raw
         self.command = cmd
         return cmd
+
+    def _engagement(self, gear, omega_11, slip, clutch_torque, target):
+        """Torque matching through the clutch's engagement after a gear change (match_gain > 0).
+
+        The clutch torque is held at ``engage_torque`` (the request before the
+        change, at least ``engage_torque_min``) by capping the clutch command,
+        and the engine torque follows the clutch's less J_e·k·slip: the slip
+        decays at the rate k and the engine torque meets the clutch's as it
+        locks, so the lock carries on the torque the driveline already has.
+        """
+        moving = abs(omega_11) > self.rest_speed
+        if gear == 0:
+            if not self.shifted and moving:
+                self.shifted = True
+                self.engage_torque = min(max(self.engage_fraction * self._pre, self.engage_torque_min),
+                                         self.torque_max, self.clutch_capacity)
+        elif not self.slipping:
+            self.shifted = False          # engaged and locked (or a clutchless shift): the change is over
+            self._pre = target            # in gear and locked: what the driver asks for
+        if not moving:
+            self.shifted = False          # no shift at rest: a launch is the AMT's own
+        self.matching = self.shifted and self.slipping and gear not in (0, None) and slip > 0
+        if not self.matching:
+            return
+        self.clutch_command = min(self.clutch_command, self.engage_torque / self.clutch_capacity)
+        m_c = clutch_torque if clutch_torque is not None else self.clutch_command * self.clutch_capacity
+        self.reference = min(max(m_c - self.engine_inertia * self.match_gain * slip, self.torque_min),
+                             self.torque_max)
 
     def _track_slip(self, t, dt, omega_1, omega_11, ratio, clutch_slip):
         """Whether the clutch slips (the hysteresis on |slip| or |Δω|), and the damping term's weight."""

@@ -46,6 +46,11 @@ PAIRED_INPUTS = 'clutch,gear,brake,grade'
 #: the damping faded over 0.3 s, the request's rise after lock limited to 500 N·m/s for 1 s.
 COMFORT_THROUGH_SHIFTS = {'clutch_state': True, 'slip_threshold': 0.5, 'lock_threshold': 0.05, 'fade_time': 0.3,
                           'recovery_time': 1.0, 'recovery_rate': 500.0}
+#: ... and the engagement after a gear change matched (docs/comfort.md): the AMT's clutch command through
+#: comfort_controller, capped so that the clutch carries the torque asked for before the change, and the
+#: engine torque brought to the clutch's as the slip decays at match_gain, 1/s (the inertia and the capacity
+#: are the truck's: :func:`drive_set`).
+COMFORT_ENGAGEMENT = {'clutch_command': True, 'match_gain': 10.0, 'engage_fraction': 0.7, 'match_rate': 1000.0}
 #: The service brake the drive's simulator has (N·m at the wheels: 40 kN at r_d 0.5 m, 2 m/s² on the
 #: 18.9 t truck), which the driver's stop needs; config/amt12.yaml leaves it off.
 BRAKE_TORQUE_NM = 20000.0
@@ -89,19 +94,24 @@ def drive_set(record_path: str, duration: float, profile: str = 'builtin', comfo
         # its damping at the engaged gear's ratio (the stage tables), held while the gear changes
         procs.append(HilProcess('comfort_controller', {'pair_driver': True, 'gearbox_state': True,
                                                        **controller_settings('series', truck), **amt_truck,
-                                                       **COMFORT_THROUGH_SHIFTS}))
+                                                       **COMFORT_THROUGH_SHIFTS, **COMFORT_ENGAGEMENT,
+                                                       'engine_inertia': know['I_z'],
+                                                       'clutch_capacity': know['clutch_torque_nm']}))
         amt_remaps['engine/torque'] = 'driver/torque'
+        amt_remaps['clutch/command'] = 'driver/clutch'
     procs.append(HilProcess('amt_controller', {'pair_inputs': True, **amt_truck}, amt_remaps))
     procs.append(HilProcess('driver', {'profile': str(profile), 'pair_inputs': True, 'r_d': know['r_d']}))
     return procs
 
 
 def truck_parameters(params_file: str) -> dict:
-    """The truck's values the AMT and the driver read (stage tables as lists of floats, ``i4``, ``r_d``)."""
+    """The truck's values the AMT, the driver and comfort_controller read (stage tables as lists of floats,
+    ``i4``, ``r_d``, the flywheel's ``I_z`` and the clutch's capacity ``clutch_torque_nm``)."""
     from ..params import load_params
     p = load_params(params_file)
     return {'gearbox_i1': [float(v) for v in p.gearbox_i1], 'gearbox_i2': [float(v) for v in p.gearbox_i2],
-            'gearbox_i3': [float(v) for v in p.gearbox_i3], 'i4': float(p.i4), 'r_d': float(p.r_d)}
+            'gearbox_i3': [float(v) for v in p.gearbox_i3], 'i4': float(p.i4), 'r_d': float(p.r_d),
+            'I_z': float(p.I_z), 'clutch_torque_nm': float(p.clutch_torque_nm)}
 
 
 def _stamp(msg) -> int:

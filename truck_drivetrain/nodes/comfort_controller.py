@@ -41,7 +41,14 @@ How states and requests are paired (``pair_driver``):
   it slips, back in after lock, the recovery rate limited. With
   ``clutch_state`` the thresholds apply to the clutch's slip read from
   ``drivetrain/clutch`` (joint ``clutch``, velocity, rad/s; the n-th
-  report paired with the n-th state as the gear's). ``enabled:=false`` passes the driver's request
+  report paired with the n-th state as the gear's; its effort, the clutch's
+  torque, N·m). With ``clutch_command`` it also takes the AMT's clutch
+  command on ``driver/clutch`` (Float64 0..1, paired as the request) and
+  publishes ``clutch/command`` (reliable, transient local, depth 1) before
+  each torque; with ``match_gain`` > 0 the engagement after a gear change
+  is matched (the clutch capped at the torque before the change, the engine
+  torque brought to the clutch's as the slip decays: docs/comfort.md).
+  ``enabled:=false`` passes the driver's request
 through unchanged (the open loop, through the same node). ``k_d``,
 ``rate_limit`` and ``enabled`` may be changed while running.
 """
@@ -54,7 +61,7 @@ from collections import deque
 
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
-from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64
 
@@ -120,7 +127,31 @@ class ComfortControllerNode(Node):
                 'recovery_time': d('recovery_time', 0.0, 'time after lock during which the request rises '
                                    'at recovery_rate at most; 0: none', 's', low=0.0, read_only=True),
                 'recovery_rate': d('recovery_rate', 500.0, "rate limit of the request's rise after lock",
-                                   'N·m/s', low=1e-9, read_only=True)}
+                                   'N·m/s', low=1e-9, read_only=True),
+                # the engagement after a gear change matched (with clutch_state and clutch_command)
+                'match_gain': d('match_gain', 0.0, 'rate at which the clutch slip is brought to zero after a '
+                                "gear change, the engine torque the clutch's less engine_inertia·match_gain·slip; "
+                                '0: none', '1/s', low=0.0, read_only=True),
+                'engine_inertia': d('engine_inertia', 3.73, 'inertia on the engine side of the clutch (I_z)',
+                                    'kg·m²', low=0.0, read_only=True),
+                'clutch_capacity': d('clutch_capacity', 1300.0, 'clutch torque at the command 1 '
+                                     '(clutch_torque_nm)', 'N·m', low=0.0, read_only=True),
+                'engage_torque_min': d('engage_torque_min', 150.0, 'least clutch torque a matched engagement '
+                                       'holds', 'N·m', low=0.0, read_only=True),
+                'engage_fraction': d('engage_fraction', 1.0, 'fraction of the torque asked for before the '
+                                     'change that the clutch carries through a matched engagement', '-',
+                                     low=1e-9, high=1.0, read_only=True),
+                'match_rate': d('match_rate', 0.0, 'rate at which the torque goes from the clutch\'s at a '
+                                'matched lock to the request, for recovery_time; 0: recovery_rate', 'N·m/s',
+                                low=0.0, read_only=True),
+                'rest_speed': d('rest_speed', 0.2, 'wheel speed below which no gear change is matched (a '
+                                'launch is the AMT\'s)', 'rad/s', low=0.0, read_only=True)}
+        self.clutch_command = d('clutch_command', False, "take the AMT's clutch command on driver/clutch and "
+                                'pass it on as clutch/command (capped through a matched engagement)',
+                                read_only=True)
+        if slip['match_gain'] > 0 and not (self.clutch_state and self.clutch_command and self.gearbox_state):
+            raise NodeInputError('match_gain > 0 needs clutch_state, clutch_command and gearbox_state true '
+                                 "(the clutch's slip and torque, its command and the gear)")
         try:
             ratios = gear_ratios(*stages, i4) if self.gearbox_state else ()
             self.law = ComfortControlLaw(ratio=ratio, k_d=k_d, rate_limit=rate_limit,
@@ -135,6 +166,11 @@ class ComfortControllerNode(Node):
         cmd_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
                              reliability=ReliabilityPolicy.RELIABLE)
         self.pub = self.create_publisher(Float64, 'engine/torque', cmd_qos)
+        if self.clutch_command:
+            # as the AMT's: the command in force reaches a late joiner
+            self.pub_clutch = self.create_publisher(Float64, 'clutch/command', QoSProfile(
+                history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                durability=DurabilityPolicy.TRANSIENT_LOCAL))
         # Subscribed once their publishers are known, with their durability: a lockstep
         # simulator's first state and torque_profile's request in force reach a late joiner.
         self._subs = [subscribe_when_published(self, Float64, 'driver/torque', self._on_driver, 100),
@@ -146,7 +182,13 @@ class ComfortControllerNode(Node):
         if self.clutch_state:
             self._subs.append(subscribe_when_published(self, JointState, 'drivetrain/clutch',
                                                        self._on_clutch, 1000))
-        self._slip = None             # the latest clutch slip
+        if self.clutch_command:
+            self._subs.append(subscribe_when_published(self, Float64, 'driver/clutch',
+                                                       self._on_clutch_request, 1000))
+        self._clutch_req = None       # the latest clutch request
+        self._clutch_reqs = deque()   # clutch requests not paired yet (pair_driver)
+        self._unsent_clutch = None
+        self._slip = None             # the latest clutch (slip, torque)
         self._slips = deque()         # clutch reports not paired yet (pair_driver)
         self._gear = None             # the latest gear report
         self._gears = deque()         # gear reports not paired yet (pair_driver)
@@ -169,7 +211,10 @@ class ComfortControllerNode(Node):
                if play_band > 0 else '')
             + (f"clutch slip above {slip['slip_threshold']:g} rad/s (locked below {slip['lock_threshold']:g}): "
                f"damping faded over {slip['fade_time']:g} s, recovery at {slip['recovery_rate']:g} N·m/s for "
-               f"{slip['recovery_time']:g} s, " if slip['slip_threshold'] > 0 else '') +
+               f"{slip['recovery_time']:g} s, " if slip['slip_threshold'] > 0 else '')
+            + (f"the engagement after a gear change matched (slip decaying at {slip['match_gain']:g} 1/s, "
+               f"J {slip['engine_inertia']:g} kg·m², clutch {slip['clutch_capacity']:g} N·m; clutch/command from "
+               'driver/clutch), ' if slip['match_gain'] > 0 else '') +
             f'torque [{t_min:g}, {t_max:g}] N·m; {self.pub.topic_name} from driver/torque and '
             'drivetrain/joint_states' + ('' if self.enabled else ' (disabled: pass-through)'))
 
@@ -222,9 +267,23 @@ class ComfortControllerNode(Node):
         while self._pending and self._ready():
             self._command(*self._pending.popleft())
 
+    def _on_clutch_request(self, msg: Float64):
+        if not math.isfinite(msg.data):
+            self._warn_once('clutch-nan', f'clutch request {msg.data!r} ignored (not finite); '
+                            'the previous request holds')
+            return
+        if self.pair_driver:
+            self._clutch_reqs.append(float(msg.data))
+            self._answer()
+            return
+        self._clutch_req = float(msg.data)
+        while self._pending and self._ready():
+            self._command(*self._pending.popleft())
+
     def _on_clutch(self, msg: JointState):
         try:
-            slip = float(msg.velocity[list(msg.name).index('clutch')])
+            i = list(msg.name).index('clutch')
+            slip = (float(msg.velocity[i]), float(msg.effort[i]) if len(msg.effort) > i else None)
         except (ValueError, IndexError):
             self._warn_once('clutch-joint', f"drivetrain/clutch without a 'clutch' joint velocity (names: "
                             f"{', '.join(msg.name)}); the clutch report ignored")
@@ -239,7 +298,8 @@ class ComfortControllerNode(Node):
 
     def _ready(self) -> bool:
         return (self._driver is not None and (self._gear is not None or not self.gearbox_state)
-                and (self._slip is not None or not self.clutch_state))
+                and (self._slip is not None or not self.clutch_state)
+                and (self._clutch_req is not None or not self.clutch_command))
 
     def _on_state(self, msg: JointState):
         state = self._speeds(msg, self._warn_once)
@@ -256,8 +316,10 @@ class ComfortControllerNode(Node):
 
     def _answer(self):
         while (self._pending and self._requests and (self._gears or not self.gearbox_state)
-               and (self._slips or not self.clutch_state)):
+               and (self._slips or not self.clutch_state) and (self._clutch_reqs or not self.clutch_command)):
             self._driver = self._requests.popleft()
+            if self.clutch_command:
+                self._clutch_req = self._clutch_reqs.popleft()
             if self.gearbox_state:
                 self._gear = self._gears.popleft()
             if self.clutch_state:
@@ -269,15 +331,19 @@ class ComfortControllerNode(Node):
             self.get_logger().info(f'time went back to {t:.3f} s (a reset): the law starts afresh')
             self.law.reset()
         try:
+            slip, torque = self._slip if self.clutch_state else (None, None)
             M_e = self.law.update(t, self._driver, omega_1, omega_11, self._gear if self.gearbox_state else None,
-                                  self._slip if self.clutch_state else None)
+                                  slip, torque, self._clutch_req if self.clutch_command else None)
         except ControllerError as exc:
             self._warn_once('law', f'no command: {exc}')
             return
+        clutch = self.law.clutch_command
         if not self.enabled:
             M_e = min(max(self._driver, self.law.torque_min), self.law.torque_max)
+            clutch = self._clutch_req
         self.saturated += bool(self.law.saturated and self.enabled)
         self._unsent = M_e
+        self._unsent_clutch = clutch
         self._flush()
 
     def _flush(self):
@@ -286,6 +352,12 @@ class ComfortControllerNode(Node):
         # this command, so it is held (the latest only) until a reader is there.
         if self._unsent is None or self.pub.get_subscription_count() == 0:
             return
+        if self._unsent_clutch is not None:
+            # before the torque, as the AMT sends them: the simulator pairs one of each per tick
+            if self.pub_clutch.get_subscription_count() == 0:
+                return
+            self.pub_clutch.publish(Float64(data=self._unsent_clutch))
+            self._unsent_clutch = None
         self._msg.data, self._unsent = self._unsent, None
         self.pub.publish(self._msg)
         self.commands += 1
