@@ -364,12 +364,17 @@ class RosHarness:
         self._clients: dict = {}
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
+        self._stop = threading.Event()
         self._thread = threading.Thread(target=self._spin, name=f'{name}-spin', daemon=True)
         self._thread.start()
 
     def _spin(self) -> None:
+        # spin_once in a loop, not spin(): close() must be able to end this thread before the
+        # executor and the node go (rclpy's Executor.shutdown destroys its guard conditions
+        # under a wait still in progress: InvalidHandle / NoneType.handle in this thread)
         try:
-            self.executor.spin()
+            while not self._stop.is_set():
+                self.executor.spin_once(timeout_sec=0.05)
         except (ExternalShutdownException, rclpy.executors.ShutdownException):
             pass
 
@@ -455,11 +460,12 @@ class RosHarness:
 
     # -- end ----------------------------------------------------------------------------------
     def close(self) -> None:
-        """Stop spinning and shut the context down."""
+        """Stop spinning (the thread ends first), then the executor, the node and the context."""
+        self._stop.set()
+        self._thread.join(30.0)   # one callback at most: far less, unless the machine stalls
         self.executor.shutdown(timeout_sec=1.0)
         self.node.destroy_node()
         rclpy.try_shutdown(context=self.context)
-        self._thread.join(2.0)
 
     def __enter__(self) -> 'RosHarness':
         return self

@@ -19,6 +19,10 @@ import pytest
 fmpy = pytest.importorskip('fmpy', reason='fmpy (extras "test") runs the FMU')
 pytest.importorskip('pythonfmu', reason='pythonfmu builds the FMU')
 
+# the module's one child Python runs every FMU job in the first test's set-up: 100 s on a quiet
+# machine, 210-300 s at load 17 (a compile of the kernels included); the limit is a hang guard
+pytestmark = pytest.mark.timeout(900)
+
 from truck_drivetrain.cli import main  # noqa: E402
 from truck_drivetrain.fmu import build_fmu, fmi_name, fmi_unit  # noqa: E402
 from truck_drivetrain.integrators import Integrator  # noqa: E402
