@@ -71,6 +71,9 @@ DISCOVERY_TIMEOUT_S = 20.0
 #: How long a node's process may take to come up: on a loaded machine a start that compiles
 #: kernels (a changed source invalidates numba's cache) takes a minute or more.
 STARTUP_TIMEOUT_S = 180.0
+#: How long a test waits for messages it expects from a running node (endpoints that may still be
+#: pairing included): a bound for a hang, never a rate. At load 15-20 a process stalls for seconds.
+DELIVERY_TIMEOUT_S = 30.0
 
 #: The interpreter the tests run under (the venv's): children use the same.
 PYTHON = sys.executable

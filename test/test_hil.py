@@ -8,8 +8,8 @@ import pytest
 from diagnostic_msgs.msg import DiagnosticArray
 from std_msgs.msg import Float64
 
-from nodetools import (DISCOVERY_TIMEOUT_S, STARTUP_TIMEOUT_S, Collector, NodeProcess, RosHarness, SimulatorProcess,
-                       stamp_ns, wait_for_match)
+from nodetools import (DELIVERY_TIMEOUT_S, DISCOVERY_TIMEOUT_S, STARTUP_TIMEOUT_S, Collector, NodeProcess, RosHarness,
+                       SimulatorProcess, stamp_ns, wait_for_match)
 from truck_drivetrain import comfort
 from truck_drivetrain.analysis import run_report
 from truck_drivetrain.controllers import ComfortControlLaw, simulate_loop
@@ -169,7 +169,7 @@ def test_comfort_monitor_says_its_last_metrics_when_stopped():
             assert pub.wait_for_all_acked(Duration(seconds=DISCOVERY_TIMEOUT_S))
             assert len(got) == 0      # nothing yet: the period is an hour
             assert mon.stop() == 0, mon.output
-            assert got.wait_for(1, timeout=5.0), mon.output
+            assert got.wait_for(1, timeout=DELIVERY_TIMEOUT_S), mon.output
             kv = {k.key: k.value for k in got.last().status[0].values}
     finally:
         mon.stop()

@@ -7,7 +7,7 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64
 
-from nodetools import STARTUP_TIMEOUT_S, RosHarness, SimulatorProcess, stamp_ns
+from nodetools import DELIVERY_TIMEOUT_S, STARTUP_TIMEOUT_S, RosHarness, SimulatorProcess, stamp_ns
 from truck_drivetrain.model import DrivetrainModel
 from truck_drivetrain.params import Params
 from truck_drivetrain.recording import BagReader
@@ -94,7 +94,7 @@ def test_a_run_time_change_of_c_s_moves_the_flywheel_mode(tmp_path):
 
             def advance(seconds):
                 """Wait until the simulation has run ``seconds`` further."""
-                assert acc.wait_for(1, timeout=10)
+                assert acc.wait_for(1, timeout=DELIVERY_TIMEOUT_S)
                 target = acc.last() + int(seconds * 1e9)
                 assert ros.wait_until(lambda: acc.last() >= target, timeout=30), sim.output
 
@@ -142,7 +142,7 @@ def test_an_unstable_step_after_a_stiffness_change_is_refused_with_the_largest_s
             assert ros.get_parameters(sim.node_name, ['k_mesh'])['k_mesh'] == 4e8
             res = ros.set_parameters(sim.node_name, {'k_mesh': 3e8})[0]    # softer: fine
             assert res.successful, res.reason
-            assert acc.wait_for(200, timeout=10)
+            assert acc.wait_for(200, timeout=DELIVERY_TIMEOUT_S)
             assert np.all(np.isfinite(acc.snapshot()))
         assert sim.stop() == 0
     finally:

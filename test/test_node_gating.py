@@ -14,7 +14,8 @@ from rclpy.qos import QoSProfile
 from rosgraph_msgs.msg import Clock
 from std_srvs.srv import SetBool
 
-from nodetools import DISCOVERY_TIMEOUT_S, STARTUP_TIMEOUT_S as STARTUP_S, RosHarness, SimulatorProcess, stamp_ns
+from nodetools import (DELIVERY_TIMEOUT_S, DISCOVERY_TIMEOUT_S, STARTUP_TIMEOUT_S as STARTUP_S, RosHarness,
+                       SimulatorProcess, stamp_ns)
 from truck_drivetrain.recording import BagReader
 
 PERIOD_NS = 10_000_000
@@ -45,7 +46,7 @@ def test_late_use_sim_time_node_gets_clock_from_zero(tmp_path):
             assert sim.wait_exit(30) == 0, sim.output
             # (a Python reader takes fewer than the 200: the writer keeps the last 10, and
             # fast mode outruns the reader; the first ones are never the ones lost)
-            assert acc.wait_for(10, timeout=5), (len(acc), sim.output)
+            assert acc.wait_for(10, timeout=DELIVERY_TIMEOUT_S), (len(acc), sim.output)
             ticks = clock.snapshot()
             stamps = acc.snapshot()
     finally:
@@ -66,7 +67,7 @@ def test_start_paused_takes_no_step_until_resumed(tmp_path):
         diag = ros.subscribe('/diagnostics', DiagnosticArray, keep=_diag)
         sim.wait_ready(ros)
         # /diagnostics comes once a second while paused: two of them, both at t = 0
-        assert diag.wait_for(2, timeout=10), sim.output
+        assert diag.wait_for(2, timeout=DELIVERY_TIMEOUT_S), sim.output
         time.sleep(1.0)
         assert len(acc) == 0 and sim.alive()
         last = diag.last()
@@ -75,7 +76,7 @@ def test_start_paused_takes_no_step_until_resumed(tmp_path):
         res = ros.call(SetBool, f'{sim.node_name}/pause', SetBool.Request(data=False))
         assert res.success
         assert sim.wait_exit(30) == 0, sim.output
-        assert acc.wait_for(10, timeout=5), len(acc)
+        assert acc.wait_for(10, timeout=DELIVERY_TIMEOUT_S), len(acc)
         stamps = acc.snapshot()
     assert stamps[0] == 0 and np.all(np.diff(stamps) > 0)
     assert 'start_paused: waiting at t = 0 s' in sim.output
@@ -100,7 +101,7 @@ def test_start_paused_in_realtime_starts_the_clock_at_the_resume(tmp_path):
         assert len(acc) == 0
         resumed = time.monotonic_ns()
         assert ros.call(SetBool, f'{sim.node_name}/pause', SetBool.Request(data=False)).success
-        assert acc.wait_for(150, timeout=10), sim.output
+        assert acc.wait_for(150, timeout=DELIVERY_TIMEOUT_S), sim.output
         assert sim.stop() == 0, sim.output
         stamps = np.array(acc.snapshot())
         times = np.array(acc.times())

@@ -7,8 +7,8 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64
 from std_srvs.srv import Trigger
 
-from nodetools import (DISCOVERY_TIMEOUT_S, STARTUP_TIMEOUT_S, RosHarness, SimulatorProcess, lockstep_controller,
-                       stamp_ns, wait_for_match)
+from nodetools import (DELIVERY_TIMEOUT_S, DISCOVERY_TIMEOUT_S, STARTUP_TIMEOUT_S, RosHarness, SimulatorProcess,
+                       lockstep_controller, stamp_ns, wait_for_match)
 
 PERIOD_NS = 10_000_000
 #: What a lockstep controller subscribes with: the node keeps the latest state
@@ -80,9 +80,9 @@ def test_step_service_advances_one_period_and_the_command_timeout_falls_back_to_
             for k in range(1, 9):
                 res = ros.call(Trigger, f'{sim.node_name}/step')
                 assert res.success and res.message == f'advanced to t = {k * 0.01:.6f} s'
-            assert acc.wait_for(9, timeout=5)
+            assert acc.wait_for(9, timeout=DELIVERY_TIMEOUT_S)
             assert acc.snapshot() == [k * PERIOD_NS for k in range(9)]
-            assert tq.wait_for(8, timeout=5)
+            assert tq.wait_for(8, timeout=DELIVERY_TIMEOUT_S)
             # ticks at 0..50 ms keep 400 N·m; at 60 ms the 50 ms without a command have passed
             assert tq.snapshot() == [400.0] * 6 + [150.0] * 2
         assert sim.stop() == 0
@@ -104,7 +104,7 @@ def test_a_use_sim_time_node_that_joins_between_two_ticks_still_learns_the_time(
             assert acc.wait_for(1, timeout=DISCOVERY_TIMEOUT_S) and acc.snapshot() == [0]
             for _ in range(3):
                 assert ros.call(Trigger, f'{sim.node_name}/step').success
-            assert acc.wait_for(4, timeout=5) and acc.last() == 3 * PERIOD_NS
+            assert acc.wait_for(4, timeout=DELIVERY_TIMEOUT_S) and acc.last() == 3 * PERIOD_NS
             with RosHarness('late_sim_time_node', use_sim_time=True) as late:
                 # The events in turn, each given what discovery may take: rclpy's /clock
                 # reader matched with the simulator's writer, then the time received.

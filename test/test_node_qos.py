@@ -13,7 +13,7 @@ from geometry_msgs.msg import AccelStamped
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64
 
-from nodetools import RosHarness, SimulatorProcess
+from nodetools import DELIVERY_TIMEOUT_S, RosHarness, SimulatorProcess
 from truck_drivetrain.recording import BagReader
 
 BEST_EFFORT = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
@@ -35,7 +35,7 @@ def test_best_effort_command_is_ignored_without_the_override():
     with SimulatorProcess(params={'clock_mode': 'realtime'}) as sim, RosHarness('qos_none') as ros:
         applied = ros.subscribe('/engine/torque_applied', Float64, keep=lambda m: m.data)
         sim.wait_ready(ros)
-        assert applied.wait_for(5, timeout=10), sim.output
+        assert applied.wait_for(5, timeout=DELIVERY_TIMEOUT_S), sim.output
         pub = _drive_best_effort(ros, sim, applied, 3.0)
         # A reliable subscription never matches a best-effort writer: nothing reached the node.
         assert pub.get_subscription_count() == 0
@@ -78,7 +78,7 @@ def test_publisher_override_is_offered_and_recorded(tmp_path):
         reliable = ros.subscribe('/vehicle/acceleration', AccelStamped, qos=QoSProfile(depth=10))
         best_effort = ros.subscribe('/vehicle/acceleration', AccelStamped, qos=BEST_EFFORT)
         sim.wait_ready(ros)
-        assert best_effort.wait_for(20, timeout=10), sim.output
+        assert best_effort.wait_for(20, timeout=DELIVERY_TIMEOUT_S), sim.output
         time.sleep(0.5)
         assert len(reliable) == 0   # a reliable reader does not match a best-effort writer
         info = ros.node.get_publishers_info_by_topic('/vehicle/acceleration')

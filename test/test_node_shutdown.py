@@ -9,7 +9,8 @@ from geometry_msgs.msg import AccelStamped
 from mcap.reader import make_reader
 from std_msgs.msg import Float64
 
-from nodetools import PYTHON, Collector, RosHarness, SimulatorProcess, ros_args, stamp_ns, wait_for_match
+from nodetools import (DELIVERY_TIMEOUT_S, PYTHON, Collector, RosHarness, SimulatorProcess, ros_args, stamp_ns,
+                       wait_for_match)
 from truck_drivetrain.recording import BagReader
 
 BIN = Path(PYTHON).parent
@@ -32,16 +33,16 @@ def running_sim(tmp_path, **params):
     with RosHarness('watcher') as ros:
         acc = ros.subscribe('/vehicle/acceleration', AccelStamped)
         sim.wait_ready(ros)
-        assert acc.wait_for(30, timeout=10), sim.output
+        assert acc.wait_for(30, timeout=DELIVERY_TIMEOUT_S), sim.output
     return sim, path
 
 
 @pytest.mark.parametrize('sig', [signal.SIGINT, signal.SIGTERM])
 def test_a_signal_stops_it_with_exit_0_and_a_complete_file(tmp_path, sig):
     # how fast it exits is bench/bench_realtime.py's to say; here: it does, by itself, cleanly
-    # (stop() kills it after 10 s, and a killed node does not exit 0)
+    # (stop() kills it after 60 s, a hang guard, and a killed node does not exit 0)
     sim, path = running_sim(tmp_path)
-    rc = sim.stop(sig, timeout=10)
+    rc = sim.stop(sig, timeout=60)
     assert rc == 0, sim.output
     assert complete_mcap(path)
     with BagReader(path) as bag:
@@ -67,7 +68,7 @@ def test_sigint_stops_lockstep_waiting_for_a_command(tmp_path):
             torque.publish(Float64(data=150.0 + k))
         # five ticks taken (the state of t_5 published), then nothing: the loop waits
         assert ros.wait_until(lambda: 50_000_000 in acc.snapshot(), timeout=20), sim.output
-    rc = sim.stop(signal.SIGINT, timeout=10)
+    rc = sim.stop(signal.SIGINT, timeout=60)
     assert rc == 0, sim.output
     assert complete_mcap(path)
     with BagReader(path) as bag:
@@ -166,7 +167,7 @@ def test_a_namespace_moves_topics_services_and_the_recording(tmp_path):
             assert sim.node_name == '/truck1/truck_drivetrain_sim'
             for _ in range(3):
                 assert ros.call(Trigger, f'{sim.node_name}/step').success
-            assert acc.wait_for(1, timeout=5)
+            assert acc.wait_for(1, timeout=DELIVERY_TIMEOUT_S)
         assert sim.stop() == 0
     finally:
         sim.stop()
