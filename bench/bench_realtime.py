@@ -78,9 +78,16 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent / 'test'))
 os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
-os.environ.setdefault('ROS_DOMAIN_ID', str(150 + os.getpid() % 80))
 
 import psutil  # noqa: E402
+
+from conftest import DomainLease  # noqa: E402
+
+# A domain of its own, leased as the tests lease theirs (held until the process exits): on a shared
+# machine another run's simulator on the same domain would answer this one's probes. The benches
+# that import this module (bench_realtime_drivetrain, bench_plant_node) run on it too.
+LEASE = DomainLease.any()
+os.environ['ROS_DOMAIN_ID'] = str(LEASE.domain)
 
 from nodetools import PYTHON, RosHarness, SimulatorProcess  # noqa: E402
 
@@ -563,7 +570,7 @@ def main(argv=None) -> int:
         code = foxglove_comparison(args.seconds, args.rounds)
         print(f'{load()} at end')
         return code
-    print(f'machine: {os.cpu_count()} cores, {load()} at start')
+    print(f'machine: {os.cpu_count()} cores, {load()} at start; ROS domain {LEASE.domain} (leased)')
     base = baseline_cpu(args.baseline_seconds)
     print(f'baseline: empty rclpy 1 kHz timer node: CPU {base:.2f} % of one core '
           f'({args.baseline_seconds:g} s; {load()})', flush=True)

@@ -45,13 +45,8 @@ os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
 
 import psutil  # noqa: E402
 
-from conftest import DomainLease  # noqa: E402
-
-# A domain of its own, leased as the tests lease theirs: on a shared machine another run's
-# simulator on the same domain would answer this probe (its gearbox, its diagnostics).
-_LEASE = DomainLease.any()
-os.environ['ROS_DOMAIN_ID'] = str(_LEASE.domain)
-
+# bench_realtime leases a ROS domain of its own on import (another run's simulator on the same
+# domain would answer this probe: its gearbox, its diagnostics)
 import bench_realtime as br  # noqa: E402
 from nodetools import RosHarness, SimulatorProcess  # noqa: E402
 
@@ -110,7 +105,9 @@ def run(name: str, rate: float, seconds: float, params_file: str | None, command
             ros.node.create_subscription(JointState, '/drivetrain/gearbox', engaged, 100)
             sim.wait_ready(ros, timeout=180)
             stream = br.CommandStream(ros, command_rate)
-            ros.wait_for_subscribers(stream.pub, timeout=30)
+            # the loop's process subscribes once it has discretised every mode combination (a few
+            # seconds; a minute when the shared machine's load is 20)
+            ros.wait_for_subscribers(stream.pub, timeout=180)
             shifts = ShiftStream(ros, shift_every)
             if params_file:
                 ros.wait_for_subscribers(shifts.clutch, timeout=30)
@@ -131,6 +128,9 @@ def run(name: str, rate: float, seconds: float, params_file: str | None, command
         rc = sim.stop()
     finally:
         sim.stop()
+    # what the loop's warm-up did (the mode combinations it discretised, in how long)
+    warm = next((line.split('real-time loop: ', 1)[1] for line in sim.output.splitlines()
+                 if 'reachable mode combinations' in line), 'no mode cache to warm')
     f = lambda key: float(d.get(key, 'nan'))  # noqa: E731
     return {'name': name, 'rate_hz': rate, 'seconds': seconds, 'cpu_percent': cpu,
             'p50_ms': f('late_step_p50_total_ms'), 'p99_ms': f('late_step_p99_total_ms'),
@@ -140,7 +140,7 @@ def run(name: str, rate: float, seconds: float, params_file: str | None, command
             'commands': int(d['commands_received']) - int(first['commands_received']),
             'shifts_sent': shifts.shifts, 'gears_seen': gears_seen, 'stall': d.get('longest_stall_coincided_with'),
             'scheduling': d.get('loop_scheduling', '?'), 'load': (load0 + load1) / 2, 'exit_code': rc,
-            'floor': floor, 'steal': steal}
+            'floor': floor, 'steal': steal, 'warm': warm}
 
 
 def show(r: dict) -> str:
@@ -153,6 +153,7 @@ def show(r: dict) -> str:
             f'ticks; lateness p50 {r["p50_ms"]:.4f} ms, p99 {r["p99_ms"]:.4f} ms, p99.9 {r["p999_ms"]:.4f} ms, '
             f'max {r["max_ms"]:.3f} ms; CPU {r["cpu_percent"]:.1f} %; {r["commands"]} torque commands, '
             f'{r["shifts_sent"]} shifts sent{seen}; load {r["load"]:.2f}; exit {r["exit_code"]}\n'
+            f'| loop: {r["scheduling"]}\n| warm-up: {r["warm"]}\n'
             f'| longest stall with: {r["stall"]}\n| {br.floor_text(r["floor"])}; {r["steal"]}')
     if fl:
         text += (f'\n| vs the floor: max {r["max_ms"] / max(fl["max_ms"], 1e-6):.2f}x its '
@@ -169,7 +170,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.shift_every < 2.0:
         ap.error('--shift-every: at least 2 s (a shift takes 1.2 s)')
-    print(f'machine: {os.cpu_count()} cores, {br.load()} at start; ROS domain {_LEASE.domain} (leased)', flush=True)
+    print(f'machine: {os.cpu_count()} cores, {br.load()} at start; ROS domain {br.LEASE.domain} (leased)', flush=True)
     amt = str(ROOT / 'config' / 'amt12.yaml')
     results = []
     for name, rate, seconds, pf in (('linear', 100.0, args.seconds, None), ('amt12', 100.0, args.seconds, amt),

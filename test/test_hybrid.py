@@ -244,3 +244,90 @@ def test_modes_are_those_with_every_clutch_locked_and_say_so():
     assert osc[0].shape[0] == pytest.approx(osc[0].shape[2], abs=1e-12)   # the locked pair turns as one
     from truck_drivetrain.commands.modes import contact_state
     assert "every friction clutch locked ('c')" in contact_state(m)
+
+
+# -- every mode combination a shift can reach, discretised before the run ---------------------
+
+AMT12 = ROOT / 'config' / 'amt12.yaml'
+
+
+SHIFTS = ([(g, 0.0) for g in range(2, 13)] + [(g, 0.0) for g in range(11, 0, -1)]
+          + [(g, 1.0) for g in range(2, 13)] + [(g, 1.0) for g in range(11, 0, -1)]
+          + [(0, 0.0), (5, 0.0), (0, 0.0), (12, 0.0), (0, 0.0), (1, 0.0), (7, 0.0), (2, 0.0), (9, 0.0)])
+
+
+def _every_shift(eng, z0, grade):
+    """Drive ``eng`` through every shift the AMT can ask; returns the gears engaged in turn.
+
+    SHIFTS: up 1 -> 12 and down 12 -> 1 with the clutch open, again with it
+    closed (at zero torque), 1 -> neutral -> 5 -> neutral -> 12 -> neutral -> 1,
+    skips; then a request changed while the shift it started is under way.
+    Each shift: torque off (the clutch opened or not), the gear requested
+    and awaited (0.1 s at a time, 10 s at most), the clutch closed, +300 then
+    -300 N·m (the clutch stuck under load).
+    """
+    eng.reset(z0, 0.0, [1.0, 1.0])
+    engaged = []
+
+    def hold(seconds, torque, clutch, gear):
+        n = int(round(seconds / eng.h))
+        eng.run(np.full(n, torque), 10, np.array([[clutch], [float(gear)]]), grade=grade)
+
+    def shift(g, clutch):
+        hold(0.3, 0.0, clutch, eng.requested)
+        for _ in range(100):
+            hold(0.1, 0.0, clutch, g)
+            if eng.engaged_gear == g or (g == 0 and eng.st_mesh[1] < 0):
+                break
+        engaged.append(eng.engaged_gear)
+        hold(0.3, 0.0, clutch if g == 0 else 1.0, g)
+    for g, clutch in SHIFTS:
+        shift(g, clutch)
+        if g:
+            hold(0.5, 300.0, 1.0, g)
+            hold(0.5, -300.0, 1.0, g)
+    hold(0.3, 0.0, 0.0, 9)
+    hold(0.05, 0.0, 0.0, 4)          # 4 asked, 6 asked 50 ms later
+    shift(6, 0.0)
+    return engaged
+
+
+def test_prebuild_holds_every_mode_combination_so_every_shift_takes_no_matrix_exponential():
+    p = td.load_params(AMT12)
+    m = td.DrivetrainModel(p, 'series')
+    grade = -np.arctan(p.f)              # downhill as much as rolls: the truck coasts at its speed
+    z0 = m.equilibrium(0.0, 6.0)
+    asked = [g for g, _ in SHIFTS] + [6]
+
+    cold = HybridEngine(m, 1e-3)
+    assert cold.exponentials == 1                   # the start's combination
+    assert _every_shift(cold, z0, grade) == asked   # every shift asked is made
+    met = set(cold._lru)
+    assert cold.exponentials == len(met) > 40       # each combination met discretised in the step that met it
+
+    eng = HybridEngine(m, 1e-3)
+    keys = eng.reachable_keys()
+    # 3 x 4 x 3 stage states (each engaged in one of its ratios or free) x the clutch stuck or not x
+    # no synchroniser stuck or one of the 7
+    assert len(keys) == len(set(keys)) == 36 * 2 * 8
+    assert met <= set(keys)
+    done = eng.prebuild(grow=True)
+    assert (done.reachable, done.held, done.built, eng.slots) == (576, 576, 575, 576)   # key 0 came with the engine
+    assert eng.exponentials == 576 and '576 of the 576' in str(done)
+    assert _every_shift(eng, z0, grade) == asked
+    assert eng.exponentials == 576       # the whole drive met only combinations built before it
+    assert eng.prebuild(grow=True).built == 0 and eng.exponentials == 576
+
+
+def test_prebuild_without_growing_fills_the_cache_and_says_what_is_left():
+    m = td.DrivetrainModel(td.load_params(AMT12), 'series')
+    eng = HybridEngine(m, 1e-3, cache_slots=100)
+    done = eng.prebuild()
+    assert (done.held, done.slots, eng.slots, eng.exponentials) == (100, 100, 100, 100)
+    assert '476 left to their first use' in str(done)
+    held = [k for k in eng.reachable_keys() if eng.slot_of[k] >= 0]
+    assert held == eng.reachable_keys()[:100]    # the likeliest first: no synchroniser stuck
+    eng.grow_cache(200)                          # a cache grown keeps what it holds, where it holds it
+    assert eng.slots == 200 and [k for k in eng.reachable_keys() if eng.slot_of[k] >= 0] == held
+    small = HybridEngine(td.DrivetrainModel(td.Params(backlash=0.05), 'series'), 1e-3)
+    assert small.reachable_keys() == [0, 1] and small.prebuild(grow=True).built == 0   # all built at construction

@@ -328,6 +328,9 @@ def test_realtime_on_amt12_opens_the_clutch_shifts_1_to_2_and_records_what_it_pu
             clutch.publish(Float64(data=1.0))   # closed again: it sticks in second
             assert got['clutch'].wait_for(where=lambda d: mode(d) == 0.0, start=n, timeout=20), sim.output[-3000:]
             assert sim.stop() == 0, sim.output[-3000:]
+            # the loop's warm-up discretised every combination the gearbox and the clutch can reach
+            assert 'real-time loop: 576 of the 576 reachable mode combinations held' in sim.output, \
+                sim.output[-3000:]
             received = {key: col.snapshot() for key, col in got.items()}
     finally:
         sim.stop()
@@ -361,6 +364,45 @@ def test_realtime_on_amt12_opens_the_clutch_shifts_1_to_2_and_records_what_it_pu
     t_second = next(t for t, p in box if p[0] == 2.0)
     assert t_shift < t_second and all(p[0] in (0.0, 2.0) and p[1] == 2.0 for t, p in box if t > t_second - period)
     assert all(p[1] in (1.0, 2.0) for _, p in box)
+
+
+def test_after_the_loops_warm_up_no_tick_of_any_shift_takes_a_matrix_exponential():
+    """The loop process's warm-up (rt_loop._warm_modes) on amt12 at 100 Hz, then tick by tick what
+    the node does (the state's readers, the clutch's and the gearbox's, the step) through the gears up
+    and down and neutral, the clutch open for each shift, then closed: no exponential in any tick."""
+    from truck_drivetrain import load_params
+    from truck_drivetrain.nodes.rt_loop import _warm_modes
+    from truck_drivetrain.run import Run
+    from truck_drivetrain.stepper import Stepper
+    st = Stepper(load_params('config/amt12.yaml'),
+                 Run(model='series', step=1e-3, rate=100.0, duration=0.0, initial_speed=6.0))
+    eng = st.engine
+    said = _warm_modes(st)
+    assert said.startswith('576 of the 576 reachable mode combinations held'), said
+    warmed = eng.exponentials
+    seen = []
+
+    def ticks(n, torque):
+        for _ in range(n):
+            st.acceleration(torque)
+            st.clutch_state()
+            st.gearbox_state()
+            st.advance(torque)
+            if not seen or seen[-1] != eng.engaged_gear:
+                seen.append(eng.engaged_gear)
+    gears = list(range(2, 13)) + list(range(11, 0, -1)) + [0, 3, 0, 1]
+    for g in gears:
+        st.set_input('clutch', 0.0)
+        ticks(30, 0.0)
+        st.set_input('gear', g)
+        for _ in range(100):   # the shift awaited, 10 s at most
+            ticks(10, 0.0)
+            if eng.engaged_gear == g or (g == 0 and eng.st_mesh[1] < 0):
+                break
+        st.set_input('clutch', 1.0)
+        ticks(50, 250.0 if g else 0.0)
+    assert [g for g in seen if g] == [1] + [g for g in gears if g]   # every shift made
+    assert eng.exponentials == warmed
 
 
 def test_realtime_with_the_loop_in_a_thread_refuses_a_clutch_model_in_one_line(tmp_path):

@@ -67,6 +67,7 @@ Units: rad, rad/s, N·m, J, s.
 from __future__ import annotations
 
 import math
+import time
 from collections import OrderedDict
 from dataclasses import dataclass, field
 
@@ -85,7 +86,7 @@ else:  # pragma: no cover
     _inline = njit
 from .params import ParameterError, whole_multiple
 
-__all__ = ['LEVELS', 'FREE', 'STUCK', 'HybridEngine', 'HybridBlock', 'HybridError', 'uses_hybrid']
+__all__ = ['LEVELS', 'FREE', 'STUCK', 'HybridEngine', 'Prebuild', 'HybridBlock', 'HybridError', 'uses_hybrid']
 
 #: Binary levels of the event location: a change is located to within step/2**LEVELS.
 LEVELS = 10
@@ -644,6 +645,25 @@ class Mesh:
     sense: float = 1.0
 
 
+@dataclass(frozen=True)
+class Prebuild:
+    """What :meth:`HybridEngine.prebuild` did: combinations reachable, discretised now, held; the cache."""
+
+    reachable: int
+    built: int
+    held: int
+    slots: int
+    seconds: float
+    cache_bytes: int
+
+    def __str__(self) -> str:
+        text = (f'{self.held} of the {self.reachable} reachable mode combinations held ({self.built} '
+                f'discretised in {self.seconds:.1f} s; cache {self.slots} slots, {self.cache_bytes / 1e6:.0f} MB)')
+        if self.held < self.reachable:
+            text += f'; {self.reachable - self.held} left to their first use, in a step'
+        return text
+
+
 #: A gearbox stage's phases: engaged, waiting to release under load, waiting for the stages downstream
 #: of it, synchronising, free (neutral).
 ENGAGED, RELEASE, WAIT, SYNC, FREE_STAGE = 'engaged', 'release', 'wait', 'sync', 'free'
@@ -906,6 +926,80 @@ class HybridEngine:
         self._lru[key] = slot
         self.exponentials += 1
 
+    # -- every mode combination a run can meet, before the run ----------------------------------
+    def reachable_keys(self) -> list[int]:
+        """The mode keys a run can meet, from the elements' structure, the likeliest first.
+
+        Each dead zone open or closed and each of the model's clutches stuck or
+        not, independently. With a gearbox, each stage engaged in one of its
+        ratios or in none, and at most one synchroniser stuck: the gearbox
+        drives one stage's synchroniser at a time (a stage synchronises once
+        every stage downstream of it is in its new ratio), and the one it
+        drove last can still read stuck between two steps, after its stage
+        engaged or was given another target, whatever the other stages do (the
+        next step frees it). Without a gearbox: every combination.
+        """
+        D, C = self.D, self.C
+        base = [0]
+        for bit in range(D + self.Cm):
+            base += [k | 1 << bit for k in base]
+        if self.gearbox is None:
+            return base
+        patterns = [0]
+        for si in range(len(self.stages)):
+            bits = [0] + [1 << (D + C + m) for m, ms in enumerate(self.meshes) if ms.stage == si]
+            patterns = [p | b for p in patterns for b in bits]
+        # the synchronisers are the clutches after the model's, one per mesh in mesh order
+        syncs = [0] + [1 << (D + self.Cm + m) for m in range(self.Mn)]
+        return [s | p | b for s in syncs for p in patterns for b in base]
+
+    def slot_bytes(self) -> int:
+        """Bytes of one slot of the mode cache (every level's hold and the mode's outputs)."""
+        return sum(a[0].nbytes for a in self._slot_arrays().values()) if self.slots else 0
+
+    def _slot_arrays(self) -> dict:
+        names = ('AdT', 'BdT', 'Lx', 'Lu', 'Pj', 'arow', 'brow') + (('Wq', 'Tw') if self.dissipation else ())
+        return {name: getattr(self, name) for name in names}
+
+    def grow_cache(self, slots: int) -> None:
+        """Hold up to ``slots`` mode combinations (never fewer than now); those held keep their slots."""
+        slots = min(int(slots), self.n_keys)
+        if slots <= self.slots:
+            return
+        for name, a in self._slot_arrays().items():
+            new = np.zeros((slots,) + a.shape[1:], a.dtype)
+            new[:self.slots] = a
+            setattr(self, name, new)
+        self.slots = slots
+
+    def prebuild(self, grow: bool = False, max_bytes: float = 512e6) -> 'Prebuild':
+        """Discretise every mode combination a run can meet (:meth:`reachable_keys`) now, not in a step.
+
+        ``grow``: first enlarge the cache to hold them all, up to ``max_bytes``
+        of it (a real-time loop's own process); otherwise, or beyond that, the
+        likeliest that fit (the rest are discretised on first use, as before).
+        On one BLAS thread: a threaded BLAS spends more waking its threads than
+        on these matrices (40 ms a combination on a busy 2-core machine, 2.3 ms
+        on one thread; the same numbers to the bit). Returns what it did.
+        """
+        from .sensitivity import single_threaded_blas
+        t0 = time.monotonic()
+        keys = self.reachable_keys()
+        if grow:
+            fit = int(max_bytes // max(self.slot_bytes(), 1))
+            self.grow_cache(min(len(keys), max(fit, self.slots)))
+        before = self.exponentials
+        held = [k for k in keys if self.slot_of[k] >= 0]
+        for k in held:   # the ones held already are used last: a full cache lets others go first
+            self._lru.move_to_end(k)
+        todo = [k for k in keys if self.slot_of[k] < 0][:max(self.slots - len(held), 0)]
+        with single_threaded_blas():
+            for key in todo:
+                self._add(key)
+        held = sum(1 for k in keys if self.slot_of[k] >= 0)
+        return Prebuild(len(keys), self.exponentials - before, held, self.slots, time.monotonic() - t0,
+                        self.slots * self.slot_bytes())
+
     def _dissipation_forms(self, A, B, Cd, K, P, Fg):
         # The dampers' ∫_0^τ q'ᵀ C q' dt over a sub-step with u held, as a quadratic form x_bᵀ W x_b in
         # x_b = [w, q', (M_e), u], w = −K q + the offset inputs' forces (Tw·[z, u]): in w and q' the
@@ -1096,16 +1190,45 @@ class HybridEngine:
         elif self.st_phase[si] == SYNC:
             self._engage(si, k)
 
-    def _gear_requests(self, row: np.ndarray) -> np.ndarray:
+    def _gear_requests(self, row: np.ndarray) -> tuple[np.ndarray, list]:
+        # the requested gear of each step (checked) and the steps at which it changes
         n = self.gearbox.n_gears
-        if row.min() >= 0 and row.max() <= n and np.array_equal(row, np.round(row)):
-            return row.astype(np.int64)
+        lo, hi = float(row.min()), float(row.max())
+        if lo == hi and lo == round(lo) and 0 <= lo <= n:   # one request held (a node's tick)
+            return np.full(row.shape[0], int(lo), np.int64), []
+        if lo >= 0 and hi <= n and np.array_equal(row, np.round(row)):
+            req = row.astype(np.int64)
+            return req, (np.flatnonzero(np.diff(req)) + 1).tolist()
         bad = ~((row == np.round(row)) & (row >= 0) & (row <= n))
         if np.any(bad):
             k = int(np.flatnonzero(bad)[0])
             raise HybridError(f'gear input {row[k]:g} at t = {self._t(k):g} s; expected a whole number 0 '
                               f'(neutral) ... {n}')
-        return row.astype(np.int64)
+        req = row.astype(np.int64)
+        return req, (np.flatnonzero(np.diff(req)) + 1).tolist()
+
+    def _scratch(self, N: int, spr: int):
+        # the kernel's work arrays that no block keeps (the event log, its counters, a zero throttle):
+        # kept for the next call of the same length (a node's ticks), not made again every tick
+        scr = self.__dict__.get('_scr')
+        if scr is None or scr[0] != (N, spr):
+            cap = 64 + 4 * N // spr
+            scr = ((N, spr), cap, np.zeros(N), [np.empty(cap, np.int64) for _ in range(5)],
+                   np.zeros(1, np.int64), np.zeros(1, np.int64), np.zeros(1, np.int64))
+            self._scr = scr
+        return scr[1:]
+
+    def _stage_row(self) -> tuple:
+        # each stage's (engaged mesh, mesh engaged or aimed at, its ratio, the engaged mesh's offset)
+        mesh, sel, ratio, off = [], [], [], []
+        for si in range(len(self.stages)):
+            m = self.st_mesh[si]
+            t = m if m >= 0 else self.st_target[si]
+            mesh.append(m)
+            sel.append(t)
+            ratio.append(self.meshes[t].ratio if t >= 0 else np.nan)
+            off.append(self.ms_off[m] if m >= 0 else 0.0)
+        return mesh, sel, ratio, off
 
     # -- stepping -----------------------------------------------------------------------------
     def run(self, commands, steps_per_record: int, inputs=None, throttle=None, grade=None) -> HybridBlock:
@@ -1114,7 +1237,8 @@ class HybridEngine:
         ``inputs`` (len(:attr:`inputs`), steps): each clutch's (and the
         brake's) commanded u per step (default :attr:`input_defaults`: a
         clutch engaged, the brake released; through its actuator lag), then
-        the requested gear (default: the start gear).
+        the requested gear (default: the start gear); a column (len, 1) holds
+        its values over the steps.
         ``grade``: the road's inclination per step (or one value), rad, in place
         of the parameter ``alpha`` for these steps (held over each step, as the
         resistance is); None: ``alpha``.
@@ -1126,49 +1250,40 @@ class HybridEngine:
         spr = int(steps_per_record)
         if N % spr:
             raise HybridError(f'{N} steps is not a whole number of records of {spr}')
-        thr = (np.zeros(N) if throttle is None
+        cap, zeros, ev, ev_n, need, hit = self._scratch(N, spr)
+        thr = (zeros if throttle is None
                else np.ascontiguousarray(np.broadcast_to(np.asarray(throttle, float), (N,))))
         NI = len(self.inputs)
         given = (np.broadcast_to(np.asarray(self.input_defaults, float)[:, None], (NI, N)) if inputs is None
                  else np.broadcast_to(np.asarray(inputs, float), (NI, N)))
-        if not (np.all(np.isfinite(cmd)) and np.all(np.isfinite(given))):
+        # one sum each: finite numbers cannot sum to NaN (an overflow to inf is checked in full)
+        if not math.isfinite(float(cmd.sum()) + float(given.sum())) and not (
+                np.all(np.isfinite(cmd)) and np.all(np.isfinite(given))):
             raise HybridError('a non-finite engine command or clutch input; expected finite numbers')
         clin = np.zeros((self.C, N))
         for c in range(self.Cm):
             clin[c] = self._actuate(c, given[c])
         gb = self.gearbox
-        req = self._gear_requests(given[self.Cm]) if gb is not None else None
+        req, changes = self._gear_requests(given[self.Cm]) if gb is not None else (None, [])
         R = N // spr
         out_z = np.empty((R, self.nz))
         out_me, out_a = np.empty(R), np.empty(R)
         out_ev = np.zeros(R, np.int64)
         out_mode = np.empty((R, self.C), np.int64)
         out_tq = np.empty((R, self.C))
-        S = len(self.stages)
-        rec = None
-        if gb is not None:
-            rec = {'gear': np.zeros(R, np.int64), 'gear_requested': np.zeros(R, np.int64),
-                   'stage_mesh': np.full((R, S), -1, np.int64), 'stage_ratio': np.full((R, S), np.nan),
-                   'stage_offset': np.zeros((R, S)), 'stage_target': np.full((R, S), -1, np.int64)}
-        cap = 64 + 4 * N // spr
-        ev = [np.empty(cap, np.int64) for _ in range(5)]
-        ev_n = np.zeros(1, np.int64)
-        need = np.zeros(1, np.int64)
-        hit = np.zeros(1, np.int64)
+        spans = []   # the gearbox's records over each stretch the kernel ran: (r0, r1, gear, requested, stages)
+        ev_n[0] = 0
         self._py_events = []
-        changes = np.flatnonzero(np.diff(req)) + 1 if req is not None else np.zeros(0, np.int64)
-        sync_val, sync_to = np.zeros(self.Mn), np.zeros(self.Mn, np.int64)   # what clin holds, up to where
+        ci = 0
         k = 0
         while k < N:
             if req is not None and req[k] != self.requested:
                 self._request(int(req[k]), k)
-            k_stop = int(changes[np.searchsorted(changes, k, side='right')]) if req is not None and \
-                np.searchsorted(changes, k, side='right') < len(changes) else N
-            for m in range(self.Mn):   # the synchronisers over this stretch, as the stages ask
-                want = 1.0 if self.sync_on[m] else 0.0
-                if sync_val[m] != want or sync_to[m] < k_stop:
-                    clin[self.Cm + m, k:k_stop] = want
-                    sync_val[m], sync_to[m] = want, k_stop
+            while ci < len(changes) and changes[ci] <= k:
+                ci += 1
+            k_stop = changes[ci] if ci < len(changes) else N
+            if self.Mn:   # the synchronisers over this stretch, as the stages ask
+                clin[self.Cm:, k:k_stop] = self.sync_on[:, None]
             hit[0] = 0
             k_from = k
             k = _run(self.AdT, self.BdT, self.Lx, self.Lu, self.Pj, self.arow, self.brow, self.slot_of, rc,
@@ -1180,18 +1295,10 @@ class HybridEngine:
                      self.heat, self.work, *ev, ev_n, need, self.n_keys <= self.slots,
                      self.ms_on, self.ms_off, self.wt_w, self.wt_c, self.wt_thr, self.wt_on, hit, self.Wq,
                      self.Tw, self.diss)
-            if rec is not None:
+            if gb is not None:
                 r0, r1 = -(-k_from // spr), -(-k // spr)
                 if r1 > r0:
-                    rec['gear'][r0:r1] = self.engaged_gear
-                    rec['gear_requested'][r0:r1] = self.requested
-                    for si in range(S):
-                        m = self.st_mesh[si]
-                        sel = m if m >= 0 else self.st_target[si]
-                        rec['stage_mesh'][r0:r1, si] = m
-                        rec['stage_target'][r0:r1, si] = sel
-                        rec['stage_ratio'][r0:r1, si] = self.meshes[sel].ratio if sel >= 0 else np.nan
-                        rec['stage_offset'][r0:r1, si] = self.ms_off[m] if m >= 0 else 0.0
+                    spans.append((r0, r1, self.engaged_gear, self.requested) + self._stage_row())
             if hit[0]:
                 self._on_watch(int(hit[0]) - 1, k)
             elif k < k_stop:
@@ -1199,22 +1306,29 @@ class HybridEngine:
         if N:
             self.rc_now = rc[-1] if rc.shape[0] > 1 else rc[0]
         m = min(int(ev_n[0]), cap)
-        scale = self.h / (1 << self.levels)
-        kernel_events = []
-        for i in range(m):
-            t = (self.k + ev[0][i]) * self.h + ev[1][i] * scale
-            kernel_events.append(ModeEvent(t, self.elements[ev[2][i]], int(ev[3][i]), int(ev[4][i])))
-        # the gearbox's own changes act between steps: merged in time order (sorted() is stable)
-        self._events.extend(sorted(kernel_events + self._py_events, key=lambda e: e.time))
+        if m or self._py_events:
+            scale = self.h / (1 << self.levels)
+            kernel_events = []
+            for i in range(m):
+                t = (self.k + ev[0][i]) * self.h + ev[1][i] * scale
+                kernel_events.append(ModeEvent(t, self.elements[ev[2][i]], int(ev[3][i]), int(ev[4][i])))
+            # the gearbox's own changes act between steps: merged in time order (sorted() is stable)
+            self._events.extend(sorted(kernel_events + self._py_events, key=lambda e: e.time))
         self.k += N
         block = HybridBlock(out_z, out_me, out_a, out_ev, out_mode, out_tq,
                             np.ascontiguousarray(clin[:self.Cm, ::spr].T))
-        if rec is not None:
-            block.gear, block.gear_requested = rec['gear'], rec['gear_requested']
-            block.stage_mesh, block.stage_offset, block.stage_ratio = (rec['stage_mesh'], rec['stage_offset'],
-                                                                       rec['stage_ratio'])
-            block.stage_engaged = (rec['stage_mesh'] >= 0).astype(np.int64)
-            block.stage_target, block._outputs = rec['stage_target'], self._stage_outputs
+        if gb is not None:
+            S = len(self.stages)
+            gear, requested = np.zeros(R, np.int64), np.zeros(R, np.int64)
+            mesh, target = np.full((R, S), -1, np.int64), np.full((R, S), -1, np.int64)
+            ratio, offset = np.full((R, S), np.nan), np.zeros((R, S))
+            for r0, r1, g, q, m_, t_, ra, of in spans:
+                gear[r0:r1], requested[r0:r1] = g, q
+                mesh[r0:r1], target[r0:r1], ratio[r0:r1], offset[r0:r1] = m_, t_, ra, of
+            block.gear, block.gear_requested = gear, requested
+            block.stage_mesh, block.stage_offset, block.stage_ratio = mesh, offset, ratio
+            block.stage_engaged = (mesh >= 0).astype(np.int64)
+            block.stage_target, block._outputs = target, self._stage_outputs
         return block
 
     def grade_rows(self, grade, steps: int) -> np.ndarray:
@@ -1249,8 +1363,12 @@ class HybridEngine:
             return u_cmd
         a = math.exp(-self.h / tau)
         b0 = 1.0 - a
-        out = np.empty_like(u_cmd)
         y = self.lag_u[c]
+        if len(u_cmd) and b0 * float(u_cmd[0]) + a * y == y and u_cmd.min() == u_cmd.max():
+            # a held command with the lag at rest on it (the recursion's fixed point): y every step
+            u0 = float(u_cmd[0])
+            return np.full(len(u_cmd), u0 if u0 in (0.0, 1.0) and abs(y - u0) < 1e-3 else y)
+        out = np.empty_like(u_cmd)
         if len(u_cmd) <= 64:   # a node's tick: a loop costs less than the filter's call
             for k in range(len(u_cmd)):
                 out[k] = y
@@ -1270,13 +1388,19 @@ class HybridEngine:
         # each stage's slip across its ratio (engaged or being synchronised to) and mesh torque, drive positive
         n = self.n
         q, v = states[:, None, :n], states[:, None, n:2 * n]
-        t, m = np.maximum(target, 0), np.maximum(mesh, 0)
+        m = np.maximum(mesh, 0)
         sense, rp = self._ms_sense, self._ms_rp
-        slip = np.where(target >= 0, sense[t] * np.sum(v * self.cl_a[self.Cm:][t], axis=2), 0.0)
+        slip = self._stage_slip(states, target)
         a = self.ms_a[m]
         torque = np.where(mesh >= 0, sense[m] * rp[m] * (self._ms_k[m] * (np.sum(q * a, axis=2) - offset)
                                                           + self._ms_b[m] * np.sum(v * a, axis=2)), 0.0)
         return slip, torque
+
+    def _stage_slip(self, states, target):
+        # each stage's slip across its ratio (engaged or being synchronised to), rad/s at its input
+        t = np.maximum(target, 0)
+        v = states[:, None, self.n:self.n2]
+        return np.where(target >= 0, self._ms_sense[t] * np.sum(v * self.cl_a[self.Cm:][t], axis=2), 0.0)
 
     def delivered(self, command: float, throttle: bool = False) -> float:
         """The torque (N·m) the next step delivers to the engine joint if ``command`` is given now.

@@ -317,8 +317,7 @@ class Stepper:
         eng = self.engine
         mesh = np.array(eng.st_mesh, np.int64)
         target = np.where(mesh >= 0, mesh, np.array(eng.st_target, np.int64))
-        offset = np.array([eng.ms_off[k] if k >= 0 else 0.0 for k in mesh])
-        slip, _ = eng._stage_outputs(eng.z[None], target[None], mesh[None], offset[None])
+        slip = eng._stage_slip(eng.z[None], target[None])
         return (float(eng.engaged_gear), float(eng.requested), tuple(float(k >= 0) for k in mesh),
                 tuple(float(v) for v in slip[0]))
 
@@ -468,7 +467,7 @@ class Stepper:
         self._last_request = float(M_e)
         integ = self.integrator
         if self.engine is not None:
-            b = integ.run(buf, steps, np.repeat(self._inputs[:, None], steps, axis=1), grade=self._grade)
+            b = integ.run(buf, steps, self._inputs[:, None], grade=self._grade)   # a column: held over the steps
             self._block = b
             self._a_rec = b.acceleration[0]
             self._x_rec = b.states[0, :2 * self.model.n]

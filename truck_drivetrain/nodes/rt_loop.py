@@ -439,49 +439,35 @@ class RtLoop:
 
 
 # ---------------------------------------------------------------------------------------- child side
-# Each (gear, clutch) mode the hybrid engine meets first is discretised in the tick that meets it: 10-90 ms
+# Each mode combination the hybrid engine meets first is discretised in the step that meets it: 10-90 ms
 # on amt12 (a shift's modes, bench/bench_realtime_drivetrain.py), a missed deadline at 100 Hz. So the
-# loop's process drives a copy of its engine through them before the first tick.
-_WARM_HOLD_S = (0.3, 1.0, 0.8)   # clutch open in the old gear, open in the new one, closed
+# loop's process discretises every combination a run can reach before the first tick.
+_PREBUILD_BYTES = 512e6   # most memory the loop's mode cache may take (amt12: 576 combinations, 45 MB)
 
 
 def _warm_modes(st) -> str:
-    """Discretise the modes a drive goes through before the run (the loop's process; says what it did).
+    """Discretise every mode combination the run can reach before it starts (the loop's process; says what it did).
 
-    A copy of the stepper's hybrid engine is driven from the start state
-    through every gear up and back down and into neutral, the clutch opened
-    and closed around each shift (the inputs a model has of these), and
-    the mode tables it built are adopted: they depend on the mode alone,
-    never on the state. Only where the engine does not hold every mode from
-    the start (more combinations than its cache's slots).
+    :meth:`~truck_drivetrain.hybrid.HybridEngine.prebuild`, from the
+    gearbox's stages and synchronisers and the clutches, the cache grown to
+    hold them all (they stay: a run never takes a matrix exponential). Only
+    where the engine does not hold every mode from the start (more
+    combinations than its cache's slots).
     """
-    import copy
     eng = st.engine
-    if eng is None or eng.n_keys <= eng.slots or not eng.inputs:
+    if eng is None:
         return ''
-    t0 = time.monotonic()
-    probe = copy.deepcopy(eng)
-    names, base = eng.inputs, np.array(eng.input_defaults, float)
-    gb = getattr(eng, 'gearbox', None)
-    n = gb.n_gears if gb is not None and 'gear' in names else 0
-    gears = (list(range(1, n + 1)) + list(range(n - 1, 0, -1)) + [0, 1]) if n else [None] * 2
-    spr = st.spr
-    g0 = int(base[names.index('gear')]) if n else None
-
-    def hold(seconds, u, gear):
-        steps = max(spr, int(round(seconds * st.rate)) * spr)
-        ins = np.repeat(base[:, None], steps, axis=1)
-        for i, name in enumerate(names):   # every engagement input open or closed together
-            ins[i] = gear if name == 'gear' else u
-        probe.run(np.full(steps, st.initial_torque), spr, ins)
-    for g in gears:
-        for seconds, u, gear in zip(_WARM_HOLD_S, (0.0, 0.0, 1.0), (g0, g, g)):
-            hold(seconds, u, gear)
-        g0 = g
-    # adopt the probe's mode tables (the kernel is handed them at every run)
-    for attr in ('AdT', 'BdT', 'Lx', 'Lu', 'Pj', 'arow', 'brow', 'Wq', 'Tw', 'slot_of', '_lru', 'exponentials'):
-        setattr(eng, attr, getattr(probe, attr))
-    return f'{len(eng._lru)} modes discretised before the run ({time.monotonic() - t0:.1f} s)'
+    # the first Python call of each compiled function a tick's outputs read loads it (50-60 ms each)
+    st.acceleration(st.initial_torque)
+    if st.clutch_index is not None:
+        st.clutch_state()
+    if st.has_gearbox:
+        st.gearbox_state()
+    if eng.n_keys <= eng.slots:
+        return ''
+    done = eng.prebuild(grow=True, max_bytes=_PREBUILD_BYTES)
+    return str(done) if done.held == done.reachable else (
+        f'{done}: more than the {_PREBUILD_BYTES / 1e6:.0f} MB the loop gives its mode cache')
 
 
 def _apply_scheduling(priority: int, cpus) -> str:
