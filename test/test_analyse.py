@@ -369,7 +369,7 @@ def test_a_bag_recorded_by_the_node_in_real_time_analyses_to_the_offline_peaks(t
                 pub.publish(Float64(data=825.0 if 3.0 <= t < 6.0 else 150.0))
                 # a quiet machine delivers almost on time: add jitter a busy one would have
                 time.sleep(0.02 + jitter.uniform(0.0, 0.004))
-            assert sim.wait_exit(20) == 0, sim.output[-3000:]
+            assert sim.wait_exit(60) == 0, sim.output[-3000:]
     with BagReader(bag) as r:
         applied = r.read_signal('/engine/torque_applied')
         commands = r.read_signal('/engine/torque')

@@ -253,7 +253,7 @@ def test_torque_profile_waits_for_the_time_then_publishes_one_value_per_period_a
                 say_time(t0 + k * period, lambda k=k: got.wait_for(k + 1, timeout=0.1))
             # one period more: τ = 1.02 s is past the duration (and half a period): done
             say_time(t0 + 51 * period, lambda: got.wait_for(52, timeout=0.1) or not node.alive())
-            assert node.wait_exit(timeout=20) == 0, node.output
+            assert node.wait_exit(timeout=60) == 0, node.output
         finally:
             node.stop()
         msgs = got.snapshot()

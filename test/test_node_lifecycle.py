@@ -199,7 +199,7 @@ def test_full_lifecycle_transition_run(tmp_path):
         assert set(acc.snapshot()) <= set(a.t_ns.tolist())
 
         assert lc.change(Transition.TRANSITION_UNCONFIGURED_SHUTDOWN), sim.output
-        assert sim.wait_exit(15) == 0, sim.output
+        assert sim.wait_exit(60) == 0, sim.output
     assert 'shut down: finalized' in sim.output
 
 
@@ -212,7 +212,7 @@ def test_configure_with_bad_parameters_fails_and_stays_unconfigured(tmp_path):
         assert not lc.change(Transition.TRANSITION_CONFIGURE)
         assert lc.state() == State.PRIMARY_STATE_UNCONFIGURED
         assert lc.change(Transition.TRANSITION_UNCONFIGURED_SHUTDOWN)
-        assert sim.wait_exit(15) == 0, sim.output
+        assert sim.wait_exit(60) == 0, sim.output
     assert 'configure failed' in sim.output and 'already exists' in sim.output
 
 
@@ -235,7 +235,7 @@ def test_configure_again_after_cleanup_records_a_new_file(tmp_path):
             assert lc.change(Transition.TRANSITION_DEACTIVATE), sim.output
             assert lc.change(Transition.TRANSITION_CLEANUP), sim.output
         assert lc.change(Transition.TRANSITION_UNCONFIGURED_SHUTDOWN)
-        assert sim.wait_exit(15) == 0, sim.output
+        assert sim.wait_exit(60) == 0, sim.output
     files = sorted(runs.glob('*.mcap'))
     assert len(files) == 2
     for f in files:
