@@ -58,6 +58,18 @@ launch control need their torque); once locked the term fades back in over
 is rate limited at ``recovery_rate`` for ``recovery_time`` (the torque
 build-up after the clutch closes is what excites the shuffle).
 
+The engagement after a gear change (``match_gain`` > 0, :meth:`update` given
+the clutch's measured slip and torque and the AMT's clutch command): while
+the clutch slips there the engine torque does not reach the driveline, the
+clutch's does, and at the lock the driveline is left with the engine's; the
+AMT holds the engine at zero while its clutch ramp rises to the capacity, so
+the lock drops the clutch's whole torque. Torque matching: the clutch command
+is capped so that the clutch carries ``engage_fraction`` of the torque asked
+for before the change (:attr:`clutch_command`), and the engine torque is the
+clutch's less J_e·k·slip: the slip decays at the rate k and the engine
+torque meets the clutch's as it locks; after the lock the torque goes to the
+request at ``match_rate``.
+
 Units: N·m, N·m/s, rad/s, N·m·s/rad, Hz, s.
 """
 from __future__ import annotations
@@ -229,6 +241,25 @@ class ComfortControlLaw:
         at most, s (0: none).
     recovery_rate : float
         Rate limit of the request's rise after lock, N·m/s (> 0).
+    match_gain : float
+        Rate k at which a matched engagement brings the clutch's slip to zero, 1/s
+        (0: no matching). Needs ``slip_threshold`` > 0 and, in :meth:`update`, the
+        measured slip and the clutch request.
+    engine_inertia : float
+        J_e, the inertia on the engine side of the clutch, kg·m².
+    clutch_capacity : float
+        The clutch's torque at the command 1, N·m.
+    engage_torque_min : float
+        Least clutch torque a matched engagement holds, N·m.
+    engage_fraction : float
+        Fraction of the request before the gear change that the clutch carries
+        through a matched engagement, in (0, 1].
+    match_rate : float
+        Rate at which the torque goes from the clutch's at a matched lock to the
+        request, either way, for ``recovery_time``, N·m/s (0: ``recovery_rate``).
+    rest_speed : float
+        |ω11| below which no gear change is matched (the truck at rest: a launch
+        is the AMT's), rad/s.
 
     Examples
     --------

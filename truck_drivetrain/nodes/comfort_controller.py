@@ -239,18 +239,26 @@ class ComfortControllerNode(Node):
                 self.enabled = bool(p.value)
         return SetParametersResult(successful=True)
 
-    def _on_driver(self, msg: Float64):
-        if not math.isfinite(msg.data):
-            self._warn_once('driver-nan', f'driver request {msg.data!r} ignored (not finite); '
-                            'the previous request holds')
-            return
+    def _finite(self, msg: Float64, what: str) -> bool:
+        if math.isfinite(msg.data):
+            return True
+        self._warn_once(f'{what}-nan', f'{what} request {msg.data!r} ignored (not finite); '
+                        'the previous request holds')
+        return False
+
+    def _take(self, value, queue, attr: str):
+        # an input sample: paired in order with the states (pair_driver), else the latest; then answer
         if self.pair_driver:
-            self._requests.append(float(msg.data))
+            queue.append(value)
             self._answer()
             return
-        self._driver = float(msg.data)
+        setattr(self, attr, value)
         while self._pending and self._ready():
             self._command(*self._pending.popleft())
+
+    def _on_driver(self, msg: Float64):
+        if self._finite(msg, 'driver'):
+            self._take(float(msg.data), self._requests, '_driver')
 
     def _on_gearbox(self, msg: JointState):
         try:
@@ -259,26 +267,11 @@ class ComfortControllerNode(Node):
             self._warn_once('gear-joint', f"drivetrain/gearbox without a 'gear' joint position (names: "
                             f"{', '.join(msg.name)}); the gear report ignored")
             return
-        if self.pair_driver:
-            self._gears.append(gear)
-            self._answer()
-            return
-        self._gear = gear
-        while self._pending and self._ready():
-            self._command(*self._pending.popleft())
+        self._take(gear, self._gears, '_gear')
 
     def _on_clutch_request(self, msg: Float64):
-        if not math.isfinite(msg.data):
-            self._warn_once('clutch-nan', f'clutch request {msg.data!r} ignored (not finite); '
-                            'the previous request holds')
-            return
-        if self.pair_driver:
-            self._clutch_reqs.append(float(msg.data))
-            self._answer()
-            return
-        self._clutch_req = float(msg.data)
-        while self._pending and self._ready():
-            self._command(*self._pending.popleft())
+        if self._finite(msg, 'clutch'):
+            self._take(float(msg.data), self._clutch_reqs, '_clutch_req')
 
     def _on_clutch(self, msg: JointState):
         try:
@@ -288,13 +281,7 @@ class ComfortControllerNode(Node):
             self._warn_once('clutch-joint', f"drivetrain/clutch without a 'clutch' joint velocity (names: "
                             f"{', '.join(msg.name)}); the clutch report ignored")
             return
-        if self.pair_driver:
-            self._slips.append(slip)
-            self._answer()
-            return
-        self._slip = slip
-        while self._pending and self._ready():
-            self._command(*self._pending.popleft())
+        self._take(slip, self._slips, '_slip')
 
     def _ready(self) -> bool:
         return (self._driver is not None and (self._gear is not None or not self.gearbox_state)
