@@ -59,8 +59,12 @@ def law_settings(params_file, match: bool = True) -> dict:
                 ratios=gear_ratios(p.gearbox_i1, p.gearbox_i2, p.gearbox_i3, p.i4))
 
 
-def drive(profile, duration: float, law: ComfortControlLaw | None, params_file=AMT12):
-    """The loop of the module docstring; (signals, shift_metrics rows)."""
+def drive(profile, duration: float, law: ComfortControlLaw | None, params_file=AMT12, via: bool = True):
+    """The loop of the module docstring; (signals, shift_metrics rows).
+
+    ``via``: the main stage's report given to the AMT (a range change via neutral); False: not
+    (the range shifted directly, as before the AMT took it).
+    """
     p = load_params(params_file)
     st = Stepper(p, Run(model='series', duration=duration, start_at_rest=True))
     eng, n, spr = st.engine, st.n, st.spr
@@ -73,8 +77,10 @@ def drive(profile, duration: float, law: ComfortControlLaw | None, params_file=A
         t = k * 0.01
         w_e, w_d, w_w = float(x[n]), float(x[n + 1]), float(x[2 * n - 1])
         ge = int(eng.engaged_gear)
-        dc = drv.step(t, w_w, ge == 0 and amt.target != 0)
-        cmd = amt.step(t, AmtSensors(w_e, w_w, dc.pedal, ge))
+        # what drivetrain/gearbox reports with the state: the gear asked for, the main stage engaged
+        _, req, engaged, _ = st.gearbox_state()
+        dc = drv.step(t, w_w, ge == 0 and int(req) != 0)
+        cmd = amt.step(t, AmtSensors(w_e, w_w, dc.pedal, ge, main_engaged=bool(engaged[1]) if via else None))
         m_e, clutch = cmd.engine_torque, cmd.clutch
         if law is not None:
             m_e = law.update(t, m_e, w_e, w_w, ge, clutch_slip=slip, clutch_torque=torque,

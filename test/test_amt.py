@@ -114,6 +114,9 @@ def drive(pedal_of_t, T, settings=None, **truck):
     ({'torque_zero_nm': 900.0}, 'torque_zero_nm'),
     ({'clutchless': 1}, 'clutchless = 1'),
     ({'final_drive': 0.0}, 'final_drive = 0.0'),
+    ({'range_ratios': (4.35, 1.0)}, 'range_ratios has 2 entries for 12 gears'),
+    ({'range_ratios': (4.35,) * 11 + (0.0,)}, 'range_ratios: gear 12 has ratio 0.0'),
+    ({'range_via_neutral': 1}, 'range_via_neutral = 1'),
 ])
 def test_a_bad_setting_is_refused_naming_it(kw, words):
     with pytest.raises(AmtError, match=re.escape(words)):
@@ -129,6 +132,9 @@ def test_settings_from_the_plants_stage_tables():
     s = AmtSettings.from_stages([1.27, 1.0], [2.7, 2.7], [4.35, 4.35], 2.0, upshift_rpm=1600.0)
     assert s.ratios == pytest.approx((1.27 * 2.7 * 4.35, 2.7 * 4.35))
     assert s.total_ratio(2) == pytest.approx(2.7 * 4.35 * 2.0)
+    # the range table says which shifts change the range; without it none does
+    assert s.range_ratios == (4.35, 4.35) and s.range_via_neutral and not s.range_change(1, 2)
+    assert not AmtSettings().range_ratios and not AmtSettings().range_change(6, 7)
     with pytest.raises(AmtError, match='lengths 2, 1, 2'):
         AmtSettings.from_stages([1.27, 1.0], [2.7], [4.35, 4.35], 2.0)
 
@@ -297,6 +303,45 @@ def test_without_gear_feedback_it_never_shifts():
     assert cmd.gear == 1 and cmd.phase == 'drive' and not _shifts(c)
 
 
+AMT12_STAGES = ([1.27, 1.0] * 6, [2.7, 2.7, 1.63, 1.63, 1.0, 1.0] * 2, [4.35] * 6 + [1.0] * 6)
+
+
+def _range_change_inputs(n=400, free_at=140):
+    """Open-loop samples through the upshift point of gear 6 on amt12's tables: speeds, pedal, the
+    gear engaged and the main stage's flag (free from sample ``free_at``, engaged again with gear 7)."""
+    s = AmtSettings.from_stages(*AMT12_STAGES, 2.0)
+    rows = []
+    for k in range(n):
+        rpm6 = 1300.0 + 2.0 * k                     # crosses 1500 rpm at k = 100
+        w_w = rpm6 * RPM / s.total_ratio(6)
+        engaged = 6 if k < 105 else (0 if k < 250 else 7)
+        main = not (free_at <= k < 240)
+        w_e = w_w * s.total_ratio(engaged or 6)
+        rows.append((k, w_e, w_w, 0.4 + 0.001 * k, engaged, main))
+    return s, rows
+
+
+def test_a_range_change_requests_neutral_and_the_new_gear_once_the_main_stage_is_free():
+    s, rows = _range_change_inputs()
+    c = Amt(s)
+    gears = [c.step(k * DT, AmtSensors(w_e, w_w, p, g, m)).gear for k, w_e, w_w, p, g, m in rows]
+    e = _shifts(c)[0]
+    k0 = int(round(e.t_start / DT))
+    assert (e.from_gear, e.to_gear) == (6, 7) and gears[k0 - 1] == 6
+    assert set(gears[k0:140]) == {0}                 # neutral asked for from the shift's start ...
+    assert set(gears[140:]) == {7}                   # ... the new gear from the first free report on
+    assert e.t_neutral == pytest.approx(140 * DT) and e.t_end is not None
+    # without the stage report (None) or with range_via_neutral off: straight to the new gear
+    for settings, flag in ((s, None), (AmtSettings.from_stages(*AMT12_STAGES, 2.0, range_via_neutral=False), 1)):
+        c = Amt(settings)
+        direct = [c.step(k * DT, AmtSensors(w_e, w_w, p, g, m if flag else None)).gear
+                  for k, w_e, w_w, p, g, m in rows]
+        assert 0 not in direct and direct[k0:] == [7] * (len(rows) - k0)
+        assert _shifts(c)[0].t_neutral is None
+    with pytest.raises(AmtError, match='main stage engaged nan'):
+        Amt(s).step(0.0, AmtSensors(100.0, 5.0, 0.5, 6, math.nan))
+
+
 def _hover(centre_rpm, gear, T=30.0, amp=15.0, period=0.7, s=None):
     """Wheel speed hovering ±amp rpm (engine, in ``gear``) about a shift point; an ideal gearbox."""
     s = s or AmtSettings()
@@ -427,6 +472,38 @@ def test_amt_controller_answers_each_sample_as_the_offline_amt_does_to_the_bit()
     assert 'select' in node.output and 'ramp_down' in node.output   # phase changes are logged
 
 
+def test_amt_controller_takes_the_main_stage_flag_for_a_range_change_via_neutral():
+    s, rows = _range_change_inputs()
+    offline = Amt(s)
+    stamp = lambda k: (lambda sn: sn[0] + sn[1] * 1e-9)(divmod(k * 10_000_000, 1_000_000_000))  # noqa: E731
+    expected = [offline.step(stamp(k), AmtSensors(w_e, w_w, p, g, m)).gear for k, w_e, w_w, p, g, m in rows]
+    assert 0 in expected and expected[-1] == 7       # the neutral request is in it
+    i1, i2, i3 = AMT12_STAGES
+    node = NodeProcess('amt_controller', params={'pair_inputs': True, 'gearbox_state': True, 'gearbox_i1': i1,
+                                                 'gearbox_i2': i2, 'gearbox_i3': i3, 'i4': 2.0}).start()
+    try:
+        with RosHarness('amt_probe_range') as ros:
+            got, pubs = probe_node(ros, {'/engine/torque': Float64, '/clutch/command': Float64,
+                                         '/gearbox/command': Int32},
+                                   {'/sensors/speeds': JointState, '/driver/pedal': Float64,
+                                    '/drivetrain/gearbox': JointState})
+            torque, _, gear = got.values()
+            p_speeds, p_pedal, p_gear = pubs.values()
+            for k, w_e, w_w, pedal, engaged, main in rows:
+                assert torque.wait_for(k, timeout=DISCOVERY_TIMEOUT_S), (k, len(torque), node.output[-2000:])
+                m = JointState(name=['gear', 'requested', 'splitter', 'main', 'range'],
+                               position=[float(engaged), 0.0, 1.0, float(main), 1.0])
+                m.header.stamp.sec, m.header.stamp.nanosec = divmod(k * 10_000_000, 1_000_000_000)
+                p_gear.publish(m)
+                p_pedal.publish(Float64(data=pedal))
+                p_speeds.publish(_speeds(k, w_e, w_w))
+            assert gear.wait_for(len(rows), timeout=DISCOVERY_TIMEOUT_S), (len(gear), node.output[-2000:])
+            assert gear.snapshot() == expected
+    finally:
+        assert node.stop() == 0, node.output[-2000:]
+    assert 'range changes via neutral' in node.output
+
+
 @pytest.mark.parametrize('params, words', [
     ({'upshift_rpm': 1100.0}, 'amt_controller: error: AMT settings downshift_rpm + hysteresis_rpm'),
     ({'ramp_up_s': -1.0}, "amt_controller: error: AMT setting ramp_up_s = -1.0 [s]"),
@@ -514,7 +591,7 @@ def test_the_drive_launch_file_starts_nodes_that_declare_what_it_sets():
 CONFIG_AMT12 = Path(__file__).resolve().parents[1] / 'config' / 'amt12.yaml'
 
 
-def _on_amt12(T, pedal_of, settings_kw=None, driver=None):
+def _on_amt12(T, pedal_of, settings_kw=None, driver=None, stage_report=False):
     from truck_drivetrain.params import load_params
     from truck_drivetrain.run import Run
     from truck_drivetrain.stepper import Stepper
@@ -531,13 +608,16 @@ def _on_amt12(T, pedal_of, settings_kw=None, driver=None):
         w_e, w_d, w_w = float(x[n]), float(x[n + 1]), float(x[2 * n - 1])
         ge = int(eng.engaged_gear)
         pedal = driver.step(t, w_w, ge == 0 and amt.target != 0).pedal if driver else pedal_of(t)
-        cmd = amt.step(t, AmtSensors(w_e, w_w, pedal, ge))
+        # the main stage's flag of drivetrain/gearbox with this state (stage_report), else none
+        main = bool(st.gearbox_state()[2][1]) if stage_report else None
+        cmd = amt.step(t, AmtSensors(w_e, w_w, pedal, ge, main))
         u = np.array([[cmd.clutch if name == 'clutch' else cmd.gear] * spr for name in eng.inputs], float)
         b = eng.run(np.full(spr, cmd.engine_torque), spr, u)
         rows.append((t, ge, cmd.gear, w_e, w_w, w_e - w_d, float(b.acceleration[0]),
-                     float(b.clutch_torque[0, 0]), cmd.engine_torque, cmd.clutch, cmd.phase, pedal))
+                     float(b.clutch_torque[0, 0]), cmd.engine_torque, cmd.clutch, cmd.phase, pedal, main))
         x = eng.z[:2 * n].copy()
-    cols = ('t', 'gear', 'requested', 'w_e', 'w_w', 'slip', 'a', 'clutch_torque', 'M_e', 'u', 'phase', 'pedal')
+    cols = ('t', 'gear', 'requested', 'w_e', 'w_w', 'slip', 'a', 'clutch_torque', 'M_e', 'u', 'phase', 'pedal',
+            'main')
     return amt, {c: np.array([r[i] for r in rows]) for i, c in enumerate(cols)}
 
 
@@ -596,3 +676,29 @@ def test_on_amt12_the_driver_follows_the_builtin_drive_within_1_kmh_rms_outside_
     err_kmh = (ref - r['w_w'] * load_params(CONFIG_AMT12).r_d)[outside] * 3.6
     assert math.sqrt(np.mean(err_kmh ** 2)) < 1.0
     assert r['gear'][-1] >= 9 and [e.kind for e in amt.events][0] == 'launch'
+
+
+def test_on_amt12_a_range_change_goes_via_neutral_and_a_splitter_shift_does_not():
+    amt, r = _on_amt12(27.5, lambda t: 0.0 if t < 1.0 else 0.8, stage_report=True)
+    ups = [e for e in amt.events if e.kind == 'upshift']
+    assert [(e.from_gear, e.to_gear) for e in ups] == [(g, g + 1) for g in range(1, 7)]
+    assert all(e.t_end is not None for e in ups)
+    for e in ups:
+        during = (r['t'] >= e.t_start) & (r['t'] <= e.t_end)
+        if amt.settings.range_change(e.from_gear, e.to_gear):   # 6 -> 7
+            k0 = int(np.flatnonzero(during)[0])
+            k7 = int(np.flatnonzero(during & (r['requested'] == e.to_gear))[0])
+            # gear 0 asked for from the start; the main stage reported engaged till the new gear is
+            assert np.all(r['requested'][k0:k7] == 0) and np.all(r['main'][k0:k7])
+            assert not r['main'][k7] and e.t_neutral == r['t'][k7]   # asked for on the first free report
+            assert np.all(r['requested'][k7:][r['t'][k7:] <= e.t_end] == e.to_gear)
+        else:     # the splitter or the main box only: straight to the new gear, never neutral
+            assert np.all(r['requested'][during] == e.to_gear) and e.t_neutral is None
+        after = (r['t'] > e.t_end) & (r['t'] < e.t_end + 0.5)
+        assert np.all(r['gear'][after] == e.to_gear) and np.all(np.abs(r['slip'][after]) < 1e-6)
+    rows = comfort.shift_metrics(r['t'], r['gear'], r['w_e'], r['w_w'], r['a'], requested=r['requested'],
+                                 clutch_slip=r['slip'], clutch_torque=r['clutch_torque'])
+    # the shift 6 -> 0 -> 7 is one upshift 6 -> 7 from the request of neutral
+    six = [x for x in rows if x['from_gear'] == 6]
+    assert len(six) == 1 and six[0]['to_gear'] == 7 and six[0]['complete']
+    assert six[0]['t_start'] == pytest.approx(ups[-1].t_start)

@@ -38,6 +38,18 @@ Phases (``AmtCommands.phase``)::
 * **ramp_up**: the torque rises linearly from zero to the driver's request
   in ``ramp_up_s``; the shift ends.
 
+A range change (the range stage's ratio differs between the two gears,
+``range_ratios``) goes via neutral with ``range_via_neutral``: gear 0 is
+requested at the shift's start (the plant frees the main stage once the
+torque through it is below its release torque, and stops there), and the
+new gear only once the gearbox reports the main stage free
+(``AmtSensors.main_engaged`` False). The range stage then changes with the
+main box empty: it carries no more than the main box's output shaft, its
+synchroniser has only that to turn, and the main stage cannot be held in
+by it (a plant that frees the range stage first would otherwise drive the
+still meshed main stage through it). Without the stage report
+(``main_engaged`` None) the new gear is requested at once.
+
 Strategy (on the wheel speed, low-passed with ``speed_filter_s``, which in
 the engaged gear g gives the engine speed n_g = ω_w·i_g·i4 without the
 shuffle's ripple): upshift when n_g > ``upshift_rpm`` and the next gear's
@@ -118,6 +130,11 @@ SETTING_UNITS = {
     'launch_ki': ('1/rad', 'integral gain of the launch clutch law on the engine speed'),
     'governor_kp': ('N·m·s/rad', 'proportional gain of the engine speed governor'),
     'governor_ki': ('N·m/rad', 'integral gain of the engine speed governor'),
+    'range_ratios': ('-', 'range stage ratio (i3) of each forward gear, gear 1 first (the plant\'s '
+                     'gearbox_i3; empty: not known, no shift via neutral)'),
+    'range_via_neutral': ('-', 'a shift that changes the range ratio requests gear 0 first and the new '
+                          'gear once the gearbox reports its main stage free (needs range_ratios and '
+                          'the stage report)'),
 }
 
 
@@ -172,6 +189,8 @@ class AmtSettings:
     launch_ki: float = 0.1
     governor_kp: float = 50.0
     governor_ki: float = 10.0
+    range_ratios: tuple = ()
+    range_via_neutral: bool = True
 
     def __post_init__(self):
         try:
@@ -193,8 +212,22 @@ class AmtSettings:
             raise AmtError(f'AMT setting start_gear = {self.start_gear!r}; expected an integer in '
                            f'1 … {len(ratios)}')
         object.__setattr__(self, 'start_gear', int(self.start_gear))
-        if not isinstance(self.clutchless, bool):
-            raise AmtError(f'AMT setting clutchless = {self.clutchless!r}; expected true or false')
+        for name in ('clutchless', 'range_via_neutral'):
+            if not isinstance(getattr(self, name), bool):
+                raise AmtError(f'AMT setting {name} = {getattr(self, name)!r}; expected true or false')
+        try:
+            rng = tuple(self.range_ratios)
+        except TypeError:
+            raise AmtError(f'AMT setting range_ratios = {self.range_ratios!r}; expected a list of range '
+                           'stage ratios') from None
+        if rng and len(rng) != len(ratios):
+            raise AmtError(f'AMT setting range_ratios has {len(rng)} entries for {len(ratios)} gears; '
+                           'expected one range ratio per gear (or none)')
+        for g, r in enumerate(rng, 1):
+            if isinstance(r, bool) or not isinstance(r, numbers.Real) or not math.isfinite(r) or r <= 0:
+                raise AmtError(f'AMT setting range_ratios: gear {g} has ratio {r!r}; expected a finite '
+                               'number > 0')
+        object.__setattr__(self, 'range_ratios', tuple(float(r) for r in rng))
         _number('final_drive', self.final_drive, low=0.0, low_open=True)
         for name in ('torque_max_nm', 'torque_coast_nm', 'torque_min_nm', 'torque_zero_nm'):
             _number(name, getattr(self, name))
@@ -246,6 +279,14 @@ class AmtSettings:
         """Number of forward gears."""
         return len(self.ratios)
 
+    def range_change(self, gear_from: int, gear_to: int) -> bool:
+        """Whether the range stage's ratio differs between ``gear_from`` and ``gear_to`` (1 … n).
+
+        False when ``range_ratios`` is empty (not known).
+        """
+        r = self.range_ratios
+        return bool(r) and r[gear_from - 1] != r[gear_to - 1]
+
     def total_ratio(self, gear: int) -> float:
         """ω_e/ω_w in ``gear`` (1 … n): i_g·i4."""
         return self.ratios[gear - 1] * self.final_drive
@@ -257,7 +298,8 @@ class AmtSettings:
         Parameters
         ----------
         i1, i2, i3 : sequence of float
-            The stage ratios of gears 1 … n (equal lengths).
+            The stage ratios of gears 1 … n (equal lengths); i3 also gives
+            ``range_ratios`` (which shifts change the range).
         final_drive : float
             i4.
         kwargs
@@ -267,6 +309,7 @@ class AmtSettings:
         if len({len(x) for x in lists}) != 1:
             raise AmtError(f'gearbox tables of lengths {", ".join(str(len(x)) for x in lists)} (i1, i2, i3); '
                            'expected one ratio per gear in each')
+        kwargs.setdefault('range_ratios', tuple(lists[2]))
         return cls(ratios=tuple(a * b * c for a, b, c in zip(*lists)), final_drive=final_drive, **kwargs)
 
 
@@ -277,13 +320,17 @@ class AmtSensors:
     ``engine_speed`` and ``wheel_speed`` in rad/s; ``pedal`` 0..1 (values
     outside are clamped, NaN refused); ``gear_engaged`` the gear the
     gearbox reports (0 while in neutral or changing), None without gear
-    feedback (the AMT then never shifts).
+    feedback (the AMT then never shifts); ``main_engaged`` whether the
+    gearbox reports its main stage engaged (drivetrain/gearbox joint
+    ``main``), None without that report (a range change then goes
+    straight to the new gear).
     """
 
     engine_speed: float
     wheel_speed: float
     pedal: float
     gear_engaged: int | None = None
+    main_engaged: bool | None = None
 
 
 @dataclass(frozen=True)
@@ -302,7 +349,9 @@ class ShiftEvent:
 
     ``kind`` is ``'upshift'``, ``'downshift'`` or ``'launch'``; ``t_end`` is
     None while it runs; ``phases`` maps each phase to the time it began;
-    ``faults`` the faults reported during it.
+    ``faults`` the faults reported during it; ``t_neutral`` the time the
+    main stage was reported free in a range change via neutral (None
+    otherwise), from which the new gear is requested.
     """
 
     kind: str
@@ -312,6 +361,7 @@ class ShiftEvent:
     t_end: float | None = None
     phases: dict = field(default_factory=dict)
     faults: list = field(default_factory=list)
+    t_neutral: float | None = None
 
 
 class Amt:
@@ -335,7 +385,9 @@ class Amt:
         self.phase = None
         self.t = None
         self.gear = s.start_gear          # the gear driven in (or being left)
-        self.target = s.start_gear        # the gear requested
+        self.target = s.start_gear        # the gear being shifted to (or driven in)
+        self.requested = s.start_gear     # the gear commanded: 0 while a range change waits for neutral
+        self._via_neutral = False         # a range change whose main stage is not yet reported free
         self.events: list[ShiftEvent] = []
         self.faults: list[str] = []
         self._w_f = None                  # filtered wheel speed, rad/s
@@ -440,6 +492,14 @@ class Amt:
                            'changing)')
         if ge is not None:
             ge = int(ge)
+        me = sensors.main_engaged
+        if me is not None and (isinstance(me, str) or me not in (0, 1)):
+            raise AmtError(f'main stage engaged {me!r}; expected true (1), false (0) or None (no stage '
+                           'report)')
+        if self._via_neutral and me is not None and not me:
+            self._via_neutral = False      # neutral reached: now the new gear
+            if self._event is not None:
+                self._event.t_neutral = float(t)
         t = float(t)
         dt = 0.0 if self.t is None else t - self.t
         self.t = t
@@ -516,6 +576,9 @@ class Amt:
                 if want != self.gear:
                     self._start('upshift' if want > self.gear else 'downshift', want, t)
                     self.target = want
+                    # the range changed with the main box in neutral (the module docstring)
+                    self._via_neutral = s.range_via_neutral and sensors.main_engaged is not None \
+                        and s.range_change(self.gear, want)
                     self._torque_from = self._torque
                     self._enter('ramp_down', t)
                     ph = 'ramp_down'
@@ -579,7 +642,8 @@ class Amt:
         return self._out()
 
     def _out(self) -> AmtCommands:
-        return AmtCommands(engine_torque=self._torque, clutch=self._clutch, gear=self.target,
+        self.requested = 0 if self._via_neutral else self.target
+        return AmtCommands(engine_torque=self._torque, clutch=self._clutch, gear=self.requested,
                            phase=self.phase)
 
 

@@ -509,8 +509,9 @@ def shift_metrics(t, gear, engine_speed, wheel_speed, acceleration, *, requested
     acceleration : array_like
         The vehicle's longitudinal acceleration, m/s².
     requested : array_like, optional
-        The gear requested (joint ``requested``); a shift starts where it changes. Without it a
-        shift starts where the engaged gear drops to 0.
+        The gear requested (joint ``requested``); a shift starts where it changes (g -> 0 -> g',
+        an AMT's range change via neutral, is one shift g -> g' from the request of 0). Without
+        it a shift starts where the engaged gear drops to 0.
     clutch_slip : array_like, optional
         Clutch slip q1' − q2', rad/s (``drivetrain/clutch`` velocity). Needed for launches (a
         launch is found from the slip) and for a shift's end (the clutch locked again).
@@ -624,8 +625,10 @@ def shift_metrics(t, gear, engine_speed, wheel_speed, acceleration, *, requested
     # engaged goes g -> 0 -> g').
     if req is not None:
         ch = np.flatnonzero(np.diff(req) != 0) + 1
-        for i in ch:
+        for c, i in enumerate(ch):
             g0, g1 = int(req[i - 1]), int(req[i])
+            if g0 > 0 and g1 == 0 and c + 1 < len(ch) and req[ch[c + 1]] > 0:
+                g1 = int(req[ch[c + 1]])   # via neutral (an AMT's range change): g0 -> 0 -> g1, one shift
             if g0 > 0 and g1 > 0 and gear[i - 1] == g0:
                 later = np.flatnonzero(gear[i:] == g1)
                 events.append(('upshift' if g1 > g0 else 'downshift', g0, g1, int(i),

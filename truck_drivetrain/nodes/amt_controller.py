@@ -10,7 +10,9 @@ Subscribes
     for the true speeds when its ``sensors`` are off);
     ``driver/pedal`` (std_msgs/Float64, 0..1): the driver's torque request;
     ``drivetrain/gearbox`` (sensor_msgs/JointState, joint ``gear``: position =
-    the gear engaged, 0 while changing), with ``gearbox_state`` true.
+    the gear engaged, 0 while changing; joint ``main``, when there: position
+    1 the main stage engaged, 0 free, which a range change via neutral
+    waits for), with ``gearbox_state`` true.
 Publishes, once per speed sample, in this order
     ``gearbox/command`` (std_msgs/Int32): the requested gear;
     ``clutch/command`` (std_msgs/Float64): engagement 0 (open) … 1 (closed);
@@ -40,7 +42,9 @@ Parameters: every setting of :class:`truck_drivetrain.amt.AmtSettings`
 under its own name, with its unit; the ratios from the plant's
 ``gearbox_i1``, ``gearbox_i2``, ``gearbox_i3`` tables and ``i4`` when the
 tables are given (the same params file as the simulator's, e.g.
-config/amt12.yaml), else from ``ratios``. Bad values: one line, exit 2.
+config/amt12.yaml), else from ``ratios``; ``range_ratios`` (which shifts
+change the range, ``range_via_neutral``) from ``gearbox_i3``. Bad values:
+one line, exit 2.
 """
 from __future__ import annotations
 
@@ -93,7 +97,7 @@ class AmtControllerNode(Node):
         self.add_pre_set_parameters_callback(lambda ps: coerce_integers(self, ps))
         values = {}
         for f in fields(AmtSettings):
-            if f.name in ('ratios', 'final_drive'):
+            if f.name in ('ratios', 'final_drive', 'range_ratios'):   # from the stage tables
                 continue
             unit, text = SETTING_UNITS[f.name]
             default = getattr(_DEFAULTS, f.name)
@@ -153,6 +157,8 @@ class AmtControllerNode(Node):
             f'{s.upshift_rpm:g} rpm, down at {s.downshift_rpm:g} rpm (hysteresis {s.hysteresis_rpm:g} rpm, '
             f'at least {s.min_shift_interval_s:g} s apart), launch at {s.launch_rpm:g} rpm'
             + (', clutchless shifts' if s.clutchless else '')
+            + (', range changes via neutral' if s.range_via_neutral and s.range_ratios and self.gearbox_state
+               else '')
             + ('' if self.gearbox_state else '; no gearbox state: no shifts'))
 
     def _warn_once(self, key: str, text: str):
@@ -175,12 +181,16 @@ class AmtControllerNode(Node):
         self._answer()
 
     def _on_gearbox(self, msg: JointState):
+        names = list(msg.name)
         try:
-            gear = int(round(msg.position[list(msg.name).index('gear')]))
+            gear = int(round(msg.position[names.index('gear')]))
+            # the main stage's flag (a range change via neutral waits for it); None without it
+            main = bool(round(msg.position[names.index('main')])) if 'main' in names else None
         except (ValueError, IndexError):
             self._warn_once('gear-joint', f"drivetrain/gearbox without a 'gear' joint position (names: "
                             f"{', '.join(msg.name)}); the gear report ignored")
             return
+        gear = (gear, main)
         if self.pair_inputs:
             self._gears.append(gear)
         self._gear = gear
@@ -201,20 +211,20 @@ class AmtControllerNode(Node):
                 if not self._pedals or (self.gearbox_state and not self._gears):
                     return
                 pedal = self._pedals.popleft()
-                gear = self._gears.popleft() if self.gearbox_state else None
+                gear = self._gears.popleft() if self.gearbox_state else (None, None)
             else:
                 if self._pedal is None or (self.gearbox_state and self._gear is None):
                     return
-                pedal, gear = self._pedal, (self._gear if self.gearbox_state else None)
-            self._command(*self._states.popleft(), pedal, gear)
+                pedal, gear = self._pedal, (self._gear if self.gearbox_state else (None, None))
+            self._command(*self._states.popleft(), pedal, *gear)
 
     # ------------------------------------------------------------------ outputs
-    def _command(self, t, w_e, w_w, pedal, gear):
+    def _command(self, t, w_e, w_w, pedal, gear, main):
         if self.amt.t is not None and t < self.amt.t:
             self.get_logger().info(f'time went back to {t:.3f} s (a reset): the AMT starts afresh')
             self.amt.reset()
         try:
-            cmd = self.amt.step(t, AmtSensors(w_e, w_w, pedal, gear))
+            cmd = self.amt.step(t, AmtSensors(w_e, w_w, pedal, gear, main))
         except AmtError as exc:
             self._warn_once('amt', f'no command: {exc}')
             return
