@@ -24,13 +24,16 @@ Beside every run, for the same seconds: bench/floor.c (bench_realtime.FloorBesid
 cyclictest-like C loop at 1 kHz: what the machine gives any loop in those minutes. A
 100 Hz loop misses a deadline when it wakes more than 10 ms late; the floor's count of
 ticks more than 10 ms late is printed beside it, and every max lateness as a ratio of
-the floor's. The load average is printed beside every figure (the machine is shared).
+the floor's. A second floor runs in 10 s windows beside it: a missed deadline of the node in a
+window where that floor was late by a period too is counted as the machine's, the rest as the
+node's. The load average is printed beside every figure (the machine is shared).
 
 Target (issue 18): amt12 at 100 Hz, no missed deadline.
 """
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 import tempfile
@@ -80,10 +83,48 @@ class ShiftStream(br._Background):
             self.clutch.publish(self.Float64(data=1.0))
 
 
+WINDOW_S = 10.0   # the span within which a miss of the node and a late tick of the floor count as one time
+
+
+def _windows(diag, seconds: float, period_ms: float) -> list:
+    """Per WINDOW_S of the run: (the node's missed deadlines, the floor's ticks more than a period late).
+
+    A second floor (bench/floor.c) run window after window beside the one
+    over the whole run; the node's count from /diagnostics when each window
+    ends (to within the diagnostics' period). A window where both are late is
+    the machine's.
+    """
+    key = 'over_10ms' if period_ms >= 10 else 'over_1ms'
+    out = []
+    start = int(diag.last()['step_overruns'])
+    left = seconds
+    while left > 0.5:
+        w = min(WINDOW_S, left)
+        f = br.FloorBeside(w, br._loop_priority(None)).result() or {}
+        diag.wait_for(len(diag) + 1, timeout=5)
+        end = int(diag.last()['step_overruns'])
+        out.append((end - start, int(f.get(key, -1)), float(f.get('max_ms', math.nan))))
+        start, left = end, left - w
+    return out
+
+
+def attribution(r: dict) -> str:
+    """Which of the node's missed deadlines fell in a window where the floor was late too (the machine's)."""
+    ws = r['windows']
+    machine = sum(m for m, fl, _ in ws if m and fl > 0)
+    own = sum(m for m, fl, _ in ws if m and fl <= 0)
+    late = [f'{i * WINDOW_S:g}-{(i + 1) * WINDOW_S:g} s: {m} missed, floor {fl} late (max {mx:.1f} ms)'
+            for i, (m, fl, mx) in enumerate(ws) if m or fl > 0]
+    return (f'by {WINDOW_S:g} s window: {machine} missed in windows where the floor was late too (the '
+            f'machine\'s at most: no finer timing), {own} where it was not (the node\'s)'
+            + (f'; {"; ".join(late)}' if late else ''))
+
+
 def run(name: str, rate: float, seconds: float, params_file: str | None, command_rate: float,
         shift_every: float) -> dict:
     """One realtime run of the simulator; the node's lateness counters and the floor's beside them."""
     from diagnostic_msgs.msg import DiagnosticArray
+    from rclpy.qos import qos_profile_sensor_data
     from sensor_msgs.msg import JointState
     tmp = Path(tempfile.mkdtemp(prefix='bench_rt_dt_'))
     params = {'model': 'series', 'clock_mode': 'realtime', 'publish_rate': rate,
@@ -102,7 +143,10 @@ def run(name: str, rate: float, seconds: float, params_file: str | None, command
                 g = m.position[0]
                 if not gears_seen or gears_seen[-1] != g:
                     gears_seen.append(g)
-            ros.node.create_subscription(JointState, '/drivetrain/gearbox', engaged, 100)
+            # best effort: a reliable reader in this (Python, busy) process that falls behind at 1 kHz
+            # holds the loop's reliable writer up (measured: 2242 missed of 40 945 ticks, max 57 ms,
+            # against 228, max 5.8 ms, with this); the gear changes last many ticks, a sample lost is none
+            ros.node.create_subscription(JointState, '/drivetrain/gearbox', engaged, qos_profile_sensor_data)
             sim.wait_ready(ros, timeout=180)
             stream = br.CommandStream(ros, command_rate)
             # the loop's process subscribes once it has discretised every mode combination (a few
@@ -119,7 +163,12 @@ def run(name: str, rate: float, seconds: float, params_file: str | None, command
                 load0 = os.getloadavg()[0]
                 beside = br.FloorBeside(seconds, br._loop_priority(None))
                 steal0 = br.steal_ticks()
-                cpu = br.cpu_percent(psutil.Process(sim.pid), seconds)
+                cpu = []
+                meter = threading.Thread(target=lambda: cpu.append(br.cpu_percent(psutil.Process(sim.pid), seconds)))
+                meter.start()
+                windows = _windows(diag, seconds, 1000.0 / rate)
+                meter.join()
+                cpu = cpu[0]
                 steal = br.steal_text(steal0, br.steal_ticks(), seconds)
                 floor = beside.result()
                 load1 = os.getloadavg()[0]
@@ -140,7 +189,7 @@ def run(name: str, rate: float, seconds: float, params_file: str | None, command
             'commands': int(d['commands_received']) - int(first['commands_received']),
             'shifts_sent': shifts.shifts, 'gears_seen': gears_seen, 'stall': d.get('longest_stall_coincided_with'),
             'scheduling': d.get('loop_scheduling', '?'), 'load': (load0 + load1) / 2, 'exit_code': rc,
-            'floor': floor, 'steal': steal, 'warm': warm}
+            'floor': floor, 'steal': steal, 'warm': warm, 'windows': windows}
 
 
 def show(r: dict) -> str:
@@ -153,7 +202,7 @@ def show(r: dict) -> str:
             f'ticks; lateness p50 {r["p50_ms"]:.4f} ms, p99 {r["p99_ms"]:.4f} ms, p99.9 {r["p999_ms"]:.4f} ms, '
             f'max {r["max_ms"]:.3f} ms; CPU {r["cpu_percent"]:.1f} %; {r["commands"]} torque commands, '
             f'{r["shifts_sent"]} shifts sent{seen}; load {r["load"]:.2f}; exit {r["exit_code"]}\n'
-            f'| loop: {r["scheduling"]}\n| warm-up: {r["warm"]}\n'
+            f'| loop: {r["scheduling"]}\n| warm-up: {r["warm"]}\n| {attribution(r)}\n'
             f'| longest stall with: {r["stall"]}\n| {br.floor_text(r["floor"])}; {r["steal"]}')
     if fl:
         text += (f'\n| vs the floor: max {r["max_ms"] / max(fl["max_ms"], 1e-6):.2f}x its '

@@ -962,7 +962,11 @@ class HybridEngine:
         return {name: getattr(self, name) for name in names}
 
     def grow_cache(self, slots: int) -> None:
-        """Hold up to ``slots`` mode combinations (never fewer than now); those held keep their slots."""
+        """Hold up to ``slots`` mode combinations (never fewer than now); those held keep their slots.
+
+        Nothing is discretised here; a step restarts on a missing combination
+        unless every one is held (``run`` asks which).
+        """
         slots = min(int(slots), self.n_keys)
         if slots <= self.slots:
             return
@@ -1292,7 +1296,7 @@ class HybridEngine:
                      self.tw, self.tf, self.tl, self.cl_mode, self.table, self.has_map, self.M_lo, self.M_hi,
                      cmd, thr, clin, self.delay_steps, self.buf_cmd, self.buf_thr, self.head,
                      self.z, spr, k, k_stop, out_z, out_me, out_a, out_mode, out_tq, out_ev,
-                     self.heat, self.work, *ev, ev_n, need, self.n_keys <= self.slots,
+                     self.heat, self.work, *ev, ev_n, need, len(self._lru) == self.n_keys,
                      self.ms_on, self.ms_off, self.wt_w, self.wt_c, self.wt_thr, self.wt_on, hit, self.Wq,
                      self.Tw, self.diss)
             if gb is not None:

@@ -442,7 +442,7 @@ class RtLoop:
 # Each mode combination the hybrid engine meets first is discretised in the step that meets it: 10-90 ms
 # on amt12 (a shift's modes, bench/bench_realtime_drivetrain.py), a missed deadline at 100 Hz. So the
 # loop's process discretises every combination a run can reach before the first tick.
-_PREBUILD_BYTES = 512e6   # most memory the loop's mode cache may take (amt12: 576 combinations, 45 MB)
+_PREBUILD_BYTES = 512e6   # most memory the loop's mode cache may take (amt12: 576 combinations, 46 MB)
 
 
 def _warm_modes(st) -> str:
