@@ -16,7 +16,8 @@ from geometry_msgs.msg import AccelStamped
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64
 
-from nodetools import STARTUP_TIMEOUT_S, Collector, RosHarness, SimulatorProcess, lockstep_controller, stamp_ns
+from nodetools import (DELIVERY_TIMEOUT_S, DISCOVERY_TIMEOUT_S, STARTUP_TIMEOUT_S, Collector, RosHarness,
+                       SimulatorProcess, lockstep_controller, stamp_ns)
 from truck_drivetrain.nodes import rclpy_adapter
 from truck_drivetrain.transport import COMMAND, STATE, Ring
 from truck_drivetrain.realtime import LatenessHistogram
@@ -108,18 +109,21 @@ def test_each_arrangement_takes_commands_publishes_and_records_them(tmp_path, na
             diag = ros.subscribe('/diagnostics', DiagnosticArray, keep=_diag)
             pub = ros.publisher('/engine/torque', Float64, 100)
             sim.wait_ready(ros, timeout=STARTUP_TIMEOUT_S)
-            ros.wait_for_subscribers(pub, timeout=30)
-            assert acc.wait_for(100, timeout=20), sim.output
+            # the loop's own process (arrangement 'process') holds the command reader: it is up once
+            # its first state comes (seconds after the node's services, under load), then discovery
+            assert acc.wait_for(1, timeout=STARTUP_TIMEOUT_S), sim.output
+            ros.wait_for_subscribers(pub, timeout=DISCOVERY_TIMEOUT_S)
+            assert acc.wait_for(100, timeout=DELIVERY_TIMEOUT_S), sim.output
             for v in (300.0, 400.0, 500.0):
                 pub.publish(Float64(data=v))
-                assert tq.wait_for(where=lambda x, v=v: x == v, timeout=5), sim.output[-2000:]
+                assert tq.wait_for(where=lambda x, v=v: x == v, timeout=DELIVERY_TIMEOUT_S), sim.output[-2000:]
             # a parameter change takes effect and is recorded where it did
             res = ros.set_parameters(sim.node_name, {'c_s': 15000.0})[0]
             assert res.successful, res.reason
             d = {}
             assert ros.wait_until(lambda: (d.update(diag.last() or {}) or True)
                                   and int(d.get('commands_received', 0)) >= 3, 10)
-            assert diag.wait_for(len(diag) + 1, timeout=5)
+            assert diag.wait_for(len(diag) + 1, timeout=DELIVERY_TIMEOUT_S)
             d = diag.last()
             for key in ('late_step_p50_ms', 'late_step_p99_ms', 'late_step_p999_ms', 'late_step_max_ms',
                         'missed_deadlines', 'longest_stall_ms', 'longest_stall_coincided_with'):
@@ -163,11 +167,11 @@ def test_the_loop_process_ends_with_the_node_even_on_sigkill(tmp_path):
         with RosHarness('kill_probe') as ros:
             acc = ros.subscribe('/vehicle/acceleration', AccelStamped)
             sim.wait_ready(ros, timeout=STARTUP_TIMEOUT_S)
-            assert acc.wait_for(10, timeout=20)
+            assert acc.wait_for(10, timeout=DELIVERY_TIMEOUT_S)
         children = psutil.Process(sim.pid).children(recursive=True)
         assert children, 'the loop runs in a process of its own'
         assert sim.kill() == -signal.SIGKILL
-        gone, alive = psutil.wait_procs(children, timeout=5)
+        gone, alive = psutil.wait_procs(children, timeout=DELIVERY_TIMEOUT_S)   # a hang bound
         assert not alive, f'left behind: {alive}'
     finally:
         sim.stop()
@@ -184,7 +188,7 @@ def test_a_stall_is_reported_with_what_it_coincided_with(tmp_path):
             for k in range(20):
                 assert ros.set_parameters(sim.node_name, {'c_s': 14000.0 + 100 * k})[0].successful
                 time.sleep(0.05)
-            assert diag.wait_for(len(diag) + 2, timeout=5)
+            assert diag.wait_for(len(diag) + 2, timeout=DELIVERY_TIMEOUT_S)
             d = diag.last()
         assert sim.stop() == 0
     finally:
