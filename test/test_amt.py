@@ -321,7 +321,7 @@ def _range_change_inputs(n=400, free_at=140):
     return s, rows
 
 
-def test_a_range_change_requests_neutral_and_the_new_gear_once_the_main_stage_is_free():
+def test_a_range_upshift_requests_neutral_and_the_new_gear_once_the_main_stage_is_free():
     s, rows = _range_change_inputs()
     c = Amt(s)
     gears = [c.step(k * DT, AmtSensors(w_e, w_w, p, g, m)).gear for k, w_e, w_w, p, g, m in rows]
@@ -338,6 +338,19 @@ def test_a_range_change_requests_neutral_and_the_new_gear_once_the_main_stage_is
                   for k, w_e, w_w, p, g, m in rows]
         assert 0 not in direct and direct[k0:] == [7] * (len(rows) - k0)
         assert _shifts(c)[0].t_neutral is None
+    # a downshift across the range (7 -> 6, braking at the coast torque) goes straight too: every
+    # stage releases at once there, while neutral would keep the splitter, and the engine, on the main
+    down = []
+    c = Amt(s)
+    for k in range(300):
+        w_w = (1000.0 - 1.0 * k) * RPM / s.total_ratio(7)     # crosses 900 rpm in 7th at k = 100
+        engaged = 7 if k < 105 else (0 if k < 200 else 6)
+        down.append(c.step(k * DT, AmtSensors(w_w * s.total_ratio(engaged or 7), w_w, 0.0, engaged,
+                                              not 110 <= k < 190)).gear)
+    e = _shifts(c)[0]
+    assert (e.kind, e.from_gear, e.to_gear) == ('downshift', 7, 6) and s.range_change(7, 6)
+    assert e.t_end is not None and e.t_neutral is None
+    assert 0 not in down and set(down[int(round(e.t_start / DT)):]) == {6}
     with pytest.raises(AmtError, match='main stage engaged nan'):
         Amt(s).step(0.0, AmtSensors(100.0, 5.0, 0.5, 6, math.nan))
 

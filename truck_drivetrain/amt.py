@@ -38,8 +38,9 @@ Phases (``AmtCommands.phase``)::
 * **ramp_up**: the torque rises linearly from zero to the driver's request
   in ``ramp_up_s``; the shift ends.
 
-A range change (the range stage's ratio differs between the two gears,
-``range_ratios``) goes via neutral with ``range_via_neutral``: gear 0 is
+An upshift that changes the range (the range stage's ratio differs between
+the two gears, ``range_ratios``) goes via neutral with
+``range_via_neutral``: gear 0 is
 requested at the shift's start (the plant frees the main stage once the
 torque through it is below its release torque, and stops there), and the
 new gear only once the gearbox reports the main stage free
@@ -48,7 +49,11 @@ main box empty: it carries no more than the main box's output shaft, its
 synchroniser has only that to turn, and the main stage cannot be held in
 by it (a plant that frees the range stage first would otherwise drive the
 still meshed main stage through it). Without the stage report
-(``main_engaged`` None) the new gear is requested at once.
+(``main_engaged`` None) the new gear is requested at once, and so it is in
+a downshift: braking at the coast torque every stage releases at once
+(the splitter first, which frees the engine side), while neutral alone
+keeps the splitter in and the engine's deceleration on the main stage
+(7 → 6 on the built-in drive: 2.22 s via neutral against 1.75 s).
 
 Strategy (on the wheel speed, low-passed with ``speed_filter_s``, which in
 the engaged gear g gives the engine speed n_g = ω_w·i_g·i4 without the
@@ -132,8 +137,8 @@ SETTING_UNITS = {
     'governor_ki': ('N·m/rad', 'integral gain of the engine speed governor'),
     'range_ratios': ('-', 'range stage ratio (i3) of each forward gear, gear 1 first (the plant\'s '
                      'gearbox_i3; empty: not known, no shift via neutral)'),
-    'range_via_neutral': ('-', 'a shift that changes the range ratio requests gear 0 first and the new '
-                          'gear once the gearbox reports its main stage free (needs range_ratios and '
+    'range_via_neutral': ('-', 'an upshift that changes the range ratio requests gear 0 first and the '
+                          'new gear once the gearbox reports its main stage free (needs range_ratios and '
                           'the stage report)'),
 }
 
@@ -576,9 +581,9 @@ class Amt:
                 if want != self.gear:
                     self._start('upshift' if want > self.gear else 'downshift', want, t)
                     self.target = want
-                    # the range changed with the main box in neutral (the module docstring)
+                    # an upshift's range change with the main box in neutral (the module docstring)
                     self._via_neutral = s.range_via_neutral and sensors.main_engaged is not None \
-                        and s.range_change(self.gear, want)
+                        and want > self.gear and s.range_change(self.gear, want)
                     self._torque_from = self._torque
                     self._enter('ramp_down', t)
                     ph = 'ramp_down'
