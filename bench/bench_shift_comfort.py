@@ -14,9 +14,10 @@ in this same process.
 Printed: per shift the peak jerk and shift time without -> with and their
 ratio; over the upshifts and downshifts the peak jerk's mean and max and the
 shift time's mean, with their ratios; the same without the range changes
-(6 <-> 7: the plant synchronises the range stage first and, where it is
-released before the main stage, the main stage carries its synchroniser's
-torque and waits, docs/comfort.md); and the largest jerk before the new gear
+(6 <-> 7: the plant synchronises the range stage first; before the AMT
+shifted the range via neutral, the range stage released first under the
+controller's smooth ramp-down and its synchroniser's torque held the main
+stage in, 6.4 s, docs/comfort.md); and the largest jerk before the new gear
 engages (the torque cut, the stages' release, the synchronisers: what no
 torque after the engagement can change). Target of issue 18: peak jerk
 -40 % or better, shift time +20 % at most.
