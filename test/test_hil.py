@@ -115,8 +115,9 @@ def test_comfort_monitor_publishes_the_metrics_of_what_the_simulator_published(t
             kv = {k.key: k.value for k in got.last().status[0].values} if len(got) else {}
             return int(kv.get('samples', -1))
         def matched():
-            # The monitor publishes every 0.25 s from the start: one received, and we are matched.
-            assert got.wait_for(1, timeout=DISCOVERY_TIMEOUT_S), 'no comfort report'
+            # The monitor publishes every 0.25 s from the start: one received, and we are matched
+            # (its process was only just started: its start-up, then discovery)
+            assert got.wait_for(1, timeout=STARTUP_TIMEOUT_S), 'no comfort report'
 
         def covered():
             # its reports caught up with the run: all 1000 samples (10 s at 100 Hz) weighted
