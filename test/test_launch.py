@@ -23,7 +23,7 @@ import numpy as np
 import psutil
 import pytest
 
-from nodetools import PYTHON, NodeProcess, RosHarness
+from nodetools import PYTHON, STARTUP_TIMEOUT_S, NodeProcess, RosHarness
 from truck_drivetrain.commands.hil import DRIVER_TOPIC, hil_set
 
 SOURCE = Path(__file__).resolve().parents[1]
@@ -191,7 +191,7 @@ def declared_parameters():
         with RosHarness('launch_params') as ros:
             for node_name, executable, proc in procs:
                 try:
-                    reply = ros.call(ListParameters, f'/{node_name}/list_parameters', timeout=30.0)
+                    reply = ros.call(ListParameters, f'/{node_name}/list_parameters', timeout=STARTUP_TIMEOUT_S)
                 except TimeoutError:
                     pytest.fail(f'{executable} did not answer list_parameters:\n{proc.output[-2000:]}')
                 names[executable] = set(reply.result.names)
