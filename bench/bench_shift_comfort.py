@@ -23,6 +23,7 @@ torque after the engagement can change). Target of issue 18: peak jerk
 -40 % or better, shift time +20 % at most.
 
     python bench/bench_shift_comfort.py [--profile SPEED.csv | --seconds 45] [--no-match]
+    python bench/bench_shift_comfort.py --profile builtin --seconds 230   # with its braking downshifts
 
 Without --profile: 0,0 / 2,0 / 32,12 / 45,12 m/s (a launch and upshifts 1 -> 8)
 over --seconds. A drive of 45 s takes about 10 s per run here.
@@ -37,7 +38,8 @@ import numpy as np
 
 from truck_drivetrain import comfort
 from truck_drivetrain.amt import Amt, AmtSensors, AmtSettings
-from truck_drivetrain.commands.drive import COMFORT_ENGAGEMENT, COMFORT_THROUGH_SHIFTS, truck_parameters
+from truck_drivetrain.commands.drive import (BRAKE_TORQUE_NM, COMFORT_ENGAGEMENT, COMFORT_THROUGH_SHIFTS,
+                                             truck_parameters)
 from truck_drivetrain.controllers import ComfortControlLaw, gear_ratios
 from truck_drivetrain.driver import Driver, builtin_drive, load_profile
 from truck_drivetrain.params import load_params
@@ -66,7 +68,9 @@ def drive(profile, duration: float, law: ComfortControlLaw | None, params_file=A
     ``via``: the main stage's report given to the AMT (a range change via neutral); False: not
     (the range shifted directly, as before the AMT took it).
     """
-    p = load_params(params_file)
+    # the drive's simulator has the service brake (amt12.yaml does not): without it the built-in
+    # drive's stop does not brake, and none of its downshifts happens
+    p = load_params(params_file).replace(brake_torque_nm=BRAKE_TORQUE_NM)
     st = Stepper(p, Run(model='series', duration=duration, start_at_rest=True))
     eng, n, spr = st.engine, st.n, st.spr
     amt = Amt(AmtSettings.from_stages(p.gearbox_i1, p.gearbox_i2, p.gearbox_i3, p.i4))
