@@ -11,7 +11,6 @@ import bisect
 import time
 
 import numpy as np
-import pytest
 from geometry_msgs.msg import AccelStamped
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock

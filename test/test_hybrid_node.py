@@ -15,7 +15,6 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import pytest
 from mcap.reader import make_reader
 
 import truck_drivetrain as td

@@ -16,7 +16,6 @@ import importlib.metadata
 import importlib.util
 import os
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np

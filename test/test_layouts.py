@@ -13,7 +13,6 @@ import math
 import re
 import signal
 import subprocess
-import time
 import xml.etree.ElementTree as ET
 from pathlib import Path
 

@@ -29,7 +29,7 @@ from .discretize import zoh
 from .errors import TruckDrivetrainError
 from .model import DrivetrainModel
 from .params import ParameterError
-from .model.elements import HAVE_NUMBA, njit as _njit, q11 as _q11
+from .model.elements import njit as _njit, q11 as _q11
 
 __all__ = ['METHODS', 'Integrator', 'UnstableStepError', 'largest_stable_step',
            'stability_function', 'simulate_adaptive', 'resistance_coefficients']

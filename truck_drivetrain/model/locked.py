@@ -27,7 +27,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from .elements import FrictionClutch, ModelError, SpringDamper
+from .elements import FrictionClutch, ModelError
 from .variants import Layout, Variant, get
 
 __all__ = ['locked_variant', 'in_gear', 'merged_joints', 'expand_state']

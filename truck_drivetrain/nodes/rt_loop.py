@@ -368,19 +368,21 @@ class RtLoop:
             else:
                 eng.handle(req)
 
+    def _stamp_of(self, received_wall: int, now: int) -> int:
+        # The simulation time at which the middleware received it (never before the last
+        # published state; while paused, the state it acts on).
+        if self.eng.paused:
+            return self.st.stamp_ns
+        mono = received_wall - self.wall_minus_mono if received_wall > 0 else now
+        return max(self.eng.out.stamp, min(mono, now) - self.sched.anchor_ns, 0)
+
     def _take_commands(self, items=None) -> None:
         """Commands waiting on the loop's subscriptions (or ``items`` the node took before it ran)."""
         eng, st = self.eng, self.st
         for index, data, received_wall, _key in (self.intake.drain() if items is None else items):
             value = tp.float64_of(data)
             now = time.monotonic_ns()
-            # Stamp: the simulation time at which the middleware received it (never
-            # before the last published state; while paused, the state it acts on).
-            if eng.paused:
-                stamp = st.stamp_ns
-            else:
-                mono = received_wall - self.wall_minus_mono if received_wall > 0 else now
-                stamp = max(eng.out.stamp, min(mono, now) - self.sched.anchor_ns, 0)
+            stamp = self._stamp_of(received_wall, now)
             self.ring.put(COMMAND, stamp, index, now, None, (value,))
             if stamp > st.stamp_ns or self._held:
                 # It came after tick k's deadline (the tick woke late): it acts from the
@@ -393,14 +395,9 @@ class RtLoop:
 
     def _take_inputs(self) -> None:
         """The run inputs waiting, stamped and applied (or held) as the commands are; handed back as received."""
-        eng, st = self.eng, self.st
+        st = self.st
         for index, data, received_wall, _key in self.inputs.drain():
-            now = time.monotonic_ns()
-            if eng.paused:
-                stamp = st.stamp_ns
-            else:
-                mono = received_wall - self.wall_minus_mono if received_wall > 0 else now
-                stamp = max(eng.out.stamp, min(mono, now) - self.sched.anchor_ns, 0)
+            stamp = self._stamp_of(received_wall, time.monotonic_ns())
             data = bytes(data)
             self.ring.put_bytes(stamp, self.input_channel0 + index, data)
             if stamp > st.stamp_ns or self._held:
@@ -504,7 +501,7 @@ def _build_and_run(spec: dict, conn, ring: Ring, in_thread: bool, node=None, sub
         from rclpy.context import Context
         from rclpy.node import Node
         from rclpy.signals import SignalHandlerOptions
-        from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
+        from rclpy.event_handler import PublisherEventCallbacks
         ctx = Context()
         dds_priority = _dds_priority_setting(spec['rt_priority'])
         if dds_priority > 0:
