@@ -853,7 +853,16 @@ class RtLoopHost:
                         self._reply(conn.recv())
                 self._drain()
                 if self._proc is not None and self._proc.poll() is not None and not self.finished.is_set():
-                    self._finish(f'error: the real-time loop process exited with {self._proc.returncode}', 1)
+                    # what it said just before it exited (its Finished at the run's end) is still
+                    # in the pipe: the exit can be seen between the poll above and this one
+                    try:
+                        while conn.poll():
+                            self._reply(conn.recv())
+                    except EOFError:
+                        pass
+                    self._drain()
+                    if not self.finished.is_set():
+                        self._finish(f'error: the real-time loop process exited with {self._proc.returncode}', 1)
         except (EOFError, OSError):
             if not self.finished.is_set():
                 self._finish('error: the real-time loop went away', 1)
