@@ -452,22 +452,31 @@ def _scripted_inputs(n=400):
     return rows
 
 
+def _stamp_s(k: int) -> float:
+    """The node's time of sample k at 100 Hz: the stamp's sec + nanosec·1e-9, the same float here."""
+    sec, nanosec = divmod(k * 10_000_000, 1_000_000_000)
+    return sec + nanosec * 1e-9
+
+
+def _probe_amt(ros):
+    """amt_controller's outputs (torque, clutch, gear) collected, and publishers of its inputs
+    (speeds, pedal, gear report), all matched with the node."""
+    got, pubs = probe_node(ros, {'/engine/torque': Float64, '/clutch/command': Float64,
+                                 '/gearbox/command': Int32},
+                           {'/sensors/speeds': JointState, '/driver/pedal': Float64,
+                            '/drivetrain/gearbox': JointState})
+    return tuple(got.values()), tuple(pubs.values())
+
+
 def test_amt_controller_answers_each_sample_as_the_offline_amt_does_to_the_bit():
     rows = _scripted_inputs()
     offline = Amt(AmtSettings())
-    # the node's time is the stamp's sec + nanosec·1e-9: the same float here
-    stamp = lambda k: (lambda sn: sn[0] + sn[1] * 1e-9)(divmod(k * 10_000_000, 1_000_000_000))  # noqa: E731
-    expected = [offline.step(stamp(k), AmtSensors(w_e, w_w, p, g)) for k, w_e, w_w, p, g, _ in rows]
+    expected = [offline.step(_stamp_s(k), AmtSensors(w_e, w_w, p, g)) for k, w_e, w_w, p, g, _ in rows]
     assert {'ramp_down', 'open', 'select', 'close'} <= {c.phase for c in expected}   # a shift in it
     node = NodeProcess('amt_controller', params={'pair_inputs': True, 'gearbox_state': True}).start()
     try:
         with RosHarness('amt_probe') as ros:
-            got, pubs = probe_node(ros, {'/engine/torque': Float64, '/clutch/command': Float64,
-                                         '/gearbox/command': Int32},
-                                   {'/sensors/speeds': JointState, '/driver/pedal': Float64,
-                                    '/drivetrain/gearbox': JointState})
-            torque, clutch, gear = got.values()
-            p_speeds, p_pedal, p_gear = pubs.values()
+            (torque, clutch, gear), (p_speeds, p_pedal, p_gear) = _probe_amt(ros)
             for k, w_e, w_w, pedal, engaged, requested in rows:
                 # one sample per answer, as a lockstep simulator does (no burst for the queues)
                 assert torque.wait_for(k, timeout=DISCOVERY_TIMEOUT_S), (k, len(torque), node.output[-2000:])
@@ -488,20 +497,14 @@ def test_amt_controller_answers_each_sample_as_the_offline_amt_does_to_the_bit()
 def test_amt_controller_takes_the_main_stage_flag_for_a_range_change_via_neutral():
     s, rows = _range_change_inputs()
     offline = Amt(s)
-    stamp = lambda k: (lambda sn: sn[0] + sn[1] * 1e-9)(divmod(k * 10_000_000, 1_000_000_000))  # noqa: E731
-    expected = [offline.step(stamp(k), AmtSensors(w_e, w_w, p, g, m)).gear for k, w_e, w_w, p, g, m in rows]
+    expected = [offline.step(_stamp_s(k), AmtSensors(w_e, w_w, p, g, m)).gear for k, w_e, w_w, p, g, m in rows]
     assert 0 in expected and expected[-1] == 7       # the neutral request is in it
     i1, i2, i3 = AMT12_STAGES
     node = NodeProcess('amt_controller', params={'pair_inputs': True, 'gearbox_state': True, 'gearbox_i1': i1,
                                                  'gearbox_i2': i2, 'gearbox_i3': i3, 'i4': 2.0}).start()
     try:
         with RosHarness('amt_probe_range') as ros:
-            got, pubs = probe_node(ros, {'/engine/torque': Float64, '/clutch/command': Float64,
-                                         '/gearbox/command': Int32},
-                                   {'/sensors/speeds': JointState, '/driver/pedal': Float64,
-                                    '/drivetrain/gearbox': JointState})
-            torque, _, gear = got.values()
-            p_speeds, p_pedal, p_gear = pubs.values()
+            (torque, _, gear), (p_speeds, p_pedal, p_gear) = _probe_amt(ros)
             for k, w_e, w_w, pedal, engaged, main in rows:
                 assert torque.wait_for(k, timeout=DISCOVERY_TIMEOUT_S), (k, len(torque), node.output[-2000:])
                 m = JointState(name=['gear', 'requested', 'splitter', 'main', 'range'],
